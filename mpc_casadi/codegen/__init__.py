@@ -1,0 +1,1 @@
+"""C code generation for embedded targets."""

@@ -1,0 +1,213 @@
+"""The QP problem and solution types shared by every backend, with residuals computed here."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from .errors import DimensionError, ValidationError
+from .status import SolverStatus
+from .validation import as_matrix, as_vector
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    r"""Convex quadratic program.
+
+    .. math::
+        \min_x \tfrac12 x^T P x + q^T x \quad \text{s.t.} \quad Gx \le h,\; Ax = b,\;
+        lb \le x \le ub
+
+    Every constraint block is optional. Arrays are validated and stored as float arrays; infinite
+    entries are allowed in ``h``, ``lb`` and ``ub`` (an inactive bound).
+    """
+
+    P: np.ndarray
+    q: np.ndarray
+    G: np.ndarray | None = None
+    h: np.ndarray | None = None
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
+    lb: np.ndarray | None = None
+    ub: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        P = as_matrix(self.P, "P")
+        n = P.shape[0]
+        if P.shape != (n, n):
+            raise DimensionError(f"P must be square, got shape {P.shape}")
+        object.__setattr__(self, "P", 0.5 * (P + P.T))
+        object.__setattr__(self, "q", as_vector(self.q, "q", n))
+        for mat, vec in (("G", "h"), ("A", "b")):
+            M, v = getattr(self, mat), getattr(self, vec)
+            if (M is None) != (v is None):
+                raise ValidationError(f"{mat} and {vec} must be given together")
+            if M is not None:
+                M = as_matrix(M, mat, (None, n))
+                v = as_vector(v, vec, M.shape[0], allow_inf=(vec == "h"))
+                object.__setattr__(self, mat, M)
+                object.__setattr__(self, vec, v)
+        for name, sign in (("lb", -1.0), ("ub", 1.0)):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, as_vector(v, name, n, allow_inf=True))
+        if self.lb is not None and self.ub is not None and np.any(self.lb > self.ub):
+            bad = np.flatnonzero(self.lb > self.ub).tolist()
+            raise ValidationError(f"lb must be ≤ ub; violated at indices {bad}")
+
+    @property
+    def n(self) -> int:
+        """Number of decision variables."""
+        return self.P.shape[0]
+
+    @property
+    def m_ineq(self) -> int:
+        """Number of rows of G."""
+        return 0 if self.G is None else self.G.shape[0]
+
+    @property
+    def m_eq(self) -> int:
+        """Number of rows of A."""
+        return 0 if self.A is None else self.A.shape[0]
+
+    def with_data(self, **changes: Any) -> QPProblem:
+        """Return a copy with some arrays replaced (validated again)."""
+        return replace(self, **changes)
+
+    def objective(self, x: np.ndarray) -> float:
+        """Evaluate ½xᵀPx + qᵀx."""
+        return float(0.5 * x @ self.P @ x + self.q @ x)
+
+    def min_eigenvalue(self) -> float:
+        """Smallest eigenvalue of P (the convexity check)."""
+        return float(np.linalg.eigvalsh(self.P).min()) if self.n else 0.0
+
+    def is_convex(self, tol: float = 1e-9) -> bool:
+        """Return True when P is positive semidefinite up to a relative ``tol``."""
+        scale = max(1.0, float(np.abs(self.P).max()) if self.n else 1.0)
+        return self.min_eigenvalue() >= -tol * scale
+
+    def as_inequalities(self) -> tuple[np.ndarray, np.ndarray]:
+        """Stack G x ≤ h and the finite box bounds into one (G, h) pair (equalities excluded)."""
+        n = self.n
+        G_parts, h_parts = [], []
+        if self.G is not None:
+            G_parts.append(self.G)
+            h_parts.append(self.h)
+        eye = np.eye(n)
+        if self.ub is not None:
+            fin = np.isfinite(self.ub)
+            G_parts.append(eye[fin])
+            h_parts.append(self.ub[fin])
+        if self.lb is not None:
+            fin = np.isfinite(self.lb)
+            G_parts.append(-eye[fin])
+            h_parts.append(-self.lb[fin])
+        if not G_parts:
+            return np.zeros((0, n)), np.zeros(0)
+        return np.vstack(G_parts), np.concatenate(h_parts)
+
+    def residuals(
+        self,
+        x: np.ndarray,
+        z: np.ndarray | None = None,
+        y: np.ndarray | None = None,
+        z_box: np.ndarray | None = None,
+    ) -> Residuals:
+        """Primal residual, dual residual and duality gap of a candidate primal-dual point.
+
+        Definitions follow the public qpsolvers benchmark: primal residual is the largest violation
+        of any constraint, dual residual ‖Px + q + Gᵀz + Aᵀy + z_box‖∞, duality gap
+        |xᵀPx + qᵀx + hᵀz + bᵀy + lbᵀmin(z_box, 0) + ubᵀmax(z_box, 0)|. Missing duals count as zero.
+        ``z_box`` follows qpsolvers' sign convention: positive where the upper bound is active.
+        """
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape[0] != self.n:
+            raise DimensionError(f"x must have length {self.n}, got {x.shape[0]}")
+        if not np.all(np.isfinite(x)):
+            return Residuals(np.inf, np.inf, np.inf)
+        viol = [0.0]
+        grad = self.P @ x + self.q
+        gap = float(x @ self.P @ x + self.q @ x)
+        if self.G is not None:
+            fin = np.isfinite(self.h)
+            if np.any(fin):
+                viol.append(float(np.max(self.G[fin] @ x - self.h[fin])))
+            if z is not None:
+                z = np.asarray(z, dtype=float).reshape(-1)
+                grad = grad + self.G.T @ z
+                zf = np.where(fin, z, 0.0)
+                gap += float(np.where(fin, self.h, 0.0) @ zf)
+        if self.A is not None:
+            viol.append(float(np.max(np.abs(self.A @ x - self.b))) if self.m_eq else 0.0)
+            if y is not None:
+                y = np.asarray(y, dtype=float).reshape(-1)
+                grad = grad + self.A.T @ y
+                gap += float(self.b @ y)
+        if self.lb is not None:
+            viol.append(float(np.max(np.where(np.isfinite(self.lb), self.lb - x, -np.inf))))
+        if self.ub is not None:
+            viol.append(float(np.max(np.where(np.isfinite(self.ub), x - self.ub, -np.inf))))
+        if z_box is not None and (self.lb is not None or self.ub is not None):
+            z_box = np.asarray(z_box, dtype=float).reshape(-1)
+            grad = grad + z_box
+            if self.lb is not None:
+                lbz = np.minimum(z_box, 0.0)
+                gap += float(np.where(np.isfinite(self.lb), self.lb, 0.0) @ lbz)
+            if self.ub is not None:
+                ubz = np.maximum(z_box, 0.0)
+                gap += float(np.where(np.isfinite(self.ub), self.ub, 0.0) @ ubz)
+        primal = max(0.0, max(v for v in viol if np.isfinite(v)) if viol else 0.0)
+        dual = float(np.max(np.abs(grad))) if self.n else 0.0
+        return Residuals(primal=primal, dual=dual, gap=abs(gap))
+
+    def to_qpsolvers(self) -> Any:
+        """Export as a :class:`qpsolvers.Problem` (requires the qpsolvers package)."""
+        import qpsolvers
+
+        return qpsolvers.Problem(self.P, self.q, self.G, self.h, self.A, self.b, self.lb, self.ub)
+
+
+@dataclass(frozen=True)
+class Residuals:
+    """Optimality residuals of a primal-dual point, as computed by the toolkit."""
+
+    primal: float
+    dual: float
+    gap: float
+
+    def within(self, tol: float, *, gap_tol: float | None = None) -> bool:
+        """Return True when primal and dual residuals are ≤ tol and the gap ≤ gap_tol (or tol)."""
+        gt = tol if gap_tol is None else gap_tol
+        return self.primal <= tol and self.dual <= tol and self.gap <= gt
+
+
+@dataclass
+class QPSolution:
+    """Result of one QP solve.
+
+    ``status`` is the shared :class:`SolverStatus`; ``native_status`` is the backend's own word.
+    ``residuals`` are recomputed by the toolkit from ``x`` and the duals, never taken from the
+    backend. Times are in seconds.
+    """
+
+    x: np.ndarray
+    status: SolverStatus
+    backend: str
+    z: np.ndarray | None = None
+    y: np.ndarray | None = None
+    z_box: np.ndarray | None = None
+    objective: float = float("nan")
+    iterations: int = 0
+    setup_time: float = 0.0
+    solve_time: float = 0.0
+    native_status: str = ""
+    residuals: Residuals = field(default_factory=lambda: Residuals(np.inf, np.inf, np.inf))
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_solved(self) -> bool:
+        """Return True when the status is the verified SOLVED."""
+        return self.status.is_solved

@@ -1,0 +1,34 @@
+"""The one solver status enum shared by every QP backend."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class SolverStatus(str, Enum):
+    """Outcome of a QP solve, common to all backends.
+
+    Every backend maps each of its native statuses onto one of these values. ``SOLVED`` is only
+    reported when the toolkit's own residual check passed at the requested tolerance.
+    """
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    MAX_ITER = "max_iter"
+    PRIMAL_INFEASIBLE = "primal_infeasible"
+    DUAL_INFEASIBLE = "dual_infeasible"
+    NONCONVEX = "nonconvex"
+    NUMERICAL_ERROR = "numerical_error"
+    TIME_LIMIT = "time_limit"
+    INVALID_INPUT = "invalid_input"
+    UNKNOWN = "unknown"
+
+    @property
+    def is_solved(self) -> bool:
+        """Return True only for a verified optimal solution."""
+        return self is SolverStatus.SOLVED
+
+    @property
+    def has_iterate(self) -> bool:
+        """Return True when the backend returned a (possibly inaccurate) primal point."""
+        return self in (SolverStatus.SOLVED, SolverStatus.SOLVED_INACCURATE, SolverStatus.MAX_ITER)
