@@ -75,9 +75,12 @@ class LinearModel:
         ------
         ValidationError
             If the model is already discrete or ``dt`` is not positive.
+
         """
         if self.is_discrete:
-            raise ValidationError("model is already discrete (dt is set); discretize a continuous one")
+            raise ValidationError(
+                "model is already discrete (dt is set); discretize a continuous one"
+            )
         dt = positive_float(dt, "dt")
         nx, nu = self.nx, self.nu
         blk = np.zeros((nx + nu, nx + nu))
@@ -85,6 +88,11 @@ class LinearModel:
         blk[:nx, nx:] = self.B
         e = scipy.linalg.expm(blk * dt)
         return LinearModel(
-            e[:nx, :nx], e[:nx, nx:], self.C, dt,
-            self.state_names, self.input_names, self.output_names,
+            e[:nx, :nx],
+            e[:nx, nx:],
+            self.C,
+            dt,
+            self.state_names,
+            self.input_names,
+            self.output_names,
         )

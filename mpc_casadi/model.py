@@ -30,6 +30,7 @@ class Model:
         Model name.
     state_names, input_names, output_names, state_units, input_units, output_units
         Labels; default ``x0, x1, …``.
+
     """
 
     x: Any
@@ -48,7 +49,9 @@ class Model:
         for attr in ("x", "u", "rhs", "y"):
             val = getattr(self, attr)
             if not isinstance(val, (ca.SX, ca.MX)):
-                raise ValidationError(f"{attr} must be a CasADi SX or MX expression, got {type(val).__name__}")
+                raise ValidationError(
+                    f"{attr} must be a CasADi SX or MX expression, got {type(val).__name__}"
+                )
             if val.shape[1] != 1:
                 raise DimensionError(f"{attr} must be a column vector, got shape {val.shape}")
         if not (self.x.is_valid_input() and self.u.is_valid_input()):
@@ -61,20 +64,33 @@ class Model:
         known = {s.name() for s in ca.symvar(ca.vertcat(self.x, self.u))}
         unknown = [s.name() for s in free if s.name() not in known]
         if unknown:
-            raise ValidationError(f"rhs/y depend on symbols that are neither states nor inputs: {unknown}")
+            raise ValidationError(
+                f"rhs/y depend on symbols that are neither states nor inputs: {unknown}"
+            )
         for attr, size, default in (
-            ("state_names", self.nx, "x"), ("input_names", self.nu, "u"),
-            ("output_names", self.ny, "y"), ("state_units", self.nx, "-"),
-            ("input_units", self.nu, "-"), ("output_units", self.ny, "-"),
+            ("state_names", self.nx, "x"),
+            ("input_names", self.nu, "u"),
+            ("output_names", self.ny, "y"),
+            ("state_units", self.nx, "-"),
+            ("input_units", self.nu, "-"),
+            ("output_units", self.ny, "-"),
         ):
             names = tuple(getattr(self, attr))
             if not names:
-                names = tuple(f"{default}{i}" for i in range(size)) if default != "-" else ("-",) * size
+                names = (
+                    tuple(f"{default}{i}" for i in range(size)) if default != "-" else ("-",) * size
+                )
             if len(names) != size:
                 raise ValidationError(f"{attr} must have {size} entries, got {len(names)}")
             object.__setattr__(self, attr, names)
-        object.__setattr__(self, "_f", ca.Function(f"{self.name}_f", [self.x, self.u], [self.rhs], ["x", "u"], ["xdot"]))
-        object.__setattr__(self, "_g", ca.Function(f"{self.name}_g", [self.x], [self.y], ["x"], ["y"]))
+        object.__setattr__(
+            self,
+            "_f",
+            ca.Function(f"{self.name}_f", [self.x, self.u], [self.rhs], ["x", "u"], ["xdot"]),
+        )
+        object.__setattr__(
+            self, "_g", ca.Function(f"{self.name}_g", [self.x], [self.y], ["x"], ["y"])
+        )
 
     @property
     def nx(self) -> int:
@@ -104,9 +120,15 @@ class Model:
     def jacobians(self) -> ca.Function:
         """CasADi function ``(x, u) -> (∂f/∂x, ∂f/∂u, ∂g/∂x)``, derived symbolically."""
         return ca.Function(
-            f"{self.name}_jac", [self.x, self.u],
-            [ca.jacobian(self.rhs, self.x), ca.jacobian(self.rhs, self.u), ca.jacobian(self.y, self.x)],
-            ["x", "u"], ["A", "B", "C"],
+            f"{self.name}_jac",
+            [self.x, self.u],
+            [
+                ca.jacobian(self.rhs, self.x),
+                ca.jacobian(self.rhs, self.u),
+                ca.jacobian(self.y, self.x),
+            ],
+            ["x", "u"],
+            ["A", "B", "C"],
         )
 
     def linearize(self, x0: Any, u0: Any) -> LinearModel:
@@ -115,8 +137,13 @@ class Model:
         u0 = as_vector(u0, "u0", self.nu)
         A, B, C = self.jacobians()(x0, u0)
         return LinearModel(
-            np.array(A), np.array(B), np.array(C), None,
-            self.state_names, self.input_names, self.output_names,
+            np.array(A),
+            np.array(B),
+            np.array(C),
+            None,
+            self.state_names,
+            self.input_names,
+            self.output_names,
         )
 
     def trim(
@@ -137,6 +164,7 @@ class Model:
         ------
         MpcCasadiError
             When no equilibrium is found to ``tol``.
+
         """
         x_guess = as_vector(x_guess, "x_guess", self.nx)
         u_guess = as_vector(u_guess, "u_guess", self.nu)
@@ -155,12 +183,16 @@ class Model:
         res = self.f(xs, us)
         z0 = np.concatenate([x_guess[fs], u_guess[fi]])
         nlp = {"x": z, "f": ca.sumsqr(res)}
-        solver = ca.nlpsol("trim", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": False,
-                                                 "ipopt.tol": 1e-14, "ipopt.sb": "yes"})
+        solver = ca.nlpsol(
+            "trim",
+            "ipopt",
+            nlp,
+            {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-14, "ipopt.sb": "yes"},
+        )
         zs = np.array(solver(x0=z0)["x"]).reshape(-1)
         x_t, u_t = x_guess.copy(), u_guess.copy()
         x_t[fs] = zs[: len(fs)]
-        u_t[fi] = zs[len(fs):]
+        u_t[fi] = zs[len(fs) :]
         resid = float(np.max(np.abs(np.array(self.f(x_t, u_t)))))
         if resid > tol:
             raise MpcCasadiError(f"no equilibrium found: max |f(x, u)| = {resid:.3g} > {tol:g}")

@@ -10,7 +10,9 @@ import numpy as np
 from .errors import DimensionError, ValidationError
 
 
-def as_matrix(value: Any, name: str, shape: tuple[int | None, int | None] | None = None) -> np.ndarray:
+def as_matrix(
+    value: Any, name: str, shape: tuple[int | None, int | None] | None = None
+) -> np.ndarray:
     """Return ``value`` as a finite 2-D float array, checking its shape.
 
     Parameters
@@ -28,6 +30,7 @@ def as_matrix(value: Any, name: str, shape: tuple[int | None, int | None] | None
         If the array is not 2-D or has the wrong shape.
     ValidationError
         If it contains NaN or infinite entries.
+
     """
     arr = np.asarray(value, dtype=float)
     if arr.ndim != 2:
@@ -35,9 +38,7 @@ def as_matrix(value: Any, name: str, shape: tuple[int | None, int | None] | None
     if shape is not None:
         for axis, expected in enumerate(shape):
             if expected is not None and arr.shape[axis] != expected:
-                raise DimensionError(
-                    f"{name} must have shape {_fmt_shape(shape)}, got {arr.shape}"
-                )
+                raise DimensionError(f"{name} must have shape {_fmt_shape(shape)}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValidationError(f"{name} contains NaN or infinite entries")
     return arr
@@ -54,6 +55,7 @@ def as_vector(
         If the length is wrong.
     ValidationError
         If it contains NaN (or infinite entries when ``allow_inf`` is False).
+
     """
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 0 and size is not None:
@@ -66,7 +68,9 @@ def as_vector(
     bad = np.isnan(arr) if allow_inf else ~np.isfinite(arr)
     if np.any(bad):
         what = "NaN" if allow_inf else "NaN or infinite"
-        raise ValidationError(f"{name} contains {what} entries at indices {np.flatnonzero(bad).tolist()}")
+        raise ValidationError(
+            f"{name} contains {what} entries at indices {np.flatnonzero(bad).tolist()}"
+        )
     return arr
 
 

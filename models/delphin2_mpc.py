@@ -1,0 +1,119 @@
+"""Delphin2 controller presets (the paper's and the onboard one) and the tank-test plant."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mpc_casadi.constraints import InputConstraints
+from mpc_casadi.controller import FallbackSettings, MPCController
+from mpc_casadi.settings import MPCSettings
+from mpc_casadi.simulator import SensorSettings, Simulator
+
+from .delphin2 import delphin2_linear, delphin2_model, surface_projection
+from .delphin2_parameters import Delphin2Parameters
+
+CONTROL_PERIOD = 0.1
+"""Δt of the onboard controller (s)."""
+
+ONBOARD_LIMITS = InputConstraints(
+    u_min=[0.7, 0.7], u_max=[10.0, 10.0], du_min=[-2.0, -2.0], du_max=[2.0, 2.0]
+)
+"""Thrust limits that flew: 0.7 N ≤ T ≤ 10 N (only pushes down, never stops), |ΔT| ≤ 2 N/step."""
+
+
+@dataclass(frozen=True)
+class Delphin2Tuning:
+    """One Delphin2 controller configuration.
+
+    ``thruster_lag`` selects the 6-state model of the paper (True) or the 4-state model that the
+    onboard code used (False). ``constrained_moves=1`` is the onboard choice.
+    """
+
+    Np: int = 50
+    Nc: int = 8
+    r: float = 1.25
+    thruster_lag: bool = True
+    constrained_moves: int | None = 1
+    linearisation: str = "paper"
+    backend: str = "hildreth"
+    output_weight: Any = 1.0
+
+    def settings(self) -> MPCSettings:
+        """The :class:`MPCSettings` of this tuning."""
+        return MPCSettings(
+            self.Np,
+            self.Nc,
+            input_weight=self.r,
+            output_weight=self.output_weight,
+            constrained_moves=self.constrained_moves,
+        )
+
+
+PAPER_FIG2 = Delphin2Tuning(Np=50, Nc=8, r=1.25, thruster_lag=True)
+"""The tank test shown in the paper's Fig. 2 (Np = 50, R̄ = 1.25·I, 6-state model)."""
+
+ONBOARD = Delphin2Tuning(Np=100, Nc=8, r=12.0, thruster_lag=False)
+"""The controller as it flew: 4-state model, Np = 100, Nc = 8, R̄ = 12·I, first-move limits."""
+
+
+def delphin2_controller(
+    tuning: Delphin2Tuning = PAPER_FIG2,
+    params: Delphin2Parameters | None = None,
+    *,
+    backend_settings: Any = None,
+    constraints: InputConstraints = ONBOARD_LIMITS,
+    u0: Any = None,
+    **kwargs: Any,
+) -> MPCController:
+    """Build the Delphin2 depth–pitch MPC for a tuning.
+
+    The Hildreth backend defaults to the paper's settings (30 iterations, Δλ² < 1e-7) and the
+    fallback to the onboard behaviour (use whatever Hildreth returns, then clip to the limits).
+    ``u0`` defaults to the lower thrust limit (the vehicle floating at the surface).
+    """
+    plant = delphin2_linear(
+        params, variant=tuning.linearisation, thruster_lag=tuning.thruster_lag
+    ).discretize(CONTROL_PERIOD)
+    if backend_settings is None and tuning.backend == "hildreth":
+        from mpc_casadi.solvers.hildreth import HildrethSettings
+
+        backend_settings = HildrethSettings.paper()
+    kwargs.setdefault("fallback", FallbackSettings.onboard())
+    return MPCController(
+        plant,
+        tuning.settings(),
+        constraints,
+        backend=tuning.backend,
+        backend_settings=backend_settings,
+        u0=constraints.u_min if u0 is None else u0,
+        **kwargs,
+    )
+
+
+def tank_simulator(
+    params: Delphin2Parameters | None = None,
+    *,
+    depth_noise: float = 0.01,
+    pitch_noise_deg: float = 0.2,
+    depth_offset: float = 0.0,
+    seed: int | None = 0,
+    u0: Any = (0.7, 0.7),
+    plant_damping: bool = False,
+    substeps: int = 10,
+) -> Simulator:
+    """The nonlinear vehicle (6 states, thruster lag) at rest on the surface, with noisy sensors.
+
+    ``u0`` sets the initial actual thrust (the thrusters already turning at their minimum).
+    """
+    model = delphin2_model(params, thruster_lag=True, plant_damping=plant_damping)
+    u0 = np.asarray(u0, dtype=float)
+    x0 = np.array([0.0, 0.0, 0.0, 0.0, u0[0], u0[1]])
+    sensors = SensorSettings(
+        noise_std=[depth_noise, np.deg2rad(pitch_noise_deg)], offset=[depth_offset, 0.0], seed=seed
+    )
+    return Simulator(
+        model, CONTROL_PERIOD, x0, substeps=substeps, projection=surface_projection, sensors=sensors
+    )

@@ -1,0 +1,156 @@
+"""Input amplitude and rate limits, and their condensed form M ΔU ≤ γ0 + Γ u_prev."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import DimensionError, ValidationError
+from .validation import as_vector
+
+
+@dataclass(frozen=True)
+class InputConstraints:
+    """Hard limits on the inputs: ``u_min ≤ u ≤ u_max`` and ``du_min ≤ Δu ≤ du_max`` per step.
+
+    Use ``±inf`` for an absent bound. Scalars are broadcast to every input.
+
+    Raises
+    ------
+    ValidationError
+        If bounds are unordered, a rate bound excludes zero (holding the input must always be
+        allowed), or a vector has the wrong length.
+
+    """
+
+    u_min: Any
+    u_max: Any
+    du_min: Any = -np.inf
+    du_max: Any = np.inf
+
+    def __post_init__(self) -> None:
+        u_min = np.atleast_1d(np.asarray(self.u_min, dtype=float))
+        nu = u_min.shape[0]
+        for name in ("u_min", "u_max", "du_min", "du_max"):
+            object.__setattr__(self, name, as_vector(getattr(self, name), name, nu, allow_inf=True))
+        for lo, hi in (("u_min", "u_max"), ("du_min", "du_max")):
+            a, b = getattr(self, lo), getattr(self, hi)
+            bad = np.flatnonzero(a > b)
+            if bad.size:
+                raise ValidationError(
+                    f"{lo} must be ≤ {hi}; violated for inputs {bad.tolist()}: "
+                    f"{lo}={a[bad].tolist()}, {hi}={b[bad].tolist()}"
+                )
+        if np.any(self.du_min > 0) or np.any(self.du_max < 0):
+            raise ValidationError(
+                f"rate bounds must satisfy du_min ≤ 0 ≤ du_max (holding the input must be allowed), "
+                f"got du_min={self.du_min.tolist()}, du_max={self.du_max.tolist()}"
+            )
+        if np.any(self.du_min == self.du_max):
+            raise ValidationError(
+                "rate bounds must leave room to move: du_min < du_max for each input"
+            )
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return int(self.u_min.shape[0])
+
+    @classmethod
+    def unconstrained(cls, nu: int) -> InputConstraints:
+        """No limits at all for ``nu`` inputs."""
+        return cls(np.full(nu, -np.inf), np.full(nu, np.inf))
+
+    def broadcast(self, nu: int) -> InputConstraints:
+        """Return constraints for ``nu`` inputs; scalar (length-1) limits are repeated."""
+        if self.nu == nu:
+            return self
+        if self.nu != 1:
+            raise DimensionError(f"constraints are for {self.nu} inputs but the model has {nu}")
+        return InputConstraints(
+            *(np.repeat(getattr(self, k), nu) for k in ("u_min", "u_max", "du_min", "du_max"))
+        )
+
+    def check_input(self, u: Any, name: str = "u0") -> np.ndarray:
+        """Validate that ``u`` lies inside the amplitude bounds and return it."""
+        u = as_vector(u, name, self.nu)
+        bad = np.flatnonzero((u < self.u_min) | (u > self.u_max))
+        if bad.size:
+            raise ValidationError(
+                f"{name} must lie inside [u_min, u_max]; inputs {bad.tolist()} are outside: "
+                f"{name}={u[bad].tolist()}, u_min={self.u_min[bad].tolist()}, "
+                f"u_max={self.u_max[bad].tolist()}"
+            )
+        return u
+
+    def clamp(self, u_prev: np.ndarray, du: np.ndarray) -> np.ndarray:
+        """Return the input actually applied: the rate-, then amplitude-limited ``u_prev + du``.
+
+        With ``u_prev`` inside the amplitude bounds and 0 inside the rate bounds, the result obeys
+        both limits whatever ``du`` is (NaN entries are treated as "no move").
+        """
+        du = np.where(np.isfinite(du), du, 0.0) if not np.all(np.isfinite(du)) else du
+        du = np.minimum(np.maximum(du, self.du_min), self.du_max)
+        return np.minimum(np.maximum(u_prev + du, self.u_min), self.u_max)
+
+
+@dataclass(frozen=True)
+class CondensedConstraints:
+    """Rows ``M ΔU ≤ gamma0 + Gamma u_prev`` for the first ``n_moves`` moves of ΔU.
+
+    Only rows of finite bounds are kept, so the matrix is fixed when the controller is built.
+    """
+
+    M: np.ndarray
+    gamma0: np.ndarray
+    Gamma: np.ndarray
+    labels: tuple[str, ...]
+
+    def gamma(self, u_prev: np.ndarray) -> np.ndarray:
+        """Right-hand side for a given previous input."""
+        return self.gamma0 + self.Gamma @ u_prev
+
+
+def condense_input_constraints(
+    cons: InputConstraints, Nc: int, n_moves: int
+) -> CondensedConstraints:
+    """Build the condensed amplitude and rate rows over the first ``n_moves`` of ``Nc`` moves.
+
+    Amplitude: ``u_min ≤ u_prev + Σ_{j≤i} Δu_j ≤ u_max``; rate: ``du_min ≤ Δu_i ≤ du_max``, for
+    i < n_moves (the onboard Delphin2 controller used ``n_moves = 1``).
+    """
+    nu = cons.nu
+    if not 1 <= n_moves <= Nc:
+        raise ValidationError(f"constrained moves must be in [1, Nc={Nc}], got {n_moves}")
+    rows, g0, Gam, labels = [], [], [], []
+    n = Nc * nu
+    for i in range(n_moves):
+        for k in range(nu):
+            cum = np.zeros(n)
+            cum[[j * nu + k for j in range(i + 1)]] = 1.0
+            unit = np.zeros(n)
+            unit[i * nu + k] = 1.0
+            e_k = np.zeros(nu)
+            e_k[k] = 1.0
+            for vec, bound, sign, gsign, label in (
+                (cum, cons.u_max[k], 1.0, -1.0, f"u{k}[{i}] <= u_max"),
+                (cum, cons.u_min[k], -1.0, 1.0, f"u{k}[{i}] >= u_min"),
+                (unit, cons.du_max[k], 1.0, 0.0, f"du{k}[{i}] <= du_max"),
+                (unit, cons.du_min[k], -1.0, 0.0, f"du{k}[{i}] >= du_min"),
+            ):
+                if np.isfinite(bound):
+                    rows.append(sign * vec)
+                    g0.append(sign * bound)
+                    Gam.append(gsign * e_k)
+                    labels.append(label)
+    if not rows:
+        return CondensedConstraints(np.zeros((0, n)), np.zeros(0), np.zeros((0, nu)), ())
+    return CondensedConstraints(np.array(rows), np.array(g0), np.array(Gam), tuple(labels))
+
+
+def check_dimensions(cons: InputConstraints, nu: int) -> None:
+    """Raise DimensionError when the constraints are for a different number of inputs."""
+    if cons.nu != nu:
+        raise DimensionError(f"constraints are for {cons.nu} inputs but the model has {nu}")

@@ -1,0 +1,297 @@
+"""The MPC controller: measurement and set-point in, applied input out, with a fallback ladder."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .constraints import InputConstraints
+from .errors import DimensionError, ValidationError
+from .formulation import Formulation, build_formulation
+from .linear import LinearModel
+from .model import Model
+from .observer import AugmentedObserver
+from .qp import QPSolution
+from .settings import MPCSettings
+from .status import SolverStatus
+from .validation import one_of
+
+INVALID_INPUT_POLICIES = ("hold", "raise")
+STEP_SOURCES = ("qp", "shifted_plan", "hold")
+
+
+@dataclass(frozen=True)
+class FallbackSettings:
+    """When a QP answer is used, and what happens otherwise.
+
+    A solution is accepted when its status is in ``accept`` and the toolkit's own primal residual
+    is at most ``max_primal_residual·(1 + ‖h‖∞)``. Otherwise the controller applies the previous
+    plan shifted by one move, and when there is none left it holds the last input. Whatever the
+    source, the applied input is finally clamped to the hard amplitude and rate limits.
+
+    ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
+    default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
+    set-point is replaced by the last valid one; both are flagged in the step record) or
+    ``"raise"`` (a :class:`ValidationError`). A wrong shape always raises
+    :class:`DimensionError`.
+    """
+
+    accept: tuple[str, ...] = ("solved", "solved_inaccurate", "max_iter")
+    max_primal_residual: float = 1e-2
+    on_invalid_input: str = "hold"
+
+    def __post_init__(self) -> None:
+        allowed = [s.value for s in SolverStatus]
+        for s in self.accept:
+            one_of(s, "accepted status", allowed)
+        if not float(self.max_primal_residual) > 0:  # inf allowed: accept any violation
+            raise ValidationError(
+                f"max_primal_residual must be > 0 (inf accepts any), got {self.max_primal_residual!r}"
+            )
+        one_of(self.on_invalid_input, "on_invalid_input", INVALID_INPUT_POLICIES)
+
+    @classmethod
+    def onboard(cls) -> FallbackSettings:
+        """What the Delphin2 software did: use whatever Hildreth returns, then clip."""
+        return cls(accept=("solved", "solved_inaccurate", "max_iter"), max_primal_residual=np.inf)
+
+
+@dataclass
+class StepRecord:
+    """What happened in one controller step."""
+
+    u: np.ndarray
+    du_applied: np.ndarray
+    du_solver: np.ndarray
+    x_hat: np.ndarray
+    status: SolverStatus
+    iterations: int
+    source: str
+    solve_time: float
+    step_time: float
+    primal_residual: float
+    measurement_ok: bool = True
+    setpoint_ok: bool = True
+
+
+@dataclass
+class StepCounters:
+    """Running counts of how each step's input was obtained."""
+
+    qp: int = 0
+    shifted_plan: int = 0
+    hold: int = 0
+    invalid_measurement: int = 0
+    invalid_setpoint: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+
+
+class MPCController:
+    """Offset-free linear MPC on Wang's augmented model, for any discrete (A, B, C).
+
+    Parameters
+    ----------
+    plant
+        Discrete linear model of the plant (use :meth:`LinearModel.discretize` or
+        :meth:`from_casadi`).
+    settings
+        Horizons, weights and formulation.
+    constraints
+        Hard input limits (default: none).
+    backend
+        Name of a QP backend from :mod:`mpc_casadi.solvers` (default ``"hildreth"``).
+    backend_settings
+        The backend's settings dataclass (default: its defaults).
+    observer
+        An :class:`AugmentedObserver` on the augmented model (default: the onboard dual-LQR
+        design with Q = I, R = 50·I).
+    u0
+        Initial input, inside the amplitude bounds (default: the point of [u_min, u_max] nearest 0).
+    fallback
+        Acceptance rule and fallback ladder.
+    record
+        Keep a :class:`StepRecord` per step in :attr:`log`.
+
+    """
+
+    def __init__(
+        self,
+        plant: LinearModel,
+        settings: MPCSettings,
+        constraints: InputConstraints | None = None,
+        *,
+        backend: str = "hildreth",
+        backend_settings: Any = None,
+        observer: AugmentedObserver | None = None,
+        u0: Any = None,
+        fallback: FallbackSettings | None = None,
+        record: bool = True,
+    ) -> None:
+        from .solvers import make_backend
+
+        if not isinstance(plant, LinearModel):
+            raise ValidationError(f"plant must be a LinearModel, got {type(plant).__name__}")
+        if not plant.is_discrete:
+            raise ValidationError("plant must be discrete: call plant.discretize(dt) first")
+        if not isinstance(settings, MPCSettings):
+            raise ValidationError(f"settings must be MPCSettings, got {type(settings).__name__}")
+        self.plant = plant
+        self.settings = settings
+        self.constraints = (constraints or InputConstraints.unconstrained(plant.nu)).broadcast(
+            plant.nu
+        )
+        self.fallback = fallback or FallbackSettings()
+        self.formulation: Formulation = build_formulation(plant, settings, self.constraints)
+        aug = self.formulation.augmented
+        if observer is None:
+            observer = AugmentedObserver.dual_lqr(aug)
+        elif observer.model.nx != aug.nx or observer.model.ny != aug.ny:
+            raise DimensionError(
+                f"observer is for {observer.model.nx} states / {observer.model.ny} outputs, "
+                f"the augmented model has {aug.nx} / {aug.ny}"
+            )
+        self.observer = observer
+        self.backend_name = backend
+        self.backend = make_backend(backend, self.formulation.template(), backend_settings)
+        self._u0 = self._initial_input(u0)
+        self.record = record
+        self.reset()
+
+    # -- construction helpers -------------------------------------------------------------------
+    @classmethod
+    def from_casadi(
+        cls,
+        model: Model,
+        x_op: Any,
+        u_op: Any,
+        dt: float,
+        settings: MPCSettings,
+        constraints: InputConstraints | None = None,
+        **kwargs: Any,
+    ) -> MPCController:
+        """Linearise a CasADi model at ``(x_op, u_op)``, discretise by ZOH and build the controller."""
+        plant = model.linearize(x_op, u_op).discretize(dt)
+        return cls(plant, settings, constraints, **kwargs)
+
+    def _initial_input(self, u0: Any) -> np.ndarray:
+        c = self.constraints
+        if u0 is None:
+            return np.clip(np.zeros(c.nu), c.u_min, c.u_max)
+        return c.check_input(u0, "u0").copy()
+
+    # -- loop -----------------------------------------------------------------------------------
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return self.plant.nu
+
+    @property
+    def ny(self) -> int:
+        """Number of outputs."""
+        return self.plant.ny
+
+    @property
+    def u(self) -> np.ndarray:
+        """The input applied at the last step (the controller's internal input; no windup)."""
+        return self._u.copy()
+
+    def reset(self, u0: Any = None, x_hat: Any = None) -> None:
+        """Restart: input back to ``u0``, observer re-initialised, plan, log and counters cleared."""
+        self._u = self._u0.copy() if u0 is None else self.constraints.check_input(u0, "u0").copy()
+        self.observer.reset(x_hat)
+        self.backend.reset_warm_start()
+        self._plan: np.ndarray | None = None
+        self._r_last: np.ndarray | None = None
+        self.log: list[StepRecord] = []
+        self.counters = StepCounters()
+
+    def _check_signal(self, value: Any, name: str, size: int) -> tuple[np.ndarray | None, bool]:
+        arr = np.asarray(value, dtype=float).reshape(-1) if value is not None else None
+        if arr is None or arr.shape[0] != size:
+            got = None if arr is None else arr.shape
+            raise DimensionError(f"{name} must be a vector of length {size}, got {got}")
+        if np.all(np.isfinite(arr)):
+            return arr, True
+        if self.fallback.on_invalid_input == "raise":
+            raise ValidationError(f"{name} contains NaN or infinite entries: {arr.tolist()}")
+        return None, False
+
+    def make_step(self, y: Any, r: Any) -> np.ndarray:
+        """One control step: measured outputs ``y`` and set-point ``r`` in, applied input out.
+
+        Returns
+        -------
+        ndarray
+            The input to apply now, inside the amplitude and rate limits.
+
+        """
+        t0 = time.perf_counter()
+        y_arr, y_ok = self._check_signal(y, "y", self.ny)
+        r_arr, r_ok = self._check_signal(r, "r", self.ny)
+        if not y_ok:
+            self.counters.invalid_measurement += 1
+        if not r_ok:
+            self.counters.invalid_setpoint += 1
+            r_arr = self._r_last
+        x_hat = self.observer.make_step(y_arr)
+        u_prev = self._u
+        nu = self.nu
+        if r_arr is None:  # no valid set-point has ever been given: hold
+            sol = None
+        else:
+            self._r_last = r_arr
+            self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
+            sol = self.backend.solve()
+        du_plan, source = self._choose(sol)
+        u = self.constraints.clamp(u_prev, du_plan[:nu])
+        du_applied = u - u_prev
+        self.observer.predict(du_applied)
+        self._u = u
+        self._plan = du_plan if source != "hold" else None
+        status = sol.status if sol is not None else SolverStatus.INVALID_INPUT
+        c = self.counters
+        setattr(c, source, getattr(c, source) + 1)
+        c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
+        if self.record:
+            self.log.append(
+                StepRecord(
+                    u=u.copy(),
+                    du_applied=du_applied,
+                    du_solver=du_plan[:nu].copy(),
+                    x_hat=x_hat.copy(),
+                    status=status,
+                    iterations=sol.iterations if sol is not None else 0,
+                    source=source,
+                    solve_time=sol.solve_time if sol is not None else 0.0,
+                    step_time=time.perf_counter() - t0,
+                    primal_residual=sol.residuals.primal if sol is not None else float("nan"),
+                    measurement_ok=y_ok,
+                    setpoint_ok=r_ok,
+                )
+            )
+        return u.copy()
+
+    def _accepted(self, sol: QPSolution) -> bool:
+        if sol.status.value not in self.fallback.accept or not np.all(np.isfinite(sol.x)):
+            return False
+        h = self.backend.problem.h
+        scale = 1.0 + (
+            float(np.max(np.abs(h[np.isfinite(h)])))
+            if h is not None and np.any(np.isfinite(h))
+            else 0.0
+        )
+        return sol.residuals.primal <= self.fallback.max_primal_residual * scale
+
+    def _choose(self, sol: QPSolution | None) -> tuple[np.ndarray, str]:
+        nu = self.nu
+        if sol is not None and self._accepted(sol):
+            return self.formulation.delta_u(sol.x).copy(), "qp"
+        self.backend.reset_warm_start()
+        plan = self._plan
+        if plan is not None and plan.shape[0] > nu:
+            shifted = np.concatenate([plan[nu:], np.zeros(nu)])
+            return shifted, "shifted_plan"
+        return np.zeros(self.formulation.settings.Nc * nu), "hold"
