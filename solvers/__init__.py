@@ -1,0 +1,108 @@
+"""The QP backend registry: guarded imports fill it, names resolve to backend classes."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+from mpc_casadi.backend import QPBackend
+from mpc_casadi.errors import BackendNotAvailableError
+from mpc_casadi.qp import QPProblem, QPSolution
+
+from .hildreth import HildrethBackend, HildrethSettings
+
+DEFAULT_BACKEND = "hildreth"
+
+#: Install hints of every backend name the toolkit knows, available here or not.
+KNOWN_BACKENDS: dict[str, str] = {
+    "hildreth": HildrethBackend.install_hint,
+    "osqp": "pip install osqp",
+    "proxqp": "pip install proxsuite",
+    "qpsolvers:<solver>": "pip install qpsolvers <solver> (e.g. daqp, quadprog, piqp, clarabel)",
+    "casadi:<plugin>": "pip install casadi (plugins: qpoases, qrqp, osqp, proxqp, highs, daqp)",
+}
+
+
+@lru_cache(maxsize=1)
+def _registry() -> dict[str, type[QPBackend]]:
+    reg: dict[str, type[QPBackend]] = {"hildreth": HildrethBackend}
+    try:
+        from .osqp_ import OSQPBackend
+
+        reg["osqp"] = OSQPBackend
+    except ImportError:
+        pass
+    try:
+        from .proxqp_ import ProxQPBackend
+
+        reg["proxqp"] = ProxQPBackend
+    except ImportError:
+        pass
+    try:
+        import qpsolvers
+
+        from .qpsolvers_ import make_qpsolvers_backend
+
+        for solver in sorted(qpsolvers.available_solvers):
+            reg[f"qpsolvers:{solver}"] = make_qpsolvers_backend(solver)
+    except ImportError:
+        pass
+    try:
+        from .casadi_ import make_casadi_backend, working_plugins
+
+        for plugin in working_plugins():
+            reg[f"casadi:{plugin}"] = make_casadi_backend(plugin)
+    except ImportError:
+        pass
+    return reg
+
+
+def available_backends() -> list[str]:
+    """Return the names of the backends usable in this installation, default first."""
+    return list(_registry())
+
+
+def get_backend(name: str) -> type[QPBackend]:
+    """Return the backend class registered as ``name``.
+
+    Raises
+    ------
+    BackendNotAvailableError
+        If ``name`` is unknown or its package is not installed; the message lists the
+        available names and how to install the missing one.
+
+    """
+    reg = _registry()
+    if name in reg:
+        return reg[name]
+    family = name.split(":", 1)[0] + ":<" if ":" in name else name
+    hint = next((h for k, h in KNOWN_BACKENDS.items() if k.startswith(family)), None)
+    hint_text = f"; to install it: {hint}" if hint else ""
+    raise BackendNotAvailableError(
+        f"QP backend {name!r} is not available{hint_text}. Available here: {list(reg)}. "
+        f"Known backends and install hints: {KNOWN_BACKENDS}"
+    )
+
+
+def make_backend(name: str, problem: QPProblem, settings: Any | None = None) -> QPBackend:
+    """Build the backend ``name`` for ``problem`` (setup happens here, once)."""
+    return get_backend(name)(problem, settings)
+
+
+def solve_qp(
+    problem: QPProblem, backend: str = DEFAULT_BACKEND, settings: Any | None = None
+) -> QPSolution:
+    """Solve one QP with a fresh backend and return the verified solution."""
+    return make_backend(backend, problem, settings).solve()
+
+
+__all__ = [
+    "DEFAULT_BACKEND",
+    "KNOWN_BACKENDS",
+    "HildrethBackend",
+    "HildrethSettings",
+    "available_backends",
+    "get_backend",
+    "make_backend",
+    "solve_qp",
+]

@@ -1,0 +1,176 @@
+"""OSQP backend (osqp ≥ 1.0 Python API): set up once, update q/l/u, warm start each solve."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from mpc_casadi.backend import QPBackend
+from mpc_casadi.qp import QPSolution
+from mpc_casadi.status import SolverStatus
+from mpc_casadi.validation import one_of, positive_float, positive_int
+
+from ._common import check_bool, map_status, stack, stacked_bounds
+
+_S = osqp.SolverStatus
+
+#: Every native OSQP status and its toolkit status.
+STATUS_MAP: dict[int, SolverStatus] = {
+    int(_S.OSQP_SOLVED): SolverStatus.SOLVED,
+    int(_S.OSQP_SOLVED_INACCURATE): SolverStatus.SOLVED_INACCURATE,
+    int(_S.OSQP_MAX_ITER_REACHED): SolverStatus.MAX_ITER,
+    int(_S.OSQP_PRIMAL_INFEASIBLE): SolverStatus.PRIMAL_INFEASIBLE,
+    int(_S.OSQP_PRIMAL_INFEASIBLE_INACCURATE): SolverStatus.PRIMAL_INFEASIBLE,
+    int(_S.OSQP_DUAL_INFEASIBLE): SolverStatus.DUAL_INFEASIBLE,
+    int(_S.OSQP_DUAL_INFEASIBLE_INACCURATE): SolverStatus.DUAL_INFEASIBLE,
+    int(_S.OSQP_TIME_LIMIT_REACHED): SolverStatus.TIME_LIMIT,
+    int(_S.OSQP_NON_CVX): SolverStatus.NONCONVEX,
+    int(_S.OSQP_SIGINT): SolverStatus.UNKNOWN,
+    int(_S.OSQP_UNSOLVED): SolverStatus.UNKNOWN,
+}
+
+
+@dataclass(frozen=True)
+class OSQPSettings:
+    """Settings of :class:`OSQPBackend`.
+
+    OSQP's own defaults (eps_abs = eps_rel = 1e-3, no polishing, 4000 iterations) are loose for
+    cross-validation; these defaults are tight: 1e-6 tolerances with solution polishing on, so a
+    successful polish gives an active-set-exact answer.
+
+    Attributes
+    ----------
+    eps_abs, eps_rel
+        Absolute and relative termination tolerances.
+    eps_prim_inf, eps_dual_inf
+        Infeasibility certificate tolerances.
+    max_iter
+        ADMM iteration cap.
+    polishing
+        Run OSQP's solution polishing after ADMM.
+    polish_refine_iter
+        Iterative refinement steps of the polish.
+    scaling
+        Ruiz equilibration iterations (0 disables scaling).
+    adaptive_rho
+        Adapt the ADMM step size.
+    time_limit
+        Seconds per solve (0 means none).
+    warm_start
+        Start from the previous solution (x, y) after a solve that returned an iterate.
+    algebra
+        OSQP linear algebra backend, one of :func:`osqp.algebras_available`.
+    verbose
+        Print OSQP's log.
+
+    """
+
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    eps_prim_inf: float = 1e-6
+    eps_dual_inf: float = 1e-6
+    max_iter: int = 20000
+    polishing: bool = True
+    polish_refine_iter: int = 5
+    scaling: int = 10
+    adaptive_rho: bool = True
+    time_limit: float = 0.0
+    warm_start: bool = True
+    algebra: str = "builtin"
+    verbose: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("eps_abs", "eps_rel"):
+            positive_float(getattr(self, name), name, allow_zero=True)
+        for name in ("eps_prim_inf", "eps_dual_inf"):
+            positive_float(getattr(self, name), name)
+        positive_int(self.max_iter, "max_iter")
+        positive_int(self.polish_refine_iter, "polish_refine_iter", minimum=0)
+        positive_int(self.scaling, "scaling", minimum=0)
+        positive_float(self.time_limit, "time_limit", allow_zero=True)
+        for name in ("polishing", "adaptive_rho", "warm_start", "verbose"):
+            check_bool(getattr(self, name), name)
+        one_of(self.algebra, "algebra", osqp.algebras_available())
+
+    def native(self) -> dict[str, object]:
+        """Return the keyword arguments of ``OSQP.setup``."""
+        out = {
+            k: getattr(self, k)
+            for k in (
+                "eps_abs", "eps_rel", "eps_prim_inf", "eps_dual_inf", "max_iter", "polishing",
+                "polish_refine_iter", "scaling", "adaptive_rho", "verbose",
+            )
+        }
+        out["warm_starting"] = True
+        if self.time_limit > 0:
+            out["time_limit"] = self.time_limit
+        return out
+
+
+class OSQPBackend(QPBackend):
+    """OSQP on the stacked form l ≤ [G; A; I] x ≤ u (box rows only when bounds exist).
+
+    P is passed as a sparse upper triangle. :meth:`update` pushes q, l, u into the existing
+    workspace (no new factorisation). The stacked dual y is split back into z (rows of G), y
+    (rows of A) and z_box (positive where an upper bound is active), qpsolvers' convention.
+    Native statuses map through :data:`STATUS_MAP`.
+    """
+
+    name: ClassVar[str] = "osqp"
+    install_hint: ClassVar[str] = "pip install osqp"
+    settings_type: ClassVar[type] = OSQPSettings
+
+    def _setup(self) -> None:
+        p = self.problem
+        self._stacked = stack(p)
+        self._solver = osqp.OSQP(algebra=self.settings.algebra)
+        self._solver.setup(
+            P=sp.triu(sp.csc_matrix(p.P), format="csc"),
+            q=p.q,
+            A=sp.csc_matrix(self._stacked.C),
+            l=self._stacked.lo,
+            u=self._stacked.up,
+            **self.settings.native(),
+        )
+
+    def _update(self, changed: dict[str, np.ndarray]) -> None:
+        kwargs: dict[str, np.ndarray] = {}
+        if "q" in changed:
+            kwargs["q"] = self.problem.q
+        if changed.keys() - {"q"} and self._stacked.C.shape[0]:
+            kwargs["l"], kwargs["u"] = stacked_bounds(self.problem, self._stacked)
+        if kwargs:
+            self._solver.update(**kwargs)
+
+    def _solve(self) -> QPSolution:
+        m = self._stacked.C.shape[0]
+        if self.settings.warm_start and self._warm is not None:
+            self._solver.warm_start(x=self._warm["x"], y=self._warm["y"])
+        else:
+            self._solver.warm_start(x=np.zeros(self.problem.n), y=np.zeros(m))
+        res = self._solver.solve(raise_error=False)
+        info = res.info
+        status = map_status(STATUS_MAP, int(info.status_val))
+        x = np.array(res.x, dtype=float)
+        y_all = np.array(res.y, dtype=float)
+        if status.has_iterate and np.all(np.isfinite(x)):
+            self._warm = {"x": x.copy(), "y": y_all.copy()}
+        if not status.has_iterate:
+            x = np.full(self.problem.n, np.nan)
+        z, y, z_box = self._stacked.split(y_all)
+        return QPSolution(
+            x=x, z=z, y=y, z_box=z_box, status=status, backend=self.name,
+            native_status=str(info.status), iterations=int(info.iter),
+            info={
+                "native_solve_time": float(info.solve_time + info.polish_time),
+                "status_polish": int(info.status_polish),
+                "prim_inf_cert": np.array(res.prim_inf_cert, dtype=float)
+                if status is SolverStatus.PRIMAL_INFEASIBLE else None,
+                "dual_inf_cert": np.array(res.dual_inf_cert, dtype=float)
+                if status is SolverStatus.DUAL_INFEASIBLE else None,
+            },
+        )
