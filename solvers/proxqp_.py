@@ -112,6 +112,7 @@ class ProxQPBackend(QPBackend):
         st.verbose = s.verbose
         st.compute_timings = True
         self._qp.init(H=p.P, A=p.A, C=p.G, **self._vectors())
+        self._used = False
 
     def _update(self, changed: dict[str, np.ndarray]) -> None:
         del changed
@@ -119,12 +120,17 @@ class ProxQPBackend(QPBackend):
 
     def _solve(self) -> QPSolution:
         p = self.problem
-        warm = self.settings.warm_start and self._warm is not None
-        self._qp.settings.initial_guess = (
-            _pq.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT if warm
-            else _pq.InitialGuess.NO_INITIAL_GUESS
-        )
+        if self.settings.warm_start and self._warm is not None:
+            self._qp.settings.initial_guess = _pq.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        else:
+            if self._used:
+                # cold start on a used workspace: NO_INITIAL_GUESS keeps stale proximal
+                # parameters (seen ending in MAX_ITER) and an explicit zero WARM_START with box
+                # constraints crashes proxsuite 0.8.0, so rebuild the workspace instead
+                self._setup()
+            self._qp.settings.initial_guess = _pq.InitialGuess.NO_INITIAL_GUESS
         self._qp.solve()
+        self._used = True
         res = self._qp.results
         status = map_status(STATUS_MAP, res.info.status)
         x = np.array(res.x, dtype=float)
