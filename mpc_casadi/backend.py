@@ -26,6 +26,7 @@ class VerifySettings:
         residual ‖Px + q + Gᵀz + …‖∞, scaled by ``1 + ‖h‖∞`` and ``1 + ‖q‖∞`` respectively.
     check_dual
         Whether the dual residual is checked (a backend that returns no duals cannot pass it).
+
     """
 
     primal_tol: float = 1e-6
@@ -108,6 +109,7 @@ class QPBackend(ABC):
         ------
         DimensionError, ValidationError
             When a vector has the wrong length or the problem has no such block.
+
         """
         given = {"q": q, "h": h, "b": b, "lb": lb, "ub": ub}
         changed = {}

@@ -27,15 +27,15 @@ def step_metrics(
     *,
     band: float = 0.10,
     stable_window: float = 10.0,
-    stable_band: float = 0.10,
 ) -> StepMetrics:
     """Metrics of a step response from ``y_start`` to ``y_target``.
 
     - overshoot: ``max(0, max over the run of (y − target)·sign(step)) / |step| · 100``;
     - settling time: the time, counted from the start, at which ``y`` enters and then stays within
-      ``±band·|step|`` of the target until the end of the run (NaN when it never does);
-    - stable: the response settled and, over the last ``stable_window`` seconds, stays within
-      ``±stable_band·|step|`` (an oscillation about the set-point is unstable in the paper's sense).
+      ``±band·|step|`` of the target until the end of the run. A run that only enters the band in
+      its last ``stable_window`` seconds has not shown that it stays: NaN (never settled);
+    - stable: the response settled in that sense (the paper's unstable runs oscillate about the
+      set-point with a large amplitude and never settle).
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -50,15 +50,12 @@ def step_metrics(
     err = (y - y_target) * s
     overshoot = max(0.0, float(np.max(err))) / abs(step) * 100.0
     outside = np.abs(y - y_target) > band * abs(step)
-    if outside[-1]:
+    if outside[-1] or not np.all(np.isfinite(y)):
         settling = float("nan")
     else:
         idx = np.flatnonzero(outside)
         settling = float(t[idx[-1] + 1] - t[0]) if idx.size else 0.0
-    tail = t >= t[-1] - stable_window
-    stable = bool(np.isfinite(settling)) and bool(
-        np.all(np.abs(y[tail] - y_target) <= stable_band * abs(step))
-    )
-    if not np.all(np.isfinite(y)):
-        stable = False
+        if t[-1] - (t[0] + settling) < stable_window:
+            settling = float("nan")
+    stable = bool(np.isfinite(settling))
     return StepMetrics(overshoot, settling, float(y[-1]), stable)

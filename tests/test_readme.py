@@ -1,0 +1,57 @@
+"""The README's two quick-start commands are real: the first is executed here, the second by CI."""
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def quickstart_commands():
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"## Quick start.*?```bash\n(.*?)```", text, re.S).group(1)
+    return [re.sub(r"\s+#.*$", "", line).strip() for line in block.strip().splitlines()]
+
+
+def test_quickstart_has_exactly_two_commands():
+    cmds = quickstart_commands()
+    assert len(cmds) == 2
+    assert cmds[0].startswith("pip install") and "mpc-casadi reproduce" in cmds[0]
+    assert cmds[1].startswith("pip install") and cmds[1].endswith("pytest")
+
+
+def test_ci_runs_the_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text()
+    pattern = re.search(r"grep -m1 -E '(.*?)' README.md", ci).group(1)
+    matches = [c for c in quickstart_commands() if re.match(pattern, c)]
+    assert matches == [quickstart_commands()[1]]
+
+
+@pytest.mark.slow
+def test_first_quickstart_command_runs_on_defaults(tmp_path):
+    """Install into a fresh virtual environment from a copy of the tree and run the main job."""
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        ".git", "results", "__pycache__", "*.egg-info", "build", ".pytest_cache", ".hypothesis"))
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
+    env = dict(os.environ, PATH=f"{venv / 'bin'}{os.pathsep}{os.environ['PATH']}",
+               VIRTUAL_ENV=str(venv))
+    env.pop("PYTHONPATH", None)
+    proc = subprocess.run(["bash", "-c", quickstart_commands()[0]], cwd=src, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = src / "results" / "paper_reproduction"
+    for name in ("results.csv", "results.json", "fig2_step_response.png", "fig3_overshoot.png",
+                 "fig4_settling.png", "fig5_final_pitch.png"):
+        assert (out / name).stat().st_size > 0, name
+    import json
+
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert {r["Np"] for r in rows} == {25, 50, 75, 100}
+    assert any(r["preset"] == "onboard" for r in rows)
