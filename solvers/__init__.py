@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 from typing import Any
 
@@ -24,7 +28,7 @@ KNOWN_BACKENDS: dict[str, str] = {
 
 
 @lru_cache(maxsize=1)
-def _registry() -> dict[str, type[QPBackend]]:
+def _core_registry() -> dict[str, type[QPBackend]]:
     reg: dict[str, type[QPBackend]] = {"hildreth": HildrethBackend}
     try:
         from .osqp_ import OSQPBackend
@@ -47,14 +51,42 @@ def _registry() -> dict[str, type[QPBackend]]:
             reg[f"qpsolvers:{solver}"] = make_qpsolvers_backend(solver)
     except ImportError:
         pass
+    return reg
+
+
+@lru_cache(maxsize=1)
+def _casadi_registry() -> dict[str, type[QPBackend]]:
+    """CasADi conic plugins, probed on first need (the probe solves a tiny QP per plugin)."""
     try:
         from .casadi_ import make_casadi_backend, working_plugins
-
-        for plugin in working_plugins():
-            reg[f"casadi:{plugin}"] = make_casadi_backend(plugin)
     except ImportError:
-        pass
-    return reg
+        return {}
+    with _c_stdout_silenced():  # qpOASES prints its licence banner from C on first use
+        plugins = working_plugins()
+    return {f"casadi:{plugin}": make_casadi_backend(plugin) for plugin in plugins}
+
+
+def _registry() -> dict[str, type[QPBackend]]:
+    return {**_core_registry(), **_casadi_registry()}
+
+
+@contextmanager
+def _c_stdout_silenced() -> Iterator[None]:
+    """Redirect file descriptor 1 to /dev/null (C libraries print there, bypassing sys.stdout)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured): nothing to do
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
 
 
 def available_backends() -> list[str]:
@@ -72,6 +104,9 @@ def get_backend(name: str) -> type[QPBackend]:
         available names and how to install the missing one.
 
     """
+    core = _core_registry()
+    if name in core:
+        return core[name]
     reg = _registry()
     if name in reg:
         return reg[name]
