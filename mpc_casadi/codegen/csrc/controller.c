@@ -1,0 +1,261 @@
+/* The per-step algorithm of mpc_casadi.controller.MPCController.make_step (fixed source):
+ * input validation, observer, QP update + solve, accept-or-fallback ladder, clamp, time update. */
+#include "mpcg_config.h"
+#include "linalg.h"
+
+#define NX MPCG_NX
+#define NY MPCG_NY
+#define NU MPCG_NU
+#define NDU MPCG_NDU
+#define D (MPCG(data))
+
+/* QP glue of the variant (qp_hildreth.c or qp_osqp.c). */
+int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real* r,
+                   const mpcg_real* u_prev);
+void MPCG(qp_reset_warm)(MPCG(workspace)* ws);
+void MPCG(qp_init)(MPCG(workspace)* ws);
+
+int MPCG(init)(MPCG(workspace)* ws)
+{
+    if (ws == 0) {
+        return MPCG_ERR_NULL;
+    }
+    MPCG(qp_init)(ws);
+    return MPCG(reset)(ws);
+}
+
+int MPCG(reset)(MPCG(workspace)* ws)
+{
+    int i;
+    if (ws == 0) {
+        return MPCG_ERR_NULL;
+    }
+    for (i = 0; i < NU; ++i) {
+        ws->u[i] = D.u0[i];
+    }
+    for (i = 0; i < NX; ++i) {
+        ws->x_hat[i] = MPCG_C(0.0);
+    }
+    for (i = 0; i < NY; ++i) {
+        ws->innov[i] = MPCG_C(0.0);
+        ws->r_last[i] = MPCG_C(0.0);
+    }
+    for (i = 0; i < NDU; ++i) {
+        ws->plan[i] = MPCG_C(0.0);
+        ws->sol[i] = MPCG_C(0.0);
+    }
+    ws->initialized = 0;
+    ws->has_r_last = 0;
+    ws->has_plan = 0;
+    ws->status = MPCG_ST_UNKNOWN;
+    ws->iterations = 0;
+    ws->source = MPCG_SRC_HOLD;
+    ws->primal_residual = MPCG_C(0.0);
+    ws->dual_residual = MPCG_C(0.0);
+    ws->steps = 0;
+    ws->count_qp = 0;
+    ws->count_shifted = 0;
+    ws->count_hold = 0;
+    ws->count_invalid_measurement = 0;
+    ws->count_invalid_setpoint = 0;
+    MPCG(qp_reset_warm)(ws);
+    return MPCG_OK;
+}
+
+/* AugmentedObserver.make_step; y == 0 means no (valid) measurement. */
+static void observer_correct(MPCG(workspace)* ws, const mpcg_real* y)
+{
+    int i;
+    if (y != 0 && !ws->initialized) {
+        for (i = 0; i < NY; ++i) {
+            ws->x_hat[NX - NY + i] = y[i];
+        }
+        ws->initialized = 1;
+    }
+    if (y == 0) {
+        for (i = 0; i < NY; ++i) {
+            ws->innov[i] = MPCG_C(0.0);
+        }
+    } else {
+        MPCG(gemv)(NY, NX, D.C, ws->x_hat, ws->tmp_y);
+        for (i = 0; i < NY; ++i) {
+            ws->innov[i] = y[i] - ws->tmp_y[i];
+        }
+    }
+#if MPCG_FILTER_FORM
+    MPCG(gemv)(NX, NY, D.L, ws->innov, ws->tmp_x);
+    for (i = 0; i < NX; ++i) {
+        ws->x_hat[i] = ws->x_hat[i] + ws->tmp_x[i];
+    }
+    for (i = 0; i < NY; ++i) {
+        ws->innov[i] = MPCG_C(0.0);
+    }
+#endif
+}
+
+/* AugmentedObserver.predict: x = A x + B du + L innov. */
+static void observer_predict(MPCG(workspace)* ws, const mpcg_real* du)
+{
+    int i;
+    MPCG(gemv)(NX, NX, D.A, ws->x_hat, ws->tmp_x);
+    MPCG(gemv)(NX, NU, D.B, du, ws->tmp_x2);
+    for (i = 0; i < NX; ++i) {
+        ws->tmp_x[i] = ws->tmp_x[i] + ws->tmp_x2[i];
+    }
+    MPCG(gemv)(NX, NY, D.L, ws->innov, ws->tmp_x2);
+    for (i = 0; i < NX; ++i) {
+        ws->x_hat[i] = ws->tmp_x[i] + ws->tmp_x2[i];
+    }
+    for (i = 0; i < NY; ++i) {
+        ws->innov[i] = MPCG_C(0.0);
+    }
+}
+
+/* MPCController._accepted */
+static int accepted(MPCG(workspace)* ws, int status)
+{
+    int i;
+    mpcg_real scale = MPCG_C(0.0);
+    if (!((MPCG_ACCEPT_MASK >> status) & 1) || !MPCG(all_finite)(NDU, ws->sol)) {
+        return 0;
+    }
+    for (i = 0; i < MPCG_NH; ++i) {
+        mpcg_real v = ws->h[i];
+        if (isfinite(v)) {
+            v = v < MPCG_C(0.0) ? -v : v;
+            if (v > scale) {
+                scale = v;
+            }
+        }
+    }
+    scale = MPCG_C(1.0) + scale;
+    return ws->primal_residual <= D.max_primal_residual * scale;
+}
+
+int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg_real* u_out)
+{
+    int i, y_ok, r_ok, status, source, flags = 0;
+    const mpcg_real* r_use = 0;
+    if (ws == 0 || y == 0 || r == 0 || u_out == 0) {
+        return MPCG_ERR_NULL;
+    }
+    y_ok = MPCG(all_finite)(NY, y);
+    r_ok = MPCG(all_finite)(NY, r);
+    if (MPCG_ON_INVALID_RAISE && (!y_ok || !r_ok)) {
+        for (i = 0; i < NU; ++i) {
+            u_out[i] = ws->u[i];
+        }
+        return MPCG_ERR_INVALID_INPUT;
+    }
+    if (!y_ok) {
+        ws->count_invalid_measurement++;
+        flags |= MPCG_FLAG_INVALID_MEASUREMENT;
+    }
+    if (!r_ok) {
+        ws->count_invalid_setpoint++;
+        flags |= MPCG_FLAG_INVALID_SETPOINT;
+    } else {
+        r_use = r;
+    }
+    if (r_use == 0 && ws->has_r_last) {
+        r_use = ws->r_last;
+    }
+    observer_correct(ws, y_ok ? y : 0);
+    for (i = 0; i < NU; ++i) {
+        ws->u_prev[i] = ws->u[i];
+    }
+    ws->iterations = 0;
+    if (r_use == 0) {
+        status = MPCG_ST_INVALID_INPUT;
+        ws->primal_residual = (mpcg_real)HUGE_VAL;
+    } else {
+        if (r_use != ws->r_last) {
+            for (i = 0; i < NY; ++i) {
+                ws->r_last[i] = r_use[i];
+            }
+        }
+        ws->has_r_last = 1;
+        status = MPCG(qp_solve)(ws, ws->x_hat, ws->r_last, ws->u_prev);
+    }
+    /* MPCController._choose */
+    if (r_use != 0 && accepted(ws, status)) {
+        for (i = 0; i < NDU; ++i) {
+            ws->du_plan[i] = ws->sol[i];
+        }
+        source = MPCG_SRC_QP;
+    } else {
+        MPCG(qp_reset_warm)(ws);
+        if (ws->has_plan && NDU > NU) {
+            for (i = 0; i < NDU - NU; ++i) {
+                ws->du_plan[i] = ws->plan[i + NU];
+            }
+            for (i = NDU - NU; i < NDU; ++i) {
+                ws->du_plan[i] = MPCG_C(0.0);
+            }
+            source = MPCG_SRC_SHIFTED;
+        } else {
+            for (i = 0; i < NDU; ++i) {
+                ws->du_plan[i] = MPCG_C(0.0);
+            }
+            source = MPCG_SRC_HOLD;
+        }
+    }
+    /* InputConstraints.clamp */
+    for (i = 0; i < NU; ++i) {
+        mpcg_real du = ws->du_plan[i];
+        mpcg_real u;
+        if (!isfinite(du)) {
+            du = MPCG_C(0.0);
+        }
+        du = du < D.du_min[i] ? D.du_min[i] : du;
+        du = du > D.du_max[i] ? D.du_max[i] : du;
+        u = ws->u_prev[i] + du;
+        u = u < D.u_min[i] ? D.u_min[i] : u;
+        u = u > D.u_max[i] ? D.u_max[i] : u;
+        ws->u[i] = u;
+        ws->du_applied[i] = u - ws->u_prev[i];
+    }
+    observer_predict(ws, ws->du_applied);
+    if (source != MPCG_SRC_HOLD) {
+        for (i = 0; i < NDU; ++i) {
+            ws->plan[i] = ws->du_plan[i];
+        }
+        ws->has_plan = 1;
+    } else {
+        ws->has_plan = 0;
+    }
+    ws->status = status;
+    ws->source = source;
+    ws->steps++;
+    if (source == MPCG_SRC_QP) {
+        ws->count_qp++;
+    } else if (source == MPCG_SRC_SHIFTED) {
+        ws->count_shifted++;
+    } else {
+        ws->count_hold++;
+    }
+    for (i = 0; i < NU; ++i) {
+        u_out[i] = ws->u[i];
+    }
+    return flags;
+}
+
+int MPCG(iterations)(const MPCG(workspace)* ws)
+{
+    return ws ? ws->iterations : 0;
+}
+
+int MPCG(solver_status)(const MPCG(workspace)* ws)
+{
+    return ws ? ws->status : MPCG_ST_UNKNOWN;
+}
+
+int MPCG(source)(const MPCG(workspace)* ws)
+{
+    return ws ? ws->source : MPCG_SRC_HOLD;
+}
+
+const mpcg_real* MPCG(state_estimate)(const MPCG(workspace)* ws)
+{
+    return ws ? ws->x_hat : 0;
+}

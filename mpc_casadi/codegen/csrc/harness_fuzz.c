@@ -1,0 +1,114 @@
+/* Fuzz driver (fixed source): random measurements and set-points, including NaN, +-inf, huge and
+ * tiny values, into the generated step. Checks that every applied input stays inside the
+ * amplitude and rate limits; prints counts. Usage: fuzz STEPS SEED [RESET_EVERY]. Exit 1 on a
+ * violation. */
+#include <float.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include "mpcg_config.h"
+
+static MPCG(workspace) ws;
+static unsigned long long rng_state;
+
+static unsigned long long next_u64(void)
+{
+    /* xorshift64* */
+    rng_state ^= rng_state >> 12;
+    rng_state ^= rng_state << 25;
+    rng_state ^= rng_state >> 27;
+    return rng_state * 2685821657736338717ULL;
+}
+
+static double uniform(void)
+{
+    return (double)(next_u64() >> 11) * (1.0 / 9007199254740992.0);
+}
+
+static mpcg_real fuzz_value(double nominal, double spread)
+{
+    double p = uniform();
+    double big = (sizeof(mpcg_real) == sizeof(float)) ? (double)FLT_MAX : DBL_MAX;
+    if (p < 0.03) {
+        return (mpcg_real)NAN;
+    }
+    if (p < 0.05) {
+        return (mpcg_real)HUGE_VAL;
+    }
+    if (p < 0.07) {
+        return -(mpcg_real)HUGE_VAL;
+    }
+    if (p < 0.09) {
+        return (mpcg_real)((uniform() < 0.5 ? -1.0 : 1.0) * big * uniform());
+    }
+    if (p < 0.11) {
+        return (mpcg_real)((uniform() - 0.5) * 1e12);
+    }
+    if (p < 0.13) {
+        return (mpcg_real)((uniform() - 0.5) * 1e-30);
+    }
+    return (mpcg_real)(nominal + spread * (2.0 * uniform() - 1.0));
+}
+
+static int outside(mpcg_real v, mpcg_real lo, mpcg_real hi, mpcg_real tol)
+{
+    return !(v >= lo - tol && v <= hi + tol);
+}
+
+int main(int argc, char** argv)
+{
+    long steps = argc > 1 ? atol(argv[1]) : 10000;
+    long reset_every = argc > 3 ? atol(argv[3]) : 2000;
+    long k, violations = 0, errors = 0, status_count[16] = {0};
+    int i;
+    const double rel = (sizeof(mpcg_real) == sizeof(float)) ? 1e-5 : 1e-12;
+    mpcg_real y[MPCG_NY], r[MPCG_NY], u[MPCG_NU], u_prev[MPCG_NU];
+    rng_state = argc > 2 ? strtoull(argv[2], 0, 10) * 0x9E3779B97F4A7C15ULL + 1ULL : 1ULL;
+    if (MPCG(init)(&ws) != MPCG_OK) {
+        return 3;
+    }
+    for (i = 0; i < MPCG_NU; ++i) {
+        u_prev[i] = ws.u[i];
+    }
+    for (k = 0; k < steps; ++k) {
+        int rc;
+        if (reset_every > 0 && k > 0 && k % reset_every == 0) {
+            MPCG(reset)(&ws);
+            for (i = 0; i < MPCG_NU; ++i) {
+                u_prev[i] = ws.u[i];
+            }
+        }
+        for (i = 0; i < MPCG_NY; ++i) {
+            y[i] = fuzz_value(0.5, 2.0);
+            r[i] = fuzz_value(0.5, 2.0);
+        }
+        rc = MPCG(step)(&ws, y, r, u);
+        if (rc < 0) {
+            errors++;
+        }
+        if (MPCG(solver_status)(&ws) >= 0 && MPCG(solver_status)(&ws) < 16) {
+            status_count[MPCG(solver_status)(&ws)]++;
+        }
+        for (i = 0; i < MPCG_NU; ++i) {
+            mpcg_real tol = (mpcg_real)(rel * (1.0 + fabs((double)u[i])));
+            mpcg_real du = u[i] - u_prev[i];
+            if (!isfinite(u[i]) || outside(u[i], MPCG(data).u_min[i], MPCG(data).u_max[i], 0)
+                || outside(du, MPCG(data).du_min[i], MPCG(data).du_max[i], tol)) {
+                if (violations < 10) {
+                    fprintf(stderr, "violation at step %ld input %d: u=%.17g du=%.17g\n", k, i,
+                            (double)u[i], (double)du);
+                }
+                violations++;
+            }
+            u_prev[i] = u[i];
+        }
+    }
+    printf("steps %ld\n", steps);
+    printf("qp %ld\nshifted_plan %ld\nhold %ld\n", ws.count_qp, ws.count_shifted, ws.count_hold);
+    printf("violations %ld\nerrors %ld\n", violations, errors);
+    for (i = 0; i < 16; ++i) {
+        if (status_count[i]) {
+            printf("status_%d %ld\n", i, status_count[i]);
+        }
+    }
+    return violations ? 1 : 0;
+}

@@ -1,0 +1,282 @@
+/* Hildreth's QP procedure, the same operations in the same order as solvers/hildreth.py
+ * (HildrethBackend._solve, _sweeps, _is_certificate) and QPBackend._verified (fixed source). */
+#include "hildreth.h"
+#include "linalg.h"
+
+#define NDU MPCG_NDU
+#define NM MPCG_NM
+#define D (MPCG(data))
+
+static mpcg_real mpcg_abs(mpcg_real v)
+{
+    return v < MPCG_C(0.0) ? -v : v;
+}
+
+void MPCG(hildreth_reset_warm)(MPCG(workspace)* ws)
+{
+    ws->has_warm = 0;
+}
+
+#if MPCG_NM > 0
+/* _is_certificate: d = max(lam - before, 0) is a Farkas certificate of primal infeasibility. */
+static int is_certificate(MPCG(workspace)* ws)
+{
+    int i;
+    mpcg_real size = MPCG_C(0.0), gtd_max = MPCG_C(0.0), hd = MPCG_C(0.0);
+    const mpcg_real eps = D.infeas_tol;
+    mpcg_real* d = ws->before; /* reused: before is not needed after the test */
+    for (i = 0; i < NM; ++i) {
+        mpcg_real di = ws->lam[i] - ws->before[i];
+        d[i] = di > MPCG_C(0.0) ? di : MPCG_C(0.0);
+        if (i == 0 || d[i] > size) {
+            size = d[i];
+        }
+    }
+    if (!(size > MPCG_C(0.0))) {
+        return 0;
+    }
+    MPCG(gemv_t)(NM, NDU, D.G, d, ws->tmp); /* G^T d */
+    for (i = 0; i < NDU; ++i) {
+        mpcg_real a = mpcg_abs(ws->tmp[i]);
+        if (i == 0 || a > gtd_max) {
+            gtd_max = a;
+        }
+    }
+    for (i = 0; i < NM; ++i) {
+        mpcg_real hi = isfinite(ws->h[i]) ? ws->h[i] : MPCG_C(0.0);
+        hd += hi * d[i];
+    }
+    return gtd_max <= eps * size && hd < -eps * size;
+}
+
+/* _sweeps: Gauss-Seidel over the used rows, g = H lam kept up to date. */
+static int sweeps(MPCG(workspace)* ws, int* iters)
+{
+    int it, k, i, j, any = 0;
+    const int max_iter = MPCG_MAX_ITER;
+    const int check = MPCG_INFEAS_EVERY;
+    mpcg_real* lam = ws->lam;
+    mpcg_real* g = ws->g;
+    for (i = 0; i < NM; ++i) {
+        if (lam[i] != MPCG_C(0.0)) {
+            any = 1;
+        }
+    }
+    if (any) {
+        MPCG(gemv)(NM, NM, D.H, lam, g);
+    } else {
+        for (i = 0; i < NM; ++i) {
+            g[i] = MPCG_C(0.0);
+        }
+    }
+    for (it = 1; it <= max_iter; ++it) {
+        const int testing = (it % check == 0) || (it == max_iter);
+        mpcg_real d2 = MPCG_C(0.0);
+        if (testing) {
+            for (i = 0; i < NM; ++i) {
+                ws->before[i] = lam[i];
+            }
+        }
+        for (k = 0; k < ws->n_rows; ++k) {
+            const mpcg_real* Hi;
+            mpcg_real li, nw, d;
+            i = ws->rows[k];
+            li = lam[i];
+            nw = li - (ws->K[i] + g[i]) / D.H_diag[i];
+            if (nw < MPCG_C(0.0)) {
+                nw = MPCG_C(0.0);
+            }
+            d = nw - li;
+            if (d != MPCG_C(0.0)) {
+                lam[i] = nw;
+                d2 += d * d;
+                Hi = D.H + (long)i * NM;
+                for (j = 0; j < NM; ++j) {
+                    g[j] = g[j] + d * Hi[j];
+                }
+            }
+        }
+        if (d2 < D.tol) {
+            *iters = it;
+            return MPCG_ST_SOLVED;
+        }
+        if (d2 != d2 || !isfinite(d2)) {
+            *iters = it;
+            return MPCG_ST_NUMERICAL_ERROR;
+        }
+        if (testing && is_certificate(ws)) {
+            *iters = it;
+            return MPCG_ST_PRIMAL_INFEASIBLE;
+        }
+    }
+    *iters = max_iter;
+    return MPCG_ST_MAX_ITER;
+}
+#endif
+
+static int has_iterate(int status)
+{
+    return status == MPCG_ST_SOLVED || status == MPCG_ST_SOLVED_INACCURATE
+           || status == MPCG_ST_MAX_ITER;
+}
+
+/* QPProblem.residuals (primal and dual) and the SOLVED check of QPBackend._verified. */
+static int verified(MPCG(workspace)* ws, int status)
+{
+    int i;
+    mpcg_real primal = MPCG_C(0.0), dual = MPCG_C(0.0);
+    if (!MPCG(all_finite)(NDU, ws->sol)) {
+        ws->primal_residual = (mpcg_real)HUGE_VAL;
+        ws->dual_residual = (mpcg_real)HUGE_VAL;
+        if (status == MPCG_ST_SOLVED) {
+            status = MPCG_ST_SOLVED_INACCURATE;
+        }
+    } else {
+#if MPCG_NM > 0
+        int first = 1;
+        mpcg_real worst = MPCG_C(0.0);
+        MPCG(gemv)(NM, NDU, D.G, ws->sol, ws->tmp);
+        for (i = 0; i < NM; ++i) {
+            if (isfinite(ws->h[i])) {
+                mpcg_real v = ws->tmp[i] - ws->h[i];
+                if (first || v > worst) {
+                    worst = v;
+                }
+                first = 0;
+            }
+        }
+        if (!first && isfinite(worst) && worst > primal) {
+            primal = worst;
+        }
+#endif
+        /* grad = P x + q + G^T z with z = lam */
+        MPCG(gemv)(NDU, NDU, D.P, ws->sol, ws->tmp2);
+        for (i = 0; i < NDU; ++i) {
+            ws->tmp2[i] = ws->tmp2[i] + ws->q[i];
+        }
+#if MPCG_NM > 0
+        MPCG(gemv_t)(NM, NDU, D.G, ws->lam, ws->tmp);
+        for (i = 0; i < NDU; ++i) {
+            ws->tmp2[i] = ws->tmp2[i] + ws->tmp[i];
+        }
+#endif
+        for (i = 0; i < NDU; ++i) {
+            mpcg_real a = mpcg_abs(ws->tmp2[i]);
+            if (i == 0 || a > dual || a != a) {
+                dual = a; /* NaN propagates, as np.max does */
+            }
+            if (dual != dual) {
+                break;
+            }
+        }
+        ws->primal_residual = primal;
+        ws->dual_residual = dual;
+    }
+    if (status == MPCG_ST_SOLVED) {
+        mpcg_real h_scale = MPCG_C(0.0), q_scale = MPCG_C(0.0);
+        int ok;
+        for (i = 0; i < NM; ++i) {
+            if (isfinite(ws->h[i]) && mpcg_abs(ws->h[i]) > h_scale) {
+                h_scale = mpcg_abs(ws->h[i]);
+            }
+        }
+        for (i = 0; i < NDU; ++i) {
+            mpcg_real a = mpcg_abs(ws->q[i]);
+            if (i == 0 || a > q_scale || a != a) {
+                q_scale = a;
+            }
+            if (q_scale != q_scale) {
+                break;
+            }
+        }
+        h_scale = MPCG_C(1.0) + h_scale;
+        q_scale = MPCG_C(1.0) + q_scale;
+        ok = ws->primal_residual <= D.primal_tol * h_scale;
+        if (MPCG_CHECK_DUAL) {
+            ok = ok && ws->dual_residual <= D.dual_tol * q_scale;
+        }
+        if (!ok) {
+            status = MPCG_ST_SOLVED_INACCURATE;
+        }
+    }
+    if (!has_iterate(status)) {
+        ws->has_warm = 0;
+    }
+    return status;
+}
+
+int MPCG(hildreth_solve)(MPCG(workspace)* ws)
+{
+    int i;
+    int status;
+    /* x_unc = -P^-1 q */
+    for (i = 0; i < NDU; ++i) {
+        ws->x_unc[i] = ws->q[i];
+    }
+    MPCG(chol_solve)(NDU, D.chol, ws->x_unc);
+    for (i = 0; i < NDU; ++i) {
+        ws->x_unc[i] = -ws->x_unc[i];
+    }
+    ws->iterations = 0;
+    for (i = 0; i < NM; ++i) {
+        ws->lam[i] = MPCG_C(0.0);
+    }
+#if MPCG_NM > 0
+    {
+        int all_ok = 1, iters = 0;
+        /* K = hbar - G x_unc */
+        MPCG(gemv)(NM, NDU, D.G, ws->x_unc, ws->tmp);
+        for (i = 0; i < NM; ++i) {
+            ws->K[i] = ws->h[i] - ws->tmp[i];
+        }
+        for (i = 0; i < NM; ++i) {
+            if (D.zero_row[i] && isfinite(ws->h[i]) && ws->h[i] < -D.feas_tol) {
+                for (i = 0; i < NDU; ++i) {
+                    ws->sol[i] = ws->x_unc[i];
+                }
+                return verified(ws, MPCG_ST_PRIMAL_INFEASIBLE);
+            }
+        }
+        ws->n_rows = 0;
+        for (i = 0; i < NM; ++i) {
+            if (isfinite(ws->h[i]) && !D.zero_row[i]) {
+                ws->rows[ws->n_rows++] = i;
+                if (!(ws->K[i] >= -D.feas_tol)) {
+                    all_ok = 0;
+                }
+            }
+        }
+        if (ws->n_rows > 0 && !all_ok) {
+            if (MPCG_WARM_START && ws->has_warm) {
+                for (i = 0; i < NM; ++i) {
+                    ws->lam[i] = (isfinite(ws->h[i]) && !D.zero_row[i]) ? ws->warm[i] : MPCG_C(0.0);
+                }
+            }
+            status = sweeps(ws, &iters);
+            ws->iterations = iters;
+            if (!MPCG(all_finite)(NM, ws->lam)) {
+                for (i = 0; i < NDU; ++i) {
+                    ws->sol[i] = (mpcg_real)NAN;
+                }
+                return verified(ws, MPCG_ST_NUMERICAL_ERROR);
+            }
+            /* x = x_unc - P^-1 G^T lam */
+            MPCG(gemv)(NDU, NM, D.PinvGt, ws->lam, ws->tmp2);
+            for (i = 0; i < NDU; ++i) {
+                ws->sol[i] = ws->x_unc[i] - ws->tmp2[i];
+            }
+            if (has_iterate(status)) {
+                for (i = 0; i < NM; ++i) {
+                    ws->warm[i] = ws->lam[i];
+                }
+                ws->has_warm = 1;
+            }
+            return verified(ws, status);
+        }
+    }
+#endif
+    for (i = 0; i < NDU; ++i) {
+        ws->sol[i] = ws->x_unc[i];
+    }
+    return verified(ws, MPCG_ST_SOLVED);
+}

@@ -1,0 +1,47 @@
+/* QP glue of the "hildreth" variant: q = Fq x - Rq r, h = gamma0 + Gamma u_prev, Hildreth solve. */
+#include "mpcg_config.h"
+#include "linalg.h"
+#include "hildreth.h"
+
+#define D (MPCG(data))
+
+int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real* r,
+                   const mpcg_real* u_prev);
+void MPCG(qp_reset_warm)(MPCG(workspace)* ws);
+void MPCG(qp_init)(MPCG(workspace)* ws);
+
+int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real* r,
+                   const mpcg_real* u_prev)
+{
+    int i;
+    /* CondensedFormulation.vectors */
+    MPCG(gemv)(MPCG_NDU, MPCG_NX, D.Fq, x_hat, ws->q);
+    MPCG(gemv)(MPCG_NDU, MPCG_NY, D.Rq, r, ws->tmp2);
+    for (i = 0; i < MPCG_NDU; ++i) {
+        ws->q[i] = ws->q[i] - ws->tmp2[i];
+    }
+#if MPCG_NM > 0
+    MPCG(gemv)(MPCG_NM, MPCG_NU, D.Gamma, u_prev, ws->tmp);
+    for (i = 0; i < MPCG_NM; ++i) {
+        ws->h[i] = D.gamma0[i] + ws->tmp[i];
+    }
+#else
+    (void)u_prev;
+#endif
+    return MPCG(hildreth_solve)(ws);
+}
+
+void MPCG(qp_reset_warm)(MPCG(workspace)* ws)
+{
+    MPCG(hildreth_reset_warm)(ws);
+}
+
+void MPCG(qp_init)(MPCG(workspace)* ws)
+{
+    int i;
+    for (i = 0; i < MPCG_NM_ALLOC; ++i) {
+        ws->h[i] = MPCG_C(0.0);
+        ws->warm[i] = MPCG_C(0.0);
+        ws->lam[i] = MPCG_C(0.0);
+    }
+}

@@ -1,0 +1,534 @@
+"""Staged C code generator: validate → export data → render templates → (optionally) build."""
+
+from __future__ import annotations
+
+import keyword
+import re
+import shutil
+import string
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from mpc_casadi.controller import STEP_SOURCES, MPCController
+from mpc_casadi.errors import CodegenError, ValidationError
+from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
+from mpc_casadi.status import SolverStatus
+from mpc_casadi.validation import one_of
+
+from .cformat import PRECISIONS, c_array, c_int_array, c_real
+
+__all__ = ["PRECISIONS", "VARIANTS", "CodegenResult", "generate"]
+
+VARIANTS = ("hildreth", "osqp")
+C_KEYWORDS = frozenset(
+    "auto break case char const continue default do double else enum extern float for goto if "
+    "inline int long register restrict return short signed sizeof static struct switch typedef "
+    "union unsigned void volatile while".split()
+)
+_PREFIX_RE = re.compile(r"^[a-z][a-z0-9_]{0,30}$")
+_CTYPE = {"double": "double", "float": "float"}
+
+#: Fixed sources copied verbatim into a bundle, per variant (own code: compiled with -Werror).
+FIXED_SOURCES = {
+    "hildreth": ("linalg.h", "linalg.c", "hildreth.h", "hildreth.c", "controller.c",
+                 "qp_hildreth.c"),
+    "osqp": ("linalg.h", "linalg.c", "controller.c", "qp_osqp.c"),
+}
+#: Test/target harness sources (copied on request by the build helpers).
+HARNESS_SOURCES = ("harness_trace.c", "harness_embedded.c", "harness_fuzz.c", "harness_bench.c",
+                   "arm_startup.c", "arm_mps2_an386.ld")
+
+
+@dataclass(frozen=True)
+class CodegenResult:
+    """What :func:`generate` wrote.
+
+    Attributes
+    ----------
+    out_dir
+        The bundle directory.
+    prefix, precision, variant
+        As requested.
+    files
+        Every file written (absolute paths).
+    sources
+        The library's own C sources (compiled with the strict warning flags).
+    vendor_sources
+        Third-party generated C sources (OSQP, CasADi) compiled without ``-Werror``.
+    include_dirs
+        Include directories needed to compile the library.
+    dims
+        Fixed sizes: ``nx`` (augmented state), ``ny``, ``nu``, ``ndu`` (Nc·nu), ``nm`` (rows of
+        the input constraints), and for OSQP ``nz`` (variables) and ``nc`` (constraint rows).
+    model_functions
+        Names of the CasADi-generated model functions (empty without ``include_model``).
+    settings
+        The solver/fallback settings that were baked into the code.
+
+    """
+
+    out_dir: Path
+    prefix: str
+    precision: str
+    variant: str
+    files: tuple[Path, ...]
+    sources: tuple[Path, ...]
+    vendor_sources: tuple[Path, ...]
+    include_dirs: tuple[Path, ...]
+    dims: dict[str, int]
+    model_functions: tuple[str, ...] = ()
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def header(self) -> Path:
+        """The API header ``<prefix>.h``."""
+        return self.out_dir / f"{self.prefix}.h"
+
+
+@dataclass
+class _Spec:
+    """Everything the render stage needs (the result of validate + export)."""
+
+    controller: MPCController
+    prefix: str
+    precision: str
+    variant: str
+    dims: dict[str, int]
+    arrays: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    int_arrays: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    scalars: list[tuple[str, float]] = field(default_factory=list)
+    config: dict[str, int | str] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+    osqp: Any = None
+
+    @property
+    def real(self) -> str:
+        return f"{self.prefix}_real"
+
+
+# ------------------------------------------------------------------------------------------------
+# stage 1: validate
+# ------------------------------------------------------------------------------------------------
+def validate_prefix(prefix: Any) -> str:
+    """Return ``prefix`` if it is a usable C identifier prefix, else raise CodegenError."""
+    if not isinstance(prefix, str) or not _PREFIX_RE.match(prefix):
+        raise CodegenError(
+            f"prefix must match {_PREFIX_RE.pattern} (lower-case C identifier, ≤ 31 chars), "
+            f"got {prefix!r}"
+        )
+    if prefix in C_KEYWORDS or keyword.iskeyword(prefix) or prefix.startswith("mpcg"):
+        raise CodegenError(f"prefix {prefix!r} is a C keyword or reserved (mpcg*)")
+    return prefix
+
+
+def _finite(name: str, arr: np.ndarray) -> np.ndarray:
+    arr = np.asarray(arr, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise CodegenError(f"{name} has non-finite entries; cannot export it")
+    return arr
+
+
+def _validate(
+    controller: Any, prefix: Any, precision: Any, variant: Any, osqp_settings: Any
+) -> _Spec:
+    if not isinstance(controller, MPCController):
+        raise ValidationError(
+            f"controller must be an MPCController, got {type(controller).__name__}"
+        )
+    prefix = validate_prefix(prefix)
+    one_of(precision, "precision", PRECISIONS)
+    one_of(variant, "variant", VARIANTS)
+    form = controller.formulation
+    if variant == "hildreth":
+        from mpc_casadi.solvers.hildreth import HildrethBackend
+
+        if not isinstance(form, CondensedFormulation):
+            raise CodegenError(
+                "variant 'hildreth' needs the condensed formulation "
+                f"(MPCSettings.formulation='condensed'), got {form.kind!r}"
+            )
+        if not isinstance(controller.backend, HildrethBackend):
+            raise CodegenError(
+                "variant 'hildreth' needs a controller built with backend='hildreth', "
+                f"got {controller.backend_name!r}; use variant='osqp' or rebuild the controller"
+            )
+        p = controller.backend.problem
+        if p.A is not None or p.lb is not None or p.ub is not None:
+            raise CodegenError("variant 'hildreth' supports G x <= h constraints only")
+        if not controller.backend.convex:
+            raise CodegenError("the QP is not convex; Hildreth's procedure cannot be generated")
+    elif not isinstance(form, (CondensedFormulation, SparseFormulation)):
+        raise CodegenError(f"unsupported formulation {type(form).__name__}")
+    obs = controller.observer
+    aug = form.augmented
+    dims = {
+        "nx": aug.nx,
+        "ny": aug.ny,
+        "nu": aug.nu,
+        "ndu": form.settings.Nc * aug.nu,
+        "nm": int(_condensed(controller).constraints.M.shape[0]),
+        "np": form.settings.Np,
+        "nc_horizon": form.settings.Nc,
+    }
+    if obs.model.nx != aug.nx:
+        raise CodegenError("observer and formulation disagree on the augmented state size")
+    return _Spec(controller, prefix, precision, variant, dims, osqp=osqp_settings)
+
+
+def _condensed(controller: MPCController) -> CondensedFormulation:
+    form = controller.formulation
+    return form if isinstance(form, CondensedFormulation) else form.condensed
+
+
+# ------------------------------------------------------------------------------------------------
+# stage 2: export data
+# ------------------------------------------------------------------------------------------------
+def _export_common(spec: _Spec) -> None:
+    c = spec.controller
+    obs = c.observer
+    cons = c.constraints
+    fb = c.fallback
+    cond = _condensed(c)
+    spec.arrays += [
+        ("A", _finite("observer A", obs.model.A)),
+        ("B", _finite("observer B", obs.model.B)),
+        ("C", _finite("observer C", obs.model.C)),
+        ("L", _finite("observer L", obs.L)),
+        ("u0", _finite("u0", c._u0)),
+        ("u_min", cons.u_min),
+        ("u_max", cons.u_max),
+        ("du_min", cons.du_min),
+        ("du_max", cons.du_max),
+        ("gamma0", _finite("gamma0", cond.constraints.gamma0)),
+        ("Gamma", _finite("Gamma", cond.constraints.Gamma)),
+    ]
+    spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))
+    statuses = list(SolverStatus)
+    mask = 0
+    for s in fb.accept:
+        mask |= 1 << statuses.index(SolverStatus(s))
+    spec.config.update(
+        ACCEPT_MASK=f"{mask}u",
+        ON_INVALID_RAISE=int(fb.on_invalid_input == "raise"),
+        FILTER_FORM=int(obs.form == "filter"),
+        NH="MPCG_NM",
+    )
+    spec.settings.update(
+        accept=tuple(fb.accept),
+        max_primal_residual=float(fb.max_primal_residual),
+        on_invalid_input=fb.on_invalid_input,
+        observer_form=obs.form,
+    )
+
+
+def _export_hildreth(spec: _Spec) -> None:
+    """Recompute the backend's setup exactly as ``HildrethBackend._setup`` does."""
+    c = spec.controller
+    backend = c.backend
+    s = backend.settings
+    p = backend.problem
+    cond = _condensed(c)
+    G = np.zeros((0, p.n)) if p.G is None else p.G
+    try:
+        chol = scipy.linalg.cho_factor(p.P, lower=True)
+    except scipy.linalg.LinAlgError as exc:
+        raise CodegenError(
+            "E is not positive definite; Hildreth needs a strictly convex QP"
+        ) from exc
+    L = np.tril(chol[0])
+    PinvGt = scipy.linalg.cho_solve(chol, G.T)
+    H = G @ PinvGt
+    row_norm = np.max(np.abs(G), axis=1) if G.size else np.zeros(0)
+    scale = float(row_norm.max()) if row_norm.size else 0.0
+    zero_row = row_norm <= 1e-14 * max(scale, 1e-300)
+    if G.shape[0] and not np.array_equal(G, cond.constraints.M):
+        raise CodegenError("the backend's constraint rows differ from the formulation's M")
+    if np.any(np.diag(H)[~zero_row] <= 0):
+        raise CodegenError("a non-zero constraint row has H_ii <= 0 (numerically singular)")
+    verify = backend.verify
+    spec.arrays += [
+        ("Fq", _finite("Fq", cond.Fq)),
+        ("Rq", _finite("Rq", cond.Rq)),
+        ("G", _finite("G", G)),
+        ("P", _finite("P", p.P)),
+        ("chol", _finite("chol(P)", L)),
+        ("PinvGt", _finite("P^-1 G^T", PinvGt)),
+        ("H", _finite("H", H)),
+        ("H_diag", np.diag(H).copy()),
+    ]
+    spec.int_arrays.append(("zero_row", zero_row.astype(int)))
+    spec.scalars += [
+        ("tol", float(s.tol)),
+        ("feas_tol", float(s.feas_tol)),
+        ("infeas_tol", float(s.infeas_tol)),
+        ("primal_tol", float(verify.primal_tol)),
+        ("dual_tol", float(verify.dual_tol)),
+    ]
+    if s.max_iter > 2**31 - 1 or s.infeas_check_every > 2**31 - 1:
+        raise CodegenError("max_iter / infeas_check_every exceed the C int range")
+    spec.config.update(
+        MAX_ITER=int(s.max_iter),
+        INFEAS_EVERY=int(s.infeas_check_every),
+        WARM_START=int(bool(s.warm_start)),
+        CHECK_DUAL=int(bool(verify.check_dual)),
+    )
+    spec.settings.update(
+        max_iter=int(s.max_iter), tol=float(s.tol), warm_start=bool(s.warm_start),
+        feas_tol=float(s.feas_tol), infeas_check_every=int(s.infeas_check_every),
+        infeas_tol=float(s.infeas_tol), primal_tol=float(verify.primal_tol),
+        dual_tol=float(verify.dual_tol), check_dual=bool(verify.check_dual),
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# stage 3: render
+# ------------------------------------------------------------------------------------------------
+def _template(name: str) -> string.Template:
+    text = resources.files("mpc_casadi.codegen").joinpath("templates", name).read_text()
+    return string.Template(text)
+
+
+def _csrc(name: str) -> str:
+    return resources.files("mpc_casadi.codegen").joinpath("csrc", name).read_text()
+
+
+def render_template(name: str, **values: Any) -> str:
+    """Substitute ``values`` into the package template ``name`` (every placeholder required)."""
+    try:
+        return _template(name).substitute(**values)
+    except KeyError as exc:
+        raise CodegenError(f"template {name} needs a value for {exc}") from exc
+
+
+def copy_fixed(names: tuple[str, ...] | list[str], out_dir: Path) -> list[Path]:
+    """Copy fixed sources from the package's ``csrc`` verbatim into ``out_dir``."""
+    written = []
+    for name in names:
+        dst = Path(out_dir) / name
+        dst.write_text(_csrc(name))
+        written.append(dst)
+    return written
+
+
+def _defines(prefix_upper: str, items: dict[str, Any]) -> str:
+    return "\n".join(f"#define {prefix_upper}_{k} {v}" for k, v in items.items())
+
+
+def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path]:
+    from mpc_casadi import __version__
+
+    p, P = spec.prefix, spec.prefix.upper()
+    real = spec.real
+    d = spec.dims
+    common = {"prefix": p, "PREFIX": P, "version": __version__}
+    statuses = list(SolverStatus)
+    status_defines = "\n".join(
+        f"#define {P}_STATUS_{s.name} {i} /* {s.value} */" for i, s in enumerate(statuses)
+    )
+    source_names = {"qp": "QP", "shifted_plan": "SHIFTED", "hold": "HOLD"}
+    source_defines = "\n".join(
+        f"#define {P}_SOURCE_{source_names[s]} {i} /* {s} */" for i, s in enumerate(STEP_SOURCES)
+    )
+    dim_values = {
+        "NX": d["nx"], "NY": d["ny"], "NU": d["nu"], "NDU": d["ndu"], "NM": d["nm"],
+        "NM_ALLOC": max(d["nm"], 1), "NTMP": max(d["nm"], d["ndu"], 1),
+        "NP": d["np"], "NC_HORIZON": d["nc_horizon"],
+    }
+    dim_values.update({k.upper(): v for k, v in extra_dims.items()})
+    files: dict[str, str] = {}
+    if spec.variant == "hildreth":
+        solver_fields = "\n".join(
+            f"    {real} {name}[{P}_{size}];"
+            for name, size in (
+                ("q", "NDU"), ("x_unc", "NDU"), ("tmp2", "NDU"), ("K", "NM_ALLOC"),
+                ("lam", "NM_ALLOC"), ("g", "NM_ALLOC"), ("before", "NM_ALLOC"),
+                ("warm", "NM_ALLOC"), ("tmp", "NTMP"),
+            )
+        ) + f"\n    int rows[{P}_NM_ALLOC];\n    int n_rows;"
+    else:
+        solver_fields = "\n".join(
+            f"    {real} {name}[{P}_{size}];"
+            for name, size in (
+                ("qz", "NZ"), ("lo", "NCON_ALLOC"), ("up", "NCON_ALLOC"), ("tmp", "NTMP"),
+                ("tmp2", "NDU"), ("warm_x", "NZ"), ("warm_y", "NCON_ALLOC"),
+            )
+        )
+    files[f"{p}.h"] = render_template(
+        "api.h.in", **common, variant=spec.variant, precision=spec.precision,
+        status_defines=status_defines, source_defines=source_defines, solver_fields=solver_fields,
+    )
+    files[f"{p}_dims.h"] = render_template(
+        "dims.h.in", **common, ctype=_CTYPE[spec.precision], PRECISION=spec.precision.upper(),
+        dim_defines=_defines(P, dim_values),
+    )
+    cfg = {k: f"{P}_{k}" for k in dim_values}
+    cfg.update({f"ST_{s.name}": f"{P}_STATUS_{s.name}" for s in statuses})
+    cfg.update({f"SRC_{v}": f"{P}_SOURCE_{v}" for v in source_names.values()})
+    cfg.update(
+        OK=f"{P}_OK", ERR_NULL=f"{P}_ERR_NULL", ERR_INVALID_INPUT=f"{P}_ERR_INVALID_INPUT",
+        FLAG_INVALID_MEASUREMENT=f"{P}_FLAG_INVALID_MEASUREMENT",
+        FLAG_INVALID_SETPOINT=f"{P}_FLAG_INVALID_SETPOINT",
+    )
+    cfg.update(spec.config)
+    files["mpcg_config.h"] = render_template(
+        "config.h.in", **common, config_defines=_defines("MPCG", cfg)
+    )
+    fields, inits, arrays = [], [], []
+    for name, arr in spec.arrays:
+        fields.append(f"    const {real}* {name}; /* {_shape(arr)} */")
+        inits.append(f"    {p}_{name},")
+        arrays.append(c_array(f"{p}_{name}", arr, spec.precision, real))
+    for name, arr in spec.int_arrays:
+        fields.append(f"    const unsigned char* {name}; /* {_shape(arr)} */")
+        inits.append(f"    {p}_{name},")
+        arrays.append(c_int_array(f"{p}_{name}", arr))
+    for name, val in spec.scalars:
+        fields.append(f"    {real} {name};")
+        inits.append(f"    {c_real(val, spec.precision, real)},")
+    files[f"{p}_data.h"] = render_template("data.h.in", **common, data_fields="\n".join(fields))
+    files[f"{p}_data.c"] = render_template(
+        "data.c.in", **common, source=type(spec.controller).__name__,
+        arrays="\n\n".join(arrays), initialisers="\n".join(inits),
+    )
+    files["main.c"] = render_template("main.c.in", **common)
+    written = []
+    for name, text in files.items():
+        path = out_dir / name
+        path.write_text(text)
+        written.append(path)
+    return written
+
+
+def _shape(arr: np.ndarray) -> str:
+    return "x".join(str(s) for s in np.shape(arr)) or "scalar"
+
+
+def _write_build_files(
+    spec: _Spec, out_dir: Path, own: list[Path], vendor: list[Path], includes: list[Path]
+) -> list[Path]:
+    from mpc_casadi import __version__
+
+    rel = [s.relative_to(out_dir).as_posix() for s in own]
+    vrel = [s.relative_to(out_dir).as_posix() for s in vendor]
+    inc = [("." if i == out_dir else i.relative_to(out_dir).as_posix()) for i in includes]
+    common = {"prefix": spec.prefix, "PREFIX": spec.prefix.upper(), "version": __version__}
+    mk = render_template(
+        "Makefile.in", **common, includes=" ".join(f"-I{i}" for i in inc),
+        sources=" ".join(rel), vendor_sources=" ".join(vrel),
+    )
+    cm = render_template(
+        "CMakeLists.txt.in", **common, cmake_sources=" ".join(rel + vrel),
+        cmake_includes=" ".join(f"${{CMAKE_CURRENT_SOURCE_DIR}}/{i}" for i in inc),
+        cmake_own_sources=" ".join(rel),
+    )
+    (out_dir / "Makefile").write_text(mk)
+    (out_dir / "CMakeLists.txt").write_text(cm)
+    return [out_dir / "Makefile", out_dir / "CMakeLists.txt"]
+
+
+# ------------------------------------------------------------------------------------------------
+# public entry point
+# ------------------------------------------------------------------------------------------------
+def generate(
+    controller: MPCController,
+    out_dir: str | Path,
+    *,
+    prefix: str = "mpc",
+    precision: str = "double",
+    variant: str = "hildreth",
+    include_model: Any = None,
+    model_substeps: int = 10,
+    osqp_settings: Any = None,
+    overwrite: bool = True,
+) -> CodegenResult:
+    """Generate a self-contained C99 bundle that runs ``controller.make_step`` on a target.
+
+    Parameters
+    ----------
+    controller
+        The controller to reproduce. ``variant="hildreth"`` needs the condensed formulation and
+        the Hildreth backend (the step is then the same operations in the same order);
+        ``variant="osqp"`` accepts any controller and solves its problem in the sparse
+        formulation with OSQP's own embedded code.
+    out_dir
+        Bundle directory (created).
+    prefix
+        Prefix of every generated symbol, file and macro (``[a-z][a-z0-9_]*``).
+    precision
+        ``"double"`` or ``"float"`` (the ``<prefix>_real`` typedef).
+    variant
+        ``"hildreth"`` or ``"osqp"``.
+    include_model
+        A :class:`mpc_casadi.model.Model` whose CasADi functions ``f``, ``g`` and an RK4 step are
+        generated into ``<prefix>_model.c/.h`` (for on-board prediction).
+    model_substeps
+        RK4 substeps of the generated model step over one control period.
+    osqp_settings
+        :class:`mpc_casadi.solvers.osqp_.OSQPSettings` for ``variant="osqp"`` (default: the
+        controller's if it uses OSQP, else the toolkit's defaults). Polishing is not available
+        in OSQP's embedded code and is switched off.
+    overwrite
+        Allow writing into an existing non-empty directory.
+
+    Returns
+    -------
+    CodegenResult
+        Paths written and the fixed sizes.
+
+    Raises
+    ------
+    ValidationError
+        For an argument outside its allowed values.
+    CodegenError
+        When the controller cannot be generated (wrong formulation/backend, non-finite data).
+
+    """
+    spec = _validate(controller, prefix, precision, variant, osqp_settings)
+    out = Path(out_dir).resolve()
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise CodegenError(f"{out} is not empty and overwrite=False")
+    out.mkdir(parents=True, exist_ok=True)
+    # stage 2: export
+    _export_common(spec)
+    extra_dims: dict[str, int] = {}
+    vendor: list[Path] = []
+    includes = [out]
+    if variant == "hildreth":
+        _export_hildreth(spec)
+    else:
+        from .osqp_variant import export_osqp
+
+        extra_dims, vendor, includes = export_osqp(spec, out)
+    # stage 3: render + copy fixed sources
+    written = _render(spec, out, extra_dims)
+    written += copy_fixed(FIXED_SOURCES[variant], out)
+    own = [out / f"{spec.prefix}_data.c"] + [out / n for n in FIXED_SOURCES[variant]
+                                           if n.endswith(".c")]
+    model_functions: tuple[str, ...] = ()
+    if include_model is not None:
+        from .model_codegen import generate_model
+
+        mpaths, model_functions = generate_model(
+            include_model, out, spec.prefix, spec.precision, controller.plant.dt, model_substeps
+        )
+        written += mpaths
+        vendor += [pth for pth in mpaths if pth.suffix == ".c"]
+    written += _write_build_files(spec, out, own, vendor, includes)
+    dims = dict(spec.dims)
+    dims.update(extra_dims)
+    return CodegenResult(
+        out_dir=out, prefix=spec.prefix, precision=spec.precision, variant=variant,
+        files=tuple(dict.fromkeys(written)), sources=tuple(own), vendor_sources=tuple(vendor),
+        include_dirs=tuple(includes), dims=dims, model_functions=model_functions,
+        settings=dict(spec.settings),
+    )
+
+
+def clean_dir(path: str | Path) -> None:
+    """Remove a bundle directory (helper for tests and experiments)."""
+    shutil.rmtree(path, ignore_errors=True)
