@@ -24,6 +24,15 @@ ONBOARD_LIMITS = InputConstraints(
 """Thrust limits that flew: 0.7 N ≤ T ≤ 10 N (only pushes down, never stops), |ΔT| ≤ 2 N/step."""
 
 
+ONBOARD_FALLBACK = FallbackSettings(
+    accept=("solved", "solved_inaccurate", "max_iter"),
+    max_primal_residual=np.inf,
+    max_innovation=[5.0, np.deg2rad(45.0)],
+)
+"""Use whatever Hildreth returns, then clip (as the vehicle did); reject a depth reading more than
+5 m, or a pitch reading more than 45° (the onboard abort angle), away from the prediction."""
+
+
 @dataclass(frozen=True)
 class Delphin2Tuning:
     """One Delphin2 controller configuration.
@@ -81,7 +90,7 @@ def delphin2_controller(
         from mpc_casadi.solvers.hildreth import HildrethSettings
 
         backend_settings = HildrethSettings.paper()
-    kwargs.setdefault("fallback", FallbackSettings.onboard())
+    kwargs.setdefault("fallback", ONBOARD_FALLBACK)
     return MPCController(
         plant,
         tuning.settings(),

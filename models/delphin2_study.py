@@ -14,10 +14,18 @@ from mpc_casadi.closed_loop import ClosedLoopResult, run_closed_loop
 from mpc_casadi.metrics import step_metrics
 from mpc_casadi.validation import positive_float, positive_int
 
-from .delphin2_mpc import CONTROL_PERIOD, ONBOARD, Delphin2Tuning, delphin2_controller, tank_simulator
+from .delphin2_mpc import (
+    CONTROL_PERIOD,
+    ONBOARD,
+    Delphin2Tuning,
+    delphin2_controller,
+    tank_simulator,
+)
 
-DEFAULT_WEIGHTS = tuple(float(v) for v in np.round(1.25 * (12.0 / 1.25) ** (np.arange(-2, 7) / 4), 4))
-"""R̄ = r·I values: log-spaced by (12/1.25)^(1/4) ≈ 1.76, from 0.40 to 37.2, containing 1.25 and 12."""
+DEFAULT_WEIGHTS = tuple(
+    float(v) for v in np.round(1.25 * (12.0 / 1.25) ** (np.arange(-2, 7) / 4), 4)
+)
+"""R̄ = r·I values: log-spaced by (12/1.25)^(1/4) ≈ 1.76, 0.40 … 37.2, containing 1.25 and 12."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,7 @@ class StudyConfig:
     @property
     def steps(self) -> int:
         """Number of control periods per test."""
-        return int(round(self.duration / CONTROL_PERIOD))
+        return round(self.duration / CONTROL_PERIOD)
 
 
 @dataclass
@@ -78,16 +86,21 @@ def run_case(tuning: Delphin2Tuning, cfg: StudyConfig) -> tuple[dict[str, Any], 
     """Simulate one tank test and return its table row and time series."""
     ctrl = delphin2_controller(tuning)
     sim = tank_simulator(
-        depth_noise=cfg.depth_noise, pitch_noise_deg=cfg.pitch_noise_deg,
-        depth_offset=cfg.depth_offset, seed=cfg.seed, u0=ctrl.u,
+        depth_noise=cfg.depth_noise,
+        pitch_noise_deg=cfg.pitch_noise_deg,
+        depth_offset=cfg.depth_offset,
+        seed=cfg.seed,
+        u0=ctrl.u,
     )
     res = run_closed_loop(ctrl, sim, [cfg.target_depth, 0.0], cfg.steps)
     m = step_metrics(res.t, res.y_true[:, 0], 0.0, cfg.target_depth)
     lim = res.limits
     tol = 1e-9
     at_limit = (
-        (res.u <= lim["u_min"] + tol) | (res.u >= lim["u_max"] - tol)
-        | (res.du <= lim["du_min"] + tol) | (res.du >= lim["du_max"] - tol)
+        (res.u <= lim["u_min"] + tol)
+        | (res.u >= lim["u_max"] - tol)
+        | (res.du <= lim["du_min"] + tol)
+        | (res.du >= lim["du_max"] - tol)
     )
     row = {
         "preset": "onboard" if tuning == ONBOARD else "paper",
@@ -110,14 +123,18 @@ def run_case(tuning: Delphin2Tuning, cfg: StudyConfig) -> tuple[dict[str, Any], 
     return row, res
 
 
-def run_study(cfg: StudyConfig | None = None, out_dir: str | Path | None = None, *,
-              progress: bool = True) -> StudyResult:
+def run_study(
+    cfg: StudyConfig | None = None, out_dir: str | Path | None = None, *, progress: bool = True
+) -> StudyResult:
     """Run every case of the sweep; with ``out_dir``, write the table (CSV, JSON) and figures."""
     from tqdm import tqdm
 
     cfg = cfg or StudyConfig()
-    cases = [Delphin2Tuning(Np=n, Nc=cfg.Nc, r=r, backend=cfg.backend)
-             for n in cfg.horizons for r in cfg.weights]
+    cases = [
+        Delphin2Tuning(Np=n, Nc=cfg.Nc, r=r, backend=cfg.backend)
+        for n in cfg.horizons
+        for r in cfg.weights
+    ]
     fig2 = Delphin2Tuning(Np=cfg.fig2[0], Nc=cfg.Nc, r=cfg.fig2[1], backend=cfg.backend)
     if fig2 not in cases:
         cases.append(fig2)
@@ -152,27 +169,61 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
     if result.fig2_run is not None:
         n, r = cfg.fig2
         files["fig2"] = plot_step_response(
-            result.fig2_run, out / "fig2_step_response.png",
+            result.fig2_run,
+            out / "fig2_step_response.png",
             title=f"Depth step 0 → {cfg.target_depth} m, Np = {n}, R̄ = {r}·I (simulation)",
         )
     sweep = [row for row in rows if row["preset"] == "paper"]
-    files["fig3"] = plot_sweep(sweep, "r", "overshoot_pct", "Np", out / "fig3_overshoot.png",
-                               ylabel="overshoot [% of step]", title="Fig. 3: overshoot")
-    settle = [dict(row, settling_s=np.nan if row["settling_s"] is None else row["settling_s"])
-              for row in sweep]
-    files["fig4"] = plot_sweep(settle, "r", "settling_s", "Np", out / "fig4_settling.png",
-                               ylabel="settling time to ±10 % [s]", title="Fig. 4: settling time",
-                               only_stable=True)
-    files["fig5"] = plot_sweep(sweep, "r", "final_pitch_deg", "Np", out / "fig5_final_pitch.png",
-                               ylabel="final pitch [deg]", title="Fig. 5: final pitch",
-                               only_stable=True)
+    files["fig3"] = plot_sweep(
+        sweep,
+        "r",
+        "overshoot_pct",
+        "Np",
+        out / "fig3_overshoot.png",
+        ylabel="overshoot [% of step]",
+        title="Fig. 3: overshoot",
+    )
+    settle = [
+        dict(row, settling_s=np.nan if row["settling_s"] is None else row["settling_s"])
+        for row in sweep
+    ]
+    files["fig4"] = plot_sweep(
+        settle,
+        "r",
+        "settling_s",
+        "Np",
+        out / "fig4_settling.png",
+        ylabel="settling time to ±10 % [s]",
+        title="Fig. 4: settling time",
+        only_stable=True,
+    )
+    files["fig5"] = plot_sweep(
+        sweep,
+        "r",
+        "final_pitch_deg",
+        "Np",
+        out / "fig5_final_pitch.png",
+        ylabel="final pitch [deg]",
+        title="Fig. 5: final pitch",
+        only_stable=True,
+    )
     return files
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     """A fixed-width text table of the main columns."""
-    cols = ("preset", "states", "Np", "r", "overshoot_pct", "settling_s", "final_pitch_deg",
-            "max_iterations", "hildreth_active_pct", "stable")
+    cols = (
+        "preset",
+        "states",
+        "Np",
+        "r",
+        "overshoot_pct",
+        "settling_s",
+        "final_pitch_deg",
+        "max_iterations",
+        "hildreth_active_pct",
+        "stable",
+    )
     head = " ".join(f"{c:>15}" for c in cols)
     lines = [head, "-" * len(head)]
     for row in rows:

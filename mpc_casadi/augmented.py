@@ -9,11 +9,11 @@ from .linear import LinearModel
 
 
 def augment(model: LinearModel) -> LinearModel:
-    """Embed an integrator: state ``[Δx_m(k); y(k)]``, input ``Δu(k)``, output ``y(k)``.
+    r"""Embed an integrator: state ``[Δx_m(k); y(k)]``, input ``Δu(k)``, output ``y(k)``.
 
     .. math::
-        A = \\begin{bmatrix} A_d & 0 \\\\ C_d A_d & I \\end{bmatrix},\\;
-        B = \\begin{bmatrix} B_d \\\\ C_d B_d \\end{bmatrix},\\; C = [0 \\; I]
+        A = \begin{bmatrix} A_d & 0 \\ C_d A_d & I \end{bmatrix},\;
+        B = \begin{bmatrix} B_d \\ C_d B_d \end{bmatrix},\; C = [0 \; I]
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""The QP backend protocol: set up once, update vectors, solve, with the toolkit's own verification."""
+"""The QP backend protocol: set up once, update vectors, solve, verified by the toolkit."""
 
 from __future__ import annotations
 
@@ -138,13 +138,13 @@ class QPBackend(ABC):
                 x=np.full(n, np.nan),
                 status=SolverStatus.NONCONVEX,
                 backend=self.name,
-                native_status="rejected by the toolkit's convexity check (P has a negative eigenvalue)",
+                native_status="rejected by the toolkit's convexity check (P not PSD)",
                 info={"min_eigenvalue": self.problem.min_eigenvalue()},
             )
         t0 = time.perf_counter()
         try:
             sol = self._solve()
-        except (ArithmeticError, ValueError, RuntimeError) as exc:
+        except Exception as exc:  # a backend failure is a status, never a crash of the loop
             sol = QPSolution(
                 x=np.full(n, np.nan),
                 status=SolverStatus.NUMERICAL_ERROR,
@@ -160,9 +160,18 @@ class QPBackend(ABC):
 
     def _verified(self, sol: QPSolution) -> QPSolution:
         p = self.problem
-        x = np.asarray(sol.x, dtype=float).reshape(-1)
+        try:
+            x = np.asarray(sol.x, dtype=float).reshape(-1)
+            if x.shape[0] != p.n:
+                raise ValueError(f"x has length {x.shape[0]}, expected {p.n}")
+            sol.residuals = p.residuals(x, sol.z, sol.y, sol.z_box)
+        except (TypeError, ValueError) as exc:
+            sol.x = np.full(p.n, np.nan)
+            sol.status = SolverStatus.NUMERICAL_ERROR
+            sol.native_status = f"malformed answer from backend: {exc}"
+            self.reset_warm_start()
+            return sol
         sol.x = x
-        sol.residuals = p.residuals(x, sol.z, sol.y, sol.z_box)
         if np.all(np.isfinite(x)):
             sol.objective = p.objective(x)
         if sol.status is SolverStatus.SOLVED:
@@ -171,6 +180,9 @@ class QPBackend(ABC):
             ok = sol.residuals.primal <= self.verify.primal_tol * h_scale
             if self.verify.check_dual:
                 ok = ok and sol.residuals.dual <= self.verify.dual_tol * q_scale
+                if sol.z is not None and np.size(sol.z):
+                    # dual feasibility: inequality multipliers must be ≥ 0
+                    ok = ok and float(np.min(sol.z)) >= -self.verify.dual_tol * q_scale
             if not ok:
                 sol.status = SolverStatus.SOLVED_INACCURATE
                 sol.info["downgraded"] = (

@@ -32,11 +32,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser("reproduce", help="reproduce the Delphin2 paper's tank study in simulation")
-    p.add_argument("--out", type=Path, default=Path("results/paper_reproduction"),
-                   help="output folder (default: %(default)s)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/paper_reproduction"),
+        help="output folder (default: %(default)s)",
+    )
     p.add_argument("--quick", action="store_true", help="small grid (smoke test)")
-    p.add_argument("--depth-offset", type=float, default=0.0,
-                   help="constant depth transducer offset in m (default 0)")
+    p.add_argument(
+        "--depth-offset",
+        type=float,
+        default=0.0,
+        help="constant depth transducer offset in m (default 0)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
     return parser

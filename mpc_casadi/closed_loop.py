@@ -62,7 +62,14 @@ def run_closed_loop(
     steps = positive_int(steps, "steps")
     dt = simulator.dt
     ny, nu = simulator.model.ny, simulator.model.nu
-    r_fn = setpoint if callable(setpoint) else (lambda _t, _r=np.asarray(setpoint, float): _r)
+    if callable(setpoint):
+        r_fn = setpoint
+    else:
+        r_const = np.asarray(setpoint, dtype=float)
+
+        def r_fn(_t: float) -> np.ndarray:
+            return r_const
+
     pending = sorted(events, key=lambda e: e[0])
     out = {
         k: []

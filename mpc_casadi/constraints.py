@@ -31,7 +31,7 @@ class InputConstraints:
     du_max: Any = np.inf
 
     def __post_init__(self) -> None:
-        u_min = np.atleast_1d(np.asarray(self.u_min, dtype=float))
+        u_min = np.atleast_1d(_floats(self.u_min, "u_min"))
         nu = u_min.shape[0]
         for name in ("u_min", "u_max", "du_min", "du_max"):
             object.__setattr__(self, name, as_vector(getattr(self, name), name, nu, allow_inf=True))
@@ -43,9 +43,14 @@ class InputConstraints:
                     f"{lo} must be ≤ {hi}; violated for inputs {bad.tolist()}: "
                     f"{lo}={a[bad].tolist()}, {hi}={b[bad].tolist()}"
                 )
+        if np.any(self.u_min == np.inf) or np.any(self.u_max == -np.inf):
+            raise ValidationError(
+                f"u_min must be < +inf and u_max > -inf (some finite input must be allowed), "
+                f"got u_min={self.u_min.tolist()}, u_max={self.u_max.tolist()}"
+            )
         if np.any(self.du_min > 0) or np.any(self.du_max < 0):
             raise ValidationError(
-                f"rate bounds must satisfy du_min ≤ 0 ≤ du_max (holding the input must be allowed), "
+                "rate bounds must satisfy du_min ≤ 0 ≤ du_max (holding the input must be allowed); "
                 f"got du_min={self.du_min.tolist()}, du_max={self.du_max.tolist()}"
             )
         if np.any(self.du_min == self.du_max):
@@ -94,6 +99,13 @@ class InputConstraints:
         du = np.where(np.isfinite(du), du, 0.0) if not np.all(np.isfinite(du)) else du
         du = np.minimum(np.maximum(du, self.du_min), self.du_max)
         return np.minimum(np.maximum(u_prev + du, self.u_min), self.u_max)
+
+
+def _floats(value: Any, name: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValidationError(f"{name} must be numeric, got {value!r}") from None
 
 
 @dataclass(frozen=True)

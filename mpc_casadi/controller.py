@@ -32,6 +32,11 @@ class FallbackSettings:
     plan shifted by one move, and when there is none left it holds the last input. Whatever the
     source, the applied input is finally clamped to the hard amplitude and rate limits.
 
+    ``max_innovation``: a plausibility gate (in output units) — a measurement whose distance from
+    the observer's prediction exceeds it on any output (a corrupted sensor word, a spike) is
+    treated like a NaN measurement; before the observer has been initialised the measurement
+    itself is gated. ``inf`` disables the gate.
+
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
     set-point is replaced by the last valid one; both are flagged in the step record) or
@@ -42,14 +47,29 @@ class FallbackSettings:
     accept: tuple[str, ...] = ("solved", "solved_inaccurate", "max_iter")
     max_primal_residual: float = 1e-2
     on_invalid_input: str = "hold"
+    max_innovation: Any = 1e3
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
+        if isinstance(self.accept, str) or not isinstance(self.accept, (tuple, list)):
+            raise ValidationError(
+                f"accept must be a tuple of status names from {allowed}, got {self.accept!r}"
+            )
+        object.__setattr__(self, "accept", tuple(self.accept))
         for s in self.accept:
             one_of(s, "accepted status", allowed)
+        try:
+            gate = np.atleast_1d(np.asarray(self.max_innovation, dtype=float))
+        except (TypeError, ValueError):
+            gate = np.array([np.nan])
+        if gate.ndim != 1 or not np.all(gate > 0):
+            raise ValidationError(
+                f"max_innovation must be > 0, a scalar or one value per output (inf disables the "
+                f"gate), got {self.max_innovation!r}"
+            )
         if not float(self.max_primal_residual) > 0:  # inf allowed: accept any violation
             raise ValidationError(
-                f"max_primal_residual must be > 0 (inf accepts any), got {self.max_primal_residual!r}"
+                f"max_primal_residual must be > 0 (inf: any), got {self.max_primal_residual!r}"
             )
         one_of(self.on_invalid_input, "on_invalid_input", INVALID_INPUT_POLICIES)
 
@@ -172,7 +192,7 @@ class MPCController:
         constraints: InputConstraints | None = None,
         **kwargs: Any,
     ) -> MPCController:
-        """Linearise a CasADi model at ``(x_op, u_op)``, discretise by ZOH and build the controller."""
+        """Linearise a CasADi model at ``(x_op, u_op)``, discretise (ZOH), build the controller."""
         plant = model.linearize(x_op, u_op).discretize(dt)
         return cls(plant, settings, constraints, **kwargs)
 
@@ -199,17 +219,27 @@ class MPCController:
         return self._u.copy()
 
     def reset(self, u0: Any = None, x_hat: Any = None) -> None:
-        """Restart: input back to ``u0``, observer re-initialised, plan, log and counters cleared."""
+        """Restart: input back to ``u0``; observer, plan, log and counters cleared."""
         self._u = self._u0.copy() if u0 is None else self.constraints.check_input(u0, "u0").copy()
         self.observer.reset(x_hat)
         self.backend.reset_warm_start()
         self._plan: np.ndarray | None = None
+        self._plan_moves = 0
+        self.last_error = ""
         self._r_last: np.ndarray | None = None
         self.log: list[StepRecord] = []
         self.counters = StepCounters()
 
     def _check_signal(self, value: Any, name: str, size: int) -> tuple[np.ndarray | None, bool]:
-        arr = np.asarray(value, dtype=float).reshape(-1) if value is not None else None
+        if value is None:
+            arr = None
+        else:
+            if np.iscomplexobj(value):
+                raise ValidationError(f"{name} must be real, got {value!r}")
+            try:
+                arr = np.asarray(value, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                raise ValidationError(f"{name} must be a numeric vector, got {value!r}") from None
         if arr is None or arr.shape[0] != size:
             got = None if arr is None else arr.shape
             raise DimensionError(f"{name} must be a vector of length {size}, got {got}")
@@ -231,6 +261,8 @@ class MPCController:
         t0 = time.perf_counter()
         y_arr, y_ok = self._check_signal(y, "y", self.ny)
         r_arr, r_ok = self._check_signal(r, "r", self.ny)
+        if y_ok and not self._plausible(y_arr):
+            y_arr, y_ok = None, False
         if not y_ok:
             self.counters.invalid_measurement += 1
         if not r_ok:
@@ -239,19 +271,23 @@ class MPCController:
         x_hat = self.observer.make_step(y_arr)
         u_prev = self._u
         nu = self.nu
-        if r_arr is None:  # no valid set-point has ever been given: hold
-            sol = None
-        else:
+        sol: QPSolution | None = None
+        status = SolverStatus.INVALID_INPUT
+        if r_arr is not None and self.observer.initialized:
+            # never solve on an estimate that no valid measurement has ever informed
             self._r_last = r_arr
-            self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
-            sol = self.backend.solve()
+            try:
+                self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
+                sol = self.backend.solve()
+                status = sol.status
+            except Exception as exc:  # a failing backend must not stop the loop: fall back
+                status = SolverStatus.NUMERICAL_ERROR
+                self.last_error = f"{type(exc).__name__}: {exc}"
         du_plan, source = self._choose(sol)
         u = self.constraints.clamp(u_prev, du_plan[:nu])
         du_applied = u - u_prev
         self.observer.predict(du_applied)
         self._u = u
-        self._plan = du_plan if source != "hold" else None
-        status = sol.status if sol is not None else SolverStatus.INVALID_INPUT
         c = self.counters
         setattr(c, source, getattr(c, source) + 1)
         c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
@@ -274,6 +310,13 @@ class MPCController:
             )
         return u.copy()
 
+    def _plausible(self, y: np.ndarray) -> bool:
+        gate = np.asarray(self.fallback.max_innovation, dtype=float)
+        if np.all(np.isinf(gate)):
+            return True
+        ref = self.observer.predicted_output() if self.observer.initialized else 0.0
+        return bool(np.all(np.abs(y - ref) <= gate))
+
     def _accepted(self, sol: QPSolution) -> bool:
         if sol.status.value not in self.fallback.accept or not np.all(np.isfinite(sol.x)):
             return False
@@ -286,12 +329,16 @@ class MPCController:
         return sol.residuals.primal <= self.fallback.max_primal_residual * scale
 
     def _choose(self, sol: QPSolution | None) -> tuple[np.ndarray, str]:
+        """Accepted QP plan, else the previous plan shifted by one move, else hold (Δu = 0)."""
         nu = self.nu
         if sol is not None and self._accepted(sol):
-            return self.formulation.delta_u(sol.x).copy(), "qp"
+            self._plan = self.formulation.delta_u(sol.x).copy()
+            self._plan_moves = self.formulation.settings.Nc
+            return self._plan, "qp"
         self.backend.reset_warm_start()
-        plan = self._plan
-        if plan is not None and plan.shape[0] > nu:
-            shifted = np.concatenate([plan[nu:], np.zeros(nu)])
-            return shifted, "shifted_plan"
+        if self._plan is not None and self._plan_moves > 1:
+            self._plan = np.concatenate([self._plan[nu:], np.zeros(nu)])
+            self._plan_moves -= 1
+            return self._plan, "shifted_plan"
+        self._plan, self._plan_moves = None, 0
         return np.zeros(self.formulation.settings.Nc * nu), "hold"

@@ -69,7 +69,7 @@ class LinearModel:
         return self.dt is not None
 
     def discretize(self, dt: float) -> LinearModel:
-        """Zero-order-hold discretisation with sample time ``dt`` (exact, via the matrix exponential).
+        """Zero-order-hold discretisation with sample time ``dt`` (exact, matrix exponential).
 
         Raises
         ------

@@ -11,7 +11,7 @@ from .errors import ValidationError
 
 @dataclass(frozen=True)
 class StepMetrics:
-    """Overshoot (% of the step), settling time (s, NaN if never settled), final value, stability."""
+    """Overshoot (% of step), settling time (s, NaN if never settled), final value, stability."""
 
     overshoot_pct: float
     settling_time: float

@@ -1,4 +1,4 @@
-"""State observers on Wang's augmented model: the onboard dual-LQR design and a steady-state Kalman filter."""
+"""Observers on Wang's augmented model: the onboard dual-LQR design and a steady-state Kalman."""
 
 from __future__ import annotations
 
@@ -76,6 +76,15 @@ class AugmentedObserver:
         W = _cov(process_noise, n, "process_noise")
         V = _cov(measurement_noise, ny, "measurement_noise")
         return cls.dual_lqr(model, W, V, form)
+
+    @property
+    def initialized(self) -> bool:
+        """True once a measurement (or an explicit estimate) has set the estimate."""
+        return self._initialized
+
+    def predicted_output(self) -> np.ndarray:
+        """The output the observer expects to measure now, ``C x̂``."""
+        return self.model.C @ self.x_hat
 
     # -- loop -----------------------------------------------------------------------------------
     def reset(self, x_hat: Any = None) -> None:

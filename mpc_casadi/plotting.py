@@ -56,7 +56,12 @@ def plot_step_response(
     lim = result.limits
     ax = axes[ny]
     for j in range(result.u.shape[1]):
-        ax.step(t, result.u[:, j], where="post", label=f"{input_labels[j] if j < len(input_labels) else j}")
+        ax.step(
+            t,
+            result.u[:, j],
+            where="post",
+            label=f"{input_labels[j] if j < len(input_labels) else j}",
+        )
     for key in ("u_min", "u_max"):
         for v in np.unique(lim[key][np.isfinite(lim[key])]):
             ax.axhline(v, color="k", ls="--", lw=0.8)

@@ -49,7 +49,7 @@ class QPProblem:
                 v = as_vector(v, vec, M.shape[0], allow_inf=(vec == "h"))
                 object.__setattr__(self, mat, M)
                 object.__setattr__(self, vec, v)
-        for name, sign in (("lb", -1.0), ("ub", 1.0)):
+        for name in ("lb", "ub"):
             v = getattr(self, name)
             if v is not None:
                 object.__setattr__(self, name, as_vector(v, name, n, allow_inf=True))
