@@ -159,12 +159,6 @@ def test_when_the_plan_is_exhausted_the_input_is_held():
         np.testing.assert_array_equal(u, tail[0])  # no further moves once the plan is used up
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: MPCController._choose pads the shifted plan with zeros, so "
-    "plan.shape[0] > nu stays true forever: the source is 'shifted_plan' (not 'hold') for every "
-    "failure after the plan is used up, and counters.hold never counts",
-)
 def test_sources_switch_to_hold_after_nc_minus_one_shifts():
     ctrl = make_ctrl()
     run(ctrl, ["ok"] * 5)
@@ -306,14 +300,6 @@ def test_observer_is_fed_the_applied_move_not_the_planned_one():
     assert not np.allclose(ctrl.log[1].du_solver, ctrl.log[1].du_applied)  # clamp was active
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: QPBackend.solve only catches ArithmeticError/ValueError/RuntimeError "
-    "from _solve and nothing from _verified, and MPCController.make_step catches nothing, so "
-    "a backend raising TypeError/KeyError (or qpsolvers.SolverError), or returning x of the "
-    "wrong length, crashes the control loop instead of falling back",
-    raises=(TypeError, KeyError, ValueError),
-)
 @pytest.mark.parametrize("mode", ["raise_type", "raise_key", "wrong_length"])
 def test_no_backend_exception_escapes_make_step(mode):
     ctrl = make_ctrl()
@@ -338,12 +324,6 @@ class _WrongSignDuals(QPBackend):
         )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: QPBackend._verified checks the primal and the stationarity residual "
-    "(and Residuals has the gap) but not the sign of the inequality multipliers, so a "
-    "non-optimal point with z < 0 is verified as SOLVED",
-)
 def test_verification_rejects_negative_inequality_multipliers():
     # min ½x² + x  s.t. x ≤ 0.5: optimum x = −1 (constraint inactive, z = 0).
     # x = 0.5 with z = −1.5 has zero primal, stationarity and gap residuals, but z < 0.

@@ -232,11 +232,6 @@ def test_constrained_moves_validated(bad):
         MPCSettings(Np=10, Nc=2, constrained_moves=bad)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: a non-numeric weight raises numpy's bare ValueError, not MpcCasadiError",
-    raises=(ValueError, TypeError),
-)
 @pytest.mark.parametrize("bad", ["abc", {"r": 1}])
 def test_non_numeric_weight_is_a_typed_error(bad):
     with pytest.raises(MpcCasadiError, match="input_weight"):
@@ -248,11 +243,6 @@ def test_fallback_accept_lists_allowed_statuses():
         FallbackSettings(accept=("solvd",))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: accept='solved' (a str, not a tuple) is iterated per character and the "
-    "error names 's' instead of the value given",
-)
 def test_fallback_accept_as_plain_string_names_the_value():
     with pytest.raises(ValidationError, match="got 'solved'"):
         FallbackSettings(accept="solved")
@@ -304,11 +294,6 @@ def test_nan_bound_rejected():
         InputConstraints(0.0, np.nan)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: u_min=+inf (or u_max=-inf) is accepted; the controller's initial input "
-    "then is clip(0, inf, inf) = inf and every applied input is infinite",
-)
 @pytest.mark.parametrize(("lo", "hi"), [(np.inf, np.inf), (-np.inf, -np.inf)])
 def test_amplitude_bound_cannot_exclude_every_finite_input(lo, hi):
     with pytest.raises(ValidationError, match=r"u_min|u_max"):
@@ -464,12 +449,6 @@ def test_column_vector_measurement_is_accepted():
     np.testing.assert_allclose(u, twin.make_step([0.5, 0.0], R))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: a non-numeric measurement raises numpy's bare ValueError/TypeError "
-    "from np.asarray(..., dtype=float) instead of a ValidationError naming y",
-    raises=(ValueError, TypeError),
-)
 @pytest.mark.parametrize("bad", [["a", "b"], [1j, 0.0], [object(), 1.0]])
 def test_non_numeric_measurement_is_a_typed_error(bad):
     ctrl = make_ctrl()
@@ -477,16 +456,6 @@ def test_non_numeric_measurement_is_a_typed_error(bad):
         ctrl.make_step(bad, R)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: a huge finite measurement (a corrupted sensor word) passes the isfinite "
-    "check and the observer takes it; then either F_q x̂ overflows and backend.update raises "
-    "ValidationError('q contains NaN or infinite entries') from make_step on every later step "
-    "(onboard Hildreth settings), or every later QP ends in NUMERICAL_ERROR and the controller "
-    "holds its last input open-loop for good; a -1e12 m reading leaves x̂ ~ -4e9 m after 20 "
-    "good samples, so the QP commands full downward thrust (the seabed case); needs a "
-    "plausibility gate on y before the observer",
-)
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize("paper", [True, False], ids=["onboard-hildreth", "accurate-hildreth"])
 @pytest.mark.parametrize("y_bad", [[-1e308, 1e308], [1e200, 0.0], [-1e12, 0.0]])
@@ -502,11 +471,6 @@ def test_huge_finite_measurement_neither_raises_nor_bricks_the_controller(paper,
     assert np.max(np.abs(ctrl.observer.x_hat)) < 1e3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: before the observer has seen any valid measurement, x̂ = 0 (vehicle "
-    "believed at the surface) and the controller still solves and moves on it; it must hold",
-)
 def test_no_move_before_the_first_valid_measurement():
     ctrl = make_ctrl()
     for _ in range(5):
@@ -514,3 +478,86 @@ def test_no_move_before_the_first_valid_measurement():
         np.testing.assert_array_equal(u, [2.4, 2.6])
     assert ctrl.backend.solves == 0
     assert all(rec.source == "hold" for rec in ctrl.log)
+
+
+# ----------------------------------------------------------------------------------------------
+# the measurement plausibility gate (FallbackSettings.max_innovation)
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [0.0, -1.0, np.nan])
+def test_innovation_gate_must_be_positive(bad):
+    with pytest.raises(ValidationError, match="max_innovation must be > 0"):
+        FallbackSettings(max_innovation=bad)
+
+
+def gated_ctrl(gate: float) -> MPCController:
+    ctrl = MPCController(
+        PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6], fallback=FallbackSettings(max_innovation=gate)
+    )
+    ctrl.backend = SpyBackend(ctrl.formulation.template(), HildrethSettings())
+    return ctrl
+
+
+def test_gated_measurement_is_treated_like_a_dropout():
+    ctrl, twin = gated_ctrl(0.5), gated_ctrl(0.5)
+    for c in (ctrl, twin):
+        warm_up(c)
+    y_pred = ctrl.observer.model.C @ ctrl.observer.x_hat
+    u = ctrl.make_step(y_pred + np.array([0.6, 0.0]), R)  # 0.6 m from the prediction: gated
+    u_twin = twin.make_step([np.nan, np.nan], R)  # a dropout
+    np.testing.assert_allclose(u, u_twin, rtol=0, atol=1e-12)
+    assert ctrl.log[-1].measurement_ok is False and ctrl.counters.invalid_measurement == 1
+    # just inside the gate: used
+    y_pred = ctrl.observer.model.C @ ctrl.observer.x_hat
+    ctrl.make_step(y_pred + np.array([0.4, 0.0]), R)
+    assert ctrl.log[-1].measurement_ok is True
+
+
+def test_gate_disabled_with_inf():
+    ctrl = gated_ctrl(np.inf)
+    warm_up(ctrl)
+    ctrl.make_step([1e6, 0.0], R)
+    assert ctrl.log[-1].measurement_ok is True
+
+
+GATE_REASON = (
+    "missing behaviour: the innovation gate has no re-acquisition — a measurement further than "
+    "max_innovation from the prediction is rejected for good, so once the estimate is off by "
+    "more than the gate (a long dropout while the vehicle drifts, a re-mounted sensor, or "
+    "simply a start further than the gate from 0, since an uninitialised observer is gated "
+    "against 0) every later measurement is rejected and the controller never closes the loop"
+)
+
+
+def at_rest(ctrl: MPCController, n: int = 30) -> None:
+    for _ in range(n):
+        ctrl.make_step([0.0, 0.0], [0.0, 0.0])
+
+
+@pytest.mark.xfail(strict=True, reason=GATE_REASON)
+def test_gate_reacquires_a_persistent_consistent_measurement():
+    ctrl = gated_ctrl(0.5)
+    at_rest(ctrl)
+    for _ in range(50):  # the output really is 2 m away from the estimate, every sample says so
+        ctrl.make_step([2.0, 0.0], [0.0, 0.0])
+    assert ctrl.log[-1].measurement_ok is True
+    y_hat = ctrl.observer.model.C @ ctrl.observer.x_hat
+    assert abs(y_hat[0] - 2.0) < 0.5
+
+
+def test_gate_still_rejects_an_isolated_spike_after_rest():
+    ctrl = gated_ctrl(0.5)
+    at_rest(ctrl)
+    ctrl.make_step([2.0, 0.0], [0.0, 0.0])
+    assert ctrl.log[-1].measurement_ok is False
+    for _ in range(5):
+        ctrl.make_step([0.0, 0.0], [0.0, 0.0])
+        assert ctrl.log[-1].measurement_ok is True
+
+
+@pytest.mark.xfail(strict=True, reason=GATE_REASON)
+def test_first_measurement_further_than_the_gate_from_zero_initialises_the_observer():
+    ctrl = gated_ctrl(0.5)
+    for _ in range(20):  # e.g. the vehicle restarted at 2 m depth
+        ctrl.make_step([2.0, 0.0], [2.0, 0.0])
+    assert ctrl.observer.initialized
+    assert ctrl.log[-1].source == "qp"
