@@ -17,7 +17,7 @@ from .observer import AugmentedObserver
 from .qp import QPSolution
 from .settings import MPCSettings
 from .status import SolverStatus
-from .validation import one_of
+from .validation import one_of, positive_int
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
@@ -34,8 +34,10 @@ class FallbackSettings:
 
     ``max_innovation``: a plausibility gate (in output units) — a measurement whose distance from
     the observer's prediction exceeds it on any output (a corrupted sensor word, a spike) is
-    treated like a NaN measurement; before the observer has been initialised the measurement
-    itself is gated. ``inf`` disables the gate.
+    treated like a NaN measurement. ``inf`` disables the gate. The first finite measurement
+    initialises the observer. Re-acquisition: after ``reacquire_after`` consecutive gated samples
+    that agree with each other (each within the gate of the one before), the measurement is
+    believed and the observer is re-initialised on it (a real jump, not a spike).
 
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
@@ -48,6 +50,7 @@ class FallbackSettings:
     max_primal_residual: float = 1e-2
     on_invalid_input: str = "hold"
     max_innovation: Any = 1e3
+    reacquire_after: int = 10
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
@@ -58,6 +61,7 @@ class FallbackSettings:
         object.__setattr__(self, "accept", tuple(self.accept))
         for s in self.accept:
             one_of(s, "accepted status", allowed)
+        positive_int(self.reacquire_after, "reacquire_after")
         try:
             gate = np.atleast_1d(np.asarray(self.max_innovation, dtype=float))
         except (TypeError, ValueError):
@@ -106,6 +110,7 @@ class StepCounters:
     hold: int = 0
     invalid_measurement: int = 0
     invalid_setpoint: int = 0
+    reacquired: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
 
 
@@ -225,6 +230,7 @@ class MPCController:
         self.backend.reset_warm_start()
         self._plan: np.ndarray | None = None
         self._plan_moves = 0
+        self._gated: list[np.ndarray] = []
         self.last_error = ""
         self._r_last: np.ndarray | None = None
         self.log: list[StepRecord] = []
@@ -311,11 +317,24 @@ class MPCController:
         return u.copy()
 
     def _plausible(self, y: np.ndarray) -> bool:
+        """Innovation gate with re-acquisition (see :class:`FallbackSettings`)."""
         gate = np.asarray(self.fallback.max_innovation, dtype=float)
-        if np.all(np.isinf(gate)):
+        if np.all(np.isinf(gate)) or not self.observer.initialized:
             return True
-        ref = self.observer.predicted_output() if self.observer.initialized else 0.0
-        return bool(np.all(np.abs(y - ref) <= gate))
+        if np.all(np.abs(y - self.observer.predicted_output()) <= gate):
+            self._gated = []
+            return True
+        if self._gated and not np.all(np.abs(y - self._gated[-1]) <= gate):
+            self._gated = []
+        self._gated.append(y)
+        if len(self._gated) >= self.fallback.reacquire_after:
+            self._gated = []
+            self.observer.reinitialize(y)
+            self._plan, self._plan_moves = None, 0
+            self.backend.reset_warm_start()
+            self.counters.reacquired += 1
+            return True
+        return False
 
     def _accepted(self, sol: QPSolution) -> bool:
         if sol.status.value not in self.fallback.accept or not np.all(np.isfinite(sol.x)):

@@ -97,6 +97,13 @@ class AugmentedObserver:
             self._initialized = True
         self._innovation = np.zeros(self._ny)
 
+    def reinitialize(self, y: np.ndarray) -> None:
+        """Restart the estimate at rest on the measurement ``y`` (Δx = 0, outputs = y)."""
+        self.x_hat = np.zeros(self.model.nx)
+        self.x_hat[-self._ny:] = y
+        self._innovation = np.zeros(self._ny)
+        self._initialized = True
+
     def make_step(self, y: np.ndarray | None) -> np.ndarray:
         """Take the measurement of this step and return the estimate to control with.
 
