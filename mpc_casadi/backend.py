@@ -119,10 +119,10 @@ class QPBackend(ABC):
             current = getattr(self.problem, key)
             if current is None:
                 raise ValidationError(f"cannot update {key}: the problem has no such vector")
-            changed[key] = as_vector(val, key, current.shape[0], allow_inf=key in ("h", "lb", "ub"))
+            changed[key] = _fast_vector(val, key, current.shape[0], key in ("h", "lb", "ub"))
         if not changed:
             return
-        self.problem = self.problem.with_data(**changed)
+        self.problem = self.problem.with_vectors(changed)
         if self.convex:
             self._update(changed)
 
@@ -191,6 +191,15 @@ class QPBackend(ABC):
         if not sol.status.has_iterate:
             self.reset_warm_start()
         return sol
+
+
+def _fast_vector(val: Any, key: str, size: int, allow_inf: bool) -> np.ndarray:
+    """The per-step check of an updated vector: float, right length, no NaN (no inf unless allowed)."""
+    if isinstance(val, np.ndarray) and val.dtype == np.float64 and val.shape == (size,):
+        total = float(np.add.reduce(val))
+        if total == total and (allow_inf or abs(total) != np.inf):  # NaN/inf-free fast path
+            return val
+    return as_vector(val, key, size, allow_inf=allow_inf)
 
 
 def n_or_zero(v: np.ndarray | None) -> int:

@@ -24,6 +24,50 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from mpc_casadi.crossval import BackendSpec, default_specs
+    from mpc_casadi.loop_compare import compare_closed_loop, step_time_vs_horizon, write_outputs
+    from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE, constrained_dive, controller_for
+    from mpc_casadi.quiet import c_stdout_silenced
+
+    duration = 20.0 if args.quick else 60.0
+    scenario = constrained_dive(duration=duration, buoyancy_change_at=duration / 2)
+    specs = (
+        default_specs()
+        if not args.backends
+        else [BackendSpec.of(b) for b in args.backends.split(",")]
+    )
+    horizons = (25, 50) if args.quick else (25, 50, 100, 200, 400)
+    timed = [s for s in specs if s.name in ("hildreth", "osqp", "proxqp", "qpsolvers:daqp")]
+    with c_stdout_silenced():  # OSQP prints "Polishing not needed" from C at every solve
+        result = compare_closed_loop(scenario, specs, progress=not args.no_progress)
+        ref_run = result.runs[result.reference]
+        times = step_time_vs_horizon(
+            lambda spec, n: controller_for(spec, replace(AGGRESSIVE, Np=n)),
+            ref_run.y_meas,
+            ref_run.r,
+            horizons,
+            timed,
+            progress=not args.no_progress,
+        )
+    print(result.table())
+    print("\nmedian controller step [µs] against Np (replaying the reference run's measurements):")
+    print(f"{'backend':22}" + "".join(f"{n:>9}" for n in horizons))
+    for label, by_n in times.items():
+        print(f"{label:22}" + "".join(f"{by_n[n] * 1e6:>9.0f}" for n in horizons))
+    files = write_outputs(result, args.out, times)
+    print()
+    for name, path in files.items():
+        print(f"wrote {name:11s} {path}")
+    bad = [r.backend for r in result.rows if r.loop_limit_violations]
+    if bad:
+        print(f"LIMIT VIOLATIONS in closed loop: {bad}")
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(
@@ -47,6 +91,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
+    p = sub.add_parser("compare", help="cross-validate QP backends on the Delphin2 controller")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/compare"),
+        help="output folder (default: %(default)s)",
+    )
+    p.add_argument(
+        "--backends",
+        default="",
+        help="comma-separated backend names (default: every available backend)",
+    )
+    p.add_argument("--quick", action="store_true", help="20 s scenario, Np ∈ {25, 50} timing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_compare)
     return parser
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -75,6 +76,16 @@ class QPProblem:
     def with_data(self, **changes: Any) -> QPProblem:
         """Return a copy with some arrays replaced (validated again)."""
         return replace(self, **changes)
+
+    def with_vectors(self, changed: dict[str, np.ndarray]) -> QPProblem:
+        """Copy with already-validated vectors replaced, without re-checking the matrices.
+
+        This is the per-step path of :meth:`QPBackend.update`; use :meth:`with_data` otherwise.
+        """
+        new = copy.copy(self)
+        for key, val in changed.items():
+            object.__setattr__(new, key, val)
+        return new
 
     def objective(self, x: np.ndarray) -> float:
         """Evaluate ½xᵀPx + qᵀx."""

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from functools import lru_cache
 from typing import Any
 
 from mpc_casadi.backend import QPBackend
 from mpc_casadi.errors import BackendNotAvailableError
 from mpc_casadi.qp import QPProblem, QPSolution
+from mpc_casadi.quiet import c_stdout_silenced
 
 from .hildreth import HildrethBackend, HildrethSettings
 
@@ -61,32 +58,13 @@ def _casadi_registry() -> dict[str, type[QPBackend]]:
         from .casadi_ import make_casadi_backend, working_plugins
     except ImportError:
         return {}
-    with _c_stdout_silenced():  # qpOASES prints its licence banner from C on first use
+    with c_stdout_silenced():  # qpOASES prints its licence banner from C on first use
         plugins = working_plugins()
     return {f"casadi:{plugin}": make_casadi_backend(plugin) for plugin in plugins}
 
 
 def _registry() -> dict[str, type[QPBackend]]:
     return {**_core_registry(), **_casadi_registry()}
-
-
-@contextmanager
-def _c_stdout_silenced() -> Iterator[None]:
-    """Redirect file descriptor 1 to /dev/null (C libraries print there, bypassing sys.stdout)."""
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured): nothing to do
-        yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), fd)
-            yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
 
 
 def available_backends() -> list[str]:

@@ -125,16 +125,24 @@ class CasadiConicSettings:
         (:data:`PLUGIN_QUIET_OPTIONS`); CasADi rejects unknown names at setup.
     warm_start
         Pass the previous x, lam_x and lam_a as initial guesses (only some plugins use them).
+        ``None`` (default): the plugin's measured default, :data:`WARM_START_DEFAULT`.
 
     """
 
     options: Mapping[str, Any] = field(default_factory=dict)
-    warm_start: bool = True
+    warm_start: bool | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.options, Mapping):
             raise ValidationError(f"options must be a mapping, got {self.options!r}")
-        check_bool(self.warm_start, "warm_start")
+        if self.warm_start is not None:
+            check_bool(self.warm_start, "warm_start")
+
+
+#: Plugins that must not be warm started by default. Measured on the Delphin2 constrained-dive
+#: replay (200 consecutive QPs): qrqp warm started from the previous x/lam ends 79 of them at its
+#: 1000-iteration cap (88 ms per solve); cold, it solves all 200 (6 ms per solve).
+WARM_START_DEFAULT: dict[str, bool] = {"qrqp": False}
 
 
 class CasadiConicBackend(QPBackend):
@@ -177,7 +185,10 @@ class CasadiConicBackend(QPBackend):
             "lba": np.concatenate(lba) if lba else np.zeros(0),
             "uba": np.concatenate(uba) if uba else np.zeros(0),
         }
-        if self.settings.warm_start and self._warm is not None:
+        warm = self.settings.warm_start
+        if warm is None:
+            warm = WARM_START_DEFAULT.get(self.plugin, True)
+        if warm and self._warm is not None:
             args.update(self._warm)
         res = self._solver(**args)
         stats = self._solver.stats()
