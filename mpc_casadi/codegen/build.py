@@ -206,6 +206,18 @@ def arm_size(elf: str | Path) -> dict[str, int]:
     return {"text": int(vals[0]), "data": int(vals[1]), "bss": int(vals[2])}
 
 
+def arm_size_objects(objs: Sequence[Path]) -> dict[str, int]:
+    """Sum of ``.text/.data/.bss`` over object files (the library alone, without libc/harness)."""
+    text = _run(["arm-none-eabi-size", *map(str, objs)])
+    tot = {"text": 0, "data": 0, "bss": 0}
+    for ln in text.strip().splitlines()[1:]:
+        vals = ln.split()
+        tot["text"] += int(vals[0])
+        tot["data"] += int(vals[1])
+        tot["bss"] += int(vals[2])
+    return tot
+
+
 def run_qemu(elf: str | Path, timeout: float = 120) -> str:
     """Run an ELF on ``qemu-system-arm -M mps2-an386`` with semihosting; return its stdout."""
     return _run(

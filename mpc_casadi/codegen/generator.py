@@ -100,7 +100,9 @@ class _Spec:
     variant: str
     dims: dict[str, int]
     arrays: list[tuple[str, np.ndarray]] = field(default_factory=list)
-    int_arrays: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    int_arrays: list[tuple[str, np.ndarray] | tuple[str, np.ndarray, str]] = field(
+        default_factory=list
+    )
     scalars: list[tuple[str, float]] = field(default_factory=list)
     config: dict[str, int | str] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
@@ -383,10 +385,11 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         fields.append(f"    const {real}* {name}; /* {_shape(arr)} */")
         inits.append(f"    {p}_{name},")
         arrays.append(c_array(f"{p}_{name}", arr, spec.precision, real))
-    for name, arr in spec.int_arrays:
-        fields.append(f"    const unsigned char* {name}; /* {_shape(arr)} */")
+    for name, arr, *ctype in spec.int_arrays:
+        ct = ctype[0] if ctype else "unsigned char"
+        fields.append(f"    const {ct}* {name}; /* {_shape(arr)} */")
         inits.append(f"    {p}_{name},")
-        arrays.append(c_int_array(f"{p}_{name}", arr))
+        arrays.append(c_int_array(f"{p}_{name}", arr, ct))
     for name, val in spec.scalars:
         fields.append(f"    {real} {name};")
         inits.append(f"    {c_real(val, spec.precision, real)},")

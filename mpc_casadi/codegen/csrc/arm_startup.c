@@ -10,6 +10,17 @@ extern void __libc_init_array(void);
 
 void Reset_Handler(void);
 void Default_Handler(void);
+void _init(void);
+void _fini(void);
+
+/* -nostartfiles drops crti/crtn: empty _init/_fini for newlib's init/fini arrays. */
+void _init(void)
+{
+}
+
+void _fini(void)
+{
+}
 
 void Default_Handler(void)
 {
