@@ -164,7 +164,12 @@ def _validate(
             raise CodegenError("variant 'hildreth' supports G x <= h constraints only")
         if not controller.backend.convex:
             raise CodegenError("the QP is not convex; Hildreth's procedure cannot be generated")
-    elif not isinstance(form, (CondensedFormulation, SparseFormulation)):
+    if getattr(_condensed_of(form), "soft", None) is not None:
+        raise CodegenError(
+            "soft output constraints are not supported by the code generator yet "
+            "(build the controller without output_constraints)"
+        )
+    if not isinstance(form, (CondensedFormulation, SparseFormulation)):
         raise CodegenError(f"unsupported formulation {type(form).__name__}")
     obs = controller.observer
     aug = form.augmented
@@ -180,6 +185,10 @@ def _validate(
     if obs.model.nx != aug.nx:
         raise CodegenError("observer and formulation disagree on the augmented state size")
     return _Spec(controller, prefix, precision, variant, dims, osqp=osqp_settings)
+
+
+def _condensed_of(form: Any) -> Any:
+    return form.condensed if isinstance(form, SparseFormulation) else form
 
 
 def _condensed(controller: MPCController) -> CondensedFormulation:
@@ -209,6 +218,16 @@ def _export_common(spec: _Spec) -> None:
         ("gamma0", _finite("gamma0", cond.constraints.gamma0)),
         ("Gamma", _finite("Gamma", cond.constraints.Gamma)),
     ]
+    gate = np.atleast_1d(np.asarray(fb.max_innovation, dtype=float))
+    gate = np.full(aug_ny(c), gate[0]) if gate.shape[0] == 1 else gate
+    if gate.shape[0] != aug_ny(c):
+        raise CodegenError(
+            f"max_innovation has {gate.shape[0]} entries, the model has {aug_ny(c)} outputs"
+        )
+    Gx = getattr(cond.constraints, "Gx", None)
+    if Gx is not None and np.any(Gx):
+        raise CodegenError("state-dependent constraint rows (Gx) are not supported")
+    spec.arrays.append(("max_innovation", gate))
     spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))
     statuses = list(SolverStatus)
     mask = 0
@@ -219,13 +238,22 @@ def _export_common(spec: _Spec) -> None:
         ON_INVALID_RAISE=int(fb.on_invalid_input == "raise"),
         FILTER_FORM=int(obs.form == "filter"),
         NH="MPCG_NM",
+        GATE_ENABLED=int(not np.all(np.isinf(gate))),
+        REACQUIRE_AFTER=int(fb.reacquire_after),
     )
     spec.settings.update(
         accept=tuple(fb.accept),
         max_primal_residual=float(fb.max_primal_residual),
         on_invalid_input=fb.on_invalid_input,
         observer_form=obs.form,
+        max_innovation=gate.tolist(),
+        reacquire_after=int(fb.reacquire_after),
     )
+
+
+def aug_ny(controller: MPCController) -> int:
+    """Number of measured outputs of a controller."""
+    return int(controller.formulation.augmented.ny)
 
 
 def _export_hildreth(spec: _Spec) -> None:

@@ -73,7 +73,7 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     )
     sf = sparse_formulation(c)
     aug = sf.augmented
-    n, ny = aug.nx, aug.ny
+    n = aug.nx
     ndu = sf.condensed.n_var
     nm = sf.condensed.constraints.M.shape[0]
     template = sf.template()

@@ -46,7 +46,12 @@ int MPCG(reset)(MPCG(workspace)* ws)
     }
     ws->initialized = 0;
     ws->has_r_last = 0;
-    ws->has_plan = 0;
+    ws->plan_moves = 0;
+    ws->gated_count = 0;
+    for (i = 0; i < NY; ++i) {
+        ws->gated_last[i] = MPCG_C(0.0);
+    }
+    ws->count_reacquired = 0;
     ws->status = MPCG_ST_UNKNOWN;
     ws->iterations = 0;
     ws->source = MPCG_SRC_HOLD;
@@ -111,6 +116,60 @@ static void observer_predict(MPCG(workspace)* ws, const mpcg_real* du)
     }
 }
 
+/* MPCController._plausible: innovation gate with re-acquisition. */
+static int plausible(MPCG(workspace)* ws, const mpcg_real* y)
+{
+    int i, inside = 1, agree = 1;
+    if (!MPCG_GATE_ENABLED || !ws->initialized) {
+        return 1;
+    }
+    MPCG(gemv)(NY, NX, D.C, ws->x_hat, ws->tmp_y);
+    for (i = 0; i < NY; ++i) {
+        mpcg_real d = y[i] - ws->tmp_y[i];
+        d = d < MPCG_C(0.0) ? -d : d;
+        if (!(d <= D.max_innovation[i])) {
+            inside = 0;
+        }
+    }
+    if (inside) {
+        ws->gated_count = 0;
+        return 1;
+    }
+    if (ws->gated_count > 0) {
+        for (i = 0; i < NY; ++i) {
+            mpcg_real d = y[i] - ws->gated_last[i];
+            d = d < MPCG_C(0.0) ? -d : d;
+            if (!(d <= D.max_innovation[i])) {
+                agree = 0;
+            }
+        }
+        if (!agree) {
+            ws->gated_count = 0;
+        }
+    }
+    for (i = 0; i < NY; ++i) {
+        ws->gated_last[i] = y[i];
+    }
+    ws->gated_count++;
+    if (ws->gated_count >= MPCG_REACQUIRE_AFTER) {
+        ws->gated_count = 0;
+        /* AugmentedObserver.reinitialize */
+        for (i = 0; i < NX; ++i) {
+            ws->x_hat[i] = MPCG_C(0.0);
+        }
+        for (i = 0; i < NY; ++i) {
+            ws->x_hat[NX - NY + i] = y[i];
+            ws->innov[i] = MPCG_C(0.0);
+        }
+        ws->initialized = 1;
+        ws->plan_moves = 0;
+        MPCG(qp_reset_warm)(ws);
+        ws->count_reacquired++;
+        return 1;
+    }
+    return 0;
+}
+
 /* MPCController._accepted */
 static int accepted(MPCG(workspace)* ws, int status)
 {
@@ -134,7 +193,7 @@ static int accepted(MPCG(workspace)* ws, int status)
 
 int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg_real* u_out)
 {
-    int i, y_ok, r_ok, status, source, flags = 0;
+    int i, y_ok, r_ok, status, source, solved = 0, flags = 0;
     const mpcg_real* r_use = 0;
     if (ws == 0 || y == 0 || r == 0 || u_out == 0) {
         return MPCG_ERR_NULL;
@@ -146,6 +205,9 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
             u_out[i] = ws->u[i];
         }
         return MPCG_ERR_INVALID_INPUT;
+    }
+    if (y_ok && !plausible(ws, y)) {
+        y_ok = 0;
     }
     if (!y_ok) {
         ws->count_invalid_measurement++;
@@ -165,10 +227,11 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         ws->u_prev[i] = ws->u[i];
     }
     ws->iterations = 0;
-    if (r_use == 0) {
-        status = MPCG_ST_INVALID_INPUT;
-        ws->primal_residual = (mpcg_real)HUGE_VAL;
-    } else {
+    status = MPCG_ST_INVALID_INPUT;
+    ws->primal_residual = (mpcg_real)HUGE_VAL;
+    /* never solve on an estimate that no valid measurement has ever informed */
+    if (r_use != 0 && ws->initialized) {
+        solved = 1;
         if (r_use != ws->r_last) {
             for (i = 0; i < NY; ++i) {
                 ws->r_last[i] = r_use[i];
@@ -178,22 +241,29 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         status = MPCG(qp_solve)(ws, ws->x_hat, ws->r_last, ws->u_prev);
     }
     /* MPCController._choose */
-    if (r_use != 0 && accepted(ws, status)) {
+    if (solved && accepted(ws, status)) {
         for (i = 0; i < NDU; ++i) {
             ws->du_plan[i] = ws->sol[i];
+            ws->plan[i] = ws->sol[i];
         }
+        ws->plan_moves = MPCG_NC_HORIZON;
         source = MPCG_SRC_QP;
     } else {
         MPCG(qp_reset_warm)(ws);
-        if (ws->has_plan && NDU > NU) {
+        if (ws->plan_moves > 1) {
             for (i = 0; i < NDU - NU; ++i) {
-                ws->du_plan[i] = ws->plan[i + NU];
+                ws->plan[i] = ws->plan[i + NU];
             }
             for (i = NDU - NU; i < NDU; ++i) {
-                ws->du_plan[i] = MPCG_C(0.0);
+                ws->plan[i] = MPCG_C(0.0);
             }
+            for (i = 0; i < NDU; ++i) {
+                ws->du_plan[i] = ws->plan[i];
+            }
+            ws->plan_moves--;
             source = MPCG_SRC_SHIFTED;
         } else {
+            ws->plan_moves = 0;
             for (i = 0; i < NDU; ++i) {
                 ws->du_plan[i] = MPCG_C(0.0);
             }
@@ -216,14 +286,6 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         ws->du_applied[i] = u - ws->u_prev[i];
     }
     observer_predict(ws, ws->du_applied);
-    if (source != MPCG_SRC_HOLD) {
-        for (i = 0; i < NDU; ++i) {
-            ws->plan[i] = ws->du_plan[i];
-        }
-        ws->has_plan = 1;
-    } else {
-        ws->has_plan = 0;
-    }
     ws->status = status;
     ws->source = source;
     ws->steps++;
