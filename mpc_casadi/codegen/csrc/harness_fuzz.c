@@ -58,7 +58,7 @@ int main(int argc, char** argv)
 {
     long steps = argc > 1 ? atol(argv[1]) : 10000;
     long reset_every = argc > 3 ? atol(argv[3]) : 2000;
-    long k, violations = 0, errors = 0, status_count[16] = {0};
+    long k, violations = 0, errors = 0, status_count[16] = {0}, source_count[3] = {0};
     int i;
     const double rel = (sizeof(mpcg_real) == sizeof(float)) ? 1e-5 : 1e-12;
     mpcg_real y[MPCG_NY], r[MPCG_NY], u[MPCG_NU], u_prev[MPCG_NU];
@@ -85,6 +85,9 @@ int main(int argc, char** argv)
         if (rc < 0) {
             errors++;
         }
+        if (rc >= 0 && MPCG(source)(&ws) >= 0 && MPCG(source)(&ws) < 3) {
+            source_count[MPCG(source)(&ws)]++;
+        }
         if (MPCG(solver_status)(&ws) >= 0 && MPCG(solver_status)(&ws) < 16) {
             status_count[MPCG(solver_status)(&ws)]++;
         }
@@ -103,7 +106,8 @@ int main(int argc, char** argv)
         }
     }
     printf("steps %ld\n", steps);
-    printf("qp %ld\nshifted_plan %ld\nhold %ld\n", ws.count_qp, ws.count_shifted, ws.count_hold);
+    printf("qp %ld\nshifted_plan %ld\nhold %ld\n", source_count[MPCG_SRC_QP],
+           source_count[MPCG_SRC_SHIFTED], source_count[MPCG_SRC_HOLD]);
     printf("violations %ld\nerrors %ld\n", violations, errors);
     for (i = 0; i < 16; ++i) {
         if (status_count[i]) {
