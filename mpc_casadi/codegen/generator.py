@@ -475,6 +475,7 @@ def generate(
     include_model: Any = None,
     model_substeps: int = 10,
     osqp_settings: Any = None,
+    osqp_rho: float | None = None,
     overwrite: bool = True,
 ) -> CodegenResult:
     """Generate a self-contained C99 bundle that runs ``controller.make_step`` on a target.
@@ -502,7 +503,11 @@ def generate(
     osqp_settings
         :class:`mpc_casadi.solvers.osqp_.OSQPSettings` for ``variant="osqp"`` (default: the
         controller's if it uses OSQP, else the toolkit's defaults). Polishing is not available
-        in OSQP's embedded code and is switched off.
+        in OSQP's embedded code and is switched off, and so is adaptive ρ (see
+        :func:`~mpc_casadi.codegen.osqp_variant.embedded_settings`).
+    osqp_rho
+        Fixed ADMM step ρ of the OSQP variant (None: OSQP's default 0.1). For the Delphin2
+        problems ρ = 10 converges in about 10³ iterations where 0.1 hits 20000.
     overwrite
         Allow writing into an existing non-empty directory.
 
@@ -534,6 +539,10 @@ def generate(
     else:
         from .osqp_variant import export_osqp
 
+        if osqp_rho is not None:
+            if not (np.isfinite(osqp_rho) and osqp_rho > 0):
+                raise ValidationError(f"osqp_rho must be finite and > 0, got {osqp_rho!r}")
+            spec.config["_osqp_rho"] = float(osqp_rho)
         extra_dims, vendor, includes = export_osqp(spec, out)
     # stage 3: render + copy fixed sources
     written = _render(spec, out, extra_dims)

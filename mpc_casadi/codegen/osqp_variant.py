@@ -20,10 +20,12 @@ OSQP_DIR = "osqp"
 def embedded_settings(settings: Any = None) -> Any:
     """OSQP settings usable by embedded code (``parameters="vectors"``).
 
-    Polishing is not part of OSQP's embedded code, so it is switched off. Adaptive ρ (OSQP's
-    default: every 50 iterations) needs a refactorisation of the KKT matrix, so the code is
-    generated in embedded mode 2 (``parameters="matrices"``, which can refactor, still in static
-    memory). Returns an :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
+    Polishing is not part of OSQP's embedded code and adaptive ρ needs a refactorisation that
+    embedded mode 1 (``parameters="vectors"``) cannot do, so both are switched off; choose a
+    fixed ρ instead (``osqp_rho`` of :func:`~mpc_casadi.codegen.generate`). Embedded mode 2
+    (``"matrices"``) was tried with adaptive ρ: osqp 1.1.3's generated code then takes a different
+    iterate path than the Python solver (20000 vs 6800 iterations on the same Delphin2 QP), so
+    it is not used. Returns an :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
     """
     from mpc_casadi.solvers.osqp_ import OSQPSettings
 
@@ -35,7 +37,7 @@ def embedded_settings(settings: Any = None) -> Any:
         )
     if settings.time_limit > 0:
         raise CodegenError("OSQP embedded code has no time limit; use time_limit=0")
-    return dataclasses.replace(settings, polishing=False, verbose=False)
+    return dataclasses.replace(settings, polishing=False, adaptive_rho=False, verbose=False)
 
 
 def sparse_formulation(controller: Any) -> SparseFormulation:
@@ -102,9 +104,12 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         P=sp.triu(sp.csc_matrix(template.P), format="csc"), q=template.q,
         A=sp.csc_matrix(st.C), l=st.lo, u=st.up, **settings.native(),
     )
+    rho = spec.config.pop("_osqp_rho", None)
+    if rho is not None:
+        solver.update_settings(rho=float(rho))  # the same path a Python backend can take
     odir = out / OSQP_DIR
     solver.codegen(
-        str(odir), parameters="matrices", extension_name=None, force_rewrite=True,
+        str(odir), parameters="vectors", extension_name=None, force_rewrite=True,
         use_float=spec.precision == "float", prefix=f"{spec.prefix}_osqp_",
     )
     for junk in ("emosqp.c", "Makefile"):
@@ -141,6 +146,7 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         check_dual=bool(verify.check_dual),
     )
     spec.osqp = settings
+    spec.settings["osqp_rho"] = 0.1 if rho is None else float(rho)
     extra = {"nz": nz, "neq": neq, "ncon": nm + neq, "ncon_alloc": max(nm + neq, 1),
              "ntmp": max(nz, nm + neq, 1)}
     return extra, vendor, includes
