@@ -60,8 +60,8 @@ class Delphin2Parameters:
     #                  (4.5 N and 6 N appear in other versions)
 
     # --- thruster geometry --------------------------------------------------------------------
-    xT0: float = -0.55  # front vertical thruster lever arm [m] (negative: ahead of CG); software  # noqa: N815
-    xT1: float = 0.49  # rear vertical thruster lever arm [m] (positive: behind CG); software  # noqa: N815
+    xT0: float = -0.55  # front vertical thruster lever arm [m] (negative: ahead of CG); software
+    xT1: float = 0.49  # rear vertical thruster lever arm [m] (positive: behind CG); software
 
     # --- damping ------------------------------------------------------------------------------
     # linear heave damping of the controller model [N·s/m] = 0.0862·½ρV^(2/3); software

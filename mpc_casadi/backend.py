@@ -194,7 +194,7 @@ class QPBackend(ABC):
 
 
 def _fast_vector(val: Any, key: str, size: int, allow_inf: bool) -> np.ndarray:
-    """The per-step check of an updated vector: float, right length, no NaN (no inf unless allowed)."""
+    """Per-step check of an updated vector: float, right length, no NaN (no inf unless allowed)."""
     if isinstance(val, np.ndarray) and val.dtype == np.float64 and val.shape == (size,):
         total = float(np.add.reduce(val))
         if total == total and (allow_inf or abs(total) != np.inf):  # NaN/inf-free fast path

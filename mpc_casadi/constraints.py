@@ -109,20 +109,94 @@ def _floats(value: Any, name: str) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class CondensedConstraints:
-    """Rows ``M ΔU ≤ gamma0 + Gamma u_prev`` for the first ``n_moves`` moves of ΔU.
+class SoftOutputConstraints:
+    """Soft limits ``y_min − ε ≤ y(k+i) ≤ y_max + ε`` on the predicted outputs, i = 1 … horizon.
 
-    Only rows of finite bounds are kept, so the matrix is fixed when the controller is built.
+    One slack ε_j ≥ 0 per constrained output, shared by all its rows, costs
+    ``penalty_j·ε_j + ½·quadratic·ε_j²``. The linear (L1) term makes the penalty *exact*: when
+    the hard-constrained problem is feasible and ``penalty_j`` exceeds the sum of its rows'
+    Lagrange multipliers, the soft problem has the same solution with ε = 0
+    (:func:`mpc_casadi.formulation.CondensedFormulation.penalty_check` measures that bound).
+    When a disturbance makes the limits unreachable the QP stays feasible (ε > 0) while the
+    input limits stay hard. ``quadratic`` > 0 keeps the Hessian positive definite (Hildreth).
+
+    Parameters
+    ----------
+    y_min, y_max
+        Per-output limits (±inf: none); scalars broadcast only with ``ny`` known, so give vectors.
+    penalty
+        ρ per output (scalar broadcasts), > 0.
+    quadratic
+        Small quadratic slack weight, > 0.
+    horizon
+        Number of predicted samples constrained (None: the whole prediction horizon).
+
+    """
+
+    y_min: Any
+    y_max: Any
+    penalty: Any = 1e4
+    quadratic: float = 1.0
+    horizon: int | None = None
+
+    def __post_init__(self) -> None:
+        y_min = np.atleast_1d(_floats(self.y_min, "y_min"))
+        ny = y_min.shape[0]
+        object.__setattr__(self, "y_min", as_vector(y_min, "y_min", ny, allow_inf=True))
+        object.__setattr__(self, "y_max", as_vector(self.y_max, "y_max", ny, allow_inf=True))
+        pen = np.atleast_1d(_floats(self.penalty, "penalty"))
+        pen = np.full(ny, pen[0]) if pen.shape[0] == 1 else as_vector(pen, "penalty", ny)
+        if not np.all(np.isfinite(pen) & (pen > 0)):
+            raise ValidationError(
+                f"penalty must be finite and > 0 per output, got {self.penalty!r}"
+            )
+        object.__setattr__(self, "penalty", pen)
+        if not (np.isfinite(self.quadratic) and self.quadratic > 0):
+            raise ValidationError(f"quadratic must be finite and > 0, got {self.quadratic!r}")
+        bad = np.flatnonzero(self.y_min > self.y_max)
+        if bad.size:
+            raise ValidationError(f"y_min must be ≤ y_max; violated for outputs {bad.tolist()}")
+        if self.horizon is not None and (
+            isinstance(self.horizon, bool)
+            or not isinstance(self.horizon, (int, np.integer))
+            or self.horizon < 1
+        ):
+            raise ValidationError(f"horizon must be an integer ≥ 1 or None, got {self.horizon!r}")
+
+    @property
+    def ny(self) -> int:
+        """Number of outputs."""
+        return int(self.y_min.shape[0])
+
+    @property
+    def constrained_outputs(self) -> list[int]:
+        """Indices of outputs with at least one finite limit (each gets a slack)."""
+        return [
+            j for j in range(self.ny) if np.isfinite(self.y_min[j]) or np.isfinite(self.y_max[j])
+        ]
+
+
+@dataclass(frozen=True)
+class CondensedConstraints:
+    """Rows ``M z ≤ gamma0 + Gamma u_prev + Gx x`` of the condensed problem.
+
+    Input rows act on the first ``n_moves`` moves of ΔU (``Gx`` is zero there); soft output rows
+    depend on the state through ``Gx``. Only rows of finite bounds are kept, so the matrix is
+    fixed when the controller is built.
     """
 
     M: np.ndarray
     gamma0: np.ndarray
     Gamma: np.ndarray
     labels: tuple[str, ...]
+    Gx: np.ndarray | None = None
 
-    def gamma(self, u_prev: np.ndarray) -> np.ndarray:
-        """Right-hand side for a given previous input."""
-        return self.gamma0 + self.Gamma @ u_prev
+    def gamma(self, u_prev: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+        """Right-hand side for a given previous input (and state, with soft output rows)."""
+        h = self.gamma0 + self.Gamma @ u_prev
+        if self.Gx is not None and x is not None:
+            h = h + self.Gx @ x
+        return h
 
 
 def condense_input_constraints(

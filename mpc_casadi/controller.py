@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .constraints import InputConstraints
+from .constraints import InputConstraints, SoftOutputConstraints
 from .errors import DimensionError, ValidationError
 from .formulation import Formulation, build_formulation
 from .linear import LinearModel
@@ -154,6 +154,7 @@ class MPCController:
         u0: Any = None,
         fallback: FallbackSettings | None = None,
         record: bool = True,
+        output_constraints: SoftOutputConstraints | None = None,
     ) -> None:
         from .solvers import make_backend
 
@@ -169,7 +170,9 @@ class MPCController:
             plant.nu
         )
         self.fallback = fallback or FallbackSettings()
-        self.formulation: Formulation = build_formulation(plant, settings, self.constraints)
+        self.formulation: Formulation = build_formulation(
+            plant, settings, self.constraints, output_constraints
+        )
         aug = self.formulation.augmented
         if observer is None:
             observer = AugmentedObserver.dual_lqr(aug)
@@ -217,6 +220,11 @@ class MPCController:
     def ny(self) -> int:
         """Number of outputs."""
         return self.plant.ny
+
+    @property
+    def initial_input(self) -> np.ndarray:
+        """The input the controller starts from (and returns to on :meth:`reset`)."""
+        return self._u0.copy()
 
     @property
     def u(self) -> np.ndarray:

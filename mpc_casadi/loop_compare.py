@@ -107,7 +107,7 @@ class LoopCompareResult:
 def recorded_problems(ctrl: MPCController, run: ClosedLoopResult) -> list[QPProblem]:
     """The QP of every step of a recorded run (from the logged estimates and inputs)."""
     f = ctrl.formulation
-    u_prev = np.vstack([ctrl._u0, run.u[:-1]])
+    u_prev = np.vstack([ctrl.initial_input, run.u[:-1]])
     return [f.problem(rec.x_hat, run.r[k], u_prev[k]) for k, rec in enumerate(ctrl.log)]
 
 

@@ -56,6 +56,9 @@ class OSQPSettings:
         Iterative refinement steps of the polish.
     scaling
         Ruiz equilibration iterations (0 disables scaling).
+    rho
+        Initial ADMM step size (OSQP's default 0.1); with ``adaptive_rho=False`` it stays fixed,
+        which is what OSQP's embedded code generation (mode 1) runs with.
     adaptive_rho
         Adapt the ADMM step size.
     time_limit
@@ -77,6 +80,7 @@ class OSQPSettings:
     polishing: bool = True
     polish_refine_iter: int = 5
     scaling: int = 10
+    rho: float = 0.1
     adaptive_rho: bool = True
     time_limit: float = 0.0
     warm_start: bool = True
@@ -92,6 +96,7 @@ class OSQPSettings:
         positive_int(self.polish_refine_iter, "polish_refine_iter", minimum=0)
         positive_int(self.scaling, "scaling", minimum=0)
         positive_float(self.time_limit, "time_limit", allow_zero=True)
+        positive_float(self.rho, "rho")
         for name in ("polishing", "adaptive_rho", "warm_start", "verbose"):
             check_bool(getattr(self, name), name)
         one_of(self.algebra, "algebra", osqp.algebras_available())
@@ -102,7 +107,7 @@ class OSQPSettings:
             k: getattr(self, k)
             for k in (
                 "eps_abs", "eps_rel", "eps_prim_inf", "eps_dual_inf", "max_iter", "polishing",
-                "polish_refine_iter", "scaling", "adaptive_rho", "verbose",
+                "polish_refine_iter", "scaling", "rho", "adaptive_rho", "verbose",
             )
         }
         out["warm_starting"] = True

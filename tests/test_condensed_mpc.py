@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.solvers import available_backends, make_backend
-from mpc_casadi.solvers.hildreth import HildrethSettings
 
 from mpc_casadi import SolverStatus
 from mpc_casadi.constraints import InputConstraints
 from mpc_casadi.controller import MPCController
 from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
+from mpc_casadi.models import delphin2_linear
 from mpc_casadi.settings import MPCSettings
+from mpc_casadi.solvers import available_backends, make_backend
+from mpc_casadi.solvers.hildreth import HildrethSettings
 
 qpsolvers = pytest.importorskip("qpsolvers")
 
@@ -31,9 +31,19 @@ LIMITS = InputConstraints([0.7, 0.7], [10.0, 10.0], [-2.0, -2.0], [2.0, 2.0])
 def reference(problem):
     """quadprog (exact active set) for strictly convex problems, Clarabel (IPM) otherwise."""
     strictly_convex = np.linalg.eigvalsh(problem.P).min() > 1e-9
-    opts = {} if strictly_convex else {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
-    x = qpsolvers.solve_qp(problem.P, problem.q, problem.G, problem.h, problem.A, problem.b,
-                           solver="quadprog" if strictly_convex else "clarabel", **opts)
+    opts = (
+        {} if strictly_convex else {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
+    )
+    x = qpsolvers.solve_qp(
+        problem.P,
+        problem.q,
+        problem.G,
+        problem.h,
+        problem.A,
+        problem.b,
+        solver="quadprog" if strictly_convex else "clarabel",
+        **opts,
+    )
     assert x is not None
     return x
 
@@ -47,8 +57,14 @@ KNOWN_UNCONSTRAINED_FAILURES = {
 
 @pytest.mark.parametrize(
     "backend",
-    [pytest.param(b, marks=pytest.mark.xfail(strict=True, reason=KNOWN_UNCONSTRAINED_FAILURES[b]))
-     if b in KNOWN_UNCONSTRAINED_FAILURES else b for b in BACKENDS],
+    [
+        pytest.param(
+            b, marks=pytest.mark.xfail(strict=True, reason=KNOWN_UNCONSTRAINED_FAILURES[b])
+        )
+        if b in KNOWN_UNCONSTRAINED_FAILURES
+        else b
+        for b in BACKENDS
+    ],
 )
 def test_unconstrained_first_move_equals_closed_form(backend):
     p = plant()
@@ -65,7 +81,9 @@ def test_unconstrained_first_move_equals_closed_form(backend):
     dU = np.linalg.solve(E, f.Phi.T @ Rs - f.Phi.T @ f.F @ x_hat)
     u = ctrl.make_step(y=x_hat[-2:], r=r)
     assert ctrl.log[-1].source == "qp"
-    np.testing.assert_allclose(u - [1.0, 2.0], dU[:2], atol=tol_for(backend) * (1 + np.abs(dU).max()))
+    np.testing.assert_allclose(
+        u - [1.0, 2.0], dU[:2], atol=tol_for(backend) * (1 + np.abs(dU).max())
+    )
 
 
 def active_problem(constrained_moves=None, Np=50):
@@ -83,7 +101,9 @@ def test_constrained_solution_matches_reference_with_active_amplitude_and_rate(b
     act = prob.G @ x_ref - prob.h > -1e-7
     labels = np.array(f.constraints.labels)[act]
     assert any("du_max" in lab for lab in labels), "rate bound should be active"
-    assert any("u_max" in lab and "du" not in lab for lab in labels), "amplitude bound should be active"
+    assert any("u_max" in lab and "du" not in lab for lab in labels), (
+        "amplitude bound should be active"
+    )
     settings = HildrethSettings.accurate() if backend == "hildreth" else None
     sol = make_backend(backend, prob, settings).solve()
     assert sol.status in (SolverStatus.SOLVED, SolverStatus.SOLVED_INACCURATE)
@@ -93,7 +113,7 @@ def test_constrained_solution_matches_reference_with_active_amplitude_and_rate(b
 
 
 def test_hildreth_paper_preset_hits_iteration_cap_honestly():
-    f, prob = active_problem()
+    _, prob = active_problem()
     sol = make_backend("hildreth", prob, HildrethSettings.paper()).solve()
     x_ref = reference(prob)
     if sol.status is SolverStatus.MAX_ITER:
@@ -136,21 +156,22 @@ def test_condensed_and_sparse_first_moves_agree(backend):
 
 
 def test_sparse_controller_matches_condensed_controller_closed_loop():
-    from mpc_casadi.models.delphin2_mpc import tank_simulator
-
     from mpc_casadi.closed_loop import run_closed_loop
-
+    from mpc_casadi.models.delphin2_mpc import tank_simulator
     from mpc_casadi.solvers.proxqp_ import ProxQPSettings
 
     # The sparse problem is ill-conditioned (singular state cost, integrators): at ProxQP's 1e-7
     # a verified "solved" still differs by ~1e-3 N after 140 steps, so it is run tight here.
     tight = ProxQPSettings(eps_abs=1e-10, eps_duality_gap_abs=1e-10)
     results = {}
-    for form, backend, settings in (("condensed", "hildreth", HildrethSettings.accurate()),
-                                    ("sparse", "proxqp", tight)):
+    for form, backend, settings in (
+        ("condensed", "hildreth", HildrethSettings.accurate()),
+        ("sparse", "proxqp", tight),
+    ):
         s = MPCSettings(Np=40, Nc=5, input_weight=2.0, constrained_moves=None, formulation=form)
-        ctrl = MPCController(plant(), s, LIMITS, backend=backend, backend_settings=settings,
-                             u0=[0.7, 0.7])
+        ctrl = MPCController(
+            plant(), s, LIMITS, backend=backend, backend_settings=settings, u0=[0.7, 0.7]
+        )
         results[form] = run_closed_loop(ctrl, tank_simulator(seed=3), [1.0, 0.0], 150)
         assert set(results[form].sources) == {"qp"}
     assert np.max(results["condensed"].iterations) > 0, "constraints should be active"

@@ -210,7 +210,7 @@ def _export_common(spec: _Spec) -> None:
         ("B", _finite("observer B", obs.model.B)),
         ("C", _finite("observer C", obs.model.C)),
         ("L", _finite("observer L", obs.L)),
-        ("u0", _finite("u0", c._u0)),
+        ("u0", _finite("u0", c.initial_input)),
         ("u_min", cons.u_min),
         ("u_max", cons.u_max),
         ("du_min", cons.du_min),
