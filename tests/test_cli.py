@@ -15,8 +15,12 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path, capsys):
     assert by[(50, 1.25)]["stable"]
     assert all(r["limit_violations"] == 0 for r in rows)
     assert len((tmp_path / "results.csv").read_text().splitlines()) == 5  # header + 4 runs
-    for name in ("fig2_step_response.png", "fig3_overshoot.png", "fig4_settling.png",
-                 "fig5_final_pitch.png"):
+    for name in (
+        "fig2_step_response.png",
+        "fig3_overshoot.png",
+        "fig4_settling.png",
+        "fig5_final_pitch.png",
+    ):
         assert (tmp_path / name).stat().st_size > 10_000
 
 

@@ -52,8 +52,13 @@ def test_generic_casadi_model_to_running_controller():
     rhs = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 0.3 * x[1] + u[0])
     model = Model(x, u, rhs, x[0:1], name="pendulum")
     ctrl = MPCController.from_casadi(
-        model, [0, 0], [0], 0.05, MPCSettings(Np=40, Nc=4, input_weight=0.1),
-        InputConstraints(-1.5, 1.5, -0.2, 0.2), backend="osqp",
+        model,
+        [0, 0],
+        [0],
+        0.05,
+        MPCSettings(Np=40, Nc=4, input_weight=0.1),
+        InputConstraints(-1.5, 1.5, -0.2, 0.2),
+        backend="osqp",
     )
     sim = Simulator(model, 0.05, [0.0, 0.0], substeps=5)
     res = run_closed_loop(ctrl, sim, [0.5], 400)

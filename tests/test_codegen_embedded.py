@@ -6,7 +6,6 @@ import json
 import os
 
 import pytest
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 
 from mpc_casadi.codegen import (
     arm_size,
@@ -19,6 +18,7 @@ from mpc_casadi.codegen import (
     write_trace_source,
 )
 from mpc_casadi.codegen.verify import errors, record
+from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 
 pytestmark = pytest.mark.embedded
 

@@ -6,14 +6,14 @@ import dataclasses
 
 import numpy as np
 import pytest
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
-from mpc_casadi.solvers.osqp_ import OSQPSettings
 
 from mpc_casadi.codegen import CompiledController, build_shared, generate
 from mpc_casadi.codegen.build import compile_objects, nm_undefined
 from mpc_casadi.codegen.osqp_variant import embedded_settings
 from mpc_casadi.codegen.verify import errors, record, replay
 from mpc_casadi.controller import MPCController
+from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
+from mpc_casadi.solvers.osqp_ import OSQPSettings
 
 STEPS = 150
 SETTINGS = OSQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=20000)

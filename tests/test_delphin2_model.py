@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 import pytest
+
+from mpc_casadi import LinearModel, Model
+from mpc_casadi.errors import DimensionError, ValidationError
 from mpc_casadi.models import (
     LINEAR_VARIANTS,
     Delphin2Parameters,
@@ -19,9 +22,6 @@ from mpc_casadi.models import (
     surface_projection,
     thrust_to_rpm,
 )
-
-from mpc_casadi import LinearModel, Model
-from mpc_casadi.errors import DimensionError, ValidationError
 
 P = Delphin2Parameters()
 

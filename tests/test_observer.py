@@ -32,8 +32,11 @@ def test_dual_lqr_observer_converges(aug, form):
     errs = simulate_error(obs, aug, 3000, np.random.default_rng(0))
     assert errs[0] > 1e-2
     assert errs[-1] < 1e-6 * errs[0]
-    eig = np.abs(np.linalg.eigvals(aug.A - obs.L @ aug.C)) if form == "predictor" else \
-        np.abs(np.linalg.eigvals(aug.A - aug.A @ obs.L @ aug.C))
+    eig = (
+        np.abs(np.linalg.eigvals(aug.A - obs.L @ aug.C))
+        if form == "predictor"
+        else np.abs(np.linalg.eigvals(aug.A - aug.A @ obs.L @ aug.C))
+    )
     assert eig.max() < 1.0
 
 

@@ -43,7 +43,7 @@ def test_F_and_Phi_equal_direct_rollout(Np, Nc):
     dU = rng.normal(size=Nc * aug.nu)
     x, ys = x0.copy(), []
     for i in range(Np):
-        du = dU[i * aug.nu:(i + 1) * aug.nu] if i < Nc else np.zeros(aug.nu)
+        du = dU[i * aug.nu : (i + 1) * aug.nu] if i < Nc else np.zeros(aug.nu)
         x = aug.A @ x + aug.B @ du
         ys.append(aug.C @ x)
     np.testing.assert_allclose(F @ x0 + Phi @ dU, np.concatenate(ys), rtol=1e-10, atol=1e-10)
@@ -58,7 +58,7 @@ def test_reference_term_is_last_ny_columns_and_E_matches_explicit_weights():
     Qbar = np.kron(np.eye(s.Np), np.diag([1.0, 3.0, 0.5]))
     Rbar = np.kron(np.eye(s.Nc), np.diag([0.5, 2.0]))
     np.testing.assert_allclose(f.Rq, f.Phi.T @ Qbar @ Rs_bar, atol=1e-10)
-    np.testing.assert_allclose(f.Rq, (f.Phi.T @ Qbar @ f.F)[:, -plant.ny:], atol=1e-10)
+    np.testing.assert_allclose(f.Rq, (f.Phi.T @ Qbar @ f.F)[:, -plant.ny :], atol=1e-10)
     np.testing.assert_allclose(f.E, f.Phi.T @ Qbar @ f.Phi + Rbar, atol=1e-10)
 
 

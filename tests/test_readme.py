@@ -36,19 +36,37 @@ def test_ci_runs_the_readme_test_command():
 def test_first_quickstart_command_runs_on_defaults(tmp_path):
     """Install into a fresh virtual environment from a copy of the tree and run the main job."""
     src = tmp_path / "src"
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
-        ".git", "results", "__pycache__", "*.egg-info", "build", ".pytest_cache", ".hypothesis"))
+    shutil.copytree(
+        ROOT,
+        src,
+        ignore=shutil.ignore_patterns(
+            ".git", "results", "__pycache__", "*.egg-info", "build", ".pytest_cache", ".hypothesis"
+        ),
+    )
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
-    env = dict(os.environ, PATH=f"{venv / 'bin'}{os.pathsep}{os.environ['PATH']}",
-               VIRTUAL_ENV=str(venv))
+    env = dict(
+        os.environ, PATH=f"{venv / 'bin'}{os.pathsep}{os.environ['PATH']}", VIRTUAL_ENV=str(venv)
+    )
     env.pop("PYTHONPATH", None)
-    proc = subprocess.run(["bash", "-c", quickstart_commands()[0]], cwd=src, env=env,
-                          capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        ["bash", "-c", quickstart_commands()[0]],
+        cwd=src,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = src / "results" / "paper_reproduction"
-    for name in ("results.csv", "results.json", "fig2_step_response.png", "fig3_overshoot.png",
-                 "fig4_settling.png", "fig5_final_pitch.png"):
+    for name in (
+        "results.csv",
+        "results.json",
+        "fig2_step_response.png",
+        "fig3_overshoot.png",
+        "fig4_settling.png",
+        "fig5_final_pitch.png",
+    ):
         assert (out / name).stat().st_size > 0, name
     import json
 

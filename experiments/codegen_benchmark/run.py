@@ -14,10 +14,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 
 from mpc_casadi.codegen import build_executable, generate, write_trace_file
 from mpc_casadi.codegen.verify import record
+from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 
 PRESETS = {"onboard": ONBOARD, "fig2": PAPER_FIG2}
 
