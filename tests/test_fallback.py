@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
-from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
 
 from mpc_casadi.backend import QPBackend
 from mpc_casadi.controller import FallbackSettings, MPCController
+from mpc_casadi.models import delphin2_linear
+from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
 from mpc_casadi.qp import QPProblem, QPSolution
 from mpc_casadi.settings import MPCSettings
+from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
 from mpc_casadi.status import SolverStatus
 
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from mpc_casadi.models import delphin2_linear, hover_trim
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
-from mpc_casadi.solvers import available_backends
 
 from mpc_casadi.controller import FallbackSettings, MPCController
+from mpc_casadi.models import delphin2_linear, hover_trim
+from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
 from mpc_casadi.settings import MPCSettings
+from mpc_casadi.solvers import available_backends
 from mpc_casadi.status import SolverStatus
 
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)

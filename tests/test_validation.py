@@ -15,10 +15,6 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
-from mpc_casadi.solvers import available_backends
-from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
 
 from mpc_casadi import errors
 from mpc_casadi.constraints import InputConstraints
@@ -31,8 +27,12 @@ from mpc_casadi.errors import (
 )
 from mpc_casadi.linear import LinearModel
 from mpc_casadi.model import Model
+from mpc_casadi.models import delphin2_linear
+from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
 from mpc_casadi.observer import AugmentedObserver
 from mpc_casadi.settings import MPCSettings
+from mpc_casadi.solvers import available_backends
+from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
 from mpc_casadi.status import SolverStatus
 
 #: The onboard Delphin2 controller model: 4 states (Z, Ż, θ, θ̇), 2 thrusts, ZOH at 0.1 s.

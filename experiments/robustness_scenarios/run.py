@@ -28,6 +28,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+
+from mpc_casadi.closed_loop import ClosedLoopResult, run_closed_loop
+from mpc_casadi.metrics import step_metrics
 from mpc_casadi.models import Delphin2Parameters, delphin2_model, hover_trim
 from mpc_casadi.models.delphin2_mpc import (
     ONBOARD,
@@ -35,9 +38,6 @@ from mpc_casadi.models.delphin2_mpc import (
     delphin2_controller,
     tank_simulator,
 )
-
-from mpc_casadi.closed_loop import ClosedLoopResult, run_closed_loop
-from mpc_casadi.metrics import step_metrics
 
 DT = 0.1
 TARGET = 1.0
