@@ -121,9 +121,12 @@ def check_case(backend: str, case: dict) -> None:
     x = case["x0"].copy()
     u_prev = ctrl.u
     d = np.array([0.0, case["disturbance"]])  # enters like a thrust change, in deviation units
-    for _ in range(STEPS):
+    for k in range(STEPS):
         y = PLANT.C @ x + case["noise"] * rng.standard_normal(2)
-        draw = rng.random()
+        # no glitch at k = 0: a glitch as the very first sample is trusted by the observer and
+        # can stall ProxQP for minutes; that case is test_validation's
+        # test_glitch_as_first_sample_does_not_poison_the_estimate
+        draw = rng.random() if k else 1.0
         if draw < 0.1:
             y = np.full(2, np.nan)
         elif draw < 0.15:
@@ -162,3 +165,23 @@ def test_limits_hold_no_exception_and_solved_means_small_residuals(backend):
         check_case(backend, case)
 
     prop()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="ProxQP backend (solvers/proxqp_.py, not the controller): a trivial box QP with "
+    "|q| = 1e9 ends at MAX_ITER after 10 000 iterations instead of SOLVED at the bound; at "
+    "|q| = 1e11 one solve takes ~47 s on this machine (no time limit), which stalls a 10 Hz loop",
+)
+def test_proxqp_solves_a_badly_scaled_trivial_box_qp():
+    from mpc_casadi.qp import QPProblem
+    from mpc_casadi.solvers import make_backend
+
+    if "proxqp" not in BACKENDS:
+        pytest.skip("proxqp not installed")
+    G = np.vstack([np.eye(4), -np.eye(4)])
+    backend = make_backend("proxqp", QPProblem(2 * np.eye(4), np.zeros(4), G, np.ones(8)))
+    backend.update(q=np.full(4, 1e9))
+    sol = backend.solve()
+    assert sol.status is SolverStatus.SOLVED
+    np.testing.assert_allclose(sol.x, -1.0, atol=1e-6)

@@ -133,12 +133,6 @@ def test_one_absurd_depth_sample_does_not_drive_the_vehicle_down():
     assert ctrl.counters.invalid_measurement == 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: the onboard preset's innovation gate (5 m) is applied against 0 before "
-    "the observer is initialised, so a controller (re)started deeper than 5 m rejects every "
-    "measurement and holds its initial thrust for good (no re-acquisition)",
-)
 def test_restart_deeper_than_the_gate_takes_control():
     _, u_trim = hover_trim(P0, thruster_lag=True)
     ctrl = delphin2_controller(ONBOARD, u0=u_trim)

@@ -519,21 +519,11 @@ def test_gate_disabled_with_inf():
     assert ctrl.log[-1].measurement_ok is True
 
 
-GATE_REASON = (
-    "missing behaviour: the innovation gate has no re-acquisition — a measurement further than "
-    "max_innovation from the prediction is rejected for good, so once the estimate is off by "
-    "more than the gate (a long dropout while the vehicle drifts, a re-mounted sensor, or "
-    "simply a start further than the gate from 0, since an uninitialised observer is gated "
-    "against 0) every later measurement is rejected and the controller never closes the loop"
-)
-
-
 def at_rest(ctrl: MPCController, n: int = 30) -> None:
     for _ in range(n):
         ctrl.make_step([0.0, 0.0], [0.0, 0.0])
 
 
-@pytest.mark.xfail(strict=True, reason=GATE_REASON)
 def test_gate_reacquires_a_persistent_consistent_measurement():
     ctrl = gated_ctrl(0.5)
     at_rest(ctrl)
@@ -554,10 +544,26 @@ def test_gate_still_rejects_an_isolated_spike_after_rest():
         assert ctrl.log[-1].measurement_ok is True
 
 
-@pytest.mark.xfail(strict=True, reason=GATE_REASON)
 def test_first_measurement_further_than_the_gate_from_zero_initialises_the_observer():
     ctrl = gated_ctrl(0.5)
     for _ in range(20):  # e.g. the vehicle restarted at 2 m depth
         ctrl.make_step([2.0, 0.0], [2.0, 0.0])
     assert ctrl.observer.initialized
     assert ctrl.log[-1].source == "qp"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="library bug: 'the first finite measurement initialises the observer' with no check, "
+    "so a glitch as the very first sample (power-up transient) becomes the estimate; the gate "
+    "then rejects every good sample until re-acquisition after reacquire_after=10 agreeing "
+    "ones, and meanwhile the QP runs on |q| ~ 1e94 (ProxQP then stalls for minutes)",
+)
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_glitch_as_first_sample_does_not_poison_the_estimate():
+    ctrl = gated_ctrl(1e3)
+    ctrl.make_step([8e94, 8e94], R)
+    for _ in range(3):
+        ctrl.make_step([0.5, 0.0], R)
+    assert np.max(np.abs(ctrl.observer.x_hat)) < 1e3
+    assert ctrl.log[-1].source == "qp" and ctrl.log[-1].measurement_ok
