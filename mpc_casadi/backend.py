@@ -172,17 +172,18 @@ class QPBackend(ABC):
             self.reset_warm_start()
             return sol
         sol.x = x
-        if np.all(np.isfinite(x)):
+        if sol.residuals.primal != np.inf:  # finite x
             sol.objective = p.objective(x)
+        h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+        sol.info["h_scale"] = h_scale
         if sol.status is SolverStatus.SOLVED:
-            h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
-            q_scale = 1.0 + float(np.max(np.abs(p.q))) if n_or_zero(p.q) else 1.0
+            q_scale = 1.0 + (float(np.abs(p.q).max()) if p.n else 0.0)
             ok = sol.residuals.primal <= self.verify.primal_tol * h_scale
             if self.verify.check_dual:
                 ok = ok and sol.residuals.dual <= self.verify.dual_tol * q_scale
                 if sol.z is not None and np.size(sol.z):
                     # dual feasibility: inequality multipliers must be ≥ 0
-                    ok = ok and float(np.min(sol.z)) >= -self.verify.dual_tol * q_scale
+                    ok = ok and float(sol.z.min()) >= -self.verify.dual_tol * q_scale
             if not ok:
                 sol.status = SolverStatus.SOLVED_INACCURATE
                 sol.info["downgraded"] = (
@@ -208,10 +209,14 @@ def n_or_zero(v: np.ndarray | None) -> int:
 
 
 def _inf_norm(*vectors: np.ndarray | None) -> float:
+    """Largest finite |entry| of the given vectors (0 when there is none)."""
     best = 0.0
     for v in vectors:
         if v is not None and v.size:
-            fin = v[np.isfinite(v)]
-            if fin.size:
-                best = max(best, float(np.max(np.abs(fin))))
+            a = np.abs(v)
+            m = float(a.max())
+            if m == np.inf:
+                fin = a[np.isfinite(a)]
+                m = float(fin.max()) if fin.size else 0.0
+            best = max(best, m)
     return best

@@ -21,6 +21,8 @@ from .validation import one_of, positive_int
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
+DEFAULT_LOG_SIZE = 100_000
+"""Records kept by ``record=True`` (about 2.8 hours at 10 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -138,7 +140,9 @@ class MPCController:
     fallback
         Acceptance rule and fallback ladder.
     record
-        Keep a :class:`StepRecord` per step in :attr:`log`.
+        Keep a :class:`StepRecord` per step in :attr:`log`: ``True`` keeps the last
+        :data:`DEFAULT_LOG_SIZE` records (so a long deployment does not grow without bound), an
+        integer keeps that many, ``False`` none. :attr:`counters` always count every step.
 
     """
 
@@ -153,7 +157,7 @@ class MPCController:
         observer: AugmentedObserver | None = None,
         u0: Any = None,
         fallback: FallbackSettings | None = None,
-        record: bool = True,
+        record: bool | int = True,
         output_constraints: SoftOutputConstraints | None = None,
     ) -> None:
         from .solvers import make_backend
@@ -185,7 +189,11 @@ class MPCController:
         self.backend_name = backend
         self.backend = make_backend(backend, self.formulation.template(), backend_settings)
         self._u0 = self._initial_input(u0)
-        self.record = record
+        if isinstance(record, bool):
+            self._log_size = DEFAULT_LOG_SIZE if record else 0
+        else:
+            self._log_size = positive_int(record, "record")
+        self.record = self._log_size > 0
         self.reset()
 
     # -- construction helpers -------------------------------------------------------------------
@@ -245,6 +253,9 @@ class MPCController:
         self.counters = StepCounters()
 
     def _check_signal(self, value: Any, name: str, size: int) -> tuple[np.ndarray | None, bool]:
+        if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (size,):
+            if np.isfinite(value).all():  # the per-step fast path
+                return value, True
         if value is None:
             arr = None
         else:
@@ -289,7 +300,7 @@ class MPCController:
         status = SolverStatus.INVALID_INPUT
         if r_arr is not None and self.observer.initialized:
             # never solve on an estimate that no valid measurement has ever informed
-            self._r_last = r_arr
+            self._r_last = r_arr.copy()
             try:
                 self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
                 sol = self.backend.solve()
@@ -322,6 +333,8 @@ class MPCController:
                     setpoint_ok=r_ok,
                 )
             )
+            if len(self.log) > 2 * self._log_size:  # amortised trim: keep the newest records
+                del self.log[: -self._log_size]
         return u.copy()
 
     def _plausible(self, y: np.ndarray) -> bool:
@@ -345,14 +358,9 @@ class MPCController:
         return False
 
     def _accepted(self, sol: QPSolution) -> bool:
-        if sol.status.value not in self.fallback.accept or not np.all(np.isfinite(sol.x)):
+        if sol.status.value not in self.fallback.accept or not np.isfinite(sol.x).all():
             return False
-        h = self.backend.problem.h
-        scale = 1.0 + (
-            float(np.max(np.abs(h[np.isfinite(h)])))
-            if h is not None and np.any(np.isfinite(h))
-            else 0.0
-        )
+        scale = sol.info.get("h_scale", 1.0)
         return sol.residuals.primal <= self.fallback.max_primal_residual * scale
 
     def _choose(self, sol: QPSolution | None) -> tuple[np.ndarray, str]:

@@ -137,41 +137,38 @@ class QPProblem:
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape[0] != self.n:
             raise DimensionError(f"x must have length {self.n}, got {x.shape[0]}")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return Residuals(np.inf, np.inf, np.inf)
-        viol = [0.0]
-        grad = self.P @ x + self.q
-        gap = float(x @ self.P @ x + self.q @ x)
-        if self.G is not None:
-            fin = np.isfinite(self.h)
-            if np.any(fin):
-                viol.append(float(np.max(self.G[fin] @ x - self.h[fin])))
+        # Infinite bounds need no masking in the violations: x − inf = −inf never wins the max,
+        # and a −inf upper bound (an impossible row) rightly gives an infinite violation.
+        primal = 0.0
+        Px = self.P @ x
+        grad = Px + self.q
+        gap = float(x @ Px) + float(self.q @ x)
+        if self.G is not None and self.h.shape[0]:
+            primal = max(primal, float((self.G @ x - self.h).max()))
             if z is not None:
                 z = np.asarray(z, dtype=float).reshape(-1)
-                grad = grad + self.G.T @ z
-                zf = np.where(fin, z, 0.0)
-                gap += float(np.where(fin, self.h, 0.0) @ zf)
-        if self.A is not None:
-            viol.append(float(np.max(np.abs(self.A @ x - self.b))) if self.m_eq else 0.0)
+                grad += self.G.T @ z
+                gap += _finite_dot(self.h, z)
+        if self.A is not None and self.b.shape[0]:
+            primal = max(primal, float(np.abs(self.A @ x - self.b).max()))
             if y is not None:
                 y = np.asarray(y, dtype=float).reshape(-1)
-                grad = grad + self.A.T @ y
+                grad += self.A.T @ y
                 gap += float(self.b @ y)
         if self.lb is not None:
-            viol.append(float(np.max(np.where(np.isfinite(self.lb), self.lb - x, -np.inf))))
+            primal = max(primal, float((self.lb - x).max()))
         if self.ub is not None:
-            viol.append(float(np.max(np.where(np.isfinite(self.ub), x - self.ub, -np.inf))))
+            primal = max(primal, float((x - self.ub).max()))
         if z_box is not None and (self.lb is not None or self.ub is not None):
             z_box = np.asarray(z_box, dtype=float).reshape(-1)
-            grad = grad + z_box
+            grad += z_box
             if self.lb is not None:
-                lbz = np.minimum(z_box, 0.0)
-                gap += float(np.where(np.isfinite(self.lb), self.lb, 0.0) @ lbz)
+                gap += _finite_dot(self.lb, np.minimum(z_box, 0.0))
             if self.ub is not None:
-                ubz = np.maximum(z_box, 0.0)
-                gap += float(np.where(np.isfinite(self.ub), self.ub, 0.0) @ ubz)
-        primal = max(0.0, max(v for v in viol if np.isfinite(v)) if viol else 0.0)
-        dual = float(np.max(np.abs(grad))) if self.n else 0.0
+                gap += _finite_dot(self.ub, np.maximum(z_box, 0.0))
+        dual = float(np.abs(grad).max()) if self.n else 0.0
         return Residuals(primal=primal, dual=dual, gap=abs(gap))
 
     def to_qpsolvers(self) -> Any:
@@ -179,6 +176,13 @@ class QPProblem:
         import qpsolvers
 
         return qpsolvers.Problem(self.P, self.q, self.G, self.h, self.A, self.b, self.lb, self.ub)
+
+
+def _finite_dot(bound: np.ndarray, mult: np.ndarray) -> float:
+    """``boundᵀ mult`` counting only the finite bounds (an infinite bound has a zero multiplier)."""
+    if np.isfinite(bound).all():
+        return float(bound @ mult)
+    return float(np.where(np.isfinite(bound), bound, 0.0) @ np.where(np.isfinite(bound), mult, 0.0))
 
 
 @dataclass(frozen=True)

@@ -153,12 +153,16 @@ class HildrethBackend(QPBackend):
         row_norm = np.max(np.abs(self._G), axis=1) if self._G.size else np.zeros(0)
         scale = float(row_norm.max()) if row_norm.size else 0.0
         self._zero_row = row_norm <= 1e-14 * max(scale, 1e-300)
+        self._any_zero_row = bool(np.any(self._zero_row))
+        self._only_G = p.G is not None and p.lb is None and p.ub is None and p.A is None
 
     def _update(self, changed: dict[str, np.ndarray]) -> None:
         del changed  # everything vector-dependent is computed per solve
 
     def _rhs(self) -> np.ndarray:
         p = self.problem
+        if self._only_G:
+            return p.h
         parts = []
         if p.G is not None:
             parts.append(p.h)
@@ -188,8 +192,15 @@ class HildrethBackend(QPBackend):
                 k += p.n
         y = lam[k : k + p.m_eq] - lam[k + p.m_eq :] if p.A is not None else None
         return QPSolution(
-            x=x, z=z, y=y, z_box=z_box, status=status, backend=self.name,
-            native_status=native, iterations=iters, info={"lambda": lam},
+            x=x,
+            z=z,
+            y=y,
+            z_box=z_box,
+            status=status,
+            backend=self.name,
+            native_status=native,
+            iterations=iters,
+            info={"lambda": lam},
         )
 
     def _solve(self) -> QPSolution:
@@ -198,7 +209,9 @@ class HildrethBackend(QPBackend):
         m = self._G.shape[0]
         if self._setup_error:
             return QPSolution(
-                x=np.full(p.n, np.nan), status=SolverStatus.INVALID_INPUT, backend=self.name,
+                x=np.full(p.n, np.nan),
+                status=SolverStatus.INVALID_INPUT,
+                backend=self.name,
                 native_status=self._setup_error,
             )
         x_unc, info = dpotrs(self._chol, p.q, lower=1)
@@ -207,13 +220,21 @@ class HildrethBackend(QPBackend):
         x_unc = -x_unc
         hbar = self._rhs()
         K = hbar - self._G @ x_unc
+        if not self._any_zero_row and m and np.isfinite(hbar).all() and K.min() >= -s.feas_tol:
+            # the common case, decided with three vector operations
+            return self._solution(
+                x_unc, np.zeros(m), SolverStatus.SOLVED, "unconstrained optimum is feasible", 0
+            )
         finite = np.isfinite(hbar)
         bad_zero = self._zero_row & finite & (hbar < -s.feas_tol)
         if np.any(bad_zero):
             i = int(np.flatnonzero(bad_zero)[0])
             return self._solution(
-                x_unc, np.zeros(m), SolverStatus.PRIMAL_INFEASIBLE,
-                f"constraint row {i} is zero but its right-hand side is {hbar[i]:.3g} < 0", 0,
+                x_unc,
+                np.zeros(m),
+                SolverStatus.PRIMAL_INFEASIBLE,
+                f"constraint row {i} is zero but its right-hand side is {hbar[i]:.3g} < 0",
+                0,
             )
         use = finite & ~self._zero_row
         if not np.any(use) or np.all(K[use] >= -s.feas_tol):
@@ -228,8 +249,11 @@ class HildrethBackend(QPBackend):
         lam_arr = np.asarray(lam)
         if not np.all(np.isfinite(lam_arr)):
             return self._solution(
-                np.full(p.n, np.nan), lam_arr, SolverStatus.NUMERICAL_ERROR,
-                "multipliers became non-finite", iters,
+                np.full(p.n, np.nan),
+                lam_arr,
+                SolverStatus.NUMERICAL_ERROR,
+                "multipliers became non-finite",
+                iters,
             )
         x = x_unc - self._PinvGt @ lam_arr
         if status.has_iterate:
@@ -269,7 +293,9 @@ class HildrethBackend(QPBackend):
                 return lam, it, SolverStatus.NUMERICAL_ERROR, "multipliers became non-finite"
             if testing and self._is_certificate(np.asarray(lam) - np.asarray(before), hbar):
                 return (
-                    lam, it, SolverStatus.PRIMAL_INFEASIBLE,
+                    lam,
+                    it,
+                    SolverStatus.PRIMAL_INFEASIBLE,
                     "dual increment is a Farkas certificate (multipliers grow without bound)",
                 )
         return lam, s.max_iter, SolverStatus.MAX_ITER, f"max_iter={s.max_iter} sweeps reached"
@@ -281,6 +307,4 @@ class HildrethBackend(QPBackend):
             return False
         eps = self.settings.infeas_tol
         h_fin = np.where(np.isfinite(hbar), hbar, 0.0)
-        return bool(
-            np.max(np.abs(self._G.T @ d)) <= eps * size and float(h_fin @ d) < -eps * size
-        )
+        return bool(np.max(np.abs(self._G.T @ d)) <= eps * size and float(h_fin @ d) < -eps * size)
