@@ -68,6 +68,42 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _codegen(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from mpc_casadi.codegen import generate
+    from mpc_casadi.models import delphin2_model
+    from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
+
+    tuning = {"onboard": ONBOARD, "paper": PAPER_FIG2}[args.tuning]
+    ctrl = delphin2_controller(tuning)
+    model = delphin2_model(thruster_lag=True) if args.with_model else None
+    result = generate(
+        ctrl,
+        args.out,
+        prefix=args.prefix,
+        precision=args.precision,
+        variant=args.variant,
+        include_model=model,
+    )
+    print(
+        f"generated {len(result.files)} files in {result.out_dir} "
+        f"({args.tuning} controller, {args.variant}, {args.precision}, prefix {args.prefix!r})"
+    )
+    print("dims: " + ", ".join(f"{k}={v}" for k, v in result.dims.items()))
+    if args.build:
+        proc = subprocess.run(["make", "-C", str(result.out_dir)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(proc.stdout + proc.stderr)
+            return proc.returncode
+        example = result.out_dir / f"{args.prefix}_example"
+        run = subprocess.run([str(example)], capture_output=True, text=True, timeout=60)
+        print(f"built and ran {example}:")
+        print(run.stdout.strip())
+        return run.returncode
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(
@@ -106,6 +142,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="20 s scenario, Np ∈ {25, 50} timing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_compare)
+    p = sub.add_parser("codegen", help="generate the controller step as a C99 library")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/codegen"),
+        help="bundle folder (default: %(default)s)",
+    )
+    p.add_argument(
+        "--tuning",
+        choices=("onboard", "paper"),
+        default="onboard",
+        help="Delphin2 preset: onboard (4-state, Np=100) or paper (Fig. 2, 6-state)",
+    )
+    p.add_argument("--precision", choices=("double", "float"), default="double")
+    p.add_argument("--variant", choices=("hildreth", "osqp"), default="hildreth")
+    p.add_argument("--prefix", default="mpc", help="symbol prefix (default: %(default)s)")
+    p.add_argument(
+        "--with-model",
+        action="store_true",
+        help="add CasADi-generated C of the nonlinear model for on-board prediction",
+    )
+    p.add_argument(
+        "--build",
+        action="store_true",
+        help="compile the bundle with its Makefile and run the example",
+    )
+    p.set_defaults(func=_codegen)
     return parser
 
 

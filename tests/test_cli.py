@@ -27,3 +27,20 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path, capsys):
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "reproduce" in capsys.readouterr().out
+
+
+def test_codegen_command_generates_builds_and_runs(tmp_path, capsys):
+    import shutil
+
+    if shutil.which("make") is None or shutil.which("gcc") is None:
+        import pytest
+
+        pytest.skip("needs make and gcc")
+    out = tmp_path / "bundle"
+    assert main(["codegen", "--out", str(out), "--build", "--prefix", "auv"]) == 0
+    text = capsys.readouterr().out
+    assert "built and ran" in text
+    steps = [line for line in text.splitlines() if line.startswith("step ")]
+    assert len(steps) >= 5 and all(" rc 0 " in line for line in steps)
+    for name in ("auv.h", "auv_data.c", "auv_dims.h", "Makefile", "CMakeLists.txt", "main.c"):
+        assert (out / name).exists(), name
