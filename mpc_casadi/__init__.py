@@ -1,5 +1,8 @@
 """mpc_casadi: build, cross-check and deploy model predictive controllers from CasADi models."""
 
+from .closed_loop import ClosedLoopResult, run_closed_loop
+from .constraints import InputConstraints, SoftOutputConstraints
+from .controller import FallbackSettings, MPCController, StepRecord
 from .errors import (
     BackendNotAvailableError,
     CodegenError,
@@ -9,23 +12,40 @@ from .errors import (
     ValidationError,
 )
 from .linear import LinearModel
+from .metrics import StepMetrics, step_metrics
 from .model import Model
+from .observer import AugmentedObserver
 from .qp import QPProblem, QPSolution, Residuals
+from .settings import MPCSettings
+from .simulator import SensorSettings, Simulator
 from .status import SolverStatus
 
 __all__ = [
+    "AugmentedObserver",
     "BackendNotAvailableError",
+    "ClosedLoopResult",
     "CodegenError",
     "DimensionError",
+    "FallbackSettings",
+    "InputConstraints",
     "LinearModel",
+    "MPCController",
+    "MPCSettings",
     "Model",
     "MpcCasadiError",
     "QPProblem",
     "QPSolution",
     "Residuals",
+    "SensorSettings",
+    "Simulator",
+    "SoftOutputConstraints",
     "SolverError",
     "SolverStatus",
+    "StepMetrics",
+    "StepRecord",
     "ValidationError",
+    "run_closed_loop",
+    "step_metrics",
 ]
 
 __version__ = "0.1.0"

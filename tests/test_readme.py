@@ -73,3 +73,14 @@ def test_first_quickstart_command_runs_on_defaults(tmp_path):
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert {r["Np"] for r in rows} == {25, 50, 75, 100}
     assert any(r["preset"] == "onboard" for r in rows)
+
+
+def test_readme_api_example_runs():
+    text = (ROOT / "README.md").read_text()
+    code = re.search(r"## API in a few lines\n\n```python\n(.*?)```", text, re.S).group(1)
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    u = namespace["u"]
+    assert u.shape == (2,)
+    assert all(0.7 <= v <= 10.0 for v in u)
+    assert namespace["ctrl"].log[-1].source == "qp"
