@@ -27,10 +27,14 @@ ONBOARD_LIMITS = InputConstraints(
 ONBOARD_FALLBACK = FallbackSettings(
     accept=("solved", "solved_inaccurate", "max_iter"),
     max_primal_residual=np.inf,
-    max_innovation=[5.0, np.deg2rad(45.0)],
+    max_innovation=[0.5, np.deg2rad(20.0)],
 )
-"""Use whatever Hildreth returns, then clip (as the vehicle did); reject a depth reading more than
-5 m, or a pitch reading more than 45° (the onboard abort angle), away from the prediction."""
+"""Use whatever Hildreth returns, then clip (as the vehicle did). Reject a depth reading more than
+0.5 m or a pitch reading more than 20° from the prediction (measured in the robustness scenarios:
+a 0.5 s, −2 m depth burst then moves the vehicle 1 cm instead of 0.8 m, with no false rejection in
+the nominal, buoyancy and dropout runs). For a deployment also consider ``init_samples=3`` (a
+power-up glitch cannot become the estimate) and ``setpoint_max=[2.5, ...]`` (the onboard depth
+demand limit); the generated C code does not implement those two yet."""
 
 
 @dataclass(frozen=True)

@@ -36,10 +36,15 @@ class FallbackSettings:
 
     ``max_innovation``: a plausibility gate (in output units) — a measurement whose distance from
     the observer's prediction exceeds it on any output (a corrupted sensor word, a spike) is
-    treated like a NaN measurement. ``inf`` disables the gate. The first finite measurement
-    initialises the observer. Re-acquisition: after ``reacquire_after`` consecutive gated samples
-    that agree with each other (each within the gate of the one before), the measurement is
-    believed and the observer is re-initialised on it (a real jump, not a spike).
+    treated like a NaN measurement. ``inf`` disables the gate. The observer is initialised once
+    ``init_samples`` consecutive finite measurements agree with each other within the gate (a
+    power-up glitch cannot become the estimate); until then the controller holds.
+    Re-acquisition: after ``reacquire_after`` consecutive gated samples that agree with each
+    other (each within the gate of the one before), the measurement is believed and the observer
+    is re-initialised on it (a real jump, not a spike).
+
+    ``setpoint_min``, ``setpoint_max``: per-output safety range of the set-point (e.g. the
+    vehicle's maximum depth demand); a finite set-point outside it is clipped into it.
 
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
@@ -53,6 +58,9 @@ class FallbackSettings:
     on_invalid_input: str = "hold"
     max_innovation: Any = 1e3
     reacquire_after: int = 10
+    init_samples: int = 1
+    setpoint_min: Any = -np.inf
+    setpoint_max: Any = np.inf
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
@@ -64,6 +72,18 @@ class FallbackSettings:
         for s in self.accept:
             one_of(s, "accepted status", allowed)
         positive_int(self.reacquire_after, "reacquire_after")
+        positive_int(self.init_samples, "init_samples")
+        try:
+            lo = np.atleast_1d(np.asarray(self.setpoint_min, dtype=float))
+            hi = np.atleast_1d(np.asarray(self.setpoint_max, dtype=float))
+            ordered = bool(np.all(lo <= hi)) and not np.any(np.isnan(lo) | np.isnan(hi))
+        except (TypeError, ValueError):
+            ordered = False
+        if not ordered:
+            raise ValidationError(
+                f"setpoint_min must be ≤ setpoint_max (numbers or one per output), got "
+                f"{self.setpoint_min!r} and {self.setpoint_max!r}"
+            )
         try:
             gate = np.atleast_1d(np.asarray(self.max_innovation, dtype=float))
         except (TypeError, ValueError):
@@ -186,6 +206,9 @@ class MPCController:
                 f"the augmented model has {aug.nx} / {aug.ny}"
             )
         self.observer = observer
+        self._r_min = np.broadcast_to(np.asarray(self.fallback.setpoint_min, float), (plant.ny,))
+        self._r_max = np.broadcast_to(np.asarray(self.fallback.setpoint_max, float), (plant.ny,))
+        self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
         self.backend_name = backend
         self.backend = make_backend(backend, self.formulation.template(), backend_settings)
         self._u0 = self._initial_input(u0)
@@ -247,6 +270,7 @@ class MPCController:
         self._plan: np.ndarray | None = None
         self._plan_moves = 0
         self._gated: list[np.ndarray] = []
+        self._init_candidates: list[np.ndarray] = []
         self.last_error = ""
         self._r_last: np.ndarray | None = None
         self.log: list[StepRecord] = []
@@ -293,6 +317,8 @@ class MPCController:
         if not r_ok:
             self.counters.invalid_setpoint += 1
             r_arr = self._r_last
+        elif self._clip_setpoint:
+            r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
         x_hat = self.observer.make_step(y_arr)
         u_prev = self._u
         nu = self.nu
@@ -340,8 +366,17 @@ class MPCController:
     def _plausible(self, y: np.ndarray) -> bool:
         """Innovation gate with re-acquisition (see :class:`FallbackSettings`)."""
         gate = np.asarray(self.fallback.max_innovation, dtype=float)
-        if np.all(np.isinf(gate)) or not self.observer.initialized:
+        if np.all(np.isinf(gate)):
             return True
+        if not self.observer.initialized:
+            cands = self._init_candidates
+            if cands and not np.all(np.abs(y - cands[-1]) <= gate):
+                cands.clear()
+            cands.append(y)
+            if len(cands) >= self.fallback.init_samples:
+                cands.clear()
+                return True
+            return False
         if np.all(np.abs(y - self.observer.predicted_output()) <= gate):
             self._gated = []
             return True

@@ -97,7 +97,9 @@ def test_integral_action_removes_the_offset(scenario):
 def test_every_step_came_from_the_qp_and_dropouts_are_counted(scenario):
     name, ctrl, res = scenario
     assert res.sources.count("qp") == STEPS
-    assert ctrl.counters.invalid_measurement == (10 if name == "dropout_1s" else 0)
+    # a 1 s dropout is 10 NaN samples; a single 2 m spike is beyond the onboard 0.5 m gate
+    expected = {"dropout_1s": 10, "spike_up_2m": 1, "spike_down_2m": 1}
+    assert ctrl.counters.invalid_measurement == expected.get(name, 0)
 
 
 def test_buoyancy_loss_is_a_real_disturbance_that_the_controller_rejects():

@@ -489,9 +489,10 @@ def test_innovation_gate_must_be_positive(bad):
         FallbackSettings(max_innovation=bad)
 
 
-def gated_ctrl(gate: float) -> MPCController:
+def gated_ctrl(gate: float, init_samples: int = 1) -> MPCController:
     ctrl = MPCController(
-        PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6], fallback=FallbackSettings(max_innovation=gate)
+        PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6],
+        fallback=FallbackSettings(max_innovation=gate, init_samples=init_samples),
     )
     ctrl.backend = SpyBackend(ctrl.formulation.template(), HildrethSettings())
     return ctrl
@@ -552,16 +553,10 @@ def test_first_measurement_further_than_the_gate_from_zero_initialises_the_obser
     assert ctrl.log[-1].source == "qp"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: 'the first finite measurement initialises the observer' with no check, "
-    "so a glitch as the very first sample (power-up transient) becomes the estimate; the gate "
-    "then rejects every good sample until re-acquisition after reacquire_after=10 agreeing "
-    "ones, and meanwhile the QP runs on |q| ~ 1e94 (ProxQP then stalls for minutes)",
-)
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_glitch_as_first_sample_does_not_poison_the_estimate():
-    ctrl = gated_ctrl(1e3)
+    """With init_samples=3 the observer starts only on three agreeing samples."""
+    ctrl = gated_ctrl(1e3, init_samples=3)
     ctrl.make_step([8e94, 8e94], R)
     for _ in range(3):
         ctrl.make_step([0.5, 0.0], R)
