@@ -16,8 +16,8 @@ from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
 from mpc_casadi.solvers.osqp_ import OSQPSettings
 
 STEPS = 150
-SETTINGS = OSQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=20000)
 RHO = 10.0  # fixed ADMM step (embedded mode 1 has no adaptive rho)
+SETTINGS = OSQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, rho=RHO)
 # Stated tolerances. Same algorithm, same data, same order of operations as Python OSQP:
 # observed ≈ 1e-9 N (double); 1e-6 N leaves room for ADMM's amplification of rounding.
 TOL_VS_PY_OSQP = {"double": 1e-6, "float": 5e-2}
@@ -36,7 +36,7 @@ def case():
         backend="osqp", backend_settings=embedded_settings(SETTINGS),
         observer=ctrl.observer, u0=ctrl.constraints.u_min, fallback=ctrl.fallback,
     )
-    py.backend._solver.update_settings(rho=RHO)  # OSQPSettings has no rho field (yet)
+    assert py.backend.settings.rho == RHO and not py.backend.settings.adaptive_rho
     py_out = replay(_PyAdapter(py), tr)
     return ctrl, tr, py_out
 
@@ -70,7 +70,7 @@ class _PyAdapter:
 def test_osqp_variant_against_python_osqp_and_exact(tmp_path, case, precision):
     ctrl, tr, py_out = case
     res = generate(ctrl, tmp_path / "b", variant="osqp", precision=precision, prefix="mo",
-                   osqp_settings=SETTINGS, osqp_rho=RHO)
+                   osqp_settings=SETTINGS)
     assert res.dims["nz"] == 16 + 50 * 8 and res.settings["osqp_polishing"] is False
     cc = CompiledController(res, build_shared(res))
     if precision == "float":  # binary32 cannot meet eps 1e-5: every solve runs 20000 iterations

@@ -63,8 +63,10 @@ class CodegenResult:
     include_dirs
         Include directories needed to compile the library.
     dims
-        Fixed sizes: ``nx`` (augmented state), ``ny``, ``nu``, ``ndu`` (Nc·nu), ``nm`` (rows of
-        the input constraints), and for OSQP ``nz`` (variables) and ``nc`` (constraint rows).
+        Fixed sizes: ``nx`` (augmented state), ``ny``, ``nu``, ``ndu`` (Nc·nu), ``ns`` (slacks of
+        soft output constraints), ``nqp`` (QP variables, ``ndu + ns``), ``nm`` (constraint rows:
+        input rows, then soft output rows), and for OSQP ``nz`` (variables) and ``nc``
+        (constraint rows).
     model_functions
         Names of the CasADi-generated model functions (empty without ``include_model``).
     settings
@@ -164,21 +166,33 @@ def _validate(
             raise CodegenError("variant 'hildreth' supports G x <= h constraints only")
         if not controller.backend.convex:
             raise CodegenError("the QP is not convex; Hildreth's procedure cannot be generated")
-    if getattr(_condensed_of(form), "soft", None) is not None:
+    if variant == "osqp" and getattr(_condensed_of(form), "soft", None) is not None:
         raise CodegenError(
-            "soft output constraints are not supported by the code generator yet "
-            "(build the controller without output_constraints)"
+            "soft output constraints are supported by variant 'hildreth' only "
+            "(the sparse formulation has no slacks)"
         )
     if not isinstance(form, (CondensedFormulation, SparseFormulation)):
         raise CodegenError(f"unsupported formulation {type(form).__name__}")
+    fb = controller.fallback
+    if int(getattr(fb, "init_samples", 1)) != 1:
+        raise CodegenError("FallbackSettings.init_samples > 1 is not generated yet (use 1)")
+    for name in ("setpoint_min", "setpoint_max"):
+        if np.any(np.isfinite(np.asarray(getattr(fb, name, np.inf), dtype=float))):
+            raise CodegenError(f"FallbackSettings.{name} (set-point clipping) is not generated yet")
     obs = controller.observer
     aug = form.augmented
+    cond = _condensed(controller)
+    ndu = form.settings.Nc * aug.nu
+    if cond.n_du != ndu or cond.n_var != ndu + cond.n_slack:
+        raise CodegenError("the formulation's decision vector is not [ΔU (Nc·nu); slacks]")
     dims = {
         "nx": aug.nx,
         "ny": aug.ny,
         "nu": aug.nu,
-        "ndu": form.settings.Nc * aug.nu,
-        "nm": int(_condensed(controller).constraints.M.shape[0]),
+        "ndu": ndu,
+        "ns": int(cond.n_slack),
+        "nqp": int(cond.n_var),
+        "nm": int(cond.constraints.M.shape[0]),
         "np": form.settings.Np,
         "nc_horizon": form.settings.Nc,
     }
@@ -224,9 +238,11 @@ def _export_common(spec: _Spec) -> None:
         raise CodegenError(
             f"max_innovation has {gate.shape[0]} entries, the model has {aug_ny(c)} outputs"
         )
-    Gx = getattr(cond.constraints, "Gx", None)
-    if Gx is not None and np.any(Gx):
-        raise CodegenError("state-dependent constraint rows (Gx) are not supported")
+    Gx = cond.constraints.Gx
+    if spec.variant != "hildreth" and Gx is not None and np.any(Gx):
+        raise CodegenError(
+            f"state-dependent constraint rows (Gx) are not supported by variant {spec.variant!r}"
+        )
     spec.arrays.append(("max_innovation", gate))
     spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))
     statuses = list(SolverStatus)
@@ -281,6 +297,9 @@ def _export_hildreth(spec: _Spec) -> None:
     if np.any(np.diag(H)[~zero_row] <= 0):
         raise CodegenError("a non-zero constraint row has H_ii <= 0 (numerically singular)")
     verify = backend.verify
+    nqp, nm = spec.dims["nqp"], spec.dims["nm"]
+    if p.n != nqp or cond.Fq.shape[0] != nqp or cond.Rq.shape[0] != nqp:
+        raise CodegenError("the QP size differs from the formulation's decision vector")
     spec.arrays += [
         ("Fq", _finite("Fq", cond.Fq)),
         ("Rq", _finite("Rq", cond.Rq)),
@@ -291,6 +310,18 @@ def _export_hildreth(spec: _Spec) -> None:
         ("H", _finite("H", H)),
         ("H_diag", np.diag(H).copy()),
     ]
+    # CondensedFormulation.vectors adds q0 only with soft constraints, and
+    # CondensedConstraints.gamma adds Gx x only when Gx exists: export exactly those terms
+    has_q0 = cond.soft is not None
+    has_gx = cond.constraints.Gx is not None and nm > 0
+    if has_q0:
+        if cond.q0 is None or cond.q0.shape != (nqp,):
+            raise CodegenError(f"q0 must have {nqp} entries")
+        spec.arrays.append(("q0", _finite("q0", cond.q0)))
+    if has_gx:
+        if cond.constraints.Gx.shape != (nm, spec.dims["nx"]):
+            raise CodegenError(f"Gx must be {nm}x{spec.dims['nx']}")
+        spec.arrays.append(("Gx", _finite("Gx", cond.constraints.Gx)))
     spec.int_arrays.append(("zero_row", zero_row.astype(int)))
     spec.scalars += [
         ("tol", float(s.tol)),
@@ -306,12 +337,15 @@ def _export_hildreth(spec: _Spec) -> None:
         INFEAS_EVERY=int(s.infeas_check_every),
         WARM_START=int(bool(s.warm_start)),
         CHECK_DUAL=int(bool(verify.check_dual)),
+        HAS_Q0=int(has_q0),
+        HAS_GX=int(has_gx),
     )
     spec.settings.update(
         max_iter=int(s.max_iter), tol=float(s.tol), warm_start=bool(s.warm_start),
         feas_tol=float(s.feas_tol), infeas_check_every=int(s.infeas_check_every),
         infeas_tol=float(s.infeas_tol), primal_tol=float(verify.primal_tol),
         dual_tol=float(verify.dual_tol), check_dual=bool(verify.check_dual),
+        soft_output_constraints=has_q0,
     )
 
 
@@ -365,8 +399,9 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         f"#define {P}_SOURCE_{source_names[s]} {i} /* {s} */" for i, s in enumerate(STEP_SOURCES)
     )
     dim_values = {
-        "NX": d["nx"], "NY": d["ny"], "NU": d["nu"], "NDU": d["ndu"], "NM": d["nm"],
-        "NM_ALLOC": max(d["nm"], 1), "NTMP": max(d["nm"], d["ndu"], 1),
+        "NX": d["nx"], "NY": d["ny"], "NU": d["nu"], "NDU": d["ndu"], "NS": d["ns"],
+        "NQP": d["nqp"], "NM": d["nm"], "NM_ALLOC": max(d["nm"], 1),
+        "NTMP": max(d["nm"], d["nqp"], 1),
         "NP": d["np"], "NC_HORIZON": d["nc_horizon"],
     }
     dim_values.update({k.upper(): v for k, v in extra_dims.items()})
@@ -375,7 +410,7 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         solver_fields = "\n".join(
             f"    {real} {name}[{P}_{size}];"
             for name, size in (
-                ("q", "NDU"), ("x_unc", "NDU"), ("tmp2", "NDU"), ("K", "NM_ALLOC"),
+                ("q", "NQP"), ("x_unc", "NQP"), ("tmp2", "NQP"), ("K", "NM_ALLOC"),
                 ("lam", "NM_ALLOC"), ("g", "NM_ALLOC"), ("before", "NM_ALLOC"),
                 ("warm", "NM_ALLOC"), ("tmp", "NTMP"),
             )
@@ -484,7 +519,9 @@ def generate(
     ----------
     controller
         The controller to reproduce. ``variant="hildreth"`` needs the condensed formulation and
-        the Hildreth backend (the step is then the same operations in the same order);
+        the Hildreth backend (the step is then the same operations in the same order; soft output
+        constraints are supported: the QP variables are ``[ΔU; ε]``, with the constant ``q0``
+        and the state-dependent rows ``Gx`` exported);
         ``variant="osqp"`` accepts any controller and solves its problem in the sparse
         formulation with OSQP's own embedded code.
     out_dir
@@ -506,8 +543,9 @@ def generate(
         in OSQP's embedded code and is switched off, and so is adaptive ρ (see
         :func:`~mpc_casadi.codegen.osqp_variant.embedded_settings`).
     osqp_rho
-        Fixed ADMM step ρ of the OSQP variant (None: OSQP's default 0.1). For the Delphin2
-        problems ρ = 10 converges in about 10³ iterations where 0.1 hits 20000.
+        Fixed ADMM step ρ of the OSQP variant, overriding ``osqp_settings.rho`` (None: the
+        settings' ``rho``, OSQP's default 0.1 unless set). For the Delphin2 problems ρ = 10
+        converges in about 10³ iterations where 0.1 hits 20000.
     overwrite
         Allow writing into an existing non-empty directory.
 

@@ -22,7 +22,8 @@ def embedded_settings(settings: Any = None) -> Any:
 
     Polishing is not part of OSQP's embedded code and adaptive ρ needs a refactorisation that
     embedded mode 1 (``parameters="vectors"``) cannot do, so both are switched off; choose a
-    fixed ρ instead (``osqp_rho`` of :func:`~mpc_casadi.codegen.generate`). Embedded mode 2
+    fixed ρ instead (the settings' ``rho`` field, or ``osqp_rho`` of
+    :func:`~mpc_casadi.codegen.generate`, which overrides it). Embedded mode 2
     (``"matrices"``) was tried with adaptive ρ: osqp 1.1.3's generated code then takes a different
     iterate path than the Python solver (20000 vs 6800 iterations on the same Delphin2 QP), so
     it is not used. Returns an :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
@@ -73,6 +74,9 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         spec.osqp if spec.osqp is not None
         else (c.backend.settings if c.backend_name == "osqp" else None)
     )
+    rho = spec.config.pop("_osqp_rho", None)
+    if rho is not None:
+        settings = dataclasses.replace(settings, rho=float(rho))
     sf = sparse_formulation(c)
     aug = sf.augmented
     n = aug.nx
@@ -104,9 +108,6 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         P=sp.triu(sp.csc_matrix(template.P), format="csc"), q=template.q,
         A=sp.csc_matrix(st.C), l=st.lo, u=st.up, **settings.native(),
     )
-    rho = spec.config.pop("_osqp_rho", None)
-    if rho is not None:
-        solver.update_settings(rho=float(rho))  # the same path a Python backend can take
     odir = out / OSQP_DIR
     solver.codegen(
         str(odir), parameters="vectors", extension_name=None, force_rewrite=True,
@@ -146,7 +147,7 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         check_dual=bool(verify.check_dual),
     )
     spec.osqp = settings
-    spec.settings["osqp_rho"] = 0.1 if rho is None else float(rho)
+    spec.settings["osqp_rho"] = float(settings.rho)
     extra = {"nz": nz, "neq": neq, "ncon": nm + neq, "ncon_alloc": max(nm + neq, 1),
              "ntmp": max(nz, nm + neq, 1)}
     return extra, vendor, includes

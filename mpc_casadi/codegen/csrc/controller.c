@@ -6,7 +6,8 @@
 #define NX MPCG_NX
 #define NY MPCG_NY
 #define NU MPCG_NU
-#define NDU MPCG_NDU
+#define NDU MPCG_NDU /* the Delta-U plan */
+#define NQP MPCG_NQP /* QP variables: Delta-U, then the slacks of soft output rows */
 #define D (MPCG(data))
 
 /* QP glue of the variant (qp_hildreth.c or qp_osqp.c). */
@@ -42,6 +43,8 @@ int MPCG(reset)(MPCG(workspace)* ws)
     }
     for (i = 0; i < NDU; ++i) {
         ws->plan[i] = MPCG_C(0.0);
+    }
+    for (i = 0; i < NQP; ++i) {
         ws->sol[i] = MPCG_C(0.0);
     }
     ws->initialized = 0;
@@ -175,7 +178,7 @@ static int accepted(MPCG(workspace)* ws, int status)
 {
     int i;
     mpcg_real scale = MPCG_C(0.0);
-    if (!((MPCG_ACCEPT_MASK >> status) & 1) || !MPCG(all_finite)(NDU, ws->sol)) {
+    if (!((MPCG_ACCEPT_MASK >> status) & 1) || !MPCG(all_finite)(NQP, ws->sol)) {
         return 0;
     }
     for (i = 0; i < MPCG_NH; ++i) {
@@ -240,7 +243,7 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         ws->has_r_last = 1;
         status = MPCG(qp_solve)(ws, ws->x_hat, ws->r_last, ws->u_prev);
     }
-    /* MPCController._choose */
+    /* MPCController._choose: the plan is formulation.delta_u(sol), the first NDU entries */
     if (solved && accepted(ws, status)) {
         for (i = 0; i < NDU; ++i) {
             ws->du_plan[i] = ws->sol[i];

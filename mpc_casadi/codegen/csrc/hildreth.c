@@ -3,7 +3,7 @@
 #include "hildreth.h"
 #include "linalg.h"
 
-#define NDU MPCG_NDU
+#define NQP MPCG_NQP /* QP variables: Delta-U, then the slacks */
 #define NM MPCG_NM
 #define D (MPCG(data))
 
@@ -35,8 +35,8 @@ static int is_certificate(MPCG(workspace)* ws)
     if (!(size > MPCG_C(0.0))) {
         return 0;
     }
-    MPCG(gemv_t)(NM, NDU, D.G, d, ws->tmp); /* G^T d */
-    for (i = 0; i < NDU; ++i) {
+    MPCG(gemv_t)(NM, NQP, D.G, d, ws->tmp); /* G^T d */
+    for (i = 0; i < NQP; ++i) {
         mpcg_real a = mpcg_abs(ws->tmp[i]);
         if (i == 0 || a > gtd_max) {
             gtd_max = a;
@@ -125,7 +125,7 @@ static int verified(MPCG(workspace)* ws, int status)
 {
     int i;
     mpcg_real primal = MPCG_C(0.0), dual = MPCG_C(0.0);
-    if (!MPCG(all_finite)(NDU, ws->sol)) {
+    if (!MPCG(all_finite)(NQP, ws->sol)) {
         ws->primal_residual = (mpcg_real)HUGE_VAL;
         ws->dual_residual = (mpcg_real)HUGE_VAL;
         if (status == MPCG_ST_SOLVED) {
@@ -135,7 +135,7 @@ static int verified(MPCG(workspace)* ws, int status)
 #if MPCG_NM > 0
         int first = 1;
         mpcg_real worst = MPCG_C(0.0);
-        MPCG(gemv)(NM, NDU, D.G, ws->sol, ws->tmp);
+        MPCG(gemv)(NM, NQP, D.G, ws->sol, ws->tmp);
         for (i = 0; i < NM; ++i) {
             if (isfinite(ws->h[i])) {
                 mpcg_real v = ws->tmp[i] - ws->h[i];
@@ -150,17 +150,17 @@ static int verified(MPCG(workspace)* ws, int status)
         }
 #endif
         /* grad = P x + q + G^T z with z = lam */
-        MPCG(gemv)(NDU, NDU, D.P, ws->sol, ws->tmp2);
-        for (i = 0; i < NDU; ++i) {
+        MPCG(gemv)(NQP, NQP, D.P, ws->sol, ws->tmp2);
+        for (i = 0; i < NQP; ++i) {
             ws->tmp2[i] = ws->tmp2[i] + ws->q[i];
         }
 #if MPCG_NM > 0
-        MPCG(gemv_t)(NM, NDU, D.G, ws->lam, ws->tmp);
-        for (i = 0; i < NDU; ++i) {
+        MPCG(gemv_t)(NM, NQP, D.G, ws->lam, ws->tmp);
+        for (i = 0; i < NQP; ++i) {
             ws->tmp2[i] = ws->tmp2[i] + ws->tmp[i];
         }
 #endif
-        for (i = 0; i < NDU; ++i) {
+        for (i = 0; i < NQP; ++i) {
             mpcg_real a = mpcg_abs(ws->tmp2[i]);
             if (i == 0 || a > dual || a != a) {
                 dual = a; /* NaN propagates, as np.max does */
@@ -180,7 +180,7 @@ static int verified(MPCG(workspace)* ws, int status)
                 h_scale = mpcg_abs(ws->h[i]);
             }
         }
-        for (i = 0; i < NDU; ++i) {
+        for (i = 0; i < NQP; ++i) {
             mpcg_real a = mpcg_abs(ws->q[i]);
             if (i == 0 || a > q_scale || a != a) {
                 q_scale = a;
@@ -210,11 +210,11 @@ int MPCG(hildreth_solve)(MPCG(workspace)* ws)
     int i;
     int status;
     /* x_unc = -P^-1 q */
-    for (i = 0; i < NDU; ++i) {
+    for (i = 0; i < NQP; ++i) {
         ws->x_unc[i] = ws->q[i];
     }
-    MPCG(chol_solve)(NDU, D.chol, ws->x_unc);
-    for (i = 0; i < NDU; ++i) {
+    MPCG(chol_solve)(NQP, D.chol, ws->x_unc);
+    for (i = 0; i < NQP; ++i) {
         ws->x_unc[i] = -ws->x_unc[i];
     }
     ws->iterations = 0;
@@ -225,13 +225,13 @@ int MPCG(hildreth_solve)(MPCG(workspace)* ws)
     {
         int all_ok = 1, iters = 0;
         /* K = hbar - G x_unc */
-        MPCG(gemv)(NM, NDU, D.G, ws->x_unc, ws->tmp);
+        MPCG(gemv)(NM, NQP, D.G, ws->x_unc, ws->tmp);
         for (i = 0; i < NM; ++i) {
             ws->K[i] = ws->h[i] - ws->tmp[i];
         }
         for (i = 0; i < NM; ++i) {
             if (D.zero_row[i] && isfinite(ws->h[i]) && ws->h[i] < -D.feas_tol) {
-                for (i = 0; i < NDU; ++i) {
+                for (i = 0; i < NQP; ++i) {
                     ws->sol[i] = ws->x_unc[i];
                 }
                 return verified(ws, MPCG_ST_PRIMAL_INFEASIBLE);
@@ -255,14 +255,14 @@ int MPCG(hildreth_solve)(MPCG(workspace)* ws)
             status = sweeps(ws, &iters);
             ws->iterations = iters;
             if (!MPCG(all_finite)(NM, ws->lam)) {
-                for (i = 0; i < NDU; ++i) {
+                for (i = 0; i < NQP; ++i) {
                     ws->sol[i] = (mpcg_real)NAN;
                 }
                 return verified(ws, MPCG_ST_NUMERICAL_ERROR);
             }
             /* x = x_unc - P^-1 G^T lam */
-            MPCG(gemv)(NDU, NM, D.PinvGt, ws->lam, ws->tmp2);
-            for (i = 0; i < NDU; ++i) {
+            MPCG(gemv)(NQP, NM, D.PinvGt, ws->lam, ws->tmp2);
+            for (i = 0; i < NQP; ++i) {
                 ws->sol[i] = ws->x_unc[i] - ws->tmp2[i];
             }
             if (has_iterate(status)) {
@@ -275,7 +275,7 @@ int MPCG(hildreth_solve)(MPCG(workspace)* ws)
         }
     }
 #endif
-    for (i = 0; i < NDU; ++i) {
+    for (i = 0; i < NQP; ++i) {
         ws->sol[i] = ws->x_unc[i];
     }
     return verified(ws, MPCG_ST_SOLVED);

@@ -1,4 +1,5 @@
-/* QP glue of the "hildreth" variant: q = Fq x - Rq r, h = gamma0 + Gamma u_prev, Hildreth solve. */
+/* QP glue of the "hildreth" variant: q = Fq x - Rq r (+ q0), h = gamma0 + Gamma u_prev (+ Gx x),
+ * Hildreth solve. q0 and Gx exist with soft output constraints (MPCG_HAS_Q0, MPCG_HAS_GX). */
 #include "mpcg_config.h"
 #include "linalg.h"
 #include "hildreth.h"
@@ -15,16 +16,28 @@ int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real*
 {
     int i;
     /* CondensedFormulation.vectors */
-    MPCG(gemv)(MPCG_NDU, MPCG_NX, D.Fq, x_hat, ws->q);
-    MPCG(gemv)(MPCG_NDU, MPCG_NY, D.Rq, r, ws->tmp2);
-    for (i = 0; i < MPCG_NDU; ++i) {
+    MPCG(gemv)(MPCG_NQP, MPCG_NX, D.Fq, x_hat, ws->q);
+    MPCG(gemv)(MPCG_NQP, MPCG_NY, D.Rq, r, ws->tmp2);
+    for (i = 0; i < MPCG_NQP; ++i) {
         ws->q[i] = ws->q[i] - ws->tmp2[i];
     }
+#if MPCG_HAS_Q0
+    for (i = 0; i < MPCG_NQP; ++i) {
+        ws->q[i] = ws->q[i] + D.q0[i];
+    }
+#endif
 #if MPCG_NM > 0
+    /* CondensedConstraints.gamma */
     MPCG(gemv)(MPCG_NM, MPCG_NU, D.Gamma, u_prev, ws->tmp);
     for (i = 0; i < MPCG_NM; ++i) {
         ws->h[i] = D.gamma0[i] + ws->tmp[i];
     }
+#if MPCG_HAS_GX
+    MPCG(gemv)(MPCG_NM, MPCG_NX, D.Gx, x_hat, ws->tmp);
+    for (i = 0; i < MPCG_NM; ++i) {
+        ws->h[i] = ws->h[i] + ws->tmp[i];
+    }
+#endif
 #else
     (void)u_prev;
 #endif
