@@ -104,6 +104,10 @@ def _codegen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_out(p: argparse.ArgumentParser, default: str, what: str = "output folder") -> None:
+    p.add_argument("--out", type=Path, default=Path(default), help=f"{what} (default: %(default)s)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with all sub-commands."""
     parser = argparse.ArgumentParser(
@@ -112,12 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser("reproduce", help="reproduce the Delphin2 paper's tank study in simulation")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("results/paper_reproduction"),
-        help="output folder (default: %(default)s)",
-    )
+    _add_out(p, "results/paper_reproduction", "output folder")
     p.add_argument("--quick", action="store_true", help="small grid (smoke test)")
     p.add_argument(
         "--depth-offset",
@@ -128,12 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
     p = sub.add_parser("compare", help="cross-validate QP backends on the Delphin2 controller")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("results/compare"),
-        help="output folder (default: %(default)s)",
-    )
+    _add_out(p, "results/compare", "output folder")
     p.add_argument(
         "--backends",
         default="",
@@ -143,12 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_compare)
     p = sub.add_parser("codegen", help="generate the controller step as a C99 library")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("results/codegen"),
-        help="bundle folder (default: %(default)s)",
-    )
+    _add_out(p, "results/codegen", "bundle folder")
     p.add_argument(
         "--tuning",
         choices=("onboard", "paper"),

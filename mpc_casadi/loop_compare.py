@@ -7,7 +7,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -254,31 +254,11 @@ def compare_closed_loop(
 
 
 def _failed_row(label: str, error: str) -> LoopCompareRow:
-    nan = float("nan")
-    return LoopCompareRow(
-        label,
-        0,
-        0,
-        nan,
-        nan,
-        nan,
-        nan,
-        {},
-        nan,
-        0,
-        nan,
-        nan,
-        nan,
-        nan,
-        nan,
-        0,
-        0,
-        {},
-        nan,
-        nan,
-        nan,
-        error=error,
-    )
+    """A row for a backend that raised: counts 0, measurements NaN, the error kept."""
+    empty = {"int": 0, "float": float("nan"), "dict[str, int]": {}}
+    values = {f.name: empty[f.type] for f in fields(LoopCompareRow) if f.type in empty}
+    values.update(backend=label, error=error)
+    return LoopCompareRow(**values)
 
 
 def step_time_vs_horizon(
