@@ -34,7 +34,7 @@ ONBOARD_FALLBACK = FallbackSettings(
 a 0.5 s, −2 m depth burst then moves the vehicle 1 cm instead of 0.8 m, with no false rejection in
 the nominal, buoyancy and dropout runs). For a deployment also consider ``init_samples=3`` (a
 power-up glitch cannot become the estimate) and ``setpoint_max=[2.5, ...]`` (the onboard depth
-demand limit); the generated C code does not implement those two yet."""
+demand limit); both are generated in C too."""
 
 
 @dataclass(frozen=True)

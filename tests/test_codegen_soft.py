@@ -139,22 +139,46 @@ def test_q0_and_gx_exported_only_with_soft_constraints(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "fallback", [{"init_samples": 3}, {"setpoint_max": [2.5, np.inf]}, {"setpoint_min": 0.0}]
+    "fallback",
+    [
+        {"init_samples": 3, "max_innovation": 0.5},
+        {"setpoint_max": [2.5, np.inf]},
+        {"setpoint_min": [0.3, -np.inf]},
+    ],
+    ids=["init_samples", "setpoint_max", "setpoint_min"],
 )
-def test_fallback_features_without_c_support_are_refused(tmp_path, fallback):
+def test_fallback_features_round_trip(tmp_path, fallback):
+    """init_samples and the set-point safety range are generated and match Python to 1e-9."""
     ctrl = delphin2_controller(PAPER_FIG2, fallback=FallbackSettings(**fallback))
-    with pytest.raises(CodegenError, match="not generated yet"):
-        generate(ctrl, tmp_path / "b")
+    tr = record(ctrl, 450, scenario="stress")
+    if "init_samples" in fallback:  # exercised: the controller holds until 3 samples agree
+        assert tr.sources[:2] == ["hold", "hold"] and tr.sources[2] == "qp"
+    else:  # exercised: the stress set-points leave the range (3.0 m > 2.5 m, 0.0 m < 0.3 m)
+        assert np.nanmax(tr.r[:, 0]) > 2.5 and np.nanmin(tr.r[:, 0]) < 0.3
+    res = generate(ctrl, tmp_path / "b")
+    cc = CompiledController(res, build_shared(res))
+    out = replay(cc, tr)
+    abs_err, _ = errors(out["u"], tr.u)
+    assert abs_err <= 1e-9, abs_err
+    assert out["sources"] == tr.sources
 
 
 def test_sanitized_trace_replay_matches_python(tmp_path, cases):
     tr = cases["default"].trace
     res = generate(soft_controller(), tmp_path / "b")
-    exe = build_executable(res, "harness_trace.c", tmp_path / "trace_asan",
-                           extra_flags=SANITIZE_FLAGS)
+    exe = build_executable(
+        res, "harness_trace.c", tmp_path / "trace_asan", extra_flags=SANITIZE_FLAGS
+    )
     trace = write_trace_file(tmp_path / "trace.txt", tr.y, tr.r)
-    proc = subprocess.run([str(exe)], stdin=trace.open(), capture_output=True, text=True,
-                          env=ENV, timeout=120, check=False)
+    proc = subprocess.run(
+        [str(exe)],
+        stdin=trace.open(),
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "runtime error" not in proc.stderr and "AddressSanitizer" not in proc.stderr
     out = parse_trace_output(proc.stdout, 2)

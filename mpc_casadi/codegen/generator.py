@@ -35,13 +35,25 @@ _CTYPE = {"double": "double", "float": "float"}
 
 #: Fixed sources copied verbatim into a bundle, per variant (own code: compiled with -Werror).
 FIXED_SOURCES = {
-    "hildreth": ("linalg.h", "linalg.c", "hildreth.h", "hildreth.c", "controller.c",
-                 "qp_hildreth.c"),
+    "hildreth": (
+        "linalg.h",
+        "linalg.c",
+        "hildreth.h",
+        "hildreth.c",
+        "controller.c",
+        "qp_hildreth.c",
+    ),
     "osqp": ("linalg.h", "linalg.c", "controller.c", "qp_osqp.c"),
 }
 #: Test/target harness sources (copied on request by the build helpers).
-HARNESS_SOURCES = ("harness_trace.c", "harness_embedded.c", "harness_fuzz.c", "harness_bench.c",
-                   "arm_startup.c", "arm_mps2_an386.ld")
+HARNESS_SOURCES = (
+    "harness_trace.c",
+    "harness_embedded.c",
+    "harness_fuzz.c",
+    "harness_bench.c",
+    "arm_startup.c",
+    "arm_mps2_an386.ld",
+)
 
 
 @dataclass(frozen=True)
@@ -173,12 +185,6 @@ def _validate(
         )
     if not isinstance(form, (CondensedFormulation, SparseFormulation)):
         raise CodegenError(f"unsupported formulation {type(form).__name__}")
-    fb = controller.fallback
-    if int(getattr(fb, "init_samples", 1)) != 1:
-        raise CodegenError("FallbackSettings.init_samples > 1 is not generated yet (use 1)")
-    for name in ("setpoint_min", "setpoint_max"):
-        if np.any(np.isfinite(np.asarray(getattr(fb, name, np.inf), dtype=float))):
-            raise CodegenError(f"FallbackSettings.{name} (set-point clipping) is not generated yet")
     obs = controller.observer
     aug = form.augmented
     cond = _condensed(controller)
@@ -244,6 +250,14 @@ def _export_common(spec: _Spec) -> None:
             f"state-dependent constraint rows (Gx) are not supported by variant {spec.variant!r}"
         )
     spec.arrays.append(("max_innovation", gate))
+    r_min = np.broadcast_to(np.asarray(fb.setpoint_min, dtype=float), (aug_ny(c),))
+    r_max = np.broadcast_to(np.asarray(fb.setpoint_max, dtype=float), (aug_ny(c),))
+    clip = bool(np.any(np.isfinite(r_min) | np.isfinite(r_max)))
+    if clip:
+        # infinite ends become the largest finite value of the precision (same comparisons)
+        big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
+        spec.arrays.append(("setpoint_min", np.where(np.isfinite(r_min), r_min, -big)))
+        spec.arrays.append(("setpoint_max", np.where(np.isfinite(r_max), r_max, big)))
     spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))
     statuses = list(SolverStatus)
     mask = 0
@@ -256,6 +270,8 @@ def _export_common(spec: _Spec) -> None:
         NH="MPCG_NM",
         GATE_ENABLED=int(not np.all(np.isinf(gate))),
         REACQUIRE_AFTER=int(fb.reacquire_after),
+        INIT_SAMPLES=int(fb.init_samples),
+        CLIP_SETPOINT=int(clip),
     )
     spec.settings.update(
         accept=tuple(fb.accept),
@@ -264,6 +280,8 @@ def _export_common(spec: _Spec) -> None:
         observer_form=obs.form,
         max_innovation=gate.tolist(),
         reacquire_after=int(fb.reacquire_after),
+        init_samples=int(fb.init_samples),
+        setpoint_range=(r_min.tolist(), r_max.tolist()),
     )
 
 
@@ -341,10 +359,15 @@ def _export_hildreth(spec: _Spec) -> None:
         HAS_GX=int(has_gx),
     )
     spec.settings.update(
-        max_iter=int(s.max_iter), tol=float(s.tol), warm_start=bool(s.warm_start),
-        feas_tol=float(s.feas_tol), infeas_check_every=int(s.infeas_check_every),
-        infeas_tol=float(s.infeas_tol), primal_tol=float(verify.primal_tol),
-        dual_tol=float(verify.dual_tol), check_dual=bool(verify.check_dual),
+        max_iter=int(s.max_iter),
+        tol=float(s.tol),
+        warm_start=bool(s.warm_start),
+        feas_tol=float(s.feas_tol),
+        infeas_check_every=int(s.infeas_check_every),
+        infeas_tol=float(s.infeas_tol),
+        primal_tol=float(verify.primal_tol),
+        dual_tol=float(verify.dual_tol),
+        check_dual=bool(verify.check_dual),
         soft_output_constraints=has_q0,
     )
 
@@ -399,43 +422,74 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         f"#define {P}_SOURCE_{source_names[s]} {i} /* {s} */" for i, s in enumerate(STEP_SOURCES)
     )
     dim_values = {
-        "NX": d["nx"], "NY": d["ny"], "NU": d["nu"], "NDU": d["ndu"], "NS": d["ns"],
-        "NQP": d["nqp"], "NM": d["nm"], "NM_ALLOC": max(d["nm"], 1),
+        "NX": d["nx"],
+        "NY": d["ny"],
+        "NU": d["nu"],
+        "NDU": d["ndu"],
+        "NS": d["ns"],
+        "NQP": d["nqp"],
+        "NM": d["nm"],
+        "NM_ALLOC": max(d["nm"], 1),
         "NTMP": max(d["nm"], d["nqp"], 1),
-        "NP": d["np"], "NC_HORIZON": d["nc_horizon"],
+        "NP": d["np"],
+        "NC_HORIZON": d["nc_horizon"],
     }
     dim_values.update({k.upper(): v for k, v in extra_dims.items()})
     files: dict[str, str] = {}
     if spec.variant == "hildreth":
-        solver_fields = "\n".join(
-            f"    {real} {name}[{P}_{size}];"
-            for name, size in (
-                ("q", "NQP"), ("x_unc", "NQP"), ("tmp2", "NQP"), ("K", "NM_ALLOC"),
-                ("lam", "NM_ALLOC"), ("g", "NM_ALLOC"), ("before", "NM_ALLOC"),
-                ("warm", "NM_ALLOC"), ("tmp", "NTMP"),
+        solver_fields = (
+            "\n".join(
+                f"    {real} {name}[{P}_{size}];"
+                for name, size in (
+                    ("q", "NQP"),
+                    ("x_unc", "NQP"),
+                    ("tmp2", "NQP"),
+                    ("K", "NM_ALLOC"),
+                    ("lam", "NM_ALLOC"),
+                    ("g", "NM_ALLOC"),
+                    ("before", "NM_ALLOC"),
+                    ("warm", "NM_ALLOC"),
+                    ("tmp", "NTMP"),
+                )
             )
-        ) + f"\n    int rows[{P}_NM_ALLOC];\n    int n_rows;"
+            + f"\n    int rows[{P}_NM_ALLOC];\n    int n_rows;"
+        )
     else:
         solver_fields = "\n".join(
             f"    {real} {name}[{P}_{size}];"
             for name, size in (
-                ("qz", "NZ"), ("lo", "NCON_ALLOC"), ("up", "NCON_ALLOC"), ("tmp", "NTMP"),
-                ("tmp2", "NDU"), ("warm_x", "NZ"), ("warm_y", "NCON_ALLOC"),
+                ("qz", "NZ"),
+                ("lo", "NCON_ALLOC"),
+                ("up", "NCON_ALLOC"),
+                ("tmp", "NTMP"),
+                ("tmp2", "NDU"),
+                ("warm_x", "NZ"),
+                ("warm_y", "NCON_ALLOC"),
             )
         )
     files[f"{p}.h"] = render_template(
-        "api.h.in", **common, variant=spec.variant, precision=spec.precision,
-        status_defines=status_defines, source_defines=source_defines, solver_fields=solver_fields,
+        "api.h.in",
+        **common,
+        variant=spec.variant,
+        precision=spec.precision,
+        status_defines=status_defines,
+        source_defines=source_defines,
+        solver_fields=solver_fields,
     )
     files[f"{p}_dims.h"] = render_template(
-        "dims.h.in", **common, ctype=_CTYPE[spec.precision], PRECISION=spec.precision.upper(),
+        "dims.h.in",
+        **common,
+        ctype=_CTYPE[spec.precision],
+        PRECISION=spec.precision.upper(),
         dim_defines=_defines(P, dim_values),
     )
     cfg = {k: f"{P}_{k}" for k in dim_values}
     cfg.update({f"ST_{s.name}": f"{P}_STATUS_{s.name}" for s in statuses})
     cfg.update({f"SRC_{v}": f"{P}_SOURCE_{v}" for v in source_names.values()})
     cfg.update(
-        OK=f"{P}_OK", ERR_NULL=f"{P}_ERR_NULL", ERR_INVALID_INPUT=f"{P}_ERR_INVALID_INPUT",
+        OK=f"{P}_OK",
+        ERR_NULL=f"{P}_ERR_NULL",
+        ERR_INVALID_INPUT=f"{P}_ERR_INVALID_INPUT",
         FLAG_INVALID_MEASUREMENT=f"{P}_FLAG_INVALID_MEASUREMENT",
         FLAG_INVALID_SETPOINT=f"{P}_FLAG_INVALID_SETPOINT",
     )
@@ -458,8 +512,11 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         inits.append(f"    {c_real(val, spec.precision, real)},")
     files[f"{p}_data.h"] = render_template("data.h.in", **common, data_fields="\n".join(fields))
     files[f"{p}_data.c"] = render_template(
-        "data.c.in", **common, source=type(spec.controller).__name__,
-        arrays="\n\n".join(arrays), initialisers="\n".join(inits),
+        "data.c.in",
+        **common,
+        source=type(spec.controller).__name__,
+        arrays="\n\n".join(arrays),
+        initialisers="\n".join(inits),
     )
     files["main.c"] = render_template("main.c.in", **common)
     written = []
@@ -484,11 +541,16 @@ def _write_build_files(
     inc = [("." if i == out_dir else i.relative_to(out_dir).as_posix()) for i in includes]
     common = {"prefix": spec.prefix, "PREFIX": spec.prefix.upper(), "version": __version__}
     mk = render_template(
-        "Makefile.in", **common, includes=" ".join(f"-I{i}" for i in inc),
-        sources=" ".join(rel), vendor_sources=" ".join(vrel),
+        "Makefile.in",
+        **common,
+        includes=" ".join(f"-I{i}" for i in inc),
+        sources=" ".join(rel),
+        vendor_sources=" ".join(vrel),
     )
     cm = render_template(
-        "CMakeLists.txt.in", **common, cmake_sources=" ".join(rel + vrel),
+        "CMakeLists.txt.in",
+        **common,
+        cmake_sources=" ".join(rel + vrel),
         cmake_includes=" ".join(f"${{CMAKE_CURRENT_SOURCE_DIR}}/{i}" for i in inc),
         cmake_own_sources=" ".join(rel),
     )
@@ -585,8 +647,9 @@ def generate(
     # stage 3: render + copy fixed sources
     written = _render(spec, out, extra_dims)
     written += copy_fixed(FIXED_SOURCES[variant], out)
-    own = [out / f"{spec.prefix}_data.c"] + [out / n for n in FIXED_SOURCES[variant]
-                                           if n.endswith(".c")]
+    own = [out / f"{spec.prefix}_data.c"] + [
+        out / n for n in FIXED_SOURCES[variant] if n.endswith(".c")
+    ]
     model_functions: tuple[str, ...] = ()
     if include_model is not None:
         from .model_codegen import generate_model
@@ -600,9 +663,16 @@ def generate(
     dims = dict(spec.dims)
     dims.update(extra_dims)
     return CodegenResult(
-        out_dir=out, prefix=spec.prefix, precision=spec.precision, variant=variant,
-        files=tuple(dict.fromkeys(written)), sources=tuple(own), vendor_sources=tuple(vendor),
-        include_dirs=tuple(includes), dims=dims, model_functions=model_functions,
+        out_dir=out,
+        prefix=spec.prefix,
+        precision=spec.precision,
+        variant=variant,
+        files=tuple(dict.fromkeys(written)),
+        sources=tuple(own),
+        vendor_sources=tuple(vendor),
+        include_dirs=tuple(includes),
+        dims=dims,
+        model_functions=model_functions,
         settings=dict(spec.settings),
     )
 

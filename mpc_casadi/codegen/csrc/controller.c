@@ -51,8 +51,11 @@ int MPCG(reset)(MPCG(workspace)* ws)
     ws->has_r_last = 0;
     ws->plan_moves = 0;
     ws->gated_count = 0;
+    ws->init_count = 0;
     for (i = 0; i < NY; ++i) {
         ws->gated_last[i] = MPCG_C(0.0);
+        ws->init_last[i] = MPCG_C(0.0);
+        ws->r_clip[i] = MPCG_C(0.0);
     }
     ws->count_reacquired = 0;
     ws->status = MPCG_ST_UNKNOWN;
@@ -123,8 +126,32 @@ static void observer_predict(MPCG(workspace)* ws, const mpcg_real* du)
 static int plausible(MPCG(workspace)* ws, const mpcg_real* y)
 {
     int i, inside = 1, agree = 1;
-    if (!MPCG_GATE_ENABLED || !ws->initialized) {
+    if (!MPCG_GATE_ENABLED) {
         return 1;
+    }
+    if (!ws->initialized) {
+        /* start only on MPCG_INIT_SAMPLES consecutive samples that agree within the gate */
+        if (ws->init_count > 0) {
+            for (i = 0; i < NY; ++i) {
+                mpcg_real d = y[i] - ws->init_last[i];
+                d = d < MPCG_C(0.0) ? -d : d;
+                if (!(d <= D.max_innovation[i])) {
+                    agree = 0;
+                }
+            }
+            if (!agree) {
+                ws->init_count = 0;
+            }
+        }
+        for (i = 0; i < NY; ++i) {
+            ws->init_last[i] = y[i];
+        }
+        ws->init_count++;
+        if (ws->init_count >= MPCG_INIT_SAMPLES) {
+            ws->init_count = 0;
+            return 1;
+        }
+        return 0;
     }
     MPCG(gemv)(NY, NX, D.C, ws->x_hat, ws->tmp_y);
     for (i = 0; i < NY; ++i) {
@@ -221,6 +248,14 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         flags |= MPCG_FLAG_INVALID_SETPOINT;
     } else {
         r_use = r;
+#if MPCG_CLIP_SETPOINT
+        /* FallbackSettings.setpoint_min/max: a finite set-point is clipped into its range */
+        for (i = 0; i < NY; ++i) {
+            mpcg_real v = r[i] < D.setpoint_min[i] ? D.setpoint_min[i] : r[i];
+            ws->r_clip[i] = v > D.setpoint_max[i] ? D.setpoint_max[i] : v;
+        }
+        r_use = ws->r_clip;
+#endif
     }
     if (r_use == 0 && ws->has_r_last) {
         r_use = ws->r_last;
