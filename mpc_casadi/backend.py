@@ -172,8 +172,8 @@ class QPBackend(ABC):
             self.reset_warm_start()
             return sol
         sol.x = x
-        if sol.residuals.primal != np.inf:  # finite x
-            sol.objective = p.objective(x)
+        if sol.residuals.primal != np.inf:  # finite x: the objective came with the residuals
+            sol.objective = sol.residuals.objective
         h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
         sol.info["h_scale"] = h_scale
         if sol.status is SolverStatus.SOLVED:

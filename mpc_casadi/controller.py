@@ -206,6 +206,8 @@ class MPCController:
                 f"the augmented model has {aug.nx} / {aug.ny}"
             )
         self.observer = observer
+        gate = np.broadcast_to(np.asarray(self.fallback.max_innovation, float), (plant.ny,))
+        self._gate = None if np.all(np.isinf(gate)) else gate.copy()
         self._r_min = np.broadcast_to(np.asarray(self.fallback.setpoint_min, float), (plant.ny,))
         self._r_max = np.broadcast_to(np.asarray(self.fallback.setpoint_max, float), (plant.ny,))
         self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
@@ -365,8 +367,8 @@ class MPCController:
 
     def _plausible(self, y: np.ndarray) -> bool:
         """Innovation gate with re-acquisition (see :class:`FallbackSettings`)."""
-        gate = np.asarray(self.fallback.max_innovation, dtype=float)
-        if np.all(np.isinf(gate)):
+        gate = self._gate
+        if gate is None:
             return True
         if not self.observer.initialized:
             cands = self._init_candidates

@@ -144,7 +144,9 @@ class QPProblem:
         primal = 0.0
         Px = self.P @ x
         grad = Px + self.q
-        gap = float(x @ Px) + float(self.q @ x)
+        xPx = float(x @ Px)
+        qx = float(self.q @ x)
+        gap = xPx + qx
         if self.G is not None and self.h.shape[0]:
             primal = max(primal, float((self.G @ x - self.h).max()))
             if z is not None:
@@ -169,7 +171,7 @@ class QPProblem:
             if self.ub is not None:
                 gap += _finite_dot(self.ub, np.maximum(z_box, 0.0))
         dual = float(np.abs(grad).max()) if self.n else 0.0
-        return Residuals(primal=primal, dual=dual, gap=abs(gap))
+        return Residuals(primal=primal, dual=dual, gap=abs(gap), objective=0.5 * xPx + qx)
 
     def to_qpsolvers(self) -> Any:
         """Export as a :class:`qpsolvers.Problem` (requires the qpsolvers package)."""
@@ -192,6 +194,7 @@ class Residuals:
     primal: float
     dual: float
     gap: float
+    objective: float = field(default=float("nan"), compare=False, repr=False)
 
     def within(self, tol: float, *, gap_tol: float | None = None) -> bool:
         """Return True when primal and dual residuals are ≤ tol and the gap ≤ gap_tol (or tol)."""
