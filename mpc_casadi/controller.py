@@ -105,6 +105,18 @@ class FallbackSettings:
         return cls(accept=("solved", "solved_inaccurate", "max_iter"), max_primal_residual=np.inf)
 
 
+def _per_output(value: Any, name: str, ny: int) -> np.ndarray:
+    """A fallback setting as one value per output (a scalar is repeated)."""
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.shape[0] == 1:
+        return np.full(ny, arr[0])
+    if arr.shape != (ny,):
+        raise DimensionError(
+            f"{name} must be a scalar or have {ny} entries (one per output), got {arr.shape[0]}"
+        )
+    return arr.copy()
+
+
 @dataclass
 class StepRecord:
     """What happened in one controller step."""
@@ -206,10 +218,11 @@ class MPCController:
                 f"the augmented model has {aug.nx} / {aug.ny}"
             )
         self.observer = observer
-        gate = np.broadcast_to(np.asarray(self.fallback.max_innovation, float), (plant.ny,))
-        self._gate = None if np.all(np.isinf(gate)) else gate.copy()
-        self._r_min = np.broadcast_to(np.asarray(self.fallback.setpoint_min, float), (plant.ny,))
-        self._r_max = np.broadcast_to(np.asarray(self.fallback.setpoint_max, float), (plant.ny,))
+        fb = self.fallback
+        gate = _per_output(fb.max_innovation, "max_innovation", plant.ny)
+        self._gate = None if np.all(np.isinf(gate)) else gate
+        self._r_min = _per_output(fb.setpoint_min, "setpoint_min", plant.ny)
+        self._r_max = _per_output(fb.setpoint_max, "setpoint_max", plant.ny)
         self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
         self.backend_name = backend
         self.backend = make_backend(backend, self.formulation.template(), backend_settings)

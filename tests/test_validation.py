@@ -562,3 +562,12 @@ def test_glitch_as_first_sample_does_not_poison_the_estimate():
         ctrl.make_step([0.5, 0.0], R)
     assert np.max(np.abs(ctrl.observer.x_hat)) < 1e3
     assert ctrl.log[-1].source == "qp" and ctrl.log[-1].measurement_ok
+
+
+def test_per_output_fallback_setting_of_wrong_length_is_a_dimension_error():
+    with pytest.raises(DimensionError, match="max_innovation"):
+        MPCController(PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6],
+                      fallback=FallbackSettings(max_innovation=[1.0, 2.0, 3.0]))
+    with pytest.raises(DimensionError, match="setpoint_max"):
+        MPCController(PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6],
+                      fallback=FallbackSettings(setpoint_max=[1.0, 2.0, 3.0]))
