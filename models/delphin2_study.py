@@ -229,3 +229,34 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     for row in rows:
         lines.append(" ".join(f"{'-' if row[c] is None else row[c]!s:>15}" for c in cols))
     return "\n".join(lines)
+
+
+def claims_summary(rows: list[dict[str, Any]]) -> str:
+    """The paper's claims next to what this run measured, one line each."""
+    paper = [r for r in rows if r["preset"] == "paper"]
+    lines = ["paper claim → this run:"]
+    for n in sorted({r["Np"] for r in paper}):
+        sel = sorted((r for r in paper if r["Np"] == n), key=lambda r: r["r"])
+        stable = [r for r in sel if r["stable"]]
+        band = f"r ∈ [{stable[0]['r']:g}, {stable[-1]['r']:g}]" if stable else "none"
+        os_ = (
+            (
+                f", overshoot {min(r['overshoot_pct'] for r in stable):.1f}–"
+                f"{max(r['overshoot_pct'] for r in stable):.1f} %"
+            )
+            if stable
+            else ""
+        )
+        st = [r["settling_s"] for r in stable if r["settling_s"] is not None]
+        settle = f", settling {min(st):.1f}–{max(st):.1f} s" if st else ""
+        pitch = (
+            f", |final pitch| ≤ {max(abs(r['final_pitch_deg']) for r in stable):.2f}°"
+            if stable
+            else ""
+        )
+        lines.append(f"  Np = {n:3d}: stable {len(stable)}/{len(sel)} ({band}){os_}{settle}{pitch}")
+    lines.append(
+        "  (paper: Np = 25 never stable; Np = 50 only in a narrow R̄ band; overshoot ≈ 5 %;"
+    )
+    lines.append("   shorter Np settles faster; pitch never converged to 0°)")
+    return "\n".join(lines)

@@ -9,7 +9,12 @@ from pathlib import Path
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from mpc_casadi.models.delphin2_study import StudyConfig, format_table, run_study
+    from mpc_casadi.models.delphin2_study import (
+        StudyConfig,
+        claims_summary,
+        format_table,
+        run_study,
+    )
 
     cfg = StudyConfig.quick() if args.quick else StudyConfig()
     if args.depth_offset:
@@ -18,6 +23,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         cfg = replace(cfg, depth_offset=args.depth_offset)
     result = run_study(cfg, args.out, progress=not args.no_progress)
     print(format_table(result.rows))
+    print()
+    print(claims_summary(result.rows))
     print()
     for name, path in result.files.items():
         print(f"wrote {name:5s} {path}")

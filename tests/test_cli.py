@@ -7,6 +7,8 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path, capsys):
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "overshoot_pct" in out
+    assert "Np =  25: stable 0/2 (none)" in out
+    assert "Np =  50: stable 1/2 (r ∈ [1.25, 1.25])" in out
     data = json.loads((tmp_path / "results.json").read_text())
     rows = data["rows"]
     assert len(rows) == 4

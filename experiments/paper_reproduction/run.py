@@ -6,7 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from mpc_casadi.models.delphin2_study import StudyConfig, format_table, run_study
+from mpc_casadi.models.delphin2_study import StudyConfig, claims_summary, format_table, run_study
 
 
 def main() -> None:
@@ -19,6 +19,7 @@ def main() -> None:
     cfg = replace(cfg, seed=args.seed)
     result = run_study(cfg, args.out)
     print(format_table(result.rows))
+    print(claims_summary(result.rows))
     for name, path in result.files.items():
         print(f"wrote {name:5s} {path}")
 
