@@ -94,6 +94,7 @@ def run_case(tuning: Delphin2Tuning, cfg: StudyConfig) -> tuple[dict[str, Any], 
     )
     res = run_closed_loop(ctrl, sim, [cfg.target_depth, 0.0], cfg.steps)
     m = step_metrics(res.t, res.y_true[:, 0], 0.0, cfg.target_depth)
+    m_meas = step_metrics(res.t, res.y_meas[:, 0] - cfg.depth_offset, 0.0, cfg.target_depth)
     lim = res.limits
     tol = 1e-9
     at_limit = (
@@ -109,6 +110,7 @@ def run_case(tuning: Delphin2Tuning, cfg: StudyConfig) -> tuple[dict[str, Any], 
         "Nc": tuning.Nc,
         "r": tuning.r,
         "overshoot_pct": round(m.overshoot_pct, 3),
+        "overshoot_measured_pct": round(m_meas.overshoot_pct, 3),
         "settling_s": None if not np.isfinite(m.settling_time) else round(m.settling_time, 2),
         "final_pitch_deg": round(float(np.rad2deg(res.y_true[-1, 1])), 3),
         "max_pitch_deg": round(float(np.rad2deg(np.max(np.abs(res.y_true[:, 1])))), 3),
