@@ -15,6 +15,7 @@ from mpc_casadi.qp import QPSolution
 from mpc_casadi.status import SolverStatus
 from mpc_casadi.validation import one_of, positive_float, positive_int
 
+from . import _hildreth_kernel
 from ._common import box_vectors, check_bool
 
 EQUALITY_MODES = ("pairs", "reject")
@@ -115,6 +116,8 @@ class HildrethBackend(QPBackend):
     """
 
     name: ClassVar[str] = "hildreth"
+    #: Use the compiled sweep when a C compiler is available (class-wide switch, for tests).
+    use_kernel: ClassVar[bool] = True
     install_hint: ClassVar[str] = "built in (needs only numpy and scipy)"
     settings_type: ClassVar[type] = HildrethSettings
 
@@ -263,7 +266,65 @@ class HildrethBackend(QPBackend):
     def _sweeps(
         self, K: np.ndarray, lam: list[float], rows: list[int], hbar: np.ndarray
     ) -> tuple[list[float], int, SolverStatus, str]:
-        """Run Gauss–Seidel sweeps; return (λ, sweeps, status, native status)."""
+        """Run Gauss–Seidel sweeps; return (λ, sweeps, status, native status).
+
+        Uses the compiled sweep of :mod:`._hildreth_kernel` when it is available (the same
+        operations in the same order, so the same numbers), else the pure-Python loop.
+        """
+        lib = _hildreth_kernel.load() if self.use_kernel else None
+        if lib is None:
+            return self._sweeps_python(K, lam, rows, hbar)
+        s = self.settings
+        lam_a = np.asarray(lam, dtype=float)
+        g = self._H @ lam_a if any(lam) else np.zeros(len(lam))
+        kern = _hildreth_kernel.SweepKernel(
+            lib, self._H, K, np.asarray(self._diag), np.asarray(rows), lam_a, g
+        )
+        check, tol, max_iter = s.infeas_check_every, s.tol, s.max_iter
+        it = 0
+        while it < max_iter:
+            test_at = min((it // check + 1) * check, max_iter)
+            if test_at - 1 > it:
+                done, st, d2 = kern.run(test_at - 1 - it, tol)
+                it += done
+                if st:
+                    return self._sweep_end(kern.lam, it, st, d2, tol)
+            before = kern.lam.copy()
+            done, st, d2 = kern.run(1, tol)
+            it += done
+            if st:
+                return self._sweep_end(kern.lam, it, st, d2, tol)
+            if self._is_certificate(kern.lam - before, hbar):
+                return (
+                    kern.lam.tolist(),
+                    it,
+                    SolverStatus.PRIMAL_INFEASIBLE,
+                    "dual increment is a Farkas certificate (multipliers grow without bound)",
+                )
+        return (
+            kern.lam.tolist(),
+            max_iter,
+            SolverStatus.MAX_ITER,
+            f"max_iter={max_iter} sweeps reached",
+        )
+
+    @staticmethod
+    def _sweep_end(
+        lam: np.ndarray, it: int, status: int, d2: float, tol: float
+    ) -> tuple[list[float], int, SolverStatus, str]:
+        if status == 1:
+            return (
+                lam.tolist(),
+                it,
+                SolverStatus.SOLVED,
+                f"converged: sum(dlambda^2)={d2:.3g} < {tol:g}",
+            )
+        return lam.tolist(), it, SolverStatus.NUMERICAL_ERROR, "multipliers became non-finite"
+
+    def _sweeps_python(
+        self, K: np.ndarray, lam: list[float], rows: list[int], hbar: np.ndarray
+    ) -> tuple[list[float], int, SolverStatus, str]:
+        """The sweeps in pure Python (the reference the compiled kernel reproduces)."""
         s = self.settings
         H = self._H_rows
         Kl = K.tolist()
