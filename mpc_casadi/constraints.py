@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DimensionError, ValidationError
-from .validation import as_vector
+from .validation import as_vector, positive_int, to_float_array
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ class InputConstraints:
     du_max: Any = np.inf
 
     def __post_init__(self) -> None:
-        u_min = np.atleast_1d(_floats(self.u_min, "u_min"))
+        u_min = np.atleast_1d(to_float_array(self.u_min, "u_min"))
         nu = u_min.shape[0]
         for name in ("u_min", "u_max", "du_min", "du_max"):
             object.__setattr__(self, name, as_vector(getattr(self, name), name, nu, allow_inf=True))
@@ -101,13 +101,6 @@ class InputConstraints:
         return np.minimum(np.maximum(u_prev + du, self.u_min), self.u_max)
 
 
-def _floats(value: Any, name: str) -> np.ndarray:
-    try:
-        return np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValidationError(f"{name} must be numeric, got {value!r}") from None
-
-
 @dataclass(frozen=True)
 class SoftOutputConstraints:
     """Soft limits ``y_min − ε ≤ y(k+i) ≤ y_max + ε`` on the predicted outputs, i = 1 … horizon.
@@ -140,11 +133,11 @@ class SoftOutputConstraints:
     horizon: int | None = None
 
     def __post_init__(self) -> None:
-        y_min = np.atleast_1d(_floats(self.y_min, "y_min"))
+        y_min = np.atleast_1d(to_float_array(self.y_min, "y_min"))
         ny = y_min.shape[0]
         object.__setattr__(self, "y_min", as_vector(y_min, "y_min", ny, allow_inf=True))
         object.__setattr__(self, "y_max", as_vector(self.y_max, "y_max", ny, allow_inf=True))
-        pen = np.atleast_1d(_floats(self.penalty, "penalty"))
+        pen = np.atleast_1d(to_float_array(self.penalty, "penalty"))
         pen = np.full(ny, pen[0]) if pen.shape[0] == 1 else as_vector(pen, "penalty", ny)
         if not np.all(np.isfinite(pen) & (pen > 0)):
             raise ValidationError(
@@ -156,12 +149,8 @@ class SoftOutputConstraints:
         bad = np.flatnonzero(self.y_min > self.y_max)
         if bad.size:
             raise ValidationError(f"y_min must be ≤ y_max; violated for outputs {bad.tolist()}")
-        if self.horizon is not None and (
-            isinstance(self.horizon, bool)
-            or not isinstance(self.horizon, (int, np.integer))
-            or self.horizon < 1
-        ):
-            raise ValidationError(f"horizon must be an integer ≥ 1 or None, got {self.horizon!r}")
+        if self.horizon is not None:
+            positive_int(self.horizon, "horizon")
 
     @property
     def ny(self) -> int:

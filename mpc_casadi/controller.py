@@ -17,7 +17,7 @@ from .observer import AugmentedObserver
 from .qp import QPSolution
 from .settings import MPCSettings
 from .status import SolverStatus
-from .validation import one_of, positive_int
+from .validation import one_of, positive_int, to_float_array
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
@@ -295,15 +295,7 @@ class MPCController:
         if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (size,):
             if np.isfinite(value).all():  # the per-step fast path
                 return value, True
-        if value is None:
-            arr = None
-        else:
-            if np.iscomplexobj(value):
-                raise ValidationError(f"{name} must be real, got {value!r}")
-            try:
-                arr = np.asarray(value, dtype=float).reshape(-1)
-            except (TypeError, ValueError):
-                raise ValidationError(f"{name} must be a numeric vector, got {value!r}") from None
+        arr = None if value is None else to_float_array(value, name).reshape(-1)
         if arr is None or arr.shape[0] != size:
             got = None if arr is None else arr.shape
             raise DimensionError(f"{name} must be a vector of length {size}, got {got}")

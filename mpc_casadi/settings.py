@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ValidationError
-from .validation import one_of, positive_int
+from .validation import one_of, positive_int, to_float_array
 
 FORMULATIONS = ("condensed", "sparse")
 
@@ -55,8 +55,8 @@ class MPCSettings:
                     f"constrained_moves must be ≤ Nc={self.Nc}, got {self.constrained_moves}"
                 )
         one_of(self.formulation, "formulation", FORMULATIONS)
-        r = np.atleast_1d(_weights(self.input_weight, "input_weight"))
-        q = np.atleast_1d(_weights(self.output_weight, "output_weight"))
+        r = np.atleast_1d(to_float_array(self.input_weight, "input_weight"))
+        q = np.atleast_1d(to_float_array(self.output_weight, "output_weight"))
         if r.ndim != 1 or not np.all(np.isfinite(r)) or np.any(r <= 0):
             raise ValidationError(
                 f"input_weight must be positive (R̄ positive definite), got {self.input_weight!r}"
@@ -81,15 +81,6 @@ class MPCSettings:
     def output_weights(self, ny: int) -> np.ndarray:
         """Per-output weight vector of length ``ny``."""
         return _broadcast(self._q, ny, "output_weight", "outputs")
-
-
-def _weights(value: Any, name: str) -> np.ndarray:
-    try:
-        return np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValidationError(
-            f"{name} must be a positive number or vector, got {value!r}"
-        ) from None
 
 
 def _broadcast(w: np.ndarray, n: int, name: str, what: str) -> np.ndarray:

@@ -32,7 +32,7 @@ def as_matrix(
         If it contains NaN or infinite entries.
 
     """
-    arr = _to_float_array(value, name)
+    arr = to_float_array(value, name)
     if arr.ndim != 2:
         raise DimensionError(f"{name} must be a 2-D matrix, got an array of shape {arr.shape}")
     if shape is not None:
@@ -57,7 +57,7 @@ def as_vector(
         If it contains NaN (or infinite entries when ``allow_inf`` is False).
 
     """
-    arr = _to_float_array(value, name)
+    arr = to_float_array(value, name)
     if arr.ndim == 0 and size is not None:
         arr = np.full(size, float(arr))
     arr = arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
@@ -123,8 +123,12 @@ def check_psd(mat: np.ndarray, name: str, *, strict: bool = False, tol: float = 
         )
 
 
-def _to_float_array(value: Any, name: str) -> np.ndarray:
-    """``np.asarray(value, float)`` with a typed error naming ``name`` for non-numeric input."""
+def to_float_array(value: Any, name: str) -> np.ndarray:
+    """Return ``np.asarray(value, float)``, with a ValidationError naming ``name`` otherwise.
+
+    Complex and non-numeric input are rejected (numpy would raise a bare TypeError/ValueError
+    or silently drop the imaginary part).
+    """
     if np.iscomplexobj(value):
         raise ValidationError(f"{name} must be real, got complex values {value!r}")
     try:
