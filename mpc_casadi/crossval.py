@@ -136,7 +136,7 @@ class CrossvalResult:
 
     def to_json(self) -> dict[str, Any]:
         """Return a JSON-serialisable dict (non-finite floats become null)."""
-        return _jsonable(
+        return jsonable(
             {
                 "reference": self.reference,
                 "agree_tol": self.agree_tol,
@@ -147,11 +147,12 @@ class CrossvalResult:
         )
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
+    """Return ``obj`` with non-finite floats as None and float keys as strings (for JSON)."""
     if isinstance(obj, dict):
-        return {(f"{k:g}" if isinstance(k, float) else k): _jsonable(v) for k, v in obj.items()}
+        return {(f"{k:g}" if isinstance(k, float) else k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj

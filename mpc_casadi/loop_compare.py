@@ -15,7 +15,7 @@ import numpy as np
 
 from .closed_loop import ClosedLoopResult, run_closed_loop
 from .controller import MPCController
-from .crossval import BackendSpec, _jsonable, pick_reference
+from .crossval import BackendSpec, jsonable, pick_reference
 from .errors import ValidationError
 from .qp import QPProblem
 from .simulator import Simulator
@@ -304,7 +304,7 @@ def write_outputs(
     files["json"] = out / "compare.json"
     files["json"].write_text(
         json.dumps(
-            _jsonable(
+            jsonable(
                 {
                     "scenario": result.scenario,
                     "reference": result.reference,
