@@ -56,13 +56,13 @@ class ControllerStep:
         return self.ctrl.make_step(y, r)
 
 
-class DaqpPeerStep:
-    """The same step written directly against qpsolvers + DAQP: no toolkit verification, no log."""
+class _PeerStep:
+    """Shared part of the hand-written peer steps: the controller's observer, limits, state."""
 
     def __init__(self, ctrl):
         self.c = ctrl
         f = ctrl.formulation
-        self.E, self.Fq, self.Rq = f.E, f.Fq, f.Rq
+        self.f = f
         self.M, self.g0, self.Gam = f.constraints.M, f.constraints.gamma0, f.constraints.Gamma
         self.lim = ctrl.constraints
         self.reset()
@@ -71,11 +71,8 @@ class DaqpPeerStep:
         self.c.observer.reset()
         self.u = self.c.initial_input
 
-    def __call__(self, y, r):
-        x = self.c.observer.make_step(y)
-        q = self.Fq @ x - self.Rq @ r
-        h = self.g0 + self.Gam @ self.u
-        du = qpsolvers.solve_qp(self.E, q, self.M, h, solver="daqp")
+    def apply(self, du):
+        """Clamp the first move to the limits, feed the observer, keep the input."""
         nu = self.u.shape[0]
         u = self.lim.clamp(self.u, du[:nu] if du is not None else np.zeros(nu))
         self.c.observer.predict(u - self.u)
@@ -83,7 +80,17 @@ class DaqpPeerStep:
         return u
 
 
-class OnboardStyleStep:
+class DaqpPeerStep(_PeerStep):
+    """The same step written directly against qpsolvers + DAQP: no toolkit verification, no log."""
+
+    def __call__(self, y, r):
+        x = self.c.observer.make_step(y)
+        q = self.f.Fq @ x - self.f.Rq @ r
+        h = self.g0 + self.Gam @ self.u
+        return self.apply(qpsolvers.solve_qp(self.f.E, q, self.M, h, solver="daqp"))
+
+
+class OnboardStyleStep(_PeerStep):
     """The step as the onboard Python code does it: E inverted, H formed, Hildreth in loops.
 
     Per step: ``E⁻¹`` by ``np.linalg.inv``, ``ΦᵀF x``, the unconstrained ΔU, and when a
@@ -91,27 +98,13 @@ class OnboardStyleStep:
     Δλ² < 1e-7), as in Wang's book code that the vehicle software followed.
     """
 
-    def __init__(self, ctrl):
-        self.c = ctrl
-        f = ctrl.formulation
-        self.Phi, self.F, self.Qbar = f.Phi, f.F, f.Qbar
-        self.Rbar = np.diag(f.Rbar)
-        self.M, self.g0, self.Gam = f.constraints.M, f.constraints.gamma0, f.constraints.Gamma
-        self.ny = f.plant.ny
-        self.lim = ctrl.constraints
-        self.reset()
-
-    def reset(self):
-        self.c.observer.reset()
-        self.u = self.c.initial_input
-
     def __call__(self, y, r):
         x = self.c.observer.make_step(y)
-        Phi, F = self.Phi, self.F
-        E = Phi.T @ Phi + self.Rbar
+        Phi, F = self.f.Phi, self.f.F
+        E = Phi.T @ Phi + np.diag(self.f.Rbar)
         Einv = np.linalg.inv(E)
         PhiT_F = Phi.T @ F
-        Rs = PhiT_F[:, -self.ny :]
+        Rs = PhiT_F[:, -self.f.plant.ny :]
         Fvec = -(Rs @ r - PhiT_F @ x)
         du = -Einv @ Fvec
         gamma = self.g0 + self.Gam @ self.u
@@ -129,39 +122,30 @@ class OnboardStyleStep:
                 if (lam - lam_p) @ (lam - lam_p) < 10e-8:
                     break
             du = -Einv @ (Fvec + M.T @ lam)
-        nu = self.u.shape[0]
-        u = self.lim.clamp(self.u, du[:nu])
-        self.c.observer.predict(u - self.u)
-        self.u = u
-        return u
+        return self.apply(du)
 
 
-class OsqpFromScratchStep(DaqpPeerStep):
+class OsqpFromScratchStep(_PeerStep):
     """OSQP set up from scratch at every step (the peer of the toolkit's update + warm start)."""
 
     def __init__(self, ctrl, settings):
-        super().__init__(ctrl)
         import osqp
         import scipy.sparse as sp
 
+        super().__init__(ctrl)
         self.osqp = osqp
-        self.P = sp.csc_matrix(np.triu(self.E))
+        self.P = sp.csc_matrix(np.triu(self.f.E))
         self.A = sp.csc_matrix(self.M)
         self.kw = settings.native()
         self.kw["warm_starting"] = False
 
     def __call__(self, y, r):
         x = self.c.observer.make_step(y)
-        q = self.Fq @ x - self.Rq @ r
+        q = self.f.Fq @ x - self.f.Rq @ r
         h = self.g0 + self.Gam @ self.u
         s = self.osqp.OSQP()
         s.setup(self.P, q, self.A, np.full(h.shape, -np.inf), h, **self.kw)
-        du = s.solve().x
-        nu = self.u.shape[0]
-        u = self.lim.clamp(self.u, du[:nu])
-        self.c.observer.predict(u - self.u)
-        self.u = u
-        return u
+        return self.apply(s.solve().x)
 
 
 def main() -> None:
@@ -221,7 +205,7 @@ def main() -> None:
     for n, t in out["np_sweep_us"].items():
         print(f"  Np={n:4d}: {t:8.1f} µs")
     print(f"  ratio Np=400 / Np=25: {out['np_ratio_400_over_25']:.2f}")
-    print("\nmedian controller step, PAPER_FIG2 controller (600 replayed samples):")
+    print(f"\nmedian controller step, PAPER_FIG2 controller ({args.steps} replayed samples):")
     for k, v in out["step_us"].items():
         print(f"  {k:42s} {v:9.1f} µs")
     print("\nratios:")
