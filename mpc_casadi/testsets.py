@@ -1,4 +1,4 @@
-"""Loader of the shared dense MPC QP test set (``mpc_qpbenchmark_dense/*.npz``)."""
+"""Loader of the dense MPC QP test set shipped with the package (``data/mpc_qpbenchmark_dense``)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,10 @@ from .errors import MpcCasadiError
 from .qp import QPProblem
 
 ENV_VAR = "MPC_CASADI_QP_TESTSET"
-_RELATIVE = Path("shared") / "qp_testsets" / "mpc_qpbenchmark_dense"
+DATA_DIR = Path(__file__).resolve().parent / "data"
+"""Folder of the test sets shipped with the package (each with its LICENSE and README)."""
+DENSE_DIR = DATA_DIR / "mpc_qpbenchmark_dense"
+MAROS_MESZAROS_DIR = DATA_DIR / "maros_meszaros_small"
 
 
 class TestSetNotFoundError(MpcCasadiError, FileNotFoundError):
@@ -22,24 +25,20 @@ class TestSetNotFoundError(MpcCasadiError, FileNotFoundError):
 
 
 def testset_dir() -> Path:
-    """Return the test-set folder: ``$MPC_CASADI_QP_TESTSET``, else ``../shared/...`` of the repo.
+    """Return the test-set folder: ``$MPC_CASADI_QP_TESTSET`` if set, else the packaged copy.
 
     Raises
     ------
     TestSetNotFoundError
-        If neither location holds ``.npz`` files.
+        If the folder holds no ``.npz`` files.
 
     """
     env = os.environ.get(ENV_VAR)
-    candidates = [Path(env)] if env else []
-    here = Path(__file__).resolve()
-    candidates += [parent / _RELATIVE for parent in here.parents]
-    for folder in candidates:
-        if folder.is_dir() and any(folder.glob("*.npz")):
-            return folder
-    tried = "\n  ".join(str(c) for c in candidates)
+    folder = Path(env) if env else DENSE_DIR
+    if folder.is_dir() and any(folder.glob("*.npz")):
+        return folder
     raise TestSetNotFoundError(
-        f"QP test set not found; set {ENV_VAR} to the folder with the .npz files. Tried:\n  {tried}"
+        f"QP test set not found in {folder}; set {ENV_VAR} to a folder with the .npz files"
     )
 
 
