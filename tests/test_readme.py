@@ -32,7 +32,6 @@ def test_ci_runs_the_readme_test_command():
     assert matches == [quickstart_commands()[1]]
 
 
-@pytest.mark.slow
 def test_first_quickstart_command_runs_on_defaults(tmp_path):
     """Install into a fresh virtual environment from a copy of the tree and run the main job."""
     src = tmp_path / "src"
@@ -40,7 +39,7 @@ def test_first_quickstart_command_runs_on_defaults(tmp_path):
         ROOT,
         src,
         ignore=shutil.ignore_patterns(
-            ".git", "results", "__pycache__", "*.egg-info", "build", ".pytest_cache", ".hypothesis"
+            ".git", ".venv", "results", "__pycache__", "*.egg-info", "build", ".pytest_cache", ".hypothesis"
         ),
     )
     venv = tmp_path / "venv"
