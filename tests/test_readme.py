@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -39,7 +37,14 @@ def test_first_quickstart_command_runs_on_defaults(tmp_path):
         ROOT,
         src,
         ignore=shutil.ignore_patterns(
-            ".git", ".venv", "results", "__pycache__", "*.egg-info", "build", ".pytest_cache", ".hypothesis"
+            ".git",
+            ".venv",
+            "results",
+            "__pycache__",
+            "*.egg-info",
+            "build",
+            ".pytest_cache",
+            ".hypothesis",
         ),
     )
     venv = tmp_path / "venv"
