@@ -8,7 +8,6 @@ from typing import Any
 from mpc_casadi.backend import QPBackend
 from mpc_casadi.errors import BackendNotAvailableError
 from mpc_casadi.qp import QPProblem, QPSolution
-from mpc_casadi.quiet import c_stdout_silenced
 
 from .hildreth import HildrethBackend, HildrethSettings
 
@@ -58,8 +57,7 @@ def _casadi_registry() -> dict[str, type[QPBackend]]:
         from .casadi_ import make_casadi_backend, working_plugins
     except ImportError:
         return {}
-    with c_stdout_silenced():  # qpOASES prints its licence banner from C on first use
-        plugins = working_plugins()
+    plugins = working_plugins()
     return {f"casadi:{plugin}": make_casadi_backend(plugin) for plugin in plugins}
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -22,7 +24,7 @@ _S = SolverStatus
 PLUGIN_QUIET_OPTIONS: dict[str, dict[str, Any]] = {
     "qpoases": {"printLevel": "none"},
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False}},
     "proxqp": {"proxqp": {"eps_abs": 1e-7}},
     "highs": {"highs": {"output_flag": False}},
     "daqp": {},
@@ -95,6 +97,18 @@ STATUS_MAPS: dict[str, dict[Any, SolverStatus]] = {
 }
 
 
+def quiet_conic(name: str, plugin: str, sparsity: dict[str, Any], opts: dict[str, Any]) -> Any:
+    """``ca.conic(name, plugin, sparsity, opts)`` without qpOASES' licence notice.
+
+    qpOASES prints the notice from its constructor, before CasADi passes ``printLevel`` on, and
+    CasADi routes it to Python's ``sys.stdout``: that one construction message is dropped here.
+    """
+    if plugin != "qpoases":
+        return ca.conic(name, plugin, sparsity, opts)
+    with contextlib.redirect_stdout(io.StringIO()):
+        return ca.conic(name, plugin, sparsity, opts)
+
+
 def working_plugins() -> list[str]:
     """Return the plugins of :data:`PLUGIN_QUIET_OPTIONS` that load and solve a tiny QP here."""
     H = ca.DM([[2.0, 0.0], [0.0, 2.0]])
@@ -104,7 +118,7 @@ def working_plugins() -> list[str]:
         if not ca.has_conic(plugin):
             continue
         try:
-            solver = ca.conic("probe", plugin, {"h": H.sparsity(), "a": A.sparsity()}, opts)
+            solver = quiet_conic("probe", plugin, {"h": H.sparsity(), "a": A.sparsity()}, opts)
             res = solver(h=H, g=ca.DM([1.0, 1.0]), a=A, lba=1.0, uba=2.0, lbx=-10.0, ubx=10.0)
         except RuntimeError:
             continue
@@ -163,7 +177,7 @@ class CasadiConicBackend(QPBackend):
         self._a = np.vstack(blocks) if blocks else np.zeros((0, n))
         opts = {**PLUGIN_QUIET_OPTIONS.get(self.plugin, {}), "error_on_fail": False}
         opts.update(self.settings.options)
-        self._solver = ca.conic(
+        self._solver = quiet_conic(
             "qp", self.plugin,
             {"h": ca.DM(p.P).sparsity(), "a": ca.DM(self._a).sparsity()},
             opts,

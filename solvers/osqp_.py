@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
 from mpc_casadi.backend import QPBackend
-from mpc_casadi.qp import QPSolution
+from mpc_casadi.qp import QPProblem, QPSolution
 from mpc_casadi.status import SolverStatus
 from mpc_casadi.validation import one_of, positive_float, positive_int
 
-from ._common import check_bool, map_status, stack, stacked_bounds
+from ._common import Stacked, check_bool, map_status, stack, stacked_bounds
 
 _S = osqp.SolverStatus
 
@@ -51,7 +51,8 @@ class OSQPSettings:
     max_iter
         ADMM iteration cap.
     polishing
-        Run OSQP's solution polishing after ADMM.
+        Run OSQP's solution polishing after ADMM when the ADMM solution has an active constraint
+        (without one there is nothing to polish; see :func:`solve_polishing_when_active`).
     polish_refine_iter
         Iterative refinement steps of the polish.
     scaling
@@ -111,6 +112,7 @@ class OSQPSettings:
             )
         }
         out["warm_starting"] = True
+        out["polishing"] = False  # switched on per solve by solve_polishing_when_active
         if self.time_limit > 0:
             out["time_limit"] = self.time_limit
         return out
@@ -157,7 +159,9 @@ class OSQPBackend(QPBackend):
             self._solver.warm_start(x=self._warm["x"], y=self._warm["y"])
         else:
             self._solver.warm_start(x=np.zeros(self.problem.n), y=np.zeros(m))
-        res = self._solver.solve(raise_error=False)
+        res, iters, native_time = solve_polishing_when_active(
+            self._solver, self._stacked, self.problem, self.settings.polishing
+        )
         info = res.info
         status = map_status(STATUS_MAP, int(info.status_val))
         x = np.array(res.x, dtype=float)
@@ -169,9 +173,9 @@ class OSQPBackend(QPBackend):
         z, y, z_box = self._stacked.split(y_all)
         return QPSolution(
             x=x, z=z, y=y, z_box=z_box, status=status, backend=self.name,
-            native_status=str(info.status), iterations=int(info.iter),
+            native_status=str(info.status), iterations=iters,
             info={
-                "native_solve_time": float(info.solve_time + info.polish_time),
+                "native_solve_time": native_time,
                 "status_polish": int(info.status_polish),
                 "prim_inf_cert": np.array(res.prim_inf_cert, dtype=float)
                 if status is SolverStatus.PRIMAL_INFEASIBLE else None,
@@ -179,3 +183,36 @@ class OSQPBackend(QPBackend):
                 if status is SolverStatus.DUAL_INFEASIBLE else None,
             },
         )
+
+
+def solve_polishing_when_active(
+    solver: osqp.OSQP, stacked: Stacked, problem: QPProblem, polishing: bool
+) -> tuple[Any, int, float]:
+    """Solve, polishing only when the ADMM solution has an active row.
+
+    OSQP 1.x prints "Polishing not needed - no active set detected at optimal point" on every
+    polished solve without an active constraint, whatever ``verbose`` says (osqp/osqp#785), so the
+    workspace is set up with polishing off. When OSQP's own active-set test (row j is active if
+    z_j − l_j < −y_j or u_j − z_j < y_j, z = C x) finds an active row, polishing is switched on for
+    one re-solve warm started at the ADMM solution (it stops at its first termination check and
+    polishes). Returns the result, the total iteration count and OSQP's total solve time.
+    """
+    res = solver.solve(raise_error=False)
+    iters = int(res.info.iter)
+    seconds = float(res.info.solve_time)
+    if not polishing or int(res.info.status_val) != int(_S.OSQP_SOLVED) or not stacked.C.shape[0]:
+        return res, iters, seconds
+    lo, up = stacked_bounds(problem, stacked)
+    x, y = np.asarray(res.x, dtype=float), np.asarray(res.y, dtype=float)
+    z = stacked.C @ x
+    if not np.any((z - lo < -y) | (up - z < y)):
+        return res, iters, seconds
+    solver.update_settings(polishing=True)
+    solver.warm_start(x=x, y=y)
+    try:
+        res = solver.solve(raise_error=False)
+    finally:
+        solver.update_settings(polishing=False)
+    iters += int(res.info.iter)
+    seconds += float(res.info.solve_time + res.info.polish_time)
+    return res, iters, seconds
