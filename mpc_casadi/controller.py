@@ -17,7 +17,7 @@ from .observer import AugmentedObserver
 from .qp import QPSolution
 from .settings import MPCSettings
 from .status import SolverStatus
-from .validation import one_of, positive_int, to_float_array
+from .validation import as_vector, one_of, positive_int, to_float_array
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
@@ -246,14 +246,28 @@ class MPCController:
         constraints: InputConstraints | None = None,
         **kwargs: Any,
     ) -> MPCController:
-        """Linearise a CasADi model at ``(x_op, u_op)``, discretise (ZOH), build the controller."""
+        """Linearise a CasADi model at ``(x_op, u_op)``, discretise (ZOH), build the controller.
+
+        Without ``u0`` the controller starts from the trim input ``u_op`` (clipped into the
+        amplitude bounds), so a plant held at its operating point stays there.
+        """
         plant = model.linearize(x_op, u_op).discretize(dt)
+        if kwargs.get("u0") is None:
+            kwargs["u0"] = cls._initial_input_near(u_op, constraints, plant.nu)
         return cls(plant, settings, constraints, **kwargs)
+
+    @staticmethod
+    def _initial_input_near(
+        target: Any, constraints: InputConstraints | None, nu: int
+    ) -> np.ndarray:
+        """The point of [u_min, u_max] nearest ``target`` (a scalar or one value per input)."""
+        c = (constraints or InputConstraints.unconstrained(nu)).broadcast(nu)
+        return np.clip(as_vector(target, "u_op", nu), c.u_min, c.u_max)
 
     def _initial_input(self, u0: Any) -> np.ndarray:
         c = self.constraints
         if u0 is None:
-            return np.clip(np.zeros(c.nu), c.u_min, c.u_max)
+            return self._initial_input_near(0.0, c, c.nu)
         return c.check_input(u0, "u0").copy()
 
     # -- loop -----------------------------------------------------------------------------------

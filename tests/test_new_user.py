@@ -1,0 +1,57 @@
+"""What a new user meets first: trim start, quiet solvers, typed errors on strings, short runs."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from mpc_casadi import Model
+from mpc_casadi.closed_loop import run_closed_loop
+from mpc_casadi.constraints import InputConstraints
+from mpc_casadi.controller import MPCController
+from mpc_casadi.settings import MPCSettings
+from mpc_casadi.simulator import Simulator
+
+
+def pendulum() -> Model:
+    """A damped pendulum driven by a torque: ẍ = −2 sin x − 0.3 ẋ + u."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 0.3 * x[1] + u[0])
+    return Model(x, u, rhs, x[0:1], name="pendulum")
+
+
+# -- 1. from_casadi starts from the trim input --------------------------------------------------
+
+
+@pytest.mark.parametrize("backend", ["hildreth", "osqp"])
+def test_pendulum_held_at_trim_stays_there(backend):
+    theta = 0.3
+    x_op, u_op = np.array([theta, 0.0]), np.array([2.0 * np.sin(theta)])
+    model = pendulum()
+    ctrl = MPCController.from_casadi(
+        model, x_op, u_op, 0.05,
+        MPCSettings(Np=40, Nc=4, input_weight=0.1),
+        InputConstraints(-1.5, 1.5, -0.2, 0.2),
+        backend=backend,
+    )
+    np.testing.assert_allclose(ctrl.initial_input, u_op)
+    res = run_closed_loop(ctrl, Simulator(model, 0.05, x_op, substeps=5), [theta], 200)
+    assert np.max(np.abs(res.y_true[:, 0] - theta)) < 1e-6
+    np.testing.assert_allclose(res.u[:, 0], u_op[0], atol=1e-6)
+
+
+def test_trim_input_is_clipped_into_the_bounds_and_u0_still_wins():
+    model = pendulum()
+    settings = MPCSettings(Np=10, Nc=2)
+    ctrl = MPCController.from_casadi(
+        model, [0.3, 0.0], [2.0 * np.sin(0.3)], 0.05, settings, InputConstraints(-0.5, 0.5)
+    )
+    np.testing.assert_array_equal(ctrl.initial_input, [0.5])
+    ctrl = MPCController.from_casadi(
+        model, [0.3, 0.0], [0.59], 0.05, settings, InputConstraints(-1, 1), u0=[0.1]
+    )
+    np.testing.assert_array_equal(ctrl.initial_input, [0.1])
+    ctrl = MPCController.from_casadi(model, [0.0, 0.0], [0.2], 0.05, settings)
+    np.testing.assert_array_equal(ctrl.initial_input, [0.2])
