@@ -126,13 +126,26 @@ def check_psd(mat: np.ndarray, name: str, *, strict: bool = False, tol: float = 
 def to_float_array(value: Any, name: str) -> np.ndarray:
     """Return ``np.asarray(value, float)``, with a ValidationError naming ``name`` otherwise.
 
-    Complex and non-numeric input are rejected (numpy would raise a bare TypeError/ValueError
-    or silently drop the imaginary part).
+    Complex, non-numeric and text input are rejected: numpy would raise a bare TypeError or
+    ValueError, silently drop the imaginary part, or parse ``"0.5"`` (also bytes, and arrays of
+    dtype str or object holding strings) as the number 0.5.
     """
-    if np.iscomplexobj(value):
+    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        return np.asarray(value, dtype=float)
+    if isinstance(value, (str, bytes)):
+        raise ValidationError(f"{name} must be numeric, got the text {value!r}")
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError):
+        raise ValidationError(f"{name} must be numeric, got {value!r}") from None
+    if raw.dtype.kind in "US" or (
+        raw.dtype.kind == "O" and any(isinstance(v, (str, bytes)) for v in raw.flat)
+    ):
+        raise ValidationError(f"{name} must be numeric, got text in {value!r}")
+    if np.iscomplexobj(raw):
         raise ValidationError(f"{name} must be real, got complex values {value!r}")
     try:
-        return np.asarray(value, dtype=float)
+        return np.asarray(raw, dtype=float)
     except (TypeError, ValueError):
         raise ValidationError(f"{name} must be numeric, got {value!r}") from None
 

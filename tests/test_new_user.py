@@ -55,3 +55,53 @@ def test_trim_input_is_clipped_into_the_bounds_and_u0_still_wins():
     np.testing.assert_array_equal(ctrl.initial_input, [0.1])
     ctrl = MPCController.from_casadi(model, [0.0, 0.0], [0.2], 0.05, settings)
     np.testing.assert_array_equal(ctrl.initial_input, [0.2])
+
+
+# -- 7. text is not a number ------------------------------------------------------------------
+
+TEXT_VALUES = [
+    "0.5",
+    b"0.5",
+    np.array(["0.5"]),
+    np.array(["0.5", 1.0], dtype=object),
+    ["0.5", 1.0],
+    [b"0.5"],
+]
+
+
+@pytest.mark.parametrize("value", TEXT_VALUES, ids=repr)
+def test_text_is_rejected_by_make_step(value):
+    from mpc_casadi.errors import ValidationError
+
+    ctrl = MPCController.from_casadi(pendulum(), [0, 0], [0], 0.05, MPCSettings(Np=10, Nc=2))
+    with pytest.raises(ValidationError, match="y must be numeric, got") as err:
+        ctrl.make_step(y=value, r=[0.0])
+    assert "0.5" in str(err.value)  # the bad value is named
+    with pytest.raises(ValidationError, match="r must be numeric"):
+        ctrl.make_step(y=[0.0], r=value)
+    assert ctrl.counters.qp == 0  # nothing was solved on a string
+
+
+@pytest.mark.parametrize("value", TEXT_VALUES, ids=repr)
+def test_text_is_rejected_by_qp_problem_and_linear_model(value):
+    from mpc_casadi.errors import ValidationError
+    from mpc_casadi.linear import LinearModel
+    from mpc_casadi.qp import QPProblem
+
+    with pytest.raises(ValidationError, match="q must be numeric"):
+        QPProblem(np.eye(np.size(value)), value)
+    with pytest.raises(ValidationError, match="P must be numeric"):
+        QPProblem(value, np.zeros(np.size(value)))
+    with pytest.raises(ValidationError, match="A must be numeric"):
+        LinearModel([value], np.ones((1, 1)), np.ones((1, 1)), 0.1)
+    with pytest.raises(ValidationError, match="B must be numeric"):
+        LinearModel(np.eye(1), value, np.ones((1, 1)), 0.1)
+
+
+def test_numbers_still_convert():
+    from mpc_casadi.validation import to_float_array
+
+    np.testing.assert_array_equal(to_float_array([1, 2.5], "v"), [1.0, 2.5])
+    np.testing.assert_array_equal(to_float_array(np.array([1.0], dtype=object), "v"), [1.0])
+    np.testing.assert_array_equal(to_float_array(ca.DM([1, 2]), "v"), [[1.0], [2.0]])
+    assert to_float_array(np.float32(2), "v") == 2.0
