@@ -49,6 +49,49 @@ PIQP_STATUS_MAP: dict[str, SolverStatus] = {
     "PIQP_INVALID_SETTINGS": SolverStatus.INVALID_INPUT,
 }
 
+#: DAQP's exit flags and their toolkit status (1 optimal, 2 soft optimal, -1 infeasible,
+#: -2 cycling, -3 unbounded, -4 iteration limit, -5 nonconvex, -6 overdetermined initial set).
+DAQP_STATUS_MAP: dict[int, SolverStatus] = {
+    1: _SOLVED,
+    2: _INACC,
+    -1: _PINF,
+    -2: SolverStatus.NUMERICAL_ERROR,
+    -3: _DINF,
+    -4: SolverStatus.MAX_ITER,
+    -5: SolverStatus.NONCONVEX,
+    -6: SolverStatus.NUMERICAL_ERROR,
+}
+
+
+def daqp_exitflag(problem: Any, options: Mapping[str, Any]) -> int:
+    """DAQP's exit flag on a qpsolvers ``Problem``, which ``qpsolvers.solve_problem`` drops.
+
+    The problem is passed to ``daqp.solve`` in qpsolvers' own layout: simple bounds first, then
+    the rows of G, then those of A as equalities (sense 5).
+    """
+    import daqp
+
+    H, f, G, h, A, b, lb, ub = problem.unpack_as_dense()
+    n = f.size
+    nb = n if lb is not None or ub is not None else 0
+    rows = [M for M in (G, A) if M is not None]
+    upper = [np.full(nb, 1e30) if ub is None else ub] if nb else []
+    lower = [np.full(nb, -1e30) if lb is None else lb] if nb else []
+    for M, hi, lo in ((G, h, None), (A, b, b)):
+        if M is not None:
+            upper.append(hi)
+            lower.append(np.full(M.shape[0], -1e30) if lo is None else lo)
+    sense = np.zeros(sum(v.size for v in upper), dtype=np.intc)
+    if A is not None:
+        sense[sense.size - A.shape[0] :] = 5
+    _, _, exitflag, _ = daqp.solve(
+        H, f, np.vstack(rows) if rows else np.zeros((0, n)),
+        np.concatenate(upper) if upper else np.zeros(0),
+        np.concatenate(lower) if lower else np.zeros(0),
+        sense, **dict(options),
+    )
+    return int(exitflag)
+
 
 @dataclass(frozen=True)
 class QpsolversSettings:
@@ -81,7 +124,9 @@ class QpsolversSettings:
         check_bool(self.verbose, "verbose")
 
 
-def _native_status(solver: str, sol: Any, messages: list[str]) -> tuple[SolverStatus, str]:
+def _native_status(
+    solver: str, sol: Any, messages: list[str], options: Mapping[str, Any] | None = None
+) -> tuple[SolverStatus, str]:
     """Map what qpsolvers exposes of a solver's outcome onto SolverStatus.
 
     Table (by solver): clarabel ``extras["status"]`` → :data:`CLARABEL_STATUS_MAP`; osqp
@@ -89,7 +134,9 @@ def _native_status(solver: str, sol: Any, messages: list[str]) -> tuple[SolverSt
     :data:`PIQP_STATUS_MAP`; proxqp ``extras["info"].status`` → ProxQP's table; quadprog: found →
     SOLVED, not found without a warning → PRIMAL_INFEASIBLE (qpsolvers swallows only quadprog's
     "constraints are inconsistent, no solution" silently), with a warning → NUMERICAL_ERROR;
-    any other solver (daqp: qpsolvers drops its exitflag): found → SOLVED, else UNKNOWN.
+    daqp: found → SOLVED, else its exit flag (which qpsolvers drops; :func:`daqp_exitflag`
+    solves once more to read it) → :data:`DAQP_STATUS_MAP`; any other solver: found → SOLVED,
+    else UNKNOWN.
     """
     extras = sol.extras or {}
     info = extras.get("info")
@@ -105,6 +152,9 @@ def _native_status(solver: str, sol: Any, messages: list[str]) -> tuple[SolverSt
         return map_status(PROXQP_STATUS_MAP, info.status), str(info.status.name)
     if sol.found:
         return _SOLVED, "found"
+    if solver == "daqp":
+        flag = daqp_exitflag(sol.problem, options or {})
+        return map_status(DAQP_STATUS_MAP, flag), f"exitflag {flag}"
     if solver == "quadprog":
         if messages:
             return SolverStatus.NUMERICAL_ERROR, "; ".join(messages)
@@ -165,7 +215,7 @@ class QpsolversBackend(QPBackend):
             str(w.message) for w in caught
             if not str(w.message).startswith(("Converted ", "The default value of raise_error"))
         ]
-        status, native = _native_status(self.solver, sol, messages)
+        status, native = _native_status(self.solver, sol, messages, s.options)
         x = sol.x if sol.x is not None and status.has_iterate else np.full(p.n, np.nan)
         x = np.asarray(x, dtype=float)
         if status.has_iterate:

@@ -84,14 +84,12 @@ def test_warm_start_gives_same_answer(backend_name):
 
 #: Backends whose native answer on an infeasible QP is not "primal infeasible".
 INFEASIBLE_EXCEPTIONS = {
-    "qpsolvers:daqp": S.UNKNOWN,  # qpsolvers drops DAQP's exit flag
     "casadi:qrqp": S.NUMERICAL_ERROR,  # "Failed to calculate search direction"
 }
 #: ... and on an unbounded LP, not "dual infeasible".
 UNBOUNDED_EXCEPTIONS = {
     "hildreth": S.INVALID_INPUT,  # needs P positive definite
     "qpsolvers:quadprog": S.INVALID_INPUT,  # same
-    "qpsolvers:daqp": S.UNKNOWN,
     "casadi:daqp": S.UNKNOWN,  # exit flag 0
     "casadi:qrqp": S.NUMERICAL_ERROR,
     "casadi:proxqp": S.MAX_ITER,

@@ -105,3 +105,32 @@ def test_numbers_still_convert():
     np.testing.assert_array_equal(to_float_array(np.array([1.0], dtype=object), "v"), [1.0])
     np.testing.assert_array_equal(to_float_array(ca.DM([1, 2]), "v"), [[1.0], [2.0]])
     assert to_float_array(np.float32(2), "v") == 2.0
+
+
+# -- 8. qpsolvers:daqp names an infeasible QP ---------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"G": np.array([[1.0, 0.0], [-1.0, 0.0]]), "h": np.array([-1.0, -1.0])},  # x1 ≤ −1, x1 ≥ 1
+        {  # an equality outside the box, with a redundant inequality
+            "G": np.array([[1.0, 0.0]]), "h": np.array([5.0]),
+            "A": np.array([[1.0, 1.0]]), "b": np.array([3.0]),
+            "lb": -np.ones(2), "ub": np.ones(2),
+        },
+    ],
+    ids=["inequalities", "equality_and_box"],
+)
+def test_qpsolvers_daqp_reports_primal_infeasible(kw):
+    from mpc_casadi.qp import QPProblem
+    from mpc_casadi.solvers import available_backends, solve_qp
+    from mpc_casadi.status import SolverStatus
+
+    if "qpsolvers:daqp" not in available_backends():
+        pytest.skip("qpsolvers:daqp not installed")
+    sol = solve_qp(QPProblem(np.eye(2), np.ones(2), **kw), "qpsolvers:daqp")
+    assert sol.status is SolverStatus.PRIMAL_INFEASIBLE
+    assert sol.native_status == "exitflag -1"
+    feasible = solve_qp(QPProblem(np.eye(2), np.ones(2), lb=-np.ones(2)), "qpsolvers:daqp")
+    assert feasible.status is SolverStatus.SOLVED
