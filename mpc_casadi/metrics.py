@@ -7,6 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ValidationError
+from .validation import positive_float, to_float_array
+
+DEFAULT_STABLE_WINDOW = 10.0
+"""Seconds a long run must stay in the band after settling (the paper's runs last ≥ 40 s)."""
 
 
 @dataclass(frozen=True)
@@ -26,7 +30,7 @@ def step_metrics(
     y_target: float,
     *,
     band: float = 0.10,
-    stable_window: float = 10.0,
+    stable_window: float | None = None,
 ) -> StepMetrics:
     """Metrics of a step response from ``y_start`` to ``y_target``.
 
@@ -36,13 +40,22 @@ def step_metrics(
       its last ``stable_window`` seconds has not shown that it stays: NaN (never settled);
     - stable: the response settled in that sense (the paper's unstable runs oscillate about the
       set-point with a large amplitude and never settle).
+
+    ``stable_window`` (seconds): ``None`` (default) scales it with the run,
+    ``min(DEFAULT_STABLE_WINDOW, duration / 4)`` — 10 s for runs of 40 s or longer (the paper's
+    study), 2.5 s for a 10 s run; a number is used as given (0: entering the band for good is
+    enough).
     """
-    t = np.asarray(t, dtype=float)
-    y = np.asarray(y, dtype=float)
+    t = to_float_array(t, "t")
+    y = to_float_array(y, "y")
     if t.shape != y.shape or t.ndim != 1 or t.size < 2:
         raise ValidationError(
             f"t and y must be 1-D of equal length ≥ 2, got {t.shape} and {y.shape}"
         )
+    duration = float(t[-1] - t[0])
+    if stable_window is None:
+        stable_window = min(DEFAULT_STABLE_WINDOW, 0.25 * duration)
+    stable_window = positive_float(stable_window, "stable_window", allow_zero=True)
     step = y_target - y_start
     if step == 0:
         raise ValidationError("the step size y_target − y_start must be non-zero")
