@@ -1,5 +1,6 @@
 """mpc_casadi: build, cross-check and deploy model predictive controllers from CasADi models."""
 
+from .casadi_export import casadi_step
 from .closed_loop import ClosedLoopResult, run_closed_loop
 from .constraints import InputConstraints, SoftOutputConstraints
 from .controller import FallbackSettings, MPCController, StepRecord
@@ -11,7 +12,8 @@ from .errors import (
     SolverError,
     ValidationError,
 )
-from .linear import LinearModel
+from .linear import LinearModel, as_linear_model
+from .loop_analysis import LoopMargins, UnconstrainedLoop, unconstrained_loop
 from .metrics import StepMetrics, step_metrics
 from .model import Model
 from .observer import AugmentedObserver
@@ -29,6 +31,7 @@ __all__ = [
     "FallbackSettings",
     "InputConstraints",
     "LinearModel",
+    "LoopMargins",
     "MPCController",
     "MPCSettings",
     "Model",
@@ -43,9 +46,13 @@ __all__ = [
     "SolverStatus",
     "StepMetrics",
     "StepRecord",
+    "UnconstrainedLoop",
     "ValidationError",
+    "as_linear_model",
+    "casadi_step",
     "run_closed_loop",
     "step_metrics",
+    "unconstrained_loop",
 ]
 
 __version__ = "0.1.0"

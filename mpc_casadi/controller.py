@@ -11,7 +11,7 @@ import numpy as np
 from .constraints import InputConstraints, SoftOutputConstraints
 from .errors import DimensionError, ValidationError
 from .formulation import Formulation, build_formulation
-from .linear import LinearModel
+from .linear import LinearModel, as_linear_model
 from .model import Model
 from .observer import AugmentedObserver
 from .qp import QPSolution
@@ -155,7 +155,7 @@ class MPCController:
     ----------
     plant
         Discrete linear model of the plant (use :meth:`LinearModel.discretize` or
-        :meth:`from_casadi`).
+        :meth:`from_casadi`), or a discrete :class:`control.StateSpace` with ``D = 0``.
     settings
         Horizons, weights and formulation.
     constraints
@@ -180,7 +180,7 @@ class MPCController:
 
     def __init__(
         self,
-        plant: LinearModel,
+        plant: LinearModel | Any,
         settings: MPCSettings,
         constraints: InputConstraints | None = None,
         *,
@@ -194,8 +194,7 @@ class MPCController:
     ) -> None:
         from .solvers import make_backend
 
-        if not isinstance(plant, LinearModel):
-            raise ValidationError(f"plant must be a LinearModel, got {type(plant).__name__}")
+        plant = as_linear_model(plant, "plant")
         if not plant.is_discrete:
             raise ValidationError("plant must be discrete: call plant.discretize(dt) first")
         if not isinstance(settings, MPCSettings):
@@ -419,3 +418,23 @@ class MPCController:
             return self._plan, "shifted_plan"
         self._plan, self._plan_moves = None, 0
         return np.zeros(self.formulation.settings.Nc * nu), "hold"
+
+    # -- interoperability (thin wrappers) ------------------------------------------------------
+    def unconstrained_loop(self, plant: Any = None) -> Any:
+        """The unconstrained closed loop as a linear system, with poles, stability and margins.
+
+        See :func:`mpc_casadi.loop_analysis.unconstrained_loop` (``plant`` default: the
+        controller's own model).
+        """
+        from .loop_analysis import unconstrained_loop
+
+        return unconstrained_loop(self, plant)
+
+    def casadi_step(self, **kwargs: Any) -> Any:
+        """The step law as a ``casadi.Function`` ``(x_hat, r, u_prev) -> (u, du)``.
+
+        See :func:`mpc_casadi.casadi_export.casadi_step` for the keyword arguments.
+        """
+        from .casadi_export import casadi_step
+
+        return casadi_step(self, **kwargs)

@@ -17,7 +17,7 @@ from .constraints import (
     condense_input_constraints,
 )
 from .errors import DimensionError, ValidationError
-from .linear import LinearModel
+from .linear import LinearModel, as_linear_model
 from .prediction import prediction_matrices
 from .qp import QPProblem
 from .settings import MPCSettings
@@ -70,6 +70,7 @@ class CondensedFormulation:
         constrained output) and the QP gets a constant linear term ``q0`` and state-dependent
         constraint right-hand sides ``Gx x``.
         """
+        plant = as_linear_model(plant)
         check_dimensions(input_constraints, plant.nu)
         aug = augment(plant)
         Np, Nc, ny, nu = settings.Np, settings.Nc, plant.ny, plant.nu
@@ -379,7 +380,8 @@ def build_formulation(
     input_constraints: InputConstraints,
     soft: SoftOutputConstraints | None = None,
 ) -> Formulation:
-    """Build the formulation named by ``settings.formulation``."""
+    """Build the formulation named by ``settings.formulation`` (plant: LinearModel/StateSpace)."""
+    plant = as_linear_model(plant)
     if settings.formulation == "sparse":
         if soft is not None:
             raise ValidationError(

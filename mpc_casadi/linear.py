@@ -1,14 +1,29 @@
-"""Linear state-space models (continuous or discrete) and zero-order-hold discretisation."""
+"""Linear state-space models (continuous or discrete), ZOH discretisation, python-control bridge."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-from .errors import DimensionError, ValidationError
+from .errors import BackendNotAvailableError, DimensionError, ValidationError
 from .validation import as_matrix, positive_float
+
+CONTROL_INSTALL_HINT = "pip install 'control>=0.10'"
+"""How to install python-control, needed only by the conversions to and from it."""
+
+
+def _control() -> Any:
+    """Import python-control lazily (the core works without it)."""
+    try:
+        import control
+    except ImportError as exc:
+        raise BackendNotAvailableError(
+            f"python-control is needed for this conversion; install it with: {CONTROL_INSTALL_HINT}"
+        ) from exc
+    return control
 
 
 @dataclass(frozen=True)
@@ -47,6 +62,78 @@ class LinearModel:
             if len(names) != size:
                 raise ValidationError(f"{attr} must have {size} entries, got {len(names)}")
             object.__setattr__(self, attr, names)
+
+    # -- python-control bridge ------------------------------------------------------------------
+    @classmethod
+    def from_control(cls, sys: Any) -> LinearModel:
+        """Convert a :class:`control.StateSpace` (continuous or discrete) into a LinearModel.
+
+        The state, input and output labels of ``sys`` become the names. A continuous system
+        (``dt == 0``) gives a continuous model (``dt=None``); a discrete one keeps its sample
+        time. A transfer function is converted with :func:`control.ss` first.
+
+        Raises
+        ------
+        ValidationError
+            If ``sys`` is not a python-control LTI system, is discrete with an unspecified
+            sample time (``dt=True``), or has a non-zero feed-through ``D`` (the MPC assumes
+            ``y = C x``).
+        BackendNotAvailableError
+            If python-control is not installed.
+
+        """
+        ct = _control()
+        if isinstance(sys, ct.TransferFunction):
+            sys = ct.ss(sys)
+        if not isinstance(sys, ct.StateSpace):
+            raise ValidationError(
+                f"expected a control.StateSpace (or TransferFunction), got {type(sys).__name__}"
+            )
+        D = np.asarray(sys.D, dtype=float)
+        if D.size and np.any(D != 0):
+            raise ValidationError(
+                f"the system has a non-zero feed-through D = {D.tolist()}; the MPC assumes "
+                "y = C x (D = 0): absorb D into the model (e.g. add an input state) first"
+            )
+        dt = sys.dt
+        if dt is True:
+            raise ValidationError(
+                "the discrete system has an unspecified sample time (dt=True); give it a number"
+            )
+        dt_value = None if dt is None or dt == 0 else float(dt)
+        return cls(
+            np.asarray(sys.A, dtype=float),
+            np.asarray(sys.B, dtype=float),
+            np.asarray(sys.C, dtype=float),
+            dt_value,
+            tuple(sys.state_labels),
+            tuple(sys.input_labels),
+            tuple(sys.output_labels),
+        )
+
+    def to_control(self, name: str | None = None) -> Any:
+        """Return the model as a :class:`control.StateSpace` (D = 0; ``dt = 0`` if continuous).
+
+        Names are carried as state, input and output labels.
+
+        Raises
+        ------
+        BackendNotAvailableError
+            If python-control is not installed.
+
+        """
+        ct = _control()
+        return ct.ss(
+            self.A,
+            self.B,
+            self.C,
+            np.zeros((self.ny, self.nu)),
+            0 if self.dt is None else self.dt,
+            states=list(self.state_names),
+            inputs=list(self.input_names),
+            outputs=list(self.output_names),
+            name=name,
+        )
 
     @property
     def nx(self) -> int:
@@ -96,3 +183,26 @@ class LinearModel:
             self.input_names,
             self.output_names,
         )
+
+
+def as_linear_model(value: Any, name: str = "plant") -> LinearModel:
+    """Return ``value`` as a :class:`LinearModel` (a :class:`control.StateSpace` is converted).
+
+    A LinearModel is returned unchanged; a python-control system goes through
+    :meth:`LinearModel.from_control`. This is the single entry point where the toolkit accepts
+    python-control systems.
+
+    Raises
+    ------
+    ValidationError
+        If ``value`` is neither (the message names ``name``), or a StateSpace with ``D ≠ 0``.
+
+    """
+    if isinstance(value, LinearModel):
+        return value
+    module = type(value).__module__ or ""
+    if module.split(".")[0] == "control":
+        return LinearModel.from_control(value)
+    raise ValidationError(
+        f"{name} must be a LinearModel or a control.StateSpace, got {type(value).__name__}"
+    )
