@@ -165,12 +165,16 @@ def unconstrained_loop(
 
     Notes
     -----
-    The verdict is for the *linear* loop without active constraints. A constrained controller
-    on a nonlinear plant can differ: saturation (e.g. one-sided thrust limits) can destabilise a
-    loop that is stable here, and model mismatch shifts every pole. A pole outside the unit
-    circle here means the unconstrained linear loop diverges from any start that excites it; in
-    the Delphin2 tank study every tuning this finds unstable (all of Np = 25) was unstable in
-    the nonlinear simulation too (see ``tests/test_interop.py``).
+    The verdict is for the *linear* loop without active constraints, on ``plant``. A constrained
+    controller on a nonlinear plant can differ: saturation (e.g. one-sided thrust limits) can
+    destabilise a loop that is stable here or bound one that diverges here, and model mismatch
+    moves every pole. A pole outside the unit circle means the unconstrained linear loop
+    diverges (asymptotically by ``spectral_radius`` per step) from any start that excites it.
+    Measured on the Delphin2 tank study (seed 0, 36 Np/R̄ cases and the onboard preset): the
+    nonlinear, constrained simulation found the same stable/unstable split in every case
+    (Np = 25 unstable at every R̄, Np = 50 stable up to R̄ = 2.2, Np = 75 up to 21, Np = 100
+    everywhere); the instability is that of the finite-horizon state feedback ``A − B K_x``
+    (the observer poles are at |z| ≤ 0.905).
 
     """
     from .formulation import CondensedFormulation, SparseFormulation
