@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,6 +22,13 @@ from .delphin2_mpc import (
     delphin2_controller,
     tank_simulator,
 )
+
+SETTLING_BAND = 0.10
+"""The paper's settling band: ±10 % of the step."""
+PITCH_CONVERGED_DEG = 0.5
+"""A final pitch within ±0.5° (2.5 σ of the simulated compass noise) counts as converged to 0°."""
+WIDE_BAND_FRACTION = 0.75
+"""A horizon is "stable over a wide R̄ band" when at least 75 % of the swept R̄ values are stable."""
 
 DEFAULT_WEIGHTS = tuple(
     float(v) for v in np.round(1.25 * (12.0 / 1.25) ** (np.arange(-2, 7) / 4), 4)
@@ -183,14 +191,12 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
         "Np",
         out / "fig3_overshoot.png",
         ylabel="overshoot [% of step]",
-        title="Fig. 3: overshoot",
+        title="Fig. 3: overshoot of the 1 m depth step",
+        reached=reached_target,
+        not_reached_label=f"did not reach {cfg.target_depth:g} m (no overshoot to measure)",
     )
-    settle = [
-        dict(row, settling_s=np.nan if row["settling_s"] is None else row["settling_s"])
-        for row in sweep
-    ]
     files["fig4"] = plot_sweep(
-        settle,
+        sweep,
         "r",
         "settling_s",
         "Np",
@@ -198,6 +204,14 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
         ylabel="settling time to ±10 % [s]",
         title="Fig. 4: settling time",
         only_stable=True,
+        straddle_key="overshoot_pct",
+        straddle_level=100.0 * SETTLING_BAND,
+        straddle_label="first overshoot crosses 10 %",
+        note=(
+            "Settling time = entering and staying within ±10 % of the step. A curve jumps where "
+            "one more peak of the oscillation leaves that band;\n◇ marks a jump where the first "
+            "overshoot itself crosses 10 % (the first peak moves into or out of the band)."
+        ),
     )
     files["fig5"] = plot_sweep(
         sweep,
@@ -205,11 +219,21 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
         "final_pitch_deg",
         "Np",
         out / "fig5_final_pitch.png",
-        ylabel="final pitch [deg]",
+        ylabel="final pitch at the end of the test [deg]",
         title="Fig. 5: final pitch",
         only_stable=True,
+        reference=(0.0, "pitch set-point (0°)"),
     )
     return files
+
+
+def reached_target(row: dict[str, Any]) -> bool:
+    """Whether a run ever reached its target: it overshot it or settled in the ±10 % band.
+
+    A run with 0 % overshoot that never settled stayed short of the target the whole time (e.g.
+    a slow, unstable Np = 25 run that barely leaves the surface): its 0 % is not an overshoot.
+    """
+    return row["overshoot_pct"] > 0 or row["settling_s"] is not None
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
@@ -233,32 +257,192 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def claims_summary(rows: list[dict[str, Any]]) -> str:
-    """The paper's claims next to what this run measured, one line each."""
+@dataclass(frozen=True)
+class ClaimCheck:
+    """One claim of the paper, what this run measured, and the verdict.
+
+    ``verdict`` is ``"holds"``, ``"partly"`` or ``"does not hold"``.
+    """
+
+    claim: str
+    measured: str
+    verdict: str
+
+
+def _fmt_r(values: list[float]) -> str:
+    return "{" + ", ".join(f"{v:.3g}" for v in values) + "}"
+
+
+def _by_np(paper: list[dict[str, Any]]) -> dict[int, list[dict[str, Any]]]:
+    out: dict[int, list[dict[str, Any]]] = {}
+    for row in sorted(paper, key=lambda r: (r["Np"], r["r"])):
+        out.setdefault(row["Np"], []).append(row)
+    return out
+
+
+def check_claims(
+    rows: list[dict[str, Any]], fig2: tuple[int, float] = StudyConfig.fig2
+) -> list[ClaimCheck]:
+    """Check the seed paper's claims on the rows of a study (computed, nothing hard-coded).
+
+    Claims about a horizon that the rows do not contain are skipped. Thresholds:
+    :data:`WIDE_BAND_FRACTION` (a "wide" band), 10 % (the paper's overshoot bound),
+    :data:`PITCH_CONVERGED_DEG` (a pitch that converged to 0°).
+    """
     paper = [r for r in rows if r["preset"] == "paper"]
-    lines = ["paper claim → this run:"]
-    for n in sorted({r["Np"] for r in paper}):
-        sel = sorted((r for r in paper if r["Np"] == n), key=lambda r: r["r"])
+    by_np = _by_np(paper)
+    checks: list[ClaimCheck] = []
+
+    def stable(n: int) -> list[dict[str, Any]]:
+        return [r for r in by_np.get(n, []) if r["stable"]]
+
+    if 25 in by_np:
+        sel, st = by_np[25], stable(25)
+        short = [r for r in sel if not r["stable"] and not reached_target(r)]
+        passed = [r["overshoot_pct"] for r in sel if not r["stable"] and reached_target(r)]
+        text = f"stable {len(st)}/{len(sel)}"
+        if passed:
+            text += f"; the others overshoot {min(passed):.0f}–{max(passed):.0f} %"
+        if short:
+            finals = ", ".join(f"{r['final_depth_m']:.2f}" for r in short)
+            text += f"; {len(short)} never reach the target (final depth {finals} m)"
+        checks.append(
+            ClaimCheck(
+                "Np = 25: no R̄ gives a stable controller",
+                text,
+                "holds" if not st else "does not hold",
+            )
+        )
+    if 50 in by_np:
+        sel, st = by_np[50], stable(50)
+        longer = [n for n in by_np if n > 50]
+        narrower = all(len(st) < len(stable(n)) for n in longer)
+        band = 0 < len(st) < len(sel)
+        text = f"stable {len(st)}/{len(sel)}, r ∈ {_fmt_r([r['r'] for r in st])}"
+        if longer:
+            text += "; longer Np: " + ", ".join(f"{len(stable(n))}/{len(by_np[n])}" for n in longer)
+        verdict = "holds" if band and narrower else "partly" if band else "does not hold"
+        checks.append(ClaimCheck("Np = 50 is stable only in a narrow R̄ band", text, verdict))
+    wide = [n for n in (75, 100) if n in by_np]
+    if wide:
+        ok = [len(stable(n)) >= WIDE_BAND_FRACTION * len(by_np[n]) for n in wide]
+        parts = []
+        for n in wide:
+            st = stable(n)
+            top = f", r ≤ {max(r['r'] for r in st):.3g}" if st else ""
+            parts.append(f"Np = {n}: {len(st)}/{len(by_np[n])}{top}")
+        verdict = "holds" if all(ok) else "partly" if any(ok) else "does not hold"
+        checks.append(
+            ClaimCheck(
+                "Np = " + " and ".join(map(str, wide)) + " are stable over a wide R̄ band",
+                "; ".join(parts),
+                verdict,
+            )
+        )
+    all_stable = [r for r in paper if r["stable"]]
+    if all_stable:
+        below = [r for r in all_stable if r["overshoot_pct"] < 10.0]
+        parts = []
+        for n, sel in by_np.items():
+            ov = [r["overshoot_pct"] for r in sel if r["stable"]]
+            if ov:
+                parts.append(f"Np = {n}: {min(ov):.1f}–{max(ov):.1f} %")
+        onboard = [r for r in rows if r["preset"] == "onboard"]
+        text = "; ".join(parts) + f"; {len(below)}/{len(all_stable)} below 10 %"
+        if onboard:
+            text += f"; onboard preset {onboard[0]['overshoot_pct']:.1f} %"
+        frac = len(below) / len(all_stable)
+        verdict = "holds" if frac == 1 else "partly" if frac >= 0.5 else "does not hold"
+        checks.append(
+            ClaimCheck("stable runs overshoot ≈ 5 % (below 10 %)", text, verdict)
+        )
+    weights = sorted({r["r"] for r in paper})
+    good, bad = [], []
+    for w in weights:
+        pts = [(r["Np"], r["settling_s"]) for r in paper if r["r"] == w and r["stable"]]
+        pts = [(n, s_) for n, s_ in sorted(pts) if s_ is not None]
+        if len(pts) < 2:
+            continue
+        times = [s_ for _, s_ in pts]
+        (good if all(a <= b for a, b in itertools.pairwise(times)) else bad).append(w)
+    if good or bad:
+        text = f"settling grows with Np at r ∈ {_fmt_r(good)}" if good else "at no R̄"
+        if bad:
+            text += f"; not at r ∈ {_fmt_r(bad)}"
+        verdict = "holds" if not bad else "partly" if good else "does not hold"
+        checks.append(ClaimCheck("shorter Np settles faster", text, verdict))
+    if all_stable:
+        pitches = [abs(r["final_pitch_deg"]) for r in all_stable]
+        conv = sum(p <= PITCH_CONVERGED_DEG for p in pitches)
+        text = (
+            f"{conv}/{len(pitches)} stable runs end within ±{PITCH_CONVERGED_DEG:g}° "
+            f"(largest |final pitch| {max(pitches):.2f}°)"
+        )
+        verdict = "holds" if conv == 0 else "does not hold" if conv > len(pitches) / 2 else "partly"
+        checks.append(ClaimCheck("the pitch never converges to 0°", text, verdict))
+        medians = {
+            n: float(np.median([abs(r["final_pitch_deg"]) for r in sel if r["stable"]]))
+            for n, sel in by_np.items()
+            if any(r["stable"] for r in sel)
+        }
+        if len(medians) >= 2:
+            vals = list(medians.values())
+            mono = all(a <= b for a, b in itertools.pairwise(vals))
+            checks.append(
+                ClaimCheck(
+                    "lower Np converges better towards 0° pitch",
+                    "median |final pitch| "
+                    + ", ".join(f"Np = {n}: {v:.3f}°" for n, v in medians.items()),
+                    "holds" if mono else "does not hold",
+                )
+            )
+    case = [r for r in paper if r["Np"] == fig2[0] and r["r"] == fig2[1]]
+    if case:
+        c = case[0]
+        true_os, meas_os = c["overshoot_pct"], c["overshoot_measured_pct"]
+        much = meas_os - true_os >= 0.5 * meas_os
+        verdict = "holds" if much else "partly" if meas_os > true_os else "does not hold"
+        checks.append(
+            ClaimCheck(
+                "the measured overshoot (7.6 % in Fig. 2) is inflated by sensor noise; the real "
+                "one is much less",
+                f"Np = {fig2[0]}, R̄ = {fig2[1]:g}: {true_os:.1f} % on the true depth, "
+                f"{meas_os:.1f} % on the noisy measurement (noise adds "
+                f"{meas_os - true_os:+.1f} points)",
+                verdict,
+            )
+        )
+    return checks
+
+
+def horizon_summary(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per horizon of the paper preset: stable runs, their band, overshoot, settling."""
+    paper = [r for r in rows if r["preset"] == "paper"]
+    lines = []
+    for n, sel in _by_np(paper).items():
         stable = [r for r in sel if r["stable"]]
         band = f"r ∈ [{stable[0]['r']:g}, {stable[-1]['r']:g}]" if stable else "none"
-        os_ = (
-            (
-                f", overshoot {min(r['overshoot_pct'] for r in stable):.1f}–"
-                f"{max(r['overshoot_pct'] for r in stable):.1f} %"
-            )
-            if stable
-            else ""
-        )
-        st = [r["settling_s"] for r in stable if r["settling_s"] is not None]
-        settle = f", settling {min(st):.1f}–{max(st):.1f} s" if st else ""
-        pitch = (
-            f", |final pitch| ≤ {max(abs(r['final_pitch_deg']) for r in stable):.2f}°"
-            if stable
-            else ""
-        )
-        lines.append(f"  Np = {n:3d}: stable {len(stable)}/{len(sel)} ({band}){os_}{settle}{pitch}")
-    lines.append(
-        "  (paper: Np = 25 never stable; Np = 50 only in a narrow R̄ band; overshoot ≈ 5 %;"
-    )
-    lines.append("   shorter Np settles faster; pitch never converged to 0°)")
+        text = f"  Np = {n:3d}: stable {len(stable)}/{len(sel)} ({band})"
+        if stable:
+            ov = [r["overshoot_pct"] for r in stable]
+            text += f", overshoot {min(ov):.1f}–{max(ov):.1f} %"
+            st = [r["settling_s"] for r in stable if r["settling_s"] is not None]
+            if st:
+                text += f", settling {min(st):.1f}–{max(st):.1f} s"
+            pitch = max(abs(r["final_pitch_deg"]) for r in stable)
+            text += f", |final pitch| ≤ {pitch:.2f}°"
+        lines.append(text)
+    return lines
+
+
+def claims_summary(rows: list[dict[str, Any]], fig2: tuple[int, float] = StudyConfig.fig2) -> str:
+    """The run per horizon, then each paper claim with its verdict and measured numbers.
+
+    The verdicts come from :func:`check_claims` on ``rows`` (nothing is hard-coded).
+    """
+    lines = ["this run, per horizon:", *horizon_summary(rows), ""]
+    lines.append("paper claims against this run (verdicts computed from the rows above):")
+    for c in check_claims(rows, fig2):
+        lines.append(f"  [{c.verdict}] {c.claim}")
+        lines.append(f"      measured: {c.measured}")
     return "\n".join(lines)

@@ -155,9 +155,7 @@ def test_loop_matrices_reproduce_the_controller(form, mismatch):
     # python-control's own closed loop of plant and controller has the same poles
     P = ct.ss(plant.A, plant.B, plant.C, 0, plant.dt)
     cl = ct.feedback(P, loop.controller(), sign=+1)
-    np.testing.assert_allclose(
-        np.sort_complex(cl.poles()), np.sort_complex(loop.poles), atol=1e-6
-    )
+    np.testing.assert_allclose(np.sort_complex(cl.poles()), np.sort_complex(loop.poles), atol=1e-6)
     assert loop.to_control().isdtime(strict=True)
 
 
@@ -314,8 +312,7 @@ def test_casadi_step_sparse_formulation_and_symbolic_use():
     f = ctrl.casadi_step()
     u_prev, r = ctrl.initial_input, np.array([1.0, 0.0])
     for rec in ctrl.log:
-        np.testing.assert_allclose(np.asarray(f(rec.x_hat, r, u_prev)[0]).ravel(), rec.u,
-                                   atol=1e-6)
+        np.testing.assert_allclose(np.asarray(f(rec.x_hat, r, u_prev)[0]).ravel(), rec.u, atol=1e-6)
         u_prev = rec.u
     # embedded in a CasADi graph: the step composed with itself on MX symbols
     x = ca.MX.sym("x", ctrl.formulation.augmented.nx)
