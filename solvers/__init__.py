@@ -19,6 +19,7 @@ KNOWN_BACKENDS: dict[str, str] = {
     "hildreth": HildrethBackend.install_hint,
     "osqp": "pip install osqp",
     "proxqp": "pip install proxsuite",
+    "daqp": "pip install daqp",
     "qpsolvers:<solver>": "pip install qpsolvers <solver> (e.g. daqp, quadprog, piqp, clarabel)",
     "casadi:<plugin>": "pip install casadi (plugins: qpoases, qrqp, osqp, proxqp, highs, daqp)",
 }
@@ -31,6 +32,12 @@ def _core_registry() -> dict[str, type[QPBackend]]:
         from .osqp_ import OSQPBackend
 
         reg["osqp"] = OSQPBackend
+    except ImportError:
+        pass
+    try:
+        from .daqp_ import DaqpBackend
+
+        reg["daqp"] = DaqpBackend
     except ImportError:
         pass
     try:
