@@ -164,7 +164,8 @@ class QPBackend(ABC):
             x = np.asarray(sol.x, dtype=float).reshape(-1)
             if x.shape[0] != p.n:
                 raise ValueError(f"x has length {x.shape[0]}, expected {p.n}")
-            sol.residuals = p.residuals(x, sol.z, sol.y, sol.z_box)
+            known = sol.info.pop("known_residuals", None)  # exact by construction (backend's)
+            sol.residuals = known if known is not None else p.residuals(x, sol.z, sol.y, sol.z_box)
         except (TypeError, ValueError) as exc:
             sol.x = np.full(p.n, np.nan)
             sol.status = SolverStatus.NUMERICAL_ERROR

@@ -21,6 +21,7 @@ from .validation import one_of, positive_int, to_float_array
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
+_BUDGET_STATUSES = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
 DEFAULT_LOG_SIZE = 100_000
 """Records kept by ``record=True`` (about 2.8 hours at 10 Hz)."""
 
@@ -133,6 +134,8 @@ class StepRecord:
     primal_residual: float
     measurement_ok: bool = True
     setpoint_ok: bool = True
+    budget_overrun: bool = False
+    """The QP solve used up its iteration or time budget (status MAX_ITER or TIME_LIMIT)."""
 
 
 @dataclass
@@ -364,6 +367,7 @@ class MPCController:
                     primal_residual=sol.residuals.primal if sol is not None else float("nan"),
                     measurement_ok=y_ok,
                     setpoint_ok=r_ok,
+                    budget_overrun=sol is not None and sol.status in _BUDGET_STATUSES,
                 )
             )
             if len(self.log) > 2 * self._log_size:  # amortised trim: keep the newest records

@@ -1,4 +1,4 @@
-"""Optional compiled Gauss–Seidel sweep for the Hildreth backend (same operations, C speed)."""
+"""Optional compiled Hildreth iteration (all sweeps and infeasibility tests in one C call)."""
 
 from __future__ import annotations
 
@@ -13,30 +13,100 @@ from pathlib import Path
 
 import numpy as np
 
-#: The sweep in C, operation for operation the same as ``HildrethBackend._sweeps_python``:
-#: λᵢ ← max(0, λᵢ − (Kᵢ + gᵢ)/Hᵢᵢ) over the rows in order, g = Hλ updated row by row when λᵢ
-#: changes, stop when Σ(Δλ)² < tol (status 1) or it is not finite (status 2). Compiled with
-#: ``-ffp-contract=off`` so no fused multiply-add changes the rounding.
+#: The whole Hildreth iteration in C, operation for operation the same as
+#: ``HildrethBackend._sweeps_python``: λᵢ ← max(0, λᵢ − ω(Kᵢ + gᵢ)/Hᵢᵢ) over the rows in order
+#: (the product by ω is skipped when ω = 1, so the paper's iterates are bit-identical), g = Hλ
+#: updated row by row when λᵢ changes; stop when Σ(Δλ)² < tol (status 1), when it is not finite
+#: (2), when every ``check_every`` sweeps (and at the cap) the sweep's increment d = max(Δλ, 0)
+#: is a Farkas certificate ‖Ḡᵀd‖∞ ≤ ε‖d‖∞, h̄ᵀd < −ε‖d‖∞ (3), or — with ``settle`` > 0 — when
+#: no λᵢ has changed between zero and positive for ``settle`` sweeps or sweep ``next_try`` is
+#: reached (4: the caller then tries to finish on the detected set), or when ``time_limit`` > 0
+#: seconds have passed in this call (5, checked after each sweep). Status 0: the sweep cap.
+#: All arrays are bound once in a workspace struct; compiled with ``-ffp-contract=off`` so no
+#: fused multiply-add changes the rounding.
 SOURCE = r"""
+#define _POSIX_C_SOURCE 199309L
 #include <math.h>
-int mpc_casadi_hildreth_sweeps(int m, const double *H, const double *K, const double *diag,
-                               const int *rows, int nrows, double *lam, double *g,
-                               int n_sweeps, double tol, double *d2_out, int *status)
+#include <time.h>
+typedef struct {
+    int m, n, nrows, max_iter, check_every, settle, next_try;
+    const double *H, *diag, *G, *hfin, *K;
+    const int *rows;
+    double *lam, *g, *before, *gtd;
+    double tol, infeas_tol, omega, time_limit;
+    int it, status;
+    double d2;
+} mpc_casadi_hildreth_ws;
+
+static int is_certificate(mpc_casadi_hildreth_ws *w)
 {
-    int s, r, j;
-    for (s = 1; s <= n_sweeps; ++s) {
+    int i, j;
+    double size = 0.0, hd = 0.0, gmax = 0.0;
+    for (j = 0; j < w->n; ++j) {
+        w->gtd[j] = 0.0;
+    }
+    for (i = 0; i < w->m; ++i) {
+        double d = w->lam[i] - w->before[i];
+        if (d > 0.0) {
+            const double *Gi = w->G + (long)i * w->n;
+            if (d > size) {
+                size = d;
+            }
+            hd += w->hfin[i] * d;
+            for (j = 0; j < w->n; ++j) {
+                w->gtd[j] += Gi[j] * d;
+            }
+        }
+    }
+    if (!(size > 0.0)) {
+        return 0;
+    }
+    for (j = 0; j < w->n; ++j) {
+        double a = fabs(w->gtd[j]);
+        if (a > gmax) {
+            gmax = a;
+        }
+    }
+    return gmax <= w->infeas_tol * size && hd < -w->infeas_tol * size;
+}
+
+int mpc_casadi_hildreth_solve(mpc_casadi_hildreth_ws *w)
+{
+    const int m = w->m;
+    const double *H = w->H, *K = w->K, *diag = w->diag;
+    const int *rows = w->rows;
+    double *lam = w->lam, *g = w->g;
+    const double omega = w->omega;
+    int s, r, j, steady = 0;
+    struct timespec t0, t1;
+    if (w->time_limit > 0.0) {
+        clock_gettime(CLOCK_MONOTONIC, &t0);
+    }
+    for (s = w->it + 1; s <= w->max_iter; ++s) {
+        int testing = (s % w->check_every == 0) || s == w->max_iter;
+        int crossed = 0;
         double d2 = 0.0;
-        for (r = 0; r < nrows; ++r) {
+        if (testing) {
+            for (j = 0; j < m; ++j) {
+                w->before[j] = lam[j];
+            }
+        }
+        for (r = 0; r < w->nrows; ++r) {
             int i = rows[r];
             double li = lam[i];
-            double nw = li - (K[i] + g[i]) / diag[i];
-            double d;
+            double step = (K[i] + g[i]) / diag[i];
+            double nw, d;
+            if (omega != 1.0) {
+                step = omega * step;
+            }
+            nw = li - step;
             if (nw < 0.0) {
                 nw = 0.0;
             }
             d = nw - li;
             if (d != 0.0) {
                 const double *Hi = H + (long)i * m;
+                crossed |= (li > 0.0) != (nw > 0.0);
                 lam[i] = nw;
                 d2 += d * d;
                 for (j = 0; j < m; ++j) {
@@ -44,18 +114,36 @@ int mpc_casadi_hildreth_sweeps(int m, const double *H, const double *K, const do
                 }
             }
         }
-        *d2_out = d2;
-        if (d2 < tol) {
-            *status = 1;
+        w->d2 = d2;
+        w->it = s;
+        if (d2 < w->tol) {
+            w->status = 1;
             return s;
         }
         if (d2 != d2 || d2 == HUGE_VAL) {
-            *status = 2;
+            w->status = 2;
             return s;
         }
+        if (testing && is_certificate(w)) {
+            w->status = 3;
+            return s;
+        }
+        steady = crossed ? 0 : steady + 1;
+        if (w->settle > 0 && (steady >= w->settle || s >= w->next_try)) {
+            w->status = 4;
+            return s;
+        }
+        if (w->time_limit > 0.0 && s < w->max_iter) {
+            clock_gettime(CLOCK_MONOTONIC, &t1);
+            if ((double)(t1.tv_sec - t0.tv_sec) + 1e-9 * (double)(t1.tv_nsec - t0.tv_nsec)
+                >= w->time_limit) {
+                w->status = 5;
+                return s;
+            }
+        }
     }
-    *status = 0;
-    return n_sweeps;
+    w->status = 0;
+    return w->it;
 }
 """
 
@@ -83,7 +171,7 @@ def load() -> ctypes.CDLL | None:
     if cc is None:
         return None
     digest = hashlib.sha256(SOURCE.encode()).hexdigest()[:16]
-    target = _cache_dir() / f"hildreth_sweeps_{digest}.so"
+    target = _cache_dir() / f"hildreth_solve_{digest}.so"
     try:
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -111,62 +199,83 @@ def load() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(target))
     except (OSError, subprocess.SubprocessError):
         return None
-    fn = lib.mpc_casadi_hildreth_sweeps
-    fn.argtypes = [
-        ctypes.c_int,
-        _D,
-        _D,
-        _D,
-        _I,
-        ctypes.c_int,
-        _D,
-        _D,
-        ctypes.c_int,
-        ctypes.c_double,
-        _D,
-        _I,
-    ]
+    fn = lib.mpc_casadi_hildreth_solve
+    fn.argtypes = [ctypes.c_void_p]
     fn.restype = ctypes.c_int
     return lib
 
 
-class SweepKernel:
-    """Bound arguments of one problem's sweeps (H, K, diag, rows) and the running λ and g."""
+class Workspace(ctypes.Structure):
+    """The C ``mpc_casadi_hildreth_ws``: sizes, settings, pointers, and the run's outcome."""
+
+    _fields_ = [
+        *(
+            (f, ctypes.c_int)
+            for f in ("m", "n", "nrows", "max_iter", "check_every", "settle", "next_try")
+        ),
+        *((f, _D) for f in ("H", "diag", "G", "hfin", "K")),
+        ("rows", _I),
+        *((f, _D) for f in ("lam", "g", "before", "gtd")),
+        *((f, ctypes.c_double) for f in ("tol", "infeas_tol", "omega", "time_limit")),
+        ("it", ctypes.c_int),
+        ("status", ctypes.c_int),
+        ("d2", ctypes.c_double),
+    ]
+
+
+class SolveKernel:
+    """One problem's compiled iteration: every array allocated and bound once, at setup.
+
+    Per solve the caller fills the buffers :attr:`K`, :attr:`hfin`, :attr:`lam`, :attr:`g` and
+    the first ``nrows`` entries of :attr:`rows` in place, then calls :meth:`run` — one C call
+    for all sweeps and infeasibility tests.
+    """
 
     def __init__(
         self,
         lib: ctypes.CDLL,
         H: np.ndarray,
-        K: np.ndarray,
         diag: np.ndarray,
-        rows: np.ndarray,
-        lam: np.ndarray,
-        g: np.ndarray,
+        G: np.ndarray,
+        *,
+        max_iter: int,
+        check_every: int,
+        tol: float,
+        infeas_tol: float,
+        omega: float,
     ) -> None:
-        self._fn = lib.mpc_casadi_hildreth_sweeps
+        self._fn = lib.mpc_casadi_hildreth_solve
+        m, n = G.shape
         self.H = np.ascontiguousarray(H, dtype=np.float64)
-        self.K = np.ascontiguousarray(K, dtype=np.float64)
         self.diag = np.ascontiguousarray(diag, dtype=np.float64)
-        self.rows = np.ascontiguousarray(rows, dtype=np.intc)
-        self.lam = np.ascontiguousarray(lam, dtype=np.float64)
-        self.g = np.ascontiguousarray(g, dtype=np.float64)
-        self._d2 = ctypes.c_double(0.0)
-        self._status = ctypes.c_int(0)
+        self.G = np.ascontiguousarray(G, dtype=np.float64)
+        self.K = np.zeros(m)
+        self.hfin = np.zeros(m)
+        self.lam = np.zeros(m)
+        self.g = np.zeros(m)
+        self.before = np.zeros(m)
+        self.gtd = np.zeros(max(n, 1))
+        self.rows = np.zeros(max(m, 1), dtype=np.intc)
+        ws = Workspace(m=m, n=n, max_iter=max_iter, check_every=check_every, tol=tol,
+                       infeas_tol=infeas_tol, omega=omega)
+        for name in ("H", "diag", "G", "hfin", "K", "lam", "g", "before", "gtd"):
+            setattr(ws, name, getattr(self, name).ctypes.data_as(_D))
+        ws.rows = self.rows.ctypes.data_as(_I)
+        self.ws = ws
+        self._ref = ctypes.c_void_p(ctypes.addressof(ws))
 
-    def run(self, n_sweeps: int, tol: float) -> tuple[int, int, float]:
-        """Run up to ``n_sweeps`` sweeps; return (sweeps done, status 0/1/2, last Σ(Δλ)²)."""
-        done = self._fn(
-            self.H.shape[0],
-            self.H.ctypes.data_as(_D),
-            self.K.ctypes.data_as(_D),
-            self.diag.ctypes.data_as(_D),
-            self.rows.ctypes.data_as(_I),
-            self.rows.shape[0],
-            self.lam.ctypes.data_as(_D),
-            self.g.ctypes.data_as(_D),
-            n_sweeps,
-            tol,
-            ctypes.byref(self._d2),
-            ctypes.byref(self._status),
-        )
-        return done, self._status.value, self._d2.value
+    def run(
+        self, nrows: int, start: int, settle: int, next_try: int, time_left: float
+    ) -> tuple[int, int, float]:
+        """Sweep on from sweep ``start``; return (total sweeps, status 0–5, last Σ(Δλ)²).
+
+        ``time_left``: seconds this call may take (0: no limit; status 5 when used up).
+        """
+        ws = self.ws
+        ws.time_limit = time_left
+        ws.nrows = nrows
+        ws.it = start
+        ws.settle = settle
+        ws.next_try = next_try
+        self._fn(self._ref)
+        return ws.it, ws.status, ws.d2

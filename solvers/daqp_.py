@@ -117,7 +117,7 @@ class DaqpBackend(QPBackend):
         n = p.n
         self._nbox = n if has_box(p) else 0
         self._mG, self._mA = p.m_ineq, p.m_eq
-        self._only_G = self._nbox == 0 and self._mA == 0
+        self._only_G = self._nbox == 0 and self._mA == 0 and self._mG > 0
         rows = [M for M in (p.G, p.A) if M is not None]
         A = np.vstack(rows) if rows else np.zeros((0, n))
         m = self._nbox + A.shape[0]

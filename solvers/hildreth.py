@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -11,7 +12,7 @@ from scipy.linalg.lapack import dpotrs
 
 from mpc_casadi.backend import QPBackend
 from mpc_casadi.errors import ValidationError
-from mpc_casadi.qp import QPSolution
+from mpc_casadi.qp import QPSolution, Residuals
 from mpc_casadi.status import SolverStatus
 from mpc_casadi.validation import one_of, positive_float, positive_int
 
@@ -48,6 +49,30 @@ class HildrethSettings:
     equalities
         How A x = b is handled: ``"pairs"`` (two opposite inequalities per row, y = λ⁺ − λ⁻) or
         ``"reject"`` (a :class:`~mpc_casadi.errors.ValidationError` at setup).
+    omega
+        Over-relaxation factor ω of the sweep, λᵢ ← max(0, λᵢ − ω(Kᵢ + gᵢ)/Hᵢᵢ), in (0, 2);
+        ω = 1 is the paper's Gauss–Seidel step (and bit-identical to it).
+    finish
+        Finish on the detected active set: once no multiplier has changed between zero and
+        positive for ``finish_after`` sweeps, solve H_AA λ_A = −K_A for the positive set A
+        exactly and stop if that point satisfies the KKT conditions (λ_A > 0 and every row
+        feasible to ``finish_tol``); otherwise keep sweeping and try again after twice as many
+        settled sweeps.
+    finish_after
+        Settled sweeps before a finishing attempt.
+    finish_tol
+        Relative primal tolerance of the finishing point's KKT test: (Hλ + K)ᵢ ≥
+        −finish_tol·(1 + ‖K‖∞) on every row in use.
+    time_limit
+        Time budget of one solve in seconds (0: none), checked after every sweep: when it is
+        used up the solve makes one last finishing attempt (with ``finish``) and otherwise
+        returns ``TIME_LIMIT`` (the controller then falls back to its shifted plan). Either cap
+        — this or ``max_iter`` — is reported per controller step in
+        :attr:`~mpc_casadi.controller.StepRecord.budget_overrun`. A time budget makes the
+        number of sweeps depend on the machine's load; leave it 0 where results must repeat.
+    pivot_tol
+        Setup refuses P whose smallest Cholesky pivot is ≤ pivot_tol·max|Pᵢⱼ| (singular to
+        working precision): every solve then returns ``INVALID_INPUT`` naming that pivot.
 
     """
 
@@ -58,6 +83,12 @@ class HildrethSettings:
     infeas_check_every: int = 10
     infeas_tol: float = 1e-6
     equalities: str = "pairs"
+    omega: float = 1.0
+    finish: bool = False
+    finish_after: int = 3
+    finish_tol: float = 1e-9
+    time_limit: float = 0.0
+    pivot_tol: float = 1e-12
 
     def __post_init__(self) -> None:
         positive_int(self.max_iter, "max_iter")
@@ -67,6 +98,13 @@ class HildrethSettings:
         positive_int(self.infeas_check_every, "infeas_check_every")
         positive_float(self.infeas_tol, "infeas_tol")
         one_of(self.equalities, "equalities", EQUALITY_MODES)
+        if not 0.0 < positive_float(self.omega, "omega") < 2.0:
+            raise ValidationError(f"omega must be in (0, 2), got {self.omega!r}")
+        check_bool(self.finish, "finish")
+        positive_int(self.finish_after, "finish_after")
+        positive_float(self.finish_tol, "finish_tol")
+        positive_float(self.time_limit, "time_limit", allow_zero=True)
+        positive_float(self.pivot_tol, "pivot_tol")
 
     @classmethod
     def paper(cls) -> HildrethSettings:
@@ -77,6 +115,11 @@ class HildrethSettings:
     def accurate(cls) -> HildrethSettings:
         """Return settings that reach 1e-6 residuals where the dual iteration allows it."""
         return cls()
+
+    @classmethod
+    def fast(cls) -> HildrethSettings:
+        """Return :meth:`accurate` plus finishing on the detected active set (exact answers)."""
+        return cls(finish=True)
 
 
 class HildrethBackend(QPBackend):
@@ -94,20 +137,29 @@ class HildrethBackend(QPBackend):
     implementation keeps g = Hλ and updates it only when a λ_i changes (identical iterates to the
     textbook row products, several times faster since most rows stay inactive).
 
-    Setup does the only factorisation (Cholesky of P; P must be positive definite, else every
-    solve returns ``INVALID_INPUT``). Statuses:
+    Setup does the only factorisation (Cholesky of P; P must be positive definite to working
+    precision — smallest pivot > ``pivot_tol``·max|P| — else every solve returns
+    ``INVALID_INPUT`` naming the pivot). With a C compiler the whole iteration (all sweeps, the
+    infeasibility tests, the settled-set detection) is one compiled call on buffers bound at
+    setup; without one the pure-Python loop gives the same numbers. Statuses:
 
     ============================================  =====================
     outcome                                       SolverStatus
     ============================================  =====================
     unconstrained optimum feasible (0 sweeps)     SOLVED
     Σ(Δλ)² < tol                                  SOLVED (then verified)
+    finished on the active set (``finish``)       SOLVED (then verified)
     iteration cap                                 MAX_ITER (iterate kept)
+    time budget used up (``time_limit``)          TIME_LIMIT (iterate in x)
     Farkas certificate found (see below)          PRIMAL_INFEASIBLE
     zero row with h_i < −feas_tol                 PRIMAL_INFEASIBLE
     P not positive definite                       INVALID_INPUT
     non-finite λ                                  NUMERICAL_ERROR
     ============================================  =====================
+
+    When no sweep was needed the answer is x_unc with λ = 0, whose residuals are known without
+    recomputation (primal max(0, −min K), dual 0 and gap 0 by construction of x_unc = −P⁻¹q);
+    they are passed in ``info["known_residuals"]`` so the toolkit's check does not redo them.
 
     Infeasibility rule: when the primal is infeasible the dual is unbounded below and λ grows
     linearly along a direction d ≥ 0 with Ḡᵀd = 0 and h̄ᵀd < 0. Every ``infeas_check_every``
@@ -140,13 +192,13 @@ class HildrethBackend(QPBackend):
             blocks += [p.A, -p.A]
         self._G = np.vstack(blocks) if blocks else np.zeros((0, n))
         self._setup_error = ""
+        self._kernel = None
         try:
             chol = cho_factor(p.P, lower=True)
         except LinAlgError:
-            self._setup_error = (
-                "P is not positive definite: Hildreth's procedure needs a strictly convex QP "
-                f"(smallest eigenvalue {p.min_eigenvalue():.3g})"
-            )
+            chol = None
+        self._setup_error = _singularity(p.P, chol, self.settings.pivot_tol)
+        if self._setup_error:
             return
         self._chol = np.asfortranarray(chol[0])
         self._PinvGt = cho_solve(chol, self._G.T)
@@ -158,6 +210,20 @@ class HildrethBackend(QPBackend):
         self._zero_row = row_norm <= 1e-14 * max(scale, 1e-300)
         self._any_zero_row = bool(np.any(self._zero_row))
         self._only_G = p.G is not None and p.lb is None and p.ub is None and p.A is None
+        self._make_kernel()
+
+    def _make_kernel(self) -> None:
+        """Bind the compiled iteration's buffers once (None: use the pure-Python loop)."""
+        lib = _hildreth_kernel.load() if self.use_kernel else None
+        self._kernel_flag = self.use_kernel
+        if lib is None or not self._G.shape[0]:
+            self._kernel = None
+            return
+        s = self.settings
+        self._kernel = _hildreth_kernel.SolveKernel(
+            lib, self._H, np.asarray(self._diag), self._G, max_iter=s.max_iter,
+            check_every=s.infeas_check_every, tol=s.tol, infeas_tol=s.infeas_tol, omega=s.omega,
+        )
 
     def _update(self, changed: dict[str, np.ndarray]) -> None:
         del changed  # everything vector-dependent is computed per solve
@@ -206,6 +272,16 @@ class HildrethBackend(QPBackend):
             info={"lambda": lam},
         )
 
+    def _unconstrained(self, x_unc: np.ndarray, K: np.ndarray, m: int) -> QPSolution:
+        """The 0-sweep answer x_unc, λ = 0, with its residuals known (see the class notes)."""
+        sol = self._solution(
+            x_unc, np.zeros(m), SolverStatus.SOLVED, "unconstrained optimum is feasible", 0
+        )
+        primal = max(0.0, -float(K.min())) if m else 0.0
+        objective = 0.5 * float(self.problem.q @ x_unc)
+        sol.info["known_residuals"] = Residuals(primal, 0.0, 0.0, objective=objective)
+        return sol
+
     def _solve(self) -> QPSolution:
         s = self.settings
         p = self.problem
@@ -225,9 +301,7 @@ class HildrethBackend(QPBackend):
         K = hbar - self._G @ x_unc
         if not self._any_zero_row and m and np.isfinite(hbar).all() and K.min() >= -s.feas_tol:
             # the common case, decided with three vector operations
-            return self._solution(
-                x_unc, np.zeros(m), SolverStatus.SOLVED, "unconstrained optimum is feasible", 0
-            )
+            return self._unconstrained(x_unc, K, m)
         finite = np.isfinite(hbar)
         bad_zero = self._zero_row & finite & (hbar < -s.feas_tol)
         if np.any(bad_zero):
@@ -241,15 +315,11 @@ class HildrethBackend(QPBackend):
             )
         use = finite & ~self._zero_row
         if not np.any(use) or np.all(K[use] >= -s.feas_tol):
-            return self._solution(
-                x_unc, np.zeros(m), SolverStatus.SOLVED, "unconstrained optimum is feasible", 0
-            )
-        rows = np.flatnonzero(use).tolist()
-        lam = [0.0] * m
+            return self._unconstrained(x_unc, np.where(use, K, np.inf), m)
+        lam0 = None
         if s.warm_start and self._warm is not None:
-            lam = np.where(use, self._warm["lam"], 0.0).tolist()
-        lam, iters, status, native = self._sweeps(K, lam, rows, hbar)
-        lam_arr = np.asarray(lam)
+            lam0 = np.where(use, self._warm["lam"], 0.0)
+        lam_arr, iters, status, native = self._iterate(K, lam0, use, hbar)
         if not np.all(np.isfinite(lam_arr)):
             return self._solution(
                 np.full(p.n, np.nan),
@@ -263,103 +333,121 @@ class HildrethBackend(QPBackend):
             self._warm = {"lam": lam_arr}
         return self._solution(x, lam_arr, status, native, iters)
 
-    def _sweeps(
-        self, K: np.ndarray, lam: list[float], rows: list[int], hbar: np.ndarray
-    ) -> tuple[list[float], int, SolverStatus, str]:
-        """Run Gauss–Seidel sweeps; return (λ, sweeps, status, native status).
+    def _iterate(
+        self, K: np.ndarray, lam0: np.ndarray | None, use: np.ndarray, hbar: np.ndarray
+    ) -> tuple[np.ndarray, int, SolverStatus, str]:
+        """Sweep (compiled or Python), finishing on settled active sets; return (λ, sweeps, …).
 
-        Uses the compiled sweep of :mod:`._hildreth_kernel` when it is available (the same
-        operations in the same order, so the same numbers), else the pure-Python loop.
+        The compiled iteration of :mod:`._hildreth_kernel` does the same operations in the same
+        order as :meth:`_run_python`, so both give the same numbers.
         """
-        lib = _hildreth_kernel.load() if self.use_kernel else None
-        if lib is None:
-            return self._sweeps_python(K, lam, rows, hbar)
         s = self.settings
-        lam_a = np.asarray(lam, dtype=float)
-        g = self._H @ lam_a if any(lam) else np.zeros(len(lam))
-        kern = _hildreth_kernel.SweepKernel(
-            lib, self._H, K, np.asarray(self._diag), np.asarray(rows), lam_a, g
-        )
-        check, tol, max_iter = s.infeas_check_every, s.tol, s.max_iter
+        m = self._G.shape[0]
+        if self._kernel_flag != self.use_kernel:  # the class-wide switch changed (tests)
+            self._make_kernel()
+        rows = np.flatnonzero(use)
+        kern = self._kernel
+        if kern is not None:
+            np.copyto(kern.K, K)
+            np.copyto(kern.hfin, np.where(np.isfinite(hbar), hbar, 0.0))
+            kern.rows[: rows.shape[0]] = rows
+            if lam0 is not None and lam0.any():
+                np.copyto(kern.lam, lam0)
+                np.copyto(kern.g, self._H @ lam0)
+            else:
+                kern.lam.fill(0.0)
+                kern.g.fill(0.0)
+            nrows = rows.shape[0]
+
+            def run(start: int, settle: int, next_try: int, left: float) -> tuple[int, int, float]:
+                return kern.run(nrows, start, settle, next_try, left)
+
+            def current() -> np.ndarray:
+                return kern.lam
+        else:
+            state = _PythonState(self, K, lam0, rows.tolist(), hbar, m)
+            run, current = state.run, state.current
+        settle = s.finish_after if s.finish else 0
+        next_try = 2 * settle
         it = 0
-        while it < max_iter:
-            test_at = min((it // check + 1) * check, max_iter)
-            if test_at - 1 > it:
-                done, st, d2 = kern.run(test_at - 1 - it, tol)
-                it += done
-                if st:
-                    return self._sweep_end(kern.lam, it, st, d2, tol)
-            before = kern.lam.copy()
-            done, st, d2 = kern.run(1, tol)
-            it += done
-            if st:
-                return self._sweep_end(kern.lam, it, st, d2, tol)
-            if self._is_certificate(kern.lam - before, hbar):
-                return (
-                    kern.lam.tolist(),
-                    it,
-                    SolverStatus.PRIMAL_INFEASIBLE,
-                    "dual increment is a Farkas certificate (multipliers grow without bound)",
-                )
-        return (
-            kern.lam.tolist(),
-            max_iter,
-            SolverStatus.MAX_ITER,
-            f"max_iter={max_iter} sweeps reached",
-        )
-
-    @staticmethod
-    def _sweep_end(
-        lam: np.ndarray, it: int, status: int, d2: float, tol: float
-    ) -> tuple[list[float], int, SolverStatus, str]:
-        if status == 1:
-            return (
-                lam.tolist(),
-                it,
-                SolverStatus.SOLVED,
-                f"converged: sum(dlambda^2)={d2:.3g} < {tol:g}",
-            )
-        return lam.tolist(), it, SolverStatus.NUMERICAL_ERROR, "multipliers became non-finite"
-
-    def _sweeps_python(
-        self, K: np.ndarray, lam: list[float], rows: list[int], hbar: np.ndarray
-    ) -> tuple[list[float], int, SolverStatus, str]:
-        """The sweeps in pure Python (the reference the compiled kernel reproduces)."""
-        s = self.settings
-        H = self._H_rows
-        Kl = K.tolist()
-        g = (self._H @ np.asarray(lam)).tolist() if any(lam) else [0.0] * len(lam)
-        diag = self._diag
-        check = s.infeas_check_every
         tol = s.tol
-        before = lam
-        for it in range(1, s.max_iter + 1):
-            testing = it % check == 0 or it == s.max_iter
-            if testing:
-                before = lam.copy()
-            d2 = 0.0
-            for i in rows:
-                li = lam[i]
-                new = li - (Kl[i] + g[i]) / diag[i]
-                if new < 0.0:
-                    new = 0.0
-                d = new - li
-                if d != 0.0:
-                    lam[i] = new
-                    d2 += d * d
-                    g = [gj + d * hij for gj, hij in zip(g, H[i], strict=True)]
-            if d2 < tol:
-                return lam, it, SolverStatus.SOLVED, f"converged: sum(dlambda^2)={d2:.3g} < {tol:g}"
-            if d2 != d2 or d2 == float("inf"):
-                return lam, it, SolverStatus.NUMERICAL_ERROR, "multipliers became non-finite"
-            if testing and self._is_certificate(np.asarray(lam) - np.asarray(before), hbar):
-                return (
-                    lam,
-                    it,
-                    SolverStatus.PRIMAL_INFEASIBLE,
-                    "dual increment is a Farkas certificate (multipliers grow without bound)",
+        deadline = time.perf_counter() + s.time_limit if s.time_limit > 0 else 0.0
+        while True:
+            left = max(deadline - time.perf_counter(), 1e-9) if deadline else 0.0
+            it, st, d2 = run(it, settle, next_try, left)
+            if st not in (4, 5):
+                break
+            lam_fin = self._finish(K, current(), use) if s.finish else None
+            if lam_fin is not None:
+                n_act = int(np.count_nonzero(lam_fin))
+                return lam_fin, it, SolverStatus.SOLVED, (
+                    f"finished on the active set ({n_act} rows) after {it} sweeps"
                 )
-        return lam, s.max_iter, SolverStatus.MAX_ITER, f"max_iter={s.max_iter} sweeps reached"
+            if st == 5:
+                return current().copy(), it, SolverStatus.TIME_LIMIT, (
+                    f"time budget {s.time_limit:g} s used up after {it} sweeps"
+                )
+            settle, next_try = 2 * settle, 2 * it
+        lam = current().copy()
+        if st == 1:
+            return lam, it, SolverStatus.SOLVED, f"converged: sum(dlambda^2)={d2:.3g} < {tol:g}"
+        if st == 2:
+            return lam, it, SolverStatus.NUMERICAL_ERROR, "multipliers became non-finite"
+        if st == 3:
+            return (
+                lam,
+                it,
+                SolverStatus.PRIMAL_INFEASIBLE,
+                "dual increment is a Farkas certificate (multipliers grow without bound)",
+            )
+        return lam, it, SolverStatus.MAX_ITER, f"max_iter={s.max_iter} sweeps reached"
+
+    def _finish(self, K: np.ndarray, lam: np.ndarray, use: np.ndarray) -> np.ndarray | None:
+        """Exact multipliers on the set detected in ``lam`` if they satisfy KKT, else None.
+
+        The set starts as the positive multipliers, largest first, that are linearly
+        independent (a row is skipped when its Cholesky pivot in H_AA falls below 1e-10·H_ii);
+        then at most 4n + 4 repairs: drop the most negative exact multiplier, or add the most
+        violated row. The answer is accepted only when λ_A > 0 and every row in use is
+        feasible to ``finish_tol``.
+        """
+        n = self.problem.n
+        H = self._H
+        cand = np.flatnonzero(lam > 0.0)
+        cand = cand[np.argsort(-lam[cand], kind="stable")]
+        act: list[int] = []
+        for i in cand.tolist():
+            if len(act) >= n:
+                break
+            if _independent(H, act, i):
+                act.append(i)
+        if not act:
+            return None
+        tol = self.settings.finish_tol * (1.0 + float(np.abs(K[use]).max()))
+        rows_in_use = np.flatnonzero(use)
+        for _ in range(4 * n + 4):
+            idx = np.asarray(act)
+            try:
+                fac = cho_factor(H[np.ix_(idx, idx)], lower=True, check_finite=False)
+            except LinAlgError:
+                return None
+            lam_a = cho_solve(fac, -K[idx], check_finite=False)
+            if not np.all(lam_a > 0.0):
+                del act[int(np.argmin(lam_a))]
+                if not act:
+                    return None
+                continue
+            slack = H[rows_in_use][:, idx] @ lam_a + K[rows_in_use]  # −(Ḡx − h̄) ≥ 0 wanted
+            worst = int(np.argmin(slack))
+            if slack[worst] >= -tol:
+                out = np.zeros_like(lam)
+                out[idx] = lam_a
+                return out
+            i = int(rows_in_use[worst])
+            if len(act) >= n or i in act or not _independent(H, act, i):
+                return None
+            act.append(i)
+        return None
 
     def _is_certificate(self, delta: np.ndarray, hbar: np.ndarray) -> bool:
         d = np.maximum(delta, 0.0)
@@ -369,3 +457,120 @@ class HildrethBackend(QPBackend):
         eps = self.settings.infeas_tol
         h_fin = np.where(np.isfinite(hbar), hbar, 0.0)
         return bool(np.max(np.abs(self._G.T @ d)) <= eps * size and float(h_fin @ d) < -eps * size)
+
+
+class _PythonState:
+    """The pure-Python iteration (the reference the compiled kernel reproduces)."""
+
+    def __init__(
+        self,
+        backend: HildrethBackend,
+        K: np.ndarray,
+        lam0: np.ndarray | None,
+        rows: list[int],
+        hbar: np.ndarray,
+        m: int,
+    ) -> None:
+        self.b = backend
+        self.K = K.tolist()
+        self.rows = rows
+        self.hbar = hbar
+        self.lam = lam0.tolist() if lam0 is not None else [0.0] * m
+        self.g = (
+            (backend._H @ np.asarray(self.lam)).tolist() if any(self.lam) else [0.0] * m
+        )
+
+    def current(self) -> np.ndarray:
+        return np.asarray(self.lam)
+
+    def run(
+        self, start: int, settle: int, next_try: int, time_left: float
+    ) -> tuple[int, int, float]:
+        """Sweep on from sweep ``start``; (sweeps, status, Σ(Δλ)²) with the kernel's codes."""
+        t0 = time.perf_counter()
+        b = self.b
+        s = b.settings
+        H, diag, Kl, rows = b._H_rows, b._diag, self.K, self.rows
+        lam, g = self.lam, self.g
+        check, tol, omega = s.infeas_check_every, s.tol, s.omega
+        before = lam
+        steady = 0
+        d2 = 0.0
+        for it in range(start + 1, s.max_iter + 1):
+            testing = it % check == 0 or it == s.max_iter
+            if testing:
+                before = lam.copy()
+            d2 = 0.0
+            crossed = False
+            for i in rows:
+                li = lam[i]
+                step = (Kl[i] + g[i]) / diag[i]
+                if omega != 1.0:
+                    step = omega * step
+                new = li - step
+                if new < 0.0:
+                    new = 0.0
+                d = new - li
+                if d != 0.0:
+                    crossed = crossed or ((li > 0.0) != (new > 0.0))
+                    lam[i] = new
+                    d2 += d * d
+                    g = [gj + d * hij for gj, hij in zip(g, H[i], strict=True)]
+            self.g = g
+            if d2 < tol:
+                return it, 1, d2
+            if d2 != d2 or d2 == float("inf"):
+                return it, 2, d2
+            if testing and b._is_certificate(np.asarray(lam) - np.asarray(before), self.hbar):
+                return it, 3, d2
+            steady = 0 if crossed else steady + 1
+            if settle > 0 and (steady >= settle or it >= next_try):
+                return it, 4, d2
+            if time_left > 0 and it < s.max_iter and time.perf_counter() - t0 >= time_left:
+                return it, 5, d2
+        return max(start, s.max_iter), 0, d2
+
+
+def _independent(H: np.ndarray, act: list[int], i: int) -> bool:
+    """Whether row i of the dual Hessian is independent of the rows ``act`` (pivot test)."""
+    if not act:
+        return bool(H[i, i] > 0.0)
+    idx = np.asarray(act)
+    try:
+        c = np.linalg.solve(H[np.ix_(idx, idx)], H[idx, i])
+    except np.linalg.LinAlgError:
+        return False
+    pivot = H[i, i] - float(H[i, idx] @ c)
+    return bool(pivot > 1e-10 * H[i, i])
+
+
+def _cholesky_pivots(P: np.ndarray) -> np.ndarray:
+    """Pivots of the Cholesky (LDLᵀ without pivoting) of P, up to the first one ≤ 0."""
+    A = np.array(P, dtype=float)
+    out = []
+    for k in range(A.shape[0]):
+        d = float(A[k, k])
+        out.append(d)
+        if not d > 0.0:
+            break
+        col = A[k + 1 :, k]
+        A[k + 1 :, k + 1 :] -= np.outer(col, col) / d
+    return np.asarray(out)
+
+
+def _singularity(P: np.ndarray, chol: tuple | None, pivot_tol: float) -> str:
+    """Empty if P is positive definite to working precision, else the refusal message."""
+    n = P.shape[0]
+    if not n:
+        return ""
+    pivots = _cholesky_pivots(P) if chol is None else np.diag(chol[0]) ** 2
+    k = int(np.argmin(pivots))
+    scale = float(np.abs(P).max())
+    limit = pivot_tol * scale
+    if chol is not None and pivots[k] > limit:
+        return ""
+    return (
+        f"P is singular to working precision: smallest Cholesky pivot {pivots[k]:.3g} "
+        f"(row {k}) ≤ pivot_tol·max|P| = {limit:.3g}; Hildreth's procedure needs a strictly "
+        "convex QP"
+    )
