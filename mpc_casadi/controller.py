@@ -423,3 +423,21 @@ class MPCController:
             return self._plan, "shifted_plan"
         self._plan, self._plan_moves = None, 0
         return np.zeros(self.formulation.settings.Nc * nu), "hold"
+
+    # -- compiled run time ----------------------------------------------------------------------
+    def compile(self, **kwargs: Any) -> Any:
+        """Return this controller as generated C code behind the same ``make_step``, log, counters.
+
+        A thin entry point to :class:`mpc_casadi.codegen.runtime.CompiledRuntime` (keyword
+        arguments are passed on: ``record``, ``work_dir``, ``cc``); needs a C compiler, the
+        condensed formulation and the Hildreth backend with the paper's sweep.
+
+        Raises
+        ------
+        CodegenError
+            When the controller uses a feature the generated step lacks, or the build fails.
+
+        """
+        from .codegen.runtime import CompiledRuntime
+
+        return CompiledRuntime(self, **kwargs)

@@ -297,6 +297,16 @@ def _export_hildreth(spec: _Spec) -> None:
     s = backend.settings
     p = backend.problem
     cond = _condensed(c)
+    extras = {
+        k: getattr(s, k)
+        for k, plain in (("omega", 1.0), ("finish", False), ("time_limit", 0.0))
+        if getattr(s, k, plain) != plain
+    }
+    if extras:
+        raise CodegenError(
+            f"the generated Hildreth step runs the paper's sweep only; unsupported settings "
+            f"{extras} (use omega=1.0, finish=False, time_limit=0.0)"
+        )
     G = np.zeros((0, p.n)) if p.G is None else p.G
     try:
         chol = scipy.linalg.cho_factor(p.P, lower=True)

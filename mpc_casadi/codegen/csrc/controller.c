@@ -261,6 +261,9 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         r_use = ws->r_last;
     }
     observer_correct(ws, y_ok ? y : 0);
+    for (i = 0; i < NX; ++i) {
+        ws->x_step[i] = ws->x_hat[i];
+    }
     for (i = 0; i < NU; ++i) {
         ws->u_prev[i] = ws->u[i];
     }
@@ -358,4 +361,29 @@ int MPCG(source)(const MPCG(workspace)* ws)
 const mpcg_real* MPCG(state_estimate)(const MPCG(workspace)* ws)
 {
     return ws ? ws->x_hat : 0;
+}
+
+const mpcg_real* MPCG(step_estimate)(const MPCG(workspace)* ws)
+{
+    return ws ? ws->x_step : 0;
+}
+
+const mpcg_real* MPCG(planned_moves)(const MPCG(workspace)* ws)
+{
+    return ws ? ws->du_plan : 0;
+}
+
+const mpcg_real* MPCG(residual)(const MPCG(workspace)* ws)
+{
+    return ws ? &ws->primal_residual : 0;
+}
+
+const int* MPCG(step_info)(const MPCG(workspace)* ws)
+{
+    return ws ? &ws->status : 0;
+}
+
+const long* MPCG(counts)(const MPCG(workspace)* ws)
+{
+    return ws ? &ws->steps : 0;
 }

@@ -1,0 +1,237 @@
+"""The generated C step run behind ``make_step``, with the Python controller's log and counters."""
+
+from __future__ import annotations
+
+import ctypes
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_casadi.controller import (
+    DEFAULT_LOG_SIZE,
+    STEP_SOURCES,
+    MPCController,
+    StepCounters,
+    StepRecord,
+)
+from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.status import SolverStatus
+
+from .build import build_shared
+from .compiled import CompiledController
+from .generator import generate
+
+_STATUSES = list(SolverStatus)
+_BUDGET = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
+#: Return codes of ``<prefix>_step`` (api.h.in).
+_FLAG_INVALID_MEASUREMENT, _FLAG_INVALID_SETPOINT, _ERR_INVALID_INPUT = 1, 2, -2
+
+
+class CompiledRuntime:
+    """An :class:`~mpc_casadi.controller.MPCController` whose step runs as generated C code.
+
+    Built by :meth:`MPCController.compile`: the controller is generated (Hildreth variant,
+    double precision), compiled into a shared library in a temporary folder, and loaded once.
+    :meth:`make_step` then copies ``y`` and ``r`` into buffers bound at build time, makes one C
+    call, and keeps the same :attr:`log` (:class:`StepRecord`) and :attr:`counters`
+    (:class:`StepCounters`) as the Python controller; the numbers agree with the Python step to
+    rounding (the same operations in the same order). ``solve_time`` in a record is the time of
+    the whole C step (the C code does not time its QP separately).
+
+    Parameters
+    ----------
+    controller
+        The controller to compile (its formulation, backend settings, observer, fallback).
+    record
+        As for :class:`MPCController` (default: the controller's log size).
+    work_dir
+        Where the bundle and library are built (default: a temporary folder removed with this
+        object).
+    cc
+        Host C compiler.
+
+    Raises
+    ------
+    CodegenError
+        When the controller uses a feature the generated step lacks (another backend, the
+        sparse formulation, Hildreth settings beyond the paper's sweep, …) or the build fails.
+
+    """
+
+    def __init__(
+        self,
+        controller: MPCController,
+        *,
+        record: bool | int | None = None,
+        work_dir: str | Path | None = None,
+        cc: str = "gcc",
+    ) -> None:
+        if not isinstance(controller, MPCController):
+            raise ValidationError(
+                f"controller must be an MPCController, got {type(controller).__name__}"
+            )
+        self._tmp = None
+        if work_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="mpc_casadi_runtime_")
+            work_dir = self._tmp.name
+        work = Path(work_dir)
+        self.result = generate(controller, work / "bundle", prefix="mpcrt", precision="double")
+        lib = build_shared(self.result, cc=cc)
+        self.compiled = CompiledController(self.result, lib)
+        self.controller = controller
+        self.nu, self.ny, self.nx = controller.nu, controller.ny, self.compiled.nx
+        self._raise = controller.fallback.on_invalid_input == "raise"
+        self._bind()
+        if record is None:
+            self._log_size = controller._log_size
+        elif isinstance(record, bool):
+            self._log_size = DEFAULT_LOG_SIZE if record else 0
+        else:
+            from mpc_casadi.validation import positive_int
+
+            self._log_size = positive_int(record, "record")
+        self.record = self._log_size > 0
+        self.reset()
+
+    def _bind(self) -> None:
+        """Pointers and numpy views of the C workspace, fixed for the object's lifetime."""
+        c = self.compiled
+        lib, p, ws = c._lib, self.result.prefix, ctypes.byref(c._ws)
+        dbl = ctypes.POINTER(ctypes.c_double)
+
+        def view(name: str, ctype: Any, size: int) -> np.ndarray:
+            fn = getattr(lib, f"{p}_{name}")
+            fn.argtypes = [ctypes.c_void_p]
+            fn.restype = ctypes.POINTER(ctype)
+            return np.ctypeslib.as_array(fn(ws), shape=(size,))
+
+        try:
+            self._x_step = view("step_estimate", ctypes.c_double, self.nx)
+            self._plan = view("planned_moves", ctypes.c_double, self.nu)
+            self._residual = view("residual", ctypes.c_double, 1)
+            self._info = view("step_info", ctypes.c_int, 3)
+            self._counts = view("counts", ctypes.c_long, 7)
+        except AttributeError as exc:
+            raise CodegenError(f"the compiled bundle lacks an accessor: {exc}") from exc
+        self._y = np.zeros(self.ny)
+        self._r = np.zeros(self.ny)
+        self._u_out = np.zeros(self.nu)
+        step = getattr(lib, f"{p}_step")
+        step.argtypes = [ctypes.c_void_p, dbl, dbl, dbl]
+        step.restype = ctypes.c_int
+        self._step = step
+        self._args = (
+            ctypes.c_void_p(ctypes.addressof(c._ws)),
+            self._y.ctypes.data_as(dbl),
+            self._r.ctypes.data_as(dbl),
+            self._u_out.ctypes.data_as(dbl),
+        )
+
+    # -- the MPCController interface ------------------------------------------------------------
+    @property
+    def u(self) -> np.ndarray:
+        """The input applied at the last step."""
+        return self._u.copy()
+
+    @property
+    def initial_input(self) -> np.ndarray:
+        """The input the controller starts from (and returns to on :meth:`reset`)."""
+        return self.controller.initial_input
+
+    def reset(self, u0: Any = None, x_hat: Any = None) -> None:
+        """Restart: input back to the initial one; observer, plan, log and counters cleared.
+
+        Raises
+        ------
+        CodegenError
+            For ``u0`` or ``x_hat``: the generated reset restarts from the generated values only.
+
+        """
+        if u0 is not None or x_hat is not None:
+            raise CodegenError(
+                "the compiled step resets to its generated initial input and an uninitialised "
+                "observer only; reset(u0=..., x_hat=...) needs the Python controller"
+            )
+        self.compiled.reset()
+        self._u = self.controller.initial_input
+        self.log: list[StepRecord] = []
+        self.counters = StepCounters()
+        self.last_error = ""
+
+    def _load(self, value: Any, name: str, buf: np.ndarray) -> None:
+        if isinstance(value, np.ndarray) and value.shape == buf.shape:
+            np.copyto(buf, value, casting="same_kind")
+            return
+        try:
+            arr = np.asarray(value, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise DimensionError(f"{name} must be a vector of length {self.ny}: {exc}") from exc
+        if arr.shape[0] != self.ny:
+            raise DimensionError(f"{name} must be a vector of length {self.ny}, got {arr.shape}")
+        buf[:] = arr
+
+    def make_step(self, y: Any, r: Any) -> np.ndarray:
+        """One control step in C: measured outputs ``y`` and set-point ``r`` in, input out.
+
+        Raises
+        ------
+        DimensionError
+            When ``y`` or ``r`` has the wrong length.
+        ValidationError
+            For NaN/inf input with ``on_invalid_input="raise"`` (nothing changes).
+
+        """
+        t0 = time.perf_counter()
+        self._load(y, "y", self._y)
+        self._load(r, "r", self._r)
+        t1 = time.perf_counter()
+        rc = self._step(*self._args)
+        t2 = time.perf_counter()
+        if rc < 0:
+            if rc == _ERR_INVALID_INPUT:
+                raise ValidationError(
+                    f"y or r contains NaN or infinite entries: y={self._y.tolist()}, "
+                    f"r={self._r.tolist()}"
+                )
+            raise CodegenError(f"{self.result.prefix}_step returned error code {rc}")
+        u_prev = self._u
+        u = self._u_out.copy()
+        self._u = u
+        st_code, iters, src_code = self._info.tolist()
+        status = _STATUSES[st_code]
+        source = STEP_SOURCES[src_code]
+        c = self.counters
+        setattr(c, source, getattr(c, source) + 1)
+        c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
+        y_ok = not rc & _FLAG_INVALID_MEASUREMENT
+        r_ok = not rc & _FLAG_INVALID_SETPOINT
+        if not y_ok:
+            c.invalid_measurement += 1
+        if not r_ok:
+            c.invalid_setpoint += 1
+        c.reacquired = int(self._counts[6])
+        if self.record:
+            solved = status is not SolverStatus.INVALID_INPUT or iters > 0
+            self.log.append(
+                StepRecord(
+                    u=u.copy(),
+                    du_applied=u - u_prev,
+                    du_solver=self._plan.copy(),
+                    x_hat=self._x_step.copy(),
+                    status=status,
+                    iterations=iters,
+                    source=source,
+                    solve_time=t2 - t1,
+                    step_time=time.perf_counter() - t0,
+                    primal_residual=float(self._residual[0]) if solved else float("nan"),
+                    measurement_ok=y_ok,
+                    setpoint_ok=r_ok,
+                    budget_overrun=status in _BUDGET,
+                )
+            )
+            if len(self.log) > 2 * self._log_size:
+                del self.log[: -self._log_size]
+        return u.copy()

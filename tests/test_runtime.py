@@ -1,0 +1,84 @@
+"""MPCController.compile(): the generated C step behind make_step equals the Python step."""
+
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from mpc_casadi.codegen.runtime import CompiledRuntime
+from mpc_casadi.codegen.verify import record
+from mpc_casadi.controller import FallbackSettings
+from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
+from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE
+from mpc_casadi.solvers.hildreth import HildrethSettings
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+
+@pytest.fixture(scope="module")
+def constrained():
+    """The all-move-constrained Delphin2 controller on the stress trace, and its compiled twin."""
+    ctrl = delphin2_controller(AGGRESSIVE)
+    trace = record(ctrl, 300, "stress")
+    return ctrl, list(ctrl.log), ctrl.counters, trace, ctrl.compile()
+
+
+def test_closed_loop_equals_python(constrained):
+    _, py_log, py_counters, trace, rt = constrained
+    assert isinstance(rt, CompiledRuntime)
+    rt.reset()
+    u = np.array([rt.make_step(y, r) for y, r in zip(trace.y, trace.r, strict=True)])
+    np.testing.assert_allclose(u, trace.u, atol=1e-12, rtol=0)
+    assert rt.counters == py_counters
+    assert len(rt.log) == len(py_log) == 300
+    for a, b in zip(rt.log, py_log, strict=True):
+        assert (a.status, a.source, a.iterations) == (b.status, b.source, b.iterations)
+        assert (a.measurement_ok, a.setpoint_ok, a.budget_overrun) == (
+            b.measurement_ok, b.setpoint_ok, b.budget_overrun
+        )
+        for f in ("u", "du_applied", "du_solver", "x_hat"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-12, rtol=0)
+        if np.isnan(b.primal_residual):
+            assert np.isnan(a.primal_residual)
+        else:
+            assert a.primal_residual == pytest.approx(b.primal_residual, abs=1e-12)
+    # the trace must exercise constraints, iteration caps and invalid inputs
+    assert py_counters.invalid_measurement > 0 and py_counters.invalid_setpoint > 0
+    assert sum(r.iterations > 1 for r in py_log) > 50
+    assert any(r.budget_overrun for r in py_log)
+
+
+def test_reset_and_signal_checks(constrained):
+    _, _, _, trace, rt = constrained
+    rt.reset()
+    first = rt.make_step(trace.y[0], trace.r[0])
+    rt.make_step(trace.y[1], trace.r[1])
+    rt.reset()
+    np.testing.assert_array_equal(rt.make_step(trace.y[0], trace.r[0]), first)
+    assert len(rt.log) == 1 and rt.counters.qp + rt.counters.hold == 1
+    with pytest.raises(DimensionError, match="length 2"):
+        rt.make_step([1.0, 2.0, 3.0], [0.0, 0.0])
+    with pytest.raises(CodegenError, match="reset"):
+        rt.reset(u0=[1.0, 1.0])
+
+
+def test_unsupported_features_raise_typed_errors():
+    with pytest.raises(CodegenError, match="backend='hildreth'"):
+        delphin2_controller(replace(PAPER_FIG2, backend="daqp")).compile()
+    with pytest.raises(CodegenError, match="finish"):
+        delphin2_controller(PAPER_FIG2, backend_settings=HildrethSettings.fast()).compile()
+    with pytest.raises(CodegenError, match="omega"):
+        delphin2_controller(PAPER_FIG2, backend_settings=HildrethSettings(omega=1.5)).compile()
+
+
+def test_invalid_input_raise_policy():
+    ctrl = delphin2_controller(
+        PAPER_FIG2, fallback=FallbackSettings(on_invalid_input="raise")
+    )
+    rt = ctrl.compile(record=False)
+    rt.make_step([0.0, 0.0], [1.0, 0.0])
+    with pytest.raises(ValidationError, match="NaN"):
+        rt.make_step([np.nan, 0.0], [1.0, 0.0])
+    assert rt.log == [] and rt.counters.qp + rt.counters.hold == 1
