@@ -111,6 +111,33 @@ def _codegen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from mpc_casadi.errors import MpcCasadiError
+    from mpc_casadi.studies import Study, run_study
+
+    try:
+        study = Study.from_toml(args.study)
+        out = args.out if args.out is not None else Path("results") / "studies" / study.name
+        result = run_study(
+            study,
+            out,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            progress=not args.no_progress,
+            resume=not args.no_resume,
+        )
+    except MpcCasadiError as exc:
+        print(f"mpc-casadi sweep: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. no scheduler at the given address
+        print(f"mpc-casadi sweep: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
+    print(result.summary())
+    for name, path in result.files.items():
+        print(f"wrote {name:7s} {path}")
+    return 0
+
+
 def _add_out(p: argparse.ArgumentParser, default: str, what: str = "output folder") -> None:
     p.add_argument("--out", type=Path, default=Path(default), help=f"{what} (default: %(default)s)")
 
@@ -165,6 +192,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="compile the bundle with its Makefile and run the example",
     )
     p.set_defaults(func=_codegen)
+    p = sub.add_parser("sweep", help="run a parameter study (STUDY.toml) on Dask, to Parquet")
+    p.add_argument("study", type=Path, help="study file (TOML)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: results/studies/NAME)"
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        help="serial, threads, processes, local (default: a LocalCluster on all cores) or "
+        "tcp://HOST:PORT (default from $DASK_SCHEDULER_ADDRESS)",
+    )
+    p.add_argument("--workers", type=int, default=None, help="local workers (default: cores)")
+    p.add_argument("--no-resume", action="store_true", help="discard rows already written")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_sweep)
     return parser
 
 

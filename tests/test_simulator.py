@@ -131,7 +131,7 @@ def test_discrete_linear_plant_noise_offset_and_seed():
         x = d.A @ x + d.B @ np.array([1.0])
     np.testing.assert_allclose(quiet.x, x, atol=1e-12)
     assert yq[-1][0] == pytest.approx(x[0] + 0.2)
-    with pytest.raises(ValidationError, match="dt=0.05"):
+    with pytest.raises(ValidationError, match=r"dt=0\.05"):
         Simulator(d, 0.1, [0.0, 0.0])
 
 

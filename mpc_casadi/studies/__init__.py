@@ -1,0 +1,11 @@
+"""Parameter studies at scale: sweep tunings, plants, noise and scenarios on Dask, to Parquet.
+
+Entry points: :class:`Study` (what to sweep, from keyword arguments or a TOML file),
+:func:`run_study` (run it serially, on Dask's local schedulers, a ``LocalCluster`` or a remote
+cluster; rows streamed to Parquet, resumable), and the command ``mpc-casadi sweep STUDY.toml``.
+"""
+
+from .spec import Distribution, Scenario, Study, StudySpecError
+from .study_run import StudyResult, run_study
+
+__all__ = ["Distribution", "Scenario", "Study", "StudyResult", "StudySpecError", "run_study"]

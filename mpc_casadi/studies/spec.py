@@ -1,0 +1,391 @@
+"""What a study sweeps: parameters, grid, random samples, scenario; cases with stable seeds."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_casadi.errors import ValidationError
+
+from .plant import PLANT_FIELDS, PLANT_SCALES
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+
+class StudySpecError(ValidationError):
+    """A study description (TOML or keyword arguments) is invalid; the message names the key."""
+
+
+TUNING_PARAMETERS: dict[str, type] = {
+    "Np": int,
+    "Nc": int,
+    "r": float,
+    "r_T0": float,
+    "r_T1": float,
+    "q_depth": float,
+    "q_pitch": float,
+    "constrained_moves": int,
+    "backend": str,
+    "thruster_lag": bool,
+    "linearisation": str,
+}
+"""Controller parameters. ``r`` is R̄ on both inputs, ``r_T0``/``r_T1`` override it per input
+(front, rear thruster); ``q_depth``/``q_pitch`` are Q per output; ``constrained_moves = 0``
+constrains all Nc moves; ``thruster_lag`` selects the 6-state controller model."""
+
+PLANT_PARAMETERS: dict[str, type] = {k: float for k in PLANT_SCALES} | {
+    f"plant.{f}": float for f in PLANT_FIELDS
+}
+"""Plant parameters: the scales of :data:`~mpc_casadi.studies.plant.PLANT_SCALES` and any
+Delphin2 field as ``plant.<field>`` (an absolute value). The controller keeps the nominal model."""
+
+SENSOR_PARAMETERS: dict[str, type] = {
+    "depth_noise": float,
+    "pitch_noise_deg": float,
+    "depth_offset": float,
+    "seed": int,
+}
+"""Sensor noise (standard deviations, m and deg), depth offset (m) and the replicate ``seed``."""
+
+SCENARIO_PARAMETERS: dict[str, type] = {"target_depth": float}
+"""Depth of the single step when the scenario gives no set-point sequence (m)."""
+
+PARAMETERS: dict[str, type] = (
+    TUNING_PARAMETERS | PLANT_PARAMETERS | SENSOR_PARAMETERS | SCENARIO_PARAMETERS
+)
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "onboard": {"Np": 100, "Nc": 8, "r": 12.0, "thruster_lag": False},
+    "paper": {"Np": 50, "Nc": 8, "r": 1.25, "thruster_lag": True},
+}
+"""Base tunings: the controller as flown (Np = 100, R̄ = 12) and the paper's Fig. 2 one."""
+
+DEFAULTS: dict[str, Any] = {
+    "Nc": 8,
+    "q_depth": 1.0,
+    "q_pitch": 1.0,
+    "constrained_moves": 1,
+    "backend": "hildreth",
+    "linearisation": "paper",
+    "buoyancy_scale": 1.0,
+    "mass_scale": 1.0,
+    "drag_scale": 1.0,
+    "lag_scale": 1.0,
+    "depth_noise": 0.01,
+    "pitch_noise_deg": 0.2,
+    "depth_offset": 0.0,
+    "seed": 0,
+    "target_depth": 1.0,
+}
+
+DISTRIBUTIONS = ("uniform", "loguniform", "choice", "randint")
+PLANT_STEP_CHOICES = ("fused", "c", "integrator")
+
+
+def _coerce(key: str, value: Any, where: str) -> Any:
+    """``value`` as the type of parameter ``key``; StudySpecError naming ``where`` otherwise."""
+    kind = PARAMETERS.get(key)
+    if kind is None:
+        raise StudySpecError(f"{where}: unknown parameter {key!r} (known: {sorted(PARAMETERS)})")
+    ok = (
+        (kind is bool and isinstance(value, bool))
+        or (kind is int and isinstance(value, int) and not isinstance(value, bool))
+        or (kind is float and isinstance(value, (int, float)) and not isinstance(value, bool))
+        or (kind is str and isinstance(value, str))
+    )
+    if not ok:
+        raise StudySpecError(f"{where}: {key} must be {kind.__name__}, got {value!r}")
+    if kind is float:
+        value = float(value)
+        if not math.isfinite(value):
+            raise StudySpecError(f"{where}: {key} must be finite, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """A random parameter drawn per sample.
+
+    ``uniform``/``loguniform`` on [low, high], ``randint`` on [low, high] (inclusive) or
+    ``choice`` among ``values``.
+    """
+
+    key: str
+    dist: str
+    low: float = 0.0
+    high: float = 0.0
+    values: tuple[Any, ...] = ()
+
+    @classmethod
+    def parse(cls, key: str, spec: Any) -> Distribution:
+        """Build from a TOML table such as ``{dist = "loguniform", low = 1, high = 40}``."""
+        where = f"random.{key}"
+        if key not in PARAMETERS:
+            raise StudySpecError(f"{where}: unknown parameter {key!r}")
+        if not isinstance(spec, Mapping):
+            raise StudySpecError(f"{where} must be a table with 'dist', got {spec!r}")
+        extra = set(spec) - {"dist", "low", "high", "values"}
+        if extra:
+            raise StudySpecError(f"{where}: unknown field(s) {sorted(extra)}")
+        dist = spec.get("dist")
+        if dist not in DISTRIBUTIONS:
+            raise StudySpecError(f"{where}.dist must be one of {DISTRIBUTIONS}, got {dist!r}")
+        if dist == "choice":
+            values = spec.get("values")
+            if not isinstance(values, list) or not values:
+                raise StudySpecError(f"{where}.values must be a non-empty list, got {values!r}")
+            return cls(key, dist, values=tuple(_coerce(key, v, where) for v in values))
+        for bound in ("low", "high"):
+            if not isinstance(spec.get(bound), (int, float)) or isinstance(spec.get(bound), bool):
+                raise StudySpecError(f"{where}.{bound} must be a number, got {spec.get(bound)!r}")
+        low, high = float(spec["low"]), float(spec["high"])
+        if not low <= high:
+            raise StudySpecError(f"{where}: low must be ≤ high, got {low!r} > {high!r}")
+        if dist == "loguniform" and low <= 0:
+            raise StudySpecError(f"{where}.low must be > 0 for loguniform, got {low!r}")
+        if dist == "randint" and PARAMETERS[key] is not int:
+            raise StudySpecError(f"{where}: randint needs an integer parameter, not {key}")
+        if dist in ("uniform", "loguniform") and PARAMETERS[key] is not float:
+            raise StudySpecError(f"{where}: {dist} needs a float parameter, not {key}")
+        return cls(key, dist, low, high)
+
+    def draw(self, rng: np.random.Generator) -> Any:
+        """One sample."""
+        if self.dist == "choice":
+            return self.values[int(rng.integers(len(self.values)))]
+        if self.dist == "randint":
+            return int(rng.integers(int(self.low), int(self.high) + 1))
+        if self.dist == "loguniform":
+            return float(np.exp(rng.uniform(np.log(self.low), np.log(self.high))))
+        return float(rng.uniform(self.low, self.high))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Duration (s) and set-point sequence ``((t, depth_m, pitch_deg), ...)``.
+
+    An empty sequence is one step to the case's ``target_depth`` at 0° from t = 0.
+    """
+
+    duration: float = 60.0
+    setpoints: tuple[tuple[float, float, float], ...] = ()
+
+    @classmethod
+    def parse(cls, spec: Mapping[str, Any]) -> Scenario:
+        """Build from the ``[scenario]`` table."""
+        extra = set(spec) - {"duration", "setpoints"}
+        if extra:
+            raise StudySpecError(f"scenario: unknown key(s) {sorted(extra)}")
+        duration = spec.get("duration", 60.0)
+        if not isinstance(duration, (int, float)) or isinstance(duration, bool) or duration <= 0:
+            raise StudySpecError(f"scenario.duration must be a number > 0, got {duration!r}")
+        raw = spec.get("setpoints", [])
+        if not isinstance(raw, list):
+            raise StudySpecError(
+                f"scenario.setpoints must be a list of [t, depth, pitch], got {raw!r}"
+            )
+        pts = []
+        for i, sp in enumerate(raw):
+            if (
+                not isinstance(sp, list)
+                or len(sp) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in sp)
+            ):
+                raise StudySpecError(
+                    f"scenario.setpoints[{i}] must be [t_s, depth_m, pitch_deg], got {sp!r}"
+                )
+            pts.append((float(sp[0]), float(sp[1]), float(sp[2])))
+        times = [p[0] for p in pts]
+        if pts and (times[0] != 0.0 or times != sorted(set(times)) or times[-1] >= duration):
+            raise StudySpecError(
+                "scenario.setpoints times must start at 0, increase and stay below the duration, "
+                f"got {times}"
+            )
+        return cls(float(duration), tuple(pts))
+
+    def sequence(self, target_depth: float) -> tuple[tuple[float, float, float], ...]:
+        """The set-point sequence of a case."""
+        return self.setpoints or ((0.0, target_depth, 0.0),)
+
+
+def case_id(params: Mapping[str, Any]) -> str:
+    """Stable identifier of a case: SHA-256 of its parameters as canonical JSON (16 hex)."""
+    text = json.dumps(dict(params), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def case_seed(params: Mapping[str, Any]) -> int:
+    """The noise seed of a case, derived from its parameters (the same on every machine)."""
+    text = json.dumps(dict(params), sort_keys=True, separators=(",", ":"))
+    return int(hashlib.sha256(("seed:" + text).encode()).hexdigest()[:8], 16)
+
+
+@dataclass(frozen=True)
+class Study:
+    """A parameter study of the Delphin2 tank test.
+
+    Parameters
+    ----------
+    name
+        Study name (used in file names).
+    preset
+        Base tuning: ``"onboard"`` or ``"paper"`` (see :data:`PRESETS`).
+    fixed
+        Parameters held at one value (override the preset and :data:`DEFAULTS`).
+    grid
+        Parameters and their lists of values; every combination is a case.
+    random
+        Randomly drawn parameters (:class:`Distribution` or TOML-style tables).
+    samples
+        Random draws per grid point (0: no random part).
+    seed
+        Seed of the random draws (the noise seed of each case comes from its parameters).
+    scenario
+        Duration and set-point sequence.
+    plant_step
+        How the plant is stepped on the workers (:data:`PLANT_STEP_CHOICES`).
+    poles
+        Also record the unconstrained closed-loop spectral radius of each case.
+
+    """
+
+    name: str = "study"
+    preset: str = "onboard"
+    fixed: Mapping[str, Any] = field(default_factory=dict)
+    grid: Mapping[str, Sequence[Any]] = field(default_factory=dict)
+    random: Mapping[str, Any] = field(default_factory=dict)
+    samples: int = 0
+    seed: int = 0
+    scenario: Scenario = field(default_factory=Scenario)
+    plant_step: str = "fused"
+    poles: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise StudySpecError(f"study.name must be a non-empty string, got {self.name!r}")
+        if self.preset not in PRESETS:
+            raise StudySpecError(
+                f"study.preset must be one of {sorted(PRESETS)}, got {self.preset!r}"
+            )
+        if self.plant_step not in PLANT_STEP_CHOICES:
+            raise StudySpecError(
+                f"study.plant_step must be one of {PLANT_STEP_CHOICES}, got {self.plant_step!r}"
+            )
+        for key, where in (("samples", "study.samples"), ("seed", "study.seed")):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise StudySpecError(f"{where} must be an integer ≥ 0, got {v!r}")
+        if not isinstance(self.poles, bool):
+            raise StudySpecError(f"study.poles must be true or false, got {self.poles!r}")
+        if isinstance(self.scenario, Mapping):
+            object.__setattr__(self, "scenario", Scenario.parse(self.scenario))
+        fixed = {k: _coerce(k, v, "fixed") for k, v in dict(self.fixed).items()}
+        grid: dict[str, tuple[Any, ...]] = {}
+        for k, values in dict(self.grid).items():
+            if not isinstance(values, (list, tuple)) or not values:
+                raise StudySpecError(f"grid.{k} must be a non-empty list, got {values!r}")
+            grid[k] = tuple(_coerce(k, v, f"grid.{k}") for v in values)
+        rand = {
+            k: v if isinstance(v, Distribution) else Distribution.parse(k, v)
+            for k, v in dict(self.random).items()
+        }
+        for a, b, na, nb in ((fixed, grid, "fixed", "grid"), (fixed, rand, "fixed", "random"),
+                             (grid, rand, "grid", "random")):
+            both = sorted(set(a) & set(b))
+            if both:
+                raise StudySpecError(f"{na} and {nb} both set {both[0]!r}")
+        if rand and self.samples == 0:
+            raise StudySpecError("study.samples must be ≥ 1 when [random] parameters are given")
+        object.__setattr__(self, "fixed", fixed)
+        object.__setattr__(self, "grid", grid)
+        object.__setattr__(self, "random", rand)
+
+    # -- construction ----------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Study:
+        """Build from the parsed TOML document (tables study, scenario, fixed, grid, random)."""
+        extra = set(data) - {"study", "scenario", "fixed", "grid", "random"}
+        if extra:
+            raise StudySpecError(f"unknown table(s) {sorted(extra)}")
+        head = dict(data.get("study", {}))
+        allowed = {"name", "preset", "samples", "seed", "plant_step", "poles"}
+        bad = set(head) - allowed
+        if bad:
+            raise StudySpecError(f"study: unknown key(s) {sorted(bad)} (known: {sorted(allowed)})")
+        for table in ("scenario", "fixed", "grid", "random"):
+            if not isinstance(data.get(table, {}), Mapping):
+                raise StudySpecError(f"[{table}] must be a table")
+        return cls(
+            **head,
+            scenario=Scenario.parse(data.get("scenario", {})),
+            fixed=data.get("fixed", {}),
+            grid=data.get("grid", {}),
+            random=data.get("random", {}),
+        )
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Study:
+        """Read a study from a TOML file.
+
+        Raises
+        ------
+        StudySpecError
+            If the file is missing, is not valid TOML, or describes an invalid study.
+
+        """
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise StudySpecError(f"cannot read study file {str(p)!r}: {exc.strerror}") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise StudySpecError(f"{p.name}: invalid TOML: {exc}") from None
+        return cls.from_dict(data)
+
+    # -- cases -----------------------------------------------------------------------------
+    def base(self) -> dict[str, Any]:
+        """Default parameters, then the preset, then ``fixed``."""
+        return DEFAULTS | PRESETS[self.preset] | {"seed": self.seed} | dict(self.fixed)
+
+    def cases(self) -> list[dict[str, Any]]:
+        """Every case as a parameter dictionary (grid × random draws), in a stable order."""
+        base = self.base()
+        keys = list(self.grid)
+        combos = itertools.product(*self.grid.values())
+        points = [dict(zip(keys, combo, strict=True)) for combo in combos]
+        rng = np.random.default_rng(self.seed)
+        out = []
+        for point in points:
+            draws = [{}] if not self.random else [
+                {k: d.draw(rng) for k, d in self.random.items()} for _ in range(self.samples)
+            ]
+            for draw in draws:
+                out.append(base | point | draw)
+        return out
+
+    def swept(self) -> list[str]:
+        """Names of the parameters that vary between cases."""
+        return list(self.grid) + list(self.random)
+
+    def settings(self) -> dict[str, Any]:
+        """Case-independent run settings passed to the workers with every case."""
+        return {
+            "duration": self.scenario.duration,
+            "setpoints": [list(p) for p in self.scenario.setpoints],
+            "plant_step": self.plant_step,
+            "poles": self.poles,
+        }
