@@ -1,5 +1,7 @@
 """mpc_casadi: build, cross-check and deploy model predictive controllers from CasADi models."""
 
+from typing import Any
+
 from .closed_loop import ClosedLoopResult, run_closed_loop
 from .constraints import InputConstraints, SoftOutputConstraints
 from .controller import FallbackSettings, MPCController, StepRecord
@@ -49,3 +51,10 @@ __all__ = [
 ]
 
 __version__ = "0.1.0"
+
+
+def study(*args: Any, **kwargs: Any) -> Any:
+    """Run a parameter study: :func:`mpc_casadi.studies.run_study` (imported on first use)."""
+    from .studies import run_study
+
+    return run_study(*args, **kwargs)
