@@ -24,7 +24,9 @@ INTEGRATORS = ("rk", "cvodes", "idas", "collocation")
 PLANT_STEPS = ("auto", "fused", "c", "integrator")
 """How a CasADi plant is stepped: ``"fused"`` — one expanded SX function for the whole period
 (every RK4 sub-step and a CasADi projection), ``"c"`` — the same function compiled with the
-system C compiler and cached, ``"integrator"`` — one ``casadi.integrator`` call per sub-step (the
+system C compiler, its numeric constants lifted into a parameter vector so that the library
+is cached by the model's structure (plants that differ only in their numbers share one
+compilation, in any process), ``"integrator"`` — one ``casadi.integrator`` call per sub-step (the
 original, pure path), ``"auto"`` — ``"fused"`` for the ``"rk"`` integrator, else
 ``"integrator"``."""
 
@@ -183,13 +185,13 @@ class Simulator:
             return
         # one sub-step per call with a Python projection, the whole period otherwise
         per_call = 1 if self._py_projection else self.substeps
-        fn = _rk4_function(model, h, per_call, None if self._py_projection else self.projection)
-        if mode == "c":
-            fn = compile_function(fn)
+        proj = None if self._py_projection else self.projection
+        fn, self._constants = period_function(model, h, per_call, proj, compiled=mode == "c")
         self._fn = fn
         buf, self._eval = fn.buffer()
         buf.set_arg(0, memoryview(self._x_in))
         buf.set_arg(1, memoryview(self._u_in))
+        buf.set_arg(2, memoryview(self._constants))
         buf.set_res(0, memoryview(self._x_out))
         self._buf = buf  # keep the buffer (and its views) alive
 
@@ -284,26 +286,92 @@ class Simulator:
         return self.measure()
 
 
-def _rk4_function(
-    model: Model, h: float, substeps: int, projection: ca.Function | None
-) -> ca.Function:
-    """One expanded SX function ``(x, u) -> x`` of ``substeps`` classic RK4 steps of length h.
+_PERIOD_CACHE: dict[tuple[Any, ...], ca.Function] = {}
 
-    Same arithmetic as CasADi's ``"rk"`` integrator with one finite element per sub-step.
+
+def period_function(
+    model: Model,
+    h: float,
+    substeps: int,
+    projection: ca.Function | None = None,
+    *,
+    compiled: bool = False,
+) -> tuple[ca.Function, np.ndarray]:
+    """The plant over ``substeps`` classic RK4 steps of length ``h`` as ``(x, u, c) -> x``.
+
+    Same arithmetic as CasADi's ``"rk"`` integrator with one finite element per sub-step, each
+    sub-step followed by ``projection``. The model's numbers are lifted into the input ``c``
+    (returned with their values, see :func:`lift_constants`), so the expanded SX function —
+    or, with ``compiled``, its C library — is built once per model *structure* and process
+    (and compiled once per structure on the machine) and shared by every plant that differs
+    only in its parameters.
     """
-    f = model.f.expand() if isinstance(model.f, ca.Function) else model.f
-    x = ca.SX.sym("x", model.nx)
-    u = ca.SX.sym("u", model.nu)
-    xk = x
-    for _ in range(substeps):
-        k1 = f(xk, u)
-        k2 = f(xk + (h / 2) * k1, u)
-        k3 = f(xk + (h / 2) * k2, u)
-        k4 = f(xk + h * k3, u)
-        xk = xk + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-        if projection is not None:
-            xk = projection(xk)
-    return ca.Function("plant_step", [x, u], [xk], ["x", "u"], ["xf"])
+    f_lifted, values = lift_constants(model.f)
+    key = (
+        f_lifted.serialize(),
+        float(h),
+        int(substeps),
+        projection.serialize() if projection is not None else None,
+        bool(compiled),
+    )
+    fn = _PERIOD_CACHE.get(key)
+    if fn is None:
+        x = ca.SX.sym("x", model.nx)
+        u = ca.SX.sym("u", model.nu)
+        c = ca.SX.sym("c", values.size)
+        xk = x
+        for _ in range(substeps):
+            k1 = f_lifted(xk, u, c)
+            k2 = f_lifted(xk + (h / 2) * k1, u, c)
+            k3 = f_lifted(xk + (h / 2) * k2, u, c)
+            k4 = f_lifted(xk + h * k3, u, c)
+            xk = xk + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+            if projection is not None:
+                xk = projection(xk)
+        fn = ca.Function("plant_step", [x, u, c], [xk], ["x", "u", "c"], ["xf"])
+        if compiled:
+            fn = compile_function(fn)
+        if len(_PERIOD_CACHE) > 64:
+            _PERIOD_CACHE.clear()
+        _PERIOD_CACHE[key] = fn
+    return fn, values
+
+
+def lift_constants(fn: ca.Function) -> tuple[ca.Function, np.ndarray]:
+    """Rewrite an SX function ``f(a, b, …)`` as ``f(a, b, …, p)`` with its constants in ``p``.
+
+    Every constant of the instruction list becomes an entry of the extra input ``p`` (returned
+    with the values), the operations stay the same and in the same order, so
+    ``lifted(a, b, …, values)`` evaluates exactly as ``fn(a, b, …)``. Two functions that differ
+    only in their numbers have the same lifted function (and the same generated C).
+    """
+    if not fn.is_a("SXFunction"):
+        fn = fn.expand()
+    ins = [ca.SX.sym(f"in{j}", fn.nnz_in(j)) for j in range(fn.n_in())]
+    outs = [ca.SX.zeros(fn.nnz_out(j)) for j in range(fn.n_out())]
+    work: dict[int, Any] = {}
+    params: list[Any] = []
+    values: list[float] = []
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        o = fn.instruction_output(k)
+        i = fn.instruction_input(k)
+        if op == ca.OP_CONST:
+            params.append(ca.SX.sym(f"c{len(values)}"))
+            values.append(float(fn.instruction_constant(k)))
+            work[o[0]] = params[-1]
+        elif op == ca.OP_INPUT:
+            work[o[0]] = ins[i[0]][i[1]]
+        elif op == ca.OP_OUTPUT:
+            outs[o[0]][o[1]] = work[i[0]]
+        else:
+            args = [work[a] for a in i if a >= 0]
+            work[o[0]] = ca.SX.binary(op, *args) if len(args) == 2 else ca.SX.unary(op, args[0])
+    p = ca.vertcat(*params) if params else ca.SX.sym("c", 0)
+    lifted = ca.Function(
+        fn.name(), [*ins, p], outs, [*fn.name_in(), "constants"], list(fn.name_out())
+    )
+    return lifted, np.array(values, dtype=float)
 
 
 def _cache_dir() -> Path:

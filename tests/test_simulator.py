@@ -54,20 +54,41 @@ def test_default_plant_step_is_fused_for_rk_and_integrator_otherwise():
         Simulator(m, 0.1, np.zeros(6), integrator="cvodes", plant_step="c")
 
 
-def test_compiled_step_is_cached_by_model(tmp_path, monkeypatch):
+def test_compiled_step_is_shared_by_plants_that_differ_only_in_numbers(tmp_path, monkeypatch):
     if "c" not in _modes():
         pytest.skip("no C compiler")
-    monkeypatch.setenv("MPC_CASADI_CACHE", str(tmp_path))
-    _tank("c")
-    _tank("c")
-    assert len(list(tmp_path.glob("plant_*.so"))) == 1
-    other = tank_simulator().model
+    from mpc_casadi import simulator as simmod
     from mpc_casadi.models.delphin2 import delphin2_model
     from mpc_casadi.models.delphin2_parameters import Delphin2Parameters
 
-    heavier = delphin2_model(Delphin2Parameters(M=200.0))
+    monkeypatch.setenv("MPC_CASADI_CACHE", str(tmp_path))
+    monkeypatch.setattr(simmod, "_PERIOD_CACHE", {})
+    heavier = delphin2_model(Delphin2Parameters(M=200.0, B=-7.0))
+    runs = {}
+    for mode in ("c", "integrator"):
+        sim = Simulator(heavier, 0.1, np.zeros(6), plant_step=mode)
+        runs[mode] = np.array([sim.make_step([3.0 + np.sin(k), 2.0]) for k in range(100)])
+    Simulator(delphin2_model(Delphin2Parameters()), 0.1, np.zeros(6), plant_step="c")
+    assert len(list(tmp_path.glob("plant_*.so"))) == 1  # one library for both parameter sets
+    np.testing.assert_allclose(runs["c"], runs["integrator"], atol=1e-12)
+    damped = delphin2_model(Delphin2Parameters(), plant_damping=True)  # another structure
+    Simulator(damped, 0.1, np.zeros(6), plant_step="c")
+    assert len(list(tmp_path.glob("plant_*.so"))) == 2
+    monkeypatch.setattr(simmod, "_PERIOD_CACHE", {})  # a new process: loads, does not compile
+    mtime = {p: p.stat().st_mtime_ns for p in tmp_path.glob("plant_*.so")}
     Simulator(heavier, 0.1, np.zeros(6), plant_step="c")
-    assert other.nx == 6 and len(list(tmp_path.glob("plant_*.so"))) == 2
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("plant_*.so")} == mtime
+
+
+def test_lift_constants_evaluates_exactly_as_the_original():
+    from mpc_casadi.simulator import lift_constants
+
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [ca.vertcat(3.5 * ca.sin(x[0]) + 0.25, ca.fmax(x[1], -1.5) / 7.0)])
+    lifted, c = lift_constants(f)
+    assert lifted.n_in() == 2 and c.size >= 4
+    for v in ([0.3, -2.0], [1.7, 4.0]):
+        np.testing.assert_array_equal(np.array(lifted(v, c)), np.array(f(v)))
 
 
 def test_replace_model_keeps_the_fast_step():
