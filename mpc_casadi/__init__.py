@@ -1,7 +1,7 @@
 """mpc_casadi: build, cross-check and deploy model predictive controllers from CasADi models."""
 
 from .closed_loop import ClosedLoopResult, run_closed_loop
-from .constraints import InputConstraints, SoftOutputConstraints
+from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
 from .controller import FallbackSettings, MPCController, StepRecord
 from .errors import (
     BackendNotAvailableError,
@@ -33,6 +33,7 @@ __all__ = [
     "MPCSettings",
     "Model",
     "MpcCasadiError",
+    "OutputConstraints",
     "QPProblem",
     "QPSolution",
     "Residuals",

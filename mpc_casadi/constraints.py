@@ -166,6 +166,51 @@ class SoftOutputConstraints:
 
 
 @dataclass(frozen=True)
+class OutputConstraints:
+    """Hard limits ``y_min ≤ y(k+i) ≤ y_max`` on the predicted outputs, i = 1 … horizon.
+
+    The rows are ``Φ_i ΔU ≤ y_max − F_i x`` (state-dependent right-hand sides), so a disturbance
+    can make the QP infeasible: the backend then reports ``primal_infeasible`` and the controller
+    falls back (shifted plan, then hold) with the input limits still enforced. Use
+    :class:`SoftOutputConstraints` (exact L1 penalty) to keep the QP feasible by construction;
+    both can be given together (e.g. a hard safety ceiling and a soft operating band).
+
+    Parameters
+    ----------
+    y_min, y_max
+        Per-output limits (±inf: none); give vectors of length ny.
+    horizon
+        Number of predicted samples constrained (None: the whole prediction horizon).
+
+    """
+
+    y_min: Any
+    y_max: Any
+    horizon: int | None = None
+
+    def __post_init__(self) -> None:
+        y_min = np.atleast_1d(to_float_array(self.y_min, "y_min"))
+        ny = y_min.shape[0]
+        object.__setattr__(self, "y_min", as_vector(y_min, "y_min", ny, allow_inf=True))
+        object.__setattr__(self, "y_max", as_vector(self.y_max, "y_max", ny, allow_inf=True))
+        bad = np.flatnonzero(self.y_min > self.y_max)
+        if bad.size:
+            raise ValidationError(f"y_min must be ≤ y_max; violated for outputs {bad.tolist()}")
+        if np.any(self.y_min == np.inf) or np.any(self.y_max == -np.inf):
+            raise ValidationError(
+                f"y_min must be < +inf and y_max > -inf, got y_min={self.y_min.tolist()}, "
+                f"y_max={self.y_max.tolist()}"
+            )
+        if self.horizon is not None:
+            positive_int(self.horizon, "horizon")
+
+    @property
+    def ny(self) -> int:
+        """Number of outputs."""
+        return int(self.y_min.shape[0])
+
+
+@dataclass(frozen=True)
 class CondensedConstraints:
     """Rows ``M z ≤ gamma0 + Gamma u_prev + Gx x`` of the condensed problem.
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .constraints import InputConstraints, SoftOutputConstraints
+from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
 from .errors import DimensionError, ValidationError
 from .formulation import Formulation, build_formulation
 from .linear import LinearModel
@@ -105,6 +105,27 @@ class FallbackSettings:
         return cls(accept=("solved", "solved_inaccurate", "max_iter"), max_primal_residual=np.inf)
 
 
+def _split_output_constraints(
+    value: Any,
+) -> tuple[SoftOutputConstraints | None, OutputConstraints | None]:
+    """Sort ``output_constraints`` into its soft and hard parts."""
+    items = value if isinstance(value, (tuple, list)) else (value,)
+    soft = hard = None
+    for item in items:
+        if item is None:
+            continue
+        if isinstance(item, SoftOutputConstraints) and soft is None:
+            soft = item
+        elif isinstance(item, OutputConstraints) and hard is None:
+            hard = item
+        else:
+            raise ValidationError(
+                "output_constraints must be a SoftOutputConstraints, an OutputConstraints or a "
+                f"tuple of one of each, got {value!r}"
+            )
+    return soft, hard
+
+
 def _per_output(value: Any, name: str, ny: int) -> np.ndarray:
     """A fallback setting as one value per output (a scalar is repeated)."""
     arr = np.atleast_1d(np.asarray(value, dtype=float))
@@ -171,6 +192,10 @@ class MPCController:
         Initial input, inside the amplitude bounds (default: the point of [u_min, u_max] nearest 0).
     fallback
         Acceptance rule and fallback ladder.
+    output_constraints
+        Output limits: a :class:`SoftOutputConstraints` (exact L1 penalty, always feasible), an
+        :class:`OutputConstraints` (hard rows; infeasible QPs go down the fallback ladder), or
+        a tuple of one of each.
     record
         Keep a :class:`StepRecord` per step in :attr:`log`: ``True`` keeps the last
         :data:`DEFAULT_LOG_SIZE` records (so a long deployment does not grow without bound), an
@@ -190,7 +215,7 @@ class MPCController:
         u0: Any = None,
         fallback: FallbackSettings | None = None,
         record: bool | int = True,
-        output_constraints: SoftOutputConstraints | None = None,
+        output_constraints: Any = None,
     ) -> None:
         from .solvers import make_backend
 
@@ -206,8 +231,9 @@ class MPCController:
             plant.nu
         )
         self.fallback = fallback or FallbackSettings()
+        soft, hard = _split_output_constraints(output_constraints)
         self.formulation: Formulation = build_formulation(
-            plant, settings, self.constraints, output_constraints
+            plant, settings, self.constraints, soft, hard
         )
         aug = self.formulation.augmented
         if observer is None:
@@ -305,8 +331,29 @@ class MPCController:
             raise ValidationError(f"{name} contains NaN or infinite entries: {arr.tolist()}")
         return None, False
 
+    def _check_setpoint(self, r: Any) -> tuple[np.ndarray | None, bool]:
+        """A constant set-point (ny,) or a preview (Np, ny); see :meth:`make_step`."""
+        if isinstance(r, np.ndarray) and r.ndim == 1:
+            return self._check_signal(r, "r", self.ny)
+        arr = None if r is None else to_float_array(r, "r")
+        if arr is None or arr.ndim != 2:
+            return self._check_signal(r if arr is None else arr.reshape(-1), "r", self.ny)
+        shape = (self.settings.Np, self.ny)
+        if arr.shape != shape:
+            raise DimensionError(
+                f"a reference preview r must have shape (Np, ny) = {shape}, got {arr.shape}"
+            )
+        if np.all(np.isfinite(arr)):
+            return arr, True
+        if self.fallback.on_invalid_input == "raise":
+            raise ValidationError("r contains NaN or infinite entries")
+        return None, False
+
     def make_step(self, y: Any, r: Any) -> np.ndarray:
         """One control step: measured outputs ``y`` and set-point ``r`` in, applied input out.
+
+        ``r`` is a constant set-point (length ny) or a preview of the reference over the
+        prediction horizon, shape (Np, ny): row i is the set-point for y(k+i+1).
 
         Returns
         -------
@@ -316,7 +363,7 @@ class MPCController:
         """
         t0 = time.perf_counter()
         y_arr, y_ok = self._check_signal(y, "y", self.ny)
-        r_arr, r_ok = self._check_signal(r, "r", self.ny)
+        r_arr, r_ok = self._check_setpoint(r)
         if y_ok and not self._plausible(y_arr):
             y_arr, y_ok = None, False
         if not y_ok:

@@ -12,6 +12,7 @@ from .augmented import augment
 from .constraints import (
     CondensedConstraints,
     InputConstraints,
+    OutputConstraints,
     SoftOutputConstraints,
     check_dimensions,
     condense_input_constraints,
@@ -21,6 +22,63 @@ from .linear import LinearModel
 from .prediction import prediction_matrices
 from .qp import QPProblem
 from .settings import MPCSettings
+from .terminal import terminal_weight_matrix
+
+
+def _reduce_rows(cons: CondensedConstraints) -> CondensedConstraints:
+    """Drop all-zero rows (moves a parameterisation fixes at zero) and exact duplicates."""
+    keep, seen = [], set()
+    for i in range(cons.M.shape[0]):
+        if not np.any(cons.M[i]):
+            continue  # Δu ≡ 0 there: the rate row reads 0 ≤ du_max (≥ 0 by validation)
+        key = (cons.M[i].tobytes(), float(cons.gamma0[i]), cons.Gamma[i].tobytes())
+        if key not in seen:
+            seen.add(key)
+            keep.append(i)
+    labels = tuple(cons.labels[i] for i in keep)
+    return CondensedConstraints(cons.M[keep], cons.gamma0[keep], cons.Gamma[keep], labels)
+
+
+def _with_output_rows(
+    cons: CondensedConstraints,
+    hard: OutputConstraints,
+    F: np.ndarray,
+    Phi: np.ndarray,
+    ny: int,
+    Np: int,
+    nx: int,
+) -> CondensedConstraints:
+    """Append hard output rows ``±Φ_i θ ≤ ±y_lim ∓ F_i x`` to the input rows."""
+    if hard.ny != ny:
+        raise DimensionError(f"output constraints are for {hard.ny} outputs, the model has {ny}")
+    horizon = Np if hard.horizon is None else hard.horizon
+    if horizon > Np:
+        raise ValidationError(f"output constraint horizon must be ≤ Np={Np}, got {horizon}")
+    rows, g0, Gx, labels = [], [], [], []
+    for j in range(ny):
+        for i in range(horizon):
+            phi, f = Phi[i * ny + j], F[i * ny + j]
+            if np.isfinite(hard.y_max[j]):
+                rows.append(phi)
+                g0.append(hard.y_max[j])
+                Gx.append(-f)
+                labels.append(f"y{j}[{i + 1}] <= y_max")
+            if np.isfinite(hard.y_min[j]):
+                rows.append(-phi)
+                g0.append(-hard.y_min[j])
+                Gx.append(f)
+                labels.append(f"y{j}[{i + 1}] >= y_min")
+    if not rows:
+        return cons
+    m, nu = cons.M.shape[0], cons.Gamma.shape[1]
+    Gx_in = np.zeros((m, nx)) if cons.Gx is None else cons.Gx
+    return CondensedConstraints(
+        M=np.vstack([cons.M, np.array(rows)]),
+        gamma0=np.concatenate([cons.gamma0, g0]),
+        Gamma=np.vstack([cons.Gamma, np.zeros((len(rows), nu))]),
+        labels=cons.labels + tuple(labels),
+        Gx=np.vstack([Gx_in, np.array(Gx)]),
+    )
 
 
 @dataclass(frozen=True)
@@ -53,6 +111,10 @@ class CondensedFormulation:
     n_du: int = 0
     soft_rows: np.ndarray | None = None  # row indices of M that are soft output rows
     hard_E: np.ndarray | None = None  # the ΔU block of E (without slacks)
+    T: np.ndarray | None = None  # ΔU = T θ (move blocking, Laguerre); None: θ = ΔU
+    terminal: np.ndarray | None = None  # terminal weight on the augmented state error
+    Rq_preview: np.ndarray | None = None  # q = Fq x − Rq_preview r_stack for a preview r
+    hard: OutputConstraints | None = None
 
     kind = "condensed"
 
@@ -63,12 +125,15 @@ class CondensedFormulation:
         settings: MPCSettings,
         input_constraints: InputConstraints,
         soft: SoftOutputConstraints | None = None,
+        hard: OutputConstraints | None = None,
     ) -> CondensedFormulation:
         """Compute every constant matrix once, for a discrete plant model.
 
-        With ``soft`` output constraints the decision vector is ``[ΔU; ε]`` (one slack per
-        constrained output) and the QP gets a constant linear term ``q0`` and state-dependent
-        constraint right-hand sides ``Gx x``.
+        With ``soft`` output constraints the decision vector is ``[θ; ε]`` (one slack per
+        constrained output) and the QP gets a constant linear term ``q0``; soft and ``hard``
+        output rows have state-dependent right-hand sides ``Gx x``. θ is ΔU itself, or its
+        parameters when ``settings`` blocks the moves or uses Laguerre functions (ΔU = T θ).
+        A terminal weight adds ``½ eᵀPe`` on the augmented state error at Np.
         """
         check_dimensions(input_constraints, plant.nu)
         aug = augment(plant)
@@ -78,13 +143,39 @@ class CondensedFormulation:
         ru = settings.input_weights(nu)
         Qbar = np.tile(qy, Np)
         Rbar = np.tile(ru, Nc)
+        T = settings.move_matrix(nu)
+        Pt = terminal_weight_matrix(settings.terminal_weight, aug, qy, ru)
+        if T is not None:
+            Phi = Phi @ T
         PhiTQ = Phi.T * Qbar
-        E = PhiTQ @ Phi + np.diag(Rbar)
-        E = 0.5 * (E + E.T)
+        E = PhiTQ @ Phi + (np.diag(Rbar) if T is None else (T.T * Rbar) @ T)
         Fq = PhiTQ @ F
-        Rq = Fq[:, -ny:].copy()
+        Rpre = PhiTQ.copy()
+        if Pt is not None:
+            states = LinearModel(aug.A, aug.B, np.eye(aug.nx), aug.dt)
+            Fx, Phix = prediction_matrices(states, Np, Nc)
+            FxN, PhixN = Fx[-aug.nx :], Phix[-aug.nx :]
+            if T is not None:
+                PhixN = PhixN @ T
+            PhNP = PhixN.T @ Pt
+            E = E + PhNP @ PhixN
+            Fq = Fq + PhNP @ FxN
+            Rpre[:, -ny:] += PhNP[:, -ny:]  # e_N = x_N − [0; r_N]
+        E = 0.5 * (E + E.T)
+        Rq = Fq[:, -ny:].copy()  # = Rpre summed over the horizon: A^i keeps [0; y] fixed
         cons = condense_input_constraints(input_constraints, Nc, settings.n_constrained)
-        n_du = Nc * nu
+        if T is not None:
+            cons = _reduce_rows(
+                CondensedConstraints(cons.M @ T, cons.gamma0, cons.Gamma, cons.labels)
+            )
+        n_du = Phi.shape[1]
+        common = {
+            "T": T,
+            "terminal": Pt,
+            "hard": hard,
+        }
+        if hard is not None:
+            cons = _with_output_rows(cons, hard, F, Phi, ny, Np, aug.nx)
         if soft is None:
             return cls(
                 plant,
@@ -104,6 +195,8 @@ class CondensedFormulation:
                 n_du,
                 np.zeros(0, dtype=int),
                 E,
+                Rq_preview=Rpre,
+                **common,
             )
         if soft.ny != ny:
             raise DimensionError(
@@ -136,16 +229,18 @@ class CondensedFormulation:
             Gx.append(np.zeros(aug.nx))
             labels.append(f"eps{j} >= 0")
         m_in = cons.M.shape[0]
+        Gx_in = np.zeros((m_in, aug.nx)) if cons.Gx is None else cons.Gx
         full = CondensedConstraints(
             M=np.vstack([M_in, np.array(rows)]),
             gamma0=np.concatenate([cons.gamma0, g0]),
             Gamma=np.vstack([cons.Gamma, np.zeros((len(rows), nu))]),
             labels=cons.labels + tuple(labels),
-            Gx=np.vstack([np.zeros((m_in, aug.nx)), np.array(Gx)]),
+            Gx=np.vstack([Gx_in, np.array(Gx)]),
         )
         E_full = scipy.linalg.block_diag(E, soft.quadratic * np.eye(ns))
         Fq_full = np.vstack([Fq, np.zeros((ns, aug.nx))])
         Rq_full = np.vstack([Rq, np.zeros((ns, ny))])
+        Rpre_full = np.vstack([Rpre, np.zeros((ns, Rpre.shape[1]))])
         q0 = np.concatenate([np.zeros(n_du), soft.penalty[outs]])
         soft_rows = np.arange(m_in, m_in + len(rows))
         return cls(
@@ -166,6 +261,8 @@ class CondensedFormulation:
             n_du,
             soft_rows,
             E,
+            Rq_preview=Rpre_full,
+            **common,
         )
 
     @property
@@ -195,8 +292,15 @@ class CondensedFormulation:
         return QPProblem(self.E, np.zeros(self.n_var), self.constraints.M, np.zeros(m))
 
     def vectors(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> dict[str, np.ndarray]:
-        """The per-step vectors ``q`` (and ``h`` when constrained) for state, set-point, input."""
-        q = self.Fq @ x - self.Rq @ r
+        """The per-step vectors ``q`` (and ``h`` when constrained) for state, set-point, input.
+
+        ``r`` is a constant set-point (ny,) or a preview of the reference over the horizon
+        (Np, ny): row i is the set-point for y(k+i+1).
+        """
+        if r.ndim == 2:
+            q = self.Fq @ x - self.Rq_preview @ r.reshape(-1)
+        else:
+            q = self.Fq @ x - self.Rq @ r
         if self.soft is not None:
             q = q + self.q0
         out = {"q": q}
@@ -209,13 +313,17 @@ class CondensedFormulation:
         return self.template().with_data(**self.vectors(x, r, u_prev))
 
     def delta_u(self, solution_x: np.ndarray) -> np.ndarray:
-        """The ΔU plan (Nc·nu) contained in a solution vector."""
-        return solution_x[: self.n_du]
+        """The ΔU plan (Nc·nu) contained in a solution vector (T θ when parameterised)."""
+        theta = solution_x[: self.n_du]
+        return theta if self.T is None else self.T @ theta
 
     def unconstrained(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """Closed-form unconstrained ΔU, eq. (11): E⁻¹(R_q r − F_q x)."""
+        """Closed-form unconstrained ΔU (Nc·nu), eq. (11): E⁻¹(R_q r − F_q x) (times T)."""
         n = self.n_du
-        return scipy.linalg.solve(self.hard_E, self.Rq[:n] @ r - self.Fq[:n] @ x, assume_a="pos")
+        theta = scipy.linalg.solve(
+            self.hard_E, self.Rq[:n] @ r - self.Fq[:n] @ x, assume_a="pos"
+        )
+        return theta if self.T is None else self.T @ theta
 
     def penalty_check(
         self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray, backend: str = "qpsolvers:quadprog"
@@ -281,37 +389,81 @@ class SparseFormulation:
     Aeq: np.ndarray
     qy_stack: np.ndarray  # maps r -> linear term of the state block
     Bx0: np.ndarray  # maps x(k) -> b
+    qy_preview: np.ndarray | None = None  # maps a preview r_stack (Np·ny) -> linear term
+    G_out: np.ndarray | None = None  # hard output rows on the predicted states
+    h_out: np.ndarray | None = None
 
     kind = "sparse"
 
     @classmethod
     def build(
-        cls, plant: LinearModel, settings: MPCSettings, input_constraints: InputConstraints
+        cls,
+        plant: LinearModel,
+        settings: MPCSettings,
+        input_constraints: InputConstraints,
+        hard: OutputConstraints | None = None,
     ) -> SparseFormulation:
-        """Assemble the sparse matrices once."""
+        """Assemble the sparse matrices once (variables ``[θ; x_1 … x_Np]``, ΔU = T θ)."""
         cond = CondensedFormulation.build(plant, settings, input_constraints)
         aug = cond.augmented
         n, nu, ny = aug.nx, aug.nu, aug.ny
         Np, Nc = settings.Np, settings.Nc
+        T = cond.T
+        nth = cond.n_du
         qy = settings.output_weights(ny)
         CtQC = aug.C.T @ np.diag(qy) @ aug.C
-        nvar = Nc * nu + Np * n
-        P = scipy.linalg.block_diag(np.diag(cond.Rbar), *([CtQC] * Np))
+        nvar = nth + Np * n
+        R_blk = np.diag(cond.Rbar) if T is None else (T.T * cond.Rbar) @ T
+        P = scipy.linalg.block_diag(R_blk, *([CtQC] * Np))
+        Pt = cond.terminal
+        if Pt is not None:
+            P[nvar - n :, nvar - n :] += Pt
         Aeq = np.zeros((Np * n, nvar))
+        Adu = np.zeros((Np * n, Nc * nu))
         for i in range(Np):
             rows = slice(i * n, (i + 1) * n)
-            Aeq[rows, Nc * nu + i * n : Nc * nu + (i + 1) * n] = np.eye(n)
+            Aeq[rows, nth + i * n : nth + (i + 1) * n] = np.eye(n)
             if i < Nc:
-                Aeq[rows, i * nu : (i + 1) * nu] = -aug.B
+                Adu[rows, i * nu : (i + 1) * nu] = -aug.B
             if i > 0:
-                Aeq[rows, Nc * nu + (i - 1) * n : Nc * nu + i * n] = -aug.A
+                Aeq[rows, nth + (i - 1) * n : nth + i * n] = -aug.A
+        Aeq[:, :nth] = Adu if T is None else Adu @ T
         qy_stack = np.zeros((nvar, ny))
+        qy_preview = np.zeros((nvar, Np * ny))
         CtQ = aug.C.T @ np.diag(qy)
         for i in range(Np):
-            qy_stack[Nc * nu + i * n : Nc * nu + (i + 1) * n] = -CtQ
+            qy_stack[nth + i * n : nth + (i + 1) * n] = -CtQ
+            qy_preview[nth + i * n : nth + (i + 1) * n, i * ny : (i + 1) * ny] = -CtQ
+        if Pt is not None:  # e_N = x_N − [0; r_N]
+            qy_stack[nvar - n :] -= Pt[:, -ny:]
+            qy_preview[nvar - n :, -ny:] -= Pt[:, -ny:]
         Bx0 = np.zeros((Np * n, n))
         Bx0[:n] = aug.A
-        return cls(cond, P, Aeq, qy_stack, Bx0)
+        G_out = h_out = None
+        if hard is not None:
+            if hard.ny != ny:
+                raise DimensionError(
+                    f"output constraints are for {hard.ny} outputs, the model has {ny}"
+                )
+            horizon = Np if hard.horizon is None else hard.horizon
+            if horizon > Np:
+                raise ValidationError(
+                    f"output constraint horizon must be ≤ Np={Np}, got {horizon}"
+                )
+            g_rows, h_vals = [], []
+            for j in range(ny):
+                for i in range(horizon):
+                    row = np.zeros(nvar)
+                    row[nth + i * n : nth + (i + 1) * n] = aug.C[j]
+                    if np.isfinite(hard.y_max[j]):
+                        g_rows.append(row)
+                        h_vals.append(hard.y_max[j])
+                    if np.isfinite(hard.y_min[j]):
+                        g_rows.append(-row)
+                        h_vals.append(-hard.y_min[j])
+            if g_rows:
+                G_out, h_out = np.array(g_rows), np.array(h_vals)
+        return cls(cond, P, Aeq, qy_stack, Bx0, qy_preview, G_out, h_out)
 
     @property
     def n_var(self) -> int:
@@ -340,11 +492,16 @@ class SparseFormulation:
 
     def _G(self) -> np.ndarray:
         M = self.condensed.constraints.M
-        return np.hstack([M, np.zeros((M.shape[0], self.n_var - M.shape[1]))])
+        G = np.hstack([M, np.zeros((M.shape[0], self.n_var - M.shape[1]))])
+        return G if self.G_out is None else np.vstack([G, self.G_out])
+
+    def _n_rows(self) -> int:
+        m = self.condensed.constraints.M.shape[0]
+        return m + (0 if self.G_out is None else self.G_out.shape[0])
 
     def template(self) -> QPProblem:
         """The QP with fixed matrices and zero vectors."""
-        m = self.condensed.constraints.M.shape[0]
+        m = self._n_rows()
         G, h = (self._G(), np.zeros(m)) if m else (None, None)
         return QPProblem(self.P, np.zeros(self.n_var), G, h, self.Aeq, np.zeros(self.Aeq.shape[0]))
 
@@ -355,10 +512,12 @@ class SparseFormulation:
         )
 
     def vectors(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> dict[str, np.ndarray]:
-        """Per-step vectors ``q``, ``b`` and ``h``."""
-        out = {"q": self.qy_stack @ r, "b": self.Bx0 @ x}
-        if self.condensed.constraints.M.shape[0]:
-            out["h"] = self.condensed.constraints.gamma(u_prev)
+        """Per-step vectors ``q``, ``b`` and ``h`` (``r``: (ny,) or a preview (Np, ny))."""
+        q = self.qy_preview @ r.reshape(-1) if r.ndim == 2 else self.qy_stack @ r
+        out = {"q": q, "b": self.Bx0 @ x}
+        if self._n_rows():
+            h = self.condensed.constraints.gamma(u_prev)
+            out["h"] = h if self.h_out is None else np.concatenate([h, self.h_out])
         return out
 
     def problem(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> QPProblem:
@@ -367,7 +526,7 @@ class SparseFormulation:
 
     def delta_u(self, solution_x: np.ndarray) -> np.ndarray:
         """The ΔU plan (Nc·nu) contained in a solution vector."""
-        return solution_x[: self.condensed.n_var]
+        return self.condensed.delta_u(solution_x[: self.condensed.n_var])
 
 
 Formulation = CondensedFormulation | SparseFormulation
@@ -378,6 +537,7 @@ def build_formulation(
     settings: MPCSettings,
     input_constraints: InputConstraints,
     soft: SoftOutputConstraints | None = None,
+    hard: OutputConstraints | None = None,
 ) -> Formulation:
     """Build the formulation named by ``settings.formulation``."""
     if settings.formulation == "sparse":
@@ -386,5 +546,5 @@ def build_formulation(
                 "soft output constraints are supported by the condensed formulation only; "
                 "use MPCSettings(formulation='condensed')"
             )
-        return SparseFormulation.build(plant, settings, input_constraints)
-    return CondensedFormulation.build(plant, settings, input_constraints, soft)
+        return SparseFormulation.build(plant, settings, input_constraints, hard)
+    return CondensedFormulation.build(plant, settings, input_constraints, soft, hard)

@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from .errors import ValidationError
-from .validation import one_of, positive_int, to_float_array
+from .parameterisation import check_blocks, check_laguerre
+from .validation import check_psd, one_of, positive_int, to_float_array
 
 FORMULATIONS = ("condensed", "sparse")
 
@@ -31,6 +32,18 @@ class MPCSettings:
         Delphin2 controller used 1).
     formulation
         ``"condensed"`` (Wang: ΔU only) or ``"sparse"`` (predicted states as variables too).
+    terminal_weight
+        Terminal cost ``½ eᵀ P e`` on the augmented state error ``e = [Δx; y − r]`` at ``Np``:
+        None (none, the paper's controller), ``"riccati"`` (P from the discrete algebraic Riccati
+        equation of the augmented model with the same Q and R̄ — the cost-to-go of the
+        unconstrained LQR tail) or a symmetric PSD matrix of the augmented size.
+    move_blocks
+        Move blocking: block lengths adding up to ``Nc``; the input is held constant inside a
+        block (one move per block). None or ``(1,)·Nc`` is the unblocked controller.
+    laguerre
+        Laguerre parameterisation ``(a, N)`` of ΔU over the Nc moves (Wang 2009, ch. 3): N
+        coefficients per input, pole ``0 ≤ a < 1``. ``(0, Nc)`` is the unparameterised
+        controller. Exclusive with ``move_blocks``.
 
     """
 
@@ -40,6 +53,9 @@ class MPCSettings:
     output_weight: Any = 1.0
     constrained_moves: int | None = None
     formulation: str = "condensed"
+    terminal_weight: Any = None
+    move_blocks: Any = None
+    laguerre: Any = None
     _r: np.ndarray = field(init=False, repr=False, compare=False)
     _q: np.ndarray = field(init=False, repr=False, compare=False)
 
@@ -66,6 +82,25 @@ class MPCSettings:
                 f"output_weight must be ≥ 0 and not all zero (Q̄ positive semidefinite), "
                 f"got {self.output_weight!r}"
             )
+        if self.move_blocks is not None and self.laguerre is not None:
+            raise ValidationError("move_blocks and laguerre are exclusive: choose one")
+        if self.move_blocks is not None:
+            object.__setattr__(self, "move_blocks", check_blocks(self.move_blocks, self.Nc))
+        if self.laguerre is not None:
+            object.__setattr__(self, "laguerre", check_laguerre(self.laguerre, self.Nc))
+        tw = self.terminal_weight
+        if tw is not None and not (isinstance(tw, str) and tw == "riccati"):
+            if isinstance(tw, str):
+                raise ValidationError(
+                    f"terminal_weight must be None, 'riccati' or a matrix, got {tw!r}"
+                )
+            mat = np.atleast_2d(to_float_array(tw, "terminal_weight"))
+            if not np.all(np.isfinite(mat)):
+                raise ValidationError(f"terminal_weight must be finite, got {tw!r}")
+            check_psd(mat, "terminal_weight")
+            mat = 0.5 * (mat + mat.T)
+            mat.setflags(write=False)
+            object.__setattr__(self, "terminal_weight", mat)
         object.__setattr__(self, "_r", r)
         object.__setattr__(self, "_q", q)
 
@@ -73,6 +108,23 @@ class MPCSettings:
     def n_constrained(self) -> int:
         """Number of moves that carry the input constraints."""
         return self.Nc if self.constrained_moves is None else self.constrained_moves
+
+    @property
+    def parameterised(self) -> bool:
+        """True when ΔU is parameterised (move blocks other than all ones, or Laguerre)."""
+        if self.laguerre is not None:
+            return True
+        return self.move_blocks is not None and any(b != 1 for b in self.move_blocks)
+
+    def move_matrix(self, nu: int) -> np.ndarray | None:
+        """T with ΔU = T θ, or None when ΔU is not parameterised (T = I)."""
+        from .parameterisation import blocking_matrix, laguerre_matrix
+
+        if self.laguerre is not None:
+            return laguerre_matrix(self.laguerre[0], self.laguerre[1], self.Nc, nu)
+        if self.parameterised:
+            return blocking_matrix(self.move_blocks, nu)
+        return None
 
     def input_weights(self, nu: int) -> np.ndarray:
         """Per-input weight vector of length ``nu``."""

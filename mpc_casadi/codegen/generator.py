@@ -160,6 +160,17 @@ def _validate(
     one_of(precision, "precision", PRECISIONS)
     one_of(variant, "variant", VARIANTS)
     form = controller.formulation
+    if form.settings.parameterised:
+        raise CodegenError(
+            "move blocking and Laguerre parameterisations are not supported by the generated C "
+            "step (its decision vector is ΔU itself); build the controller without "
+            "MPCSettings.move_blocks / laguerre to generate C"
+        )
+    if variant == "osqp" and getattr(form, "G_out", None) is not None:
+        raise CodegenError(
+            "hard output constraints are supported by variant 'hildreth' only; "
+            "use variant='hildreth' with the condensed formulation"
+        )
     if variant == "hildreth":
         from mpc_casadi.solvers.hildreth import HildrethBackend
 
