@@ -4,7 +4,7 @@ from typing import Any
 
 from .casadi_export import casadi_step
 from .closed_loop import ClosedLoopResult, run_closed_loop
-from .constraints import InputConstraints, SoftOutputConstraints
+from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
 from .controller import FallbackSettings, MPCController, StepRecord
 from .errors import (
     BackendNotAvailableError,
@@ -38,6 +38,7 @@ __all__ = [
     "MPCSettings",
     "Model",
     "MpcCasadiError",
+    "OutputConstraints",
     "QPProblem",
     "QPSolution",
     "Residuals",
