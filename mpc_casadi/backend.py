@@ -9,33 +9,88 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import ValidationError
-from .qp import QPProblem, QPSolution
+from .certificates import (
+    CertificateCheck,
+    check_dual_certificate,
+    check_primal_certificate,
+    find_dual_certificate,
+    find_primal_certificate,
+)
+from .errors import MpcCasadiError, SolverError, ValidationError
+from .qp import QPProblem, QPSolution, Residuals, check_bound_vectors
 from .status import SolverStatus
 from .validation import as_vector, positive_float
 
 
 @dataclass(frozen=True)
 class VerifySettings:
-    """How the toolkit checks a backend's answer before calling it SOLVED.
+    """How the toolkit checks a backend's answer before calling it SOLVED or infeasible.
+
+    A native "solved" stays SOLVED only when all five tests pass, each relative to the size of
+    the problem's data at that point (the scales of :meth:`QPProblem.residuals`, as OSQP and
+    the Maros–Meszaros benchmarks define relative tolerances), with an absolute floor:
+
+    ============================  ==================================================
+    primal residual               ≤ eps_abs + eps_rel · max(‖Gx‖, ‖h‖, ‖Ax‖, ‖b‖, ‖x‖, ‖lb‖, ‖ub‖)
+    dual residual                 ≤ eps_abs + eps_rel · max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖, ‖z_box‖)
+    multiplier signs              same tolerance as the dual residual
+    duality gap                   ≤ eps_abs + eps_rel · max |each term of the gap|
+    complementarity               same tolerance as the gap
+    ============================  ==================================================
+
+    Otherwise the answer is ``SOLVED_INACCURATE``. A native infeasibility claim stays
+    ``PRIMAL_INFEASIBLE`` / ``DUAL_INFEASIBLE`` only with a certificate that passes
+    :mod:`mpc_casadi.certificates` — the backend's own, its returned multipliers, or (with
+    ``certify``) one the toolkit computes with an LP; an unverified claim becomes ``UNKNOWN``.
 
     Attributes
     ----------
-    primal_tol, dual_tol
-        Absolute tolerances on the primal residual (largest constraint violation) and the dual
-        residual ‖Px + q + Gᵀz + …‖∞, scaled by ``1 + ‖h‖∞`` and ``1 + ‖q‖∞`` respectively.
+    eps_rel
+        Relative tolerance of all five tests.
+    eps_abs
+        Absolute floor (default 1e-12): what an all-zero data set is checked against. It is far
+        below the data of a well-scaled problem and makes a problem with data near 1e-6 still
+        be checked to about 1e-6 relative.
     check_dual
-        Whether the dual residual is checked (a backend that returns no duals cannot pass it).
+        Whether the dual residual, signs, gap and complementarity are checked (a backend that
+        returns no duals cannot pass them).
+    certify
+        Compute a certificate with an LP when the backend's claim comes without a valid one.
+    cert_time_limit
+        Seconds allowed to that LP.
 
     """
 
-    primal_tol: float = 1e-6
-    dual_tol: float = 1e-6
+    eps_rel: float = 1e-6
+    eps_abs: float = 1e-12
     check_dual: bool = True
+    certify: bool = True
+    cert_time_limit: float = 1.0
 
     def __post_init__(self) -> None:
-        positive_float(self.primal_tol, "primal_tol")
-        positive_float(self.dual_tol, "dual_tol")
+        positive_float(self.eps_rel, "eps_rel")
+        positive_float(self.eps_abs, "eps_abs", allow_zero=True)
+        positive_float(self.cert_time_limit, "cert_time_limit")
+        for name in ("check_dual", "certify"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValidationError(
+                    f"{name} must be one of [True, False], got {getattr(self, name)!r}"
+                )
+
+    def failures(self, res: Residuals) -> list[str]:
+        """Names and values of the tests a primal-dual point's residuals fail (empty: solved)."""
+        a, r = self.eps_abs, self.eps_rel
+        checks = [("primal", res.primal, a + r * res.primal_scale)]
+        if self.check_dual:
+            d_tol = a + r * res.dual_scale
+            g_tol = a + r * res.gap_scale
+            checks += [
+                ("dual", res.dual, d_tol),
+                ("sign", res.sign, d_tol),
+                ("gap", res.gap, g_tol),
+                ("complementarity", res.complementarity, g_tol),
+            ]
+        return [f"{name} {val:.3g} > {tol:.3g}" for name, val, tol in checks if not val <= tol]
 
 
 class QPBackend(ABC):
@@ -44,15 +99,24 @@ class QPBackend(ABC):
     A backend is built for one problem structure (P, G, A and which bounds exist), does its setup
     (factorisations, solver workspaces) once in ``__init__``, then accepts new vectors with
     :meth:`update` and solves with :meth:`solve`. :meth:`solve` always recomputes the residuals
-    itself and downgrades a native "solved" that fails the check to ``SOLVED_INACCURATE``.
+    itself (see :class:`VerifySettings`): a native "solved" that fails the check is
+    ``SOLVED_INACCURATE``, an infeasibility claim without a checked certificate is ``UNKNOWN``.
 
     Subclasses implement :meth:`_setup`, :meth:`_solve` and optionally :meth:`_update` (fast
-    in-place update; the default re-runs :meth:`_setup`).
+    in-place update; the default re-runs :meth:`_setup`), :meth:`_apply_time_limit`, and set
+    :attr:`rebuild_on_reset` when the library keeps state that only a new workspace forgets.
+    Exceptions of the library during setup or update become :class:`SolverError`; during a solve
+    they become the status ``NUMERICAL_ERROR``.
     """
 
     name: ClassVar[str] = ""
     install_hint: ClassVar[str] = ""
     settings_type: ClassVar[type] = object
+    #: How a solve can be bounded: "time" (a native wall-clock limit), "iterations" (only an
+    #: iteration cap), or "none" (cannot be bounded from outside; flagged in backend_info()).
+    bound_kind: ClassVar[str] = "iterations"
+    #: Whether :meth:`reset_warm_start` builds a new workspace (libraries with hidden state).
+    rebuild_on_reset: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -69,15 +133,35 @@ class QPBackend(ABC):
                 f"settings for backend {self.name!r} must be {self.settings_type.__name__}, "
                 f"got {type(settings).__name__}"
             )
+        if verify is not None and not isinstance(verify, VerifySettings):
+            raise ValidationError(f"verify must be VerifySettings, got {type(verify).__name__}")
         self.settings = settings
         self.verify = verify or VerifySettings()
         self.problem = problem
         self.convex = problem.is_convex()
+        self.time_limit: float | None = None
         self._warm: dict[str, np.ndarray] | None = None
+        self._used = False
         t0 = time.perf_counter()
-        if self.convex:
-            self._setup()
+        self._guarded_setup()
         self.setup_time = time.perf_counter() - t0
+
+    def _guarded_setup(self) -> None:
+        """Run :meth:`_setup` (not for n = 0 or a non-convex P), wrapping library exceptions."""
+        if not self.convex or self.problem.n == 0:
+            return
+        try:
+            self._setup()
+            if self.time_limit is not None:
+                self._apply_time_limit(self.time_limit)
+        except MpcCasadiError:
+            raise
+        except Exception as exc:
+            raise SolverError(
+                f"backend {self.name!r} failed to set up the problem (n={self.problem.n}, "
+                f"{self.problem.m_ineq} inequalities, {self.problem.m_eq} equalities): "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
 
     # -- to implement ---------------------------------------------------------------------------
     @abstractmethod
@@ -93,7 +177,25 @@ class QPBackend(ABC):
         del changed
         self._setup()
 
+    def _apply_time_limit(self, seconds: float) -> None:
+        """Apply a per-solve bound to the workspace (default: nothing can be set)."""
+        del seconds
+
     # -- public API -----------------------------------------------------------------------------
+    def set_time_limit(self, seconds: float | None) -> None:
+        """Bound every later solve to about ``seconds`` (``None``: the settings' own limits).
+
+        Backends with ``bound_kind == "time"`` apply a native wall-clock limit; "iterations"
+        backends get an iteration cap sized for it where their settings allow (see each
+        backend's ``_apply_time_limit``); "none" backends cannot be bounded. A solve that
+        exceeds the limit anyway is flagged with ``info["over_time_limit"]``.
+        """
+        if seconds is not None:
+            seconds = positive_float(seconds, "time_limit")
+        self.time_limit = seconds
+        if seconds is not None and self.convex and self.problem.n:
+            self._apply_time_limit(seconds)
+
     def update(
         self,
         *,
@@ -108,7 +210,10 @@ class QPBackend(ABC):
         Raises
         ------
         DimensionError, ValidationError
-            When a vector has the wrong length or the problem has no such block.
+            When a vector has the wrong length, the problem has no such block, or a bound is
+            impossible (h = −inf, lb = +inf, ub = −inf, lb > ub).
+        SolverError
+            When the library rejects the new vectors.
 
         """
         given = {"q": q, "h": h, "b": b, "lb": lb, "ub": ub}
@@ -119,16 +224,37 @@ class QPBackend(ABC):
             current = getattr(self.problem, key)
             if current is None:
                 raise ValidationError(f"cannot update {key}: the problem has no such vector")
-            changed[key] = _fast_vector(val, key, current.shape[0], key in ("h", "lb", "ub"))
+            changed[key] = _fast_vector(val, key, current.shape[0])
         if not changed:
             return
+        if "lb" in changed or "ub" in changed:
+            lb = changed.get("lb", self.problem.lb)
+            ub = changed.get("ub", self.problem.ub)
+            if lb is not None and ub is not None and np.any(lb > ub):
+                check_bound_vectors(lb=lb, ub=ub)
         self.problem = self.problem.with_vectors(changed)
-        if self.convex:
-            self._update(changed)
+        if self.convex and self.problem.n:
+            try:
+                self._update(changed)
+            except MpcCasadiError:
+                raise
+            except Exception as exc:
+                raise SolverError(
+                    f"backend {self.name!r} rejected the update of {sorted(changed)}: "
+                    f"{type(exc).__name__}: {exc}"
+                ) from exc
 
     def reset_warm_start(self) -> None:
-        """Forget any warm start (after a failure, or to compare cold solves)."""
+        """Forget any warm start, so the next solve is a cold one.
+
+        Backends whose library keeps hidden state (active sets, proximal parameters, hot-start
+        data: :attr:`rebuild_on_reset`) build a new workspace here, once per reset after a
+        solve: the next solve behaves as a freshly constructed backend.
+        """
         self._warm = None
+        if self.rebuild_on_reset and self._used:
+            self._used = False
+            self._guarded_setup()
 
     def solve(self) -> QPSolution:
         """Solve the current problem and return a verified :class:`QPSolution`."""
@@ -142,18 +268,24 @@ class QPBackend(ABC):
                 info={"min_eigenvalue": self.problem.min_eigenvalue()},
             )
         t0 = time.perf_counter()
-        try:
-            sol = self._solve()
-        except Exception as exc:  # a backend failure is a status, never a crash of the loop
-            sol = QPSolution(
-                x=np.full(n, np.nan),
-                status=SolverStatus.NUMERICAL_ERROR,
-                backend=self.name,
-                native_status=f"{type(exc).__name__}: {exc}",
-            )
+        if n == 0:
+            sol = _solve_empty(self.problem)
+        else:
+            self._used = True
+            try:
+                sol = self._solve()
+            except Exception as exc:  # a backend failure is a status, never a crash of the loop
+                sol = QPSolution(
+                    x=np.full(n, np.nan),
+                    status=SolverStatus.NUMERICAL_ERROR,
+                    backend=self.name,
+                    native_status=f"{type(exc).__name__}: {exc}",
+                )
         elapsed = time.perf_counter() - t0
         if not sol.solve_time:
             sol.solve_time = elapsed
+        if self.time_limit is not None and elapsed > self.time_limit:
+            sol.info["over_time_limit"] = elapsed
         sol.setup_time = self.setup_time
         sol.backend = self.name
         return self._verified(sol)
@@ -174,33 +306,98 @@ class QPBackend(ABC):
         sol.x = x
         if sol.residuals.primal != np.inf:  # finite x: the objective came with the residuals
             sol.objective = sol.residuals.objective
-        h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
-        sol.info["h_scale"] = h_scale
+        sol.info["h_scale"] = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
         if sol.status is SolverStatus.SOLVED:
-            q_scale = 1.0 + (float(np.abs(p.q).max()) if p.n else 0.0)
-            ok = sol.residuals.primal <= self.verify.primal_tol * h_scale
-            if self.verify.check_dual:
-                ok = ok and sol.residuals.dual <= self.verify.dual_tol * q_scale
-                if sol.z is not None and np.size(sol.z):
-                    # dual feasibility: inequality multipliers must be ≥ 0
-                    ok = ok and float(sol.z.min()) >= -self.verify.dual_tol * q_scale
-            if not ok:
+            failed = self.verify.failures(sol.residuals)
+            if failed:
                 sol.status = SolverStatus.SOLVED_INACCURATE
                 sol.info["downgraded"] = (
-                    f"native status {sol.native_status!r} but residuals {sol.residuals}"
+                    f"native status {sol.native_status!r} but {', '.join(failed)}"
                 )
+        elif sol.status in (SolverStatus.PRIMAL_INFEASIBLE, SolverStatus.DUAL_INFEASIBLE):
+            self._certify(sol)
         if not sol.status.has_iterate:
             self.reset_warm_start()
         return sol
 
+    def _certify(self, sol: QPSolution) -> None:
+        """Keep an infeasibility claim only with a checked certificate; else make it UNKNOWN."""
+        p = self.problem
+        primal = sol.status is SolverStatus.PRIMAL_INFEASIBLE
+        cert = sol.info.get("certificate")
+        checks: list[tuple[str, CertificateCheck]] = []
+        if primal:
+            candidates = []
+            if isinstance(cert, tuple):
+                candidates.append(("backend certificate", cert))
+            candidates.append(("returned multipliers", (sol.z, sol.y, sol.z_box)))
+            for source, (z, y, zb) in candidates:
+                checks.append((source, check_primal_certificate(p, z, y, zb)))
+                if checks[-1][1].valid:
+                    break
+            else:
+                if self.verify.certify:
+                    found = find_primal_certificate(p, self.verify.cert_time_limit)
+                    if found is not None:
+                        checks.append(("toolkit LP", check_primal_certificate(p, *found)))
+                        if checks[-1][1].valid:
+                            sol.info["certificate"] = found
+        else:
+            if cert is not None and not isinstance(cert, tuple):
+                checks.append(("backend certificate", check_dual_certificate(p, cert)))
+            if (not checks or not checks[-1][1].valid) and self.verify.certify:
+                found_d = find_dual_certificate(p, self.verify.cert_time_limit)
+                if found_d is not None:
+                    checks.append(("toolkit LP", check_dual_certificate(p, found_d)))
+                    if checks[-1][1].valid:
+                        sol.info["certificate"] = found_d
+        if checks and checks[-1][1].valid:
+            sol.info["certificate_source"] = checks[-1][0]
+            sol.info["certificate_check"] = checks[-1][1].detail
+            return
+        sol.info["unverified_claim"] = sol.status.value
+        sol.info["certificate_check"] = "; ".join(f"{s}: {c.detail}" for s, c in checks) or (
+            "no certificate"
+        )
+        sol.status = SolverStatus.UNKNOWN
 
-def _fast_vector(val: Any, key: str, size: int, allow_inf: bool) -> np.ndarray:
-    """Per-step check of an updated vector: float, right length, no NaN (no inf unless allowed)."""
+
+def _solve_empty(p: QPProblem) -> QPSolution:
+    """The toolkit's own answer for n = 0: feasible iff 0 ≤ h and b = 0 (certificate e_i)."""
+    z = np.zeros(p.m_ineq) if p.G is not None else None
+    y = np.zeros(p.m_eq) if p.A is not None else None
+    if p.G is not None and np.any(p.h < 0):
+        z = np.zeros(p.m_ineq)
+        z[int(np.argmin(p.h))] = 1.0
+        status = SolverStatus.PRIMAL_INFEASIBLE
+    elif p.A is not None and np.any(p.b != 0):
+        y = np.zeros(p.m_eq)
+        i = int(np.argmax(np.abs(p.b)))
+        y[i] = -np.sign(p.b[i])
+        status = SolverStatus.PRIMAL_INFEASIBLE
+    else:
+        status = SolverStatus.SOLVED
+    return QPSolution(
+        x=np.zeros(0), z=z, y=y, z_box=None, status=status, backend="",
+        native_status="n = 0: decided by the toolkit",
+    )
+
+
+#: The infinite value each vector may hold (an absent bound); the other sign is impossible.
+_ALLOWED_INF = {"q": 0.0, "b": 0.0, "h": np.inf, "ub": np.inf, "lb": -np.inf}
+
+
+def _fast_vector(val: Any, key: str, size: int) -> np.ndarray:
+    """Per-step check of an updated vector: float, right length, no NaN, no impossible inf."""
+    allowed = _ALLOWED_INF[key]
     if isinstance(val, np.ndarray) and val.dtype == np.float64 and val.shape == (size,):
-        total = float(np.add.reduce(val))
-        if total == total and (allow_inf or abs(total) != np.inf):  # NaN/inf-free fast path
+        total = float(np.add.reduce(val))  # NaN if any NaN or both infinities, else ±inf/finite
+        if total == total and (abs(total) != np.inf or total == allowed):
             return val
-    return as_vector(val, key, size, allow_inf=allow_inf)
+    vec = as_vector(val, key, size, allow_inf=allowed != 0.0)
+    if allowed != 0.0:
+        check_bound_vectors(**{key: vec})
+    return vec
 
 
 def n_or_zero(v: np.ndarray | None) -> int:

@@ -12,6 +12,30 @@ from .errors import DimensionError, ValidationError
 from .status import SolverStatus
 from .validation import as_matrix, as_vector
 
+CONVEXITY_TOL = 300.0 * float(np.finfo(float).eps)
+"""Relative tolerance of the convexity check: λ_min(P) ≥ −CONVEXITY_TOL·‖P‖₂ (about 6.7e-14)."""
+
+
+def check_bound_vectors(
+    *, h: np.ndarray | None = None, lb: np.ndarray | None = None, ub: np.ndarray | None = None
+) -> None:
+    """Reject impossible rows: h = −inf, lb = +inf, ub = −inf, lb > ub.
+
+    Such a row has no point satisfying it, whatever the rest of the problem; the toolkit refuses
+    it with a :class:`ValidationError` (at construction and at :meth:`QPBackend.update`) so that
+    no backend ever sees it.
+    """
+    for name, vec, bad_value in (("h", h, -np.inf), ("lb", lb, np.inf), ("ub", ub, -np.inf)):
+        if vec is not None and np.any(vec == bad_value):
+            idx = np.flatnonzero(vec == bad_value).tolist()
+            raise ValidationError(
+                f"{name} is {bad_value} at indices {idx}: an impossible constraint row "
+                f"(no x satisfies it); use a finite value, or +inf/-inf to drop a bound"
+            )
+    if lb is not None and ub is not None and np.any(lb > ub):
+        bad = np.flatnonzero(lb > ub).tolist()
+        raise ValidationError(f"lb must be ≤ ub; violated at indices {bad}")
+
 
 @dataclass(frozen=True)
 class QPProblem:
@@ -22,7 +46,10 @@ class QPProblem:
         lb \le x \le ub
 
     Every constraint block is optional. Arrays are validated and stored as float arrays; infinite
-    entries are allowed in ``h``, ``lb`` and ``ub`` (an inactive bound).
+    entries are allowed in ``h``, ``lb`` and ``ub`` (an inactive bound: +inf in ``h`` and
+    ``ub``, −inf in ``lb``); the impossible values (h = −inf, lb = +inf, ub = −inf, lb > ub) raise
+    :class:`~mpc_casadi.errors.ValidationError` (see :func:`check_bound_vectors`). Any number of
+    variables ``n ≥ 0`` is accepted; an ``n = 0`` problem is solved by the toolkit itself.
     """
 
     P: np.ndarray
@@ -54,9 +81,7 @@ class QPProblem:
             v = getattr(self, name)
             if v is not None:
                 object.__setattr__(self, name, as_vector(v, name, n, allow_inf=True))
-        if self.lb is not None and self.ub is not None and np.any(self.lb > self.ub):
-            bad = np.flatnonzero(self.lb > self.ub).tolist()
-            raise ValidationError(f"lb must be ≤ ub; violated at indices {bad}")
+        check_bound_vectors(h=self.h, lb=self.lb, ub=self.ub)
 
     @property
     def n(self) -> int:
@@ -95,10 +120,18 @@ class QPProblem:
         """Smallest eigenvalue of P (the convexity check)."""
         return float(np.linalg.eigvalsh(self.P).min()) if self.n else 0.0
 
-    def is_convex(self, tol: float = 1e-9) -> bool:
-        """Return True when P is positive semidefinite up to a relative ``tol``."""
-        scale = max(1.0, float(np.abs(self.P).max()) if self.n else 1.0)
-        return self.min_eigenvalue() >= -tol * scale
+    def is_convex(self, tol: float = CONVEXITY_TOL) -> bool:
+        """Return True when P is positive semidefinite up to ``tol``·‖P‖₂.
+
+        The default :data:`CONVEXITY_TOL` (300 machine epsilons) is the precision a symmetric
+        eigenvalue solver attains on a PSD matrix; a more negative eigenvalue is a real
+        non-convexity, however small (``diag(1e6, -1e-4)`` is non-convex).
+        """
+        if not self.n:
+            return True
+        eig = np.linalg.eigvalsh(self.P)
+        scale = float(np.abs(eig).max())
+        return float(eig.min()) >= -tol * scale
 
     def as_inequalities(self) -> tuple[np.ndarray, np.ndarray]:
         """Stack G x ≤ h and the finite box bounds into one (G, h) pair (equalities excluded)."""
@@ -127,12 +160,19 @@ class QPProblem:
         y: np.ndarray | None = None,
         z_box: np.ndarray | None = None,
     ) -> Residuals:
-        """Primal residual, dual residual and duality gap of a candidate primal-dual point.
+        """Optimality residuals of a candidate primal-dual point, with the scales they compare to.
 
         Definitions follow the public qpsolvers benchmark: primal residual is the largest violation
         of any constraint, dual residual ‖Px + q + Gᵀz + Aᵀy + z_box‖∞, duality gap
         |xᵀPx + qᵀx + hᵀz + bᵀy + lbᵀmin(z_box, 0) + ubᵀmax(z_box, 0)|. Missing duals count as zero.
         ``z_box`` follows qpsolvers' sign convention: positive where the upper bound is active.
+
+        Also computed: the complementarity max_i |multiplierᵢ · slackᵢ| over every finite
+        inequality and bound row; the sign violation (largest negative inequality multiplier, or
+        multiplier on an infinite bound); and the scales of the relative tests (OSQP's and the
+        Maros–Meszaros benchmarks' definitions): ``primal_scale`` = max(‖Gx‖, ‖h‖, ‖Ax‖, ‖b‖,
+        ‖x‖, ‖lb‖, ‖ub‖) (finite entries), ``dual_scale`` = max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖,
+        ‖z_box‖), ``gap_scale`` = max of the absolute values of the gap's terms.
         """
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape[0] != self.n:
@@ -147,37 +187,99 @@ class QPProblem:
         xPx = float(x @ Px)
         qx = float(self.q @ x)
         gap = xPx + qx
+        n = self.n
+        p_scale = 0.0
+        d_scale = max(_amax(Px), _amax(self.q))
+        g_scale = max(abs(xPx), abs(qx))
+        compl = 0.0
+        sign = 0.0
         if self.G is not None and self.h.shape[0]:
-            primal = max(primal, float((self.G @ x - self.h).max()))
+            Gx = self.G @ x
+            slack = self.h - Gx
+            primal = max(primal, float(-slack.min()))
+            p_scale = max(p_scale, _amax(Gx), _finite_amax(self.h))
             if z is not None:
                 z = np.asarray(z, dtype=float).reshape(-1)
-                grad += self.G.T @ z
-                gap += _finite_dot(self.h, z)
+                Gtz = self.G.T @ z
+                grad += Gtz
+                d_scale = max(d_scale, _amax(Gtz))
+                hz = _finite_dot(self.h, z)
+                gap += hz
+                g_scale = max(g_scale, abs(hz))
+                sign = max(sign, float(-z.min()))
+                fin = np.isfinite(slack)
+                if fin.all():
+                    compl = max(compl, _amax(z * slack))
+                else:
+                    compl = max(compl, _amax(z[fin] * slack[fin]))
+                    sign = max(sign, _amax(z[~fin]))
         if self.A is not None and self.b.shape[0]:
-            primal = max(primal, float(np.abs(self.A @ x - self.b).max()))
+            Ax = self.A @ x
+            primal = max(primal, float(np.abs(Ax - self.b).max()))
+            p_scale = max(p_scale, _amax(Ax), _amax(self.b))
             if y is not None:
                 y = np.asarray(y, dtype=float).reshape(-1)
-                grad += self.A.T @ y
-                gap += float(self.b @ y)
+                Aty = self.A.T @ y
+                grad += Aty
+                d_scale = max(d_scale, _amax(Aty))
+                by = float(self.b @ y)
+                gap += by
+                g_scale = max(g_scale, abs(by))
+        has_box = self.lb is not None or self.ub is not None
+        if has_box:
+            p_scale = max(p_scale, _amax(x))
         if self.lb is not None:
             primal = max(primal, float((self.lb - x).max()))
+            p_scale = max(p_scale, _finite_amax(self.lb))
         if self.ub is not None:
             primal = max(primal, float((x - self.ub).max()))
-        if z_box is not None and (self.lb is not None or self.ub is not None):
+            p_scale = max(p_scale, _finite_amax(self.ub))
+        if z_box is not None and has_box:
             z_box = np.asarray(z_box, dtype=float).reshape(-1)
             grad += z_box
-            if self.lb is not None:
-                gap += _finite_dot(self.lb, np.minimum(z_box, 0.0))
-            if self.ub is not None:
-                gap += _finite_dot(self.ub, np.maximum(z_box, 0.0))
-        dual = float(np.abs(grad).max()) if self.n else 0.0
-        return Residuals(primal=primal, dual=dual, gap=abs(gap), objective=0.5 * xPx + qx)
+            d_scale = max(d_scale, _amax(z_box))
+            up = np.maximum(z_box, 0.0)
+            lo = np.minimum(z_box, 0.0)
+            for bound, mult, slack_sign in ((self.ub, up, 1.0), (self.lb, lo, -1.0)):
+                if bound is None:
+                    sign = max(sign, _amax(mult))  # a multiplier on a bound that is not there
+                    continue
+                term = _finite_dot(bound, mult)
+                gap += term
+                g_scale = max(g_scale, abs(term))
+                fin = np.isfinite(bound)
+                if fin.all():
+                    compl = max(compl, _amax(mult * (slack_sign * (bound - x))))
+                else:
+                    compl = max(compl, _amax(mult[fin] * (slack_sign * (bound[fin] - x[fin]))))
+                    sign = max(sign, _amax(mult[~fin]))
+        dual = float(np.abs(grad).max()) if n else 0.0
+        return Residuals(
+            primal=primal, dual=dual, gap=abs(gap), objective=0.5 * xPx + qx,
+            complementarity=compl, sign=sign,
+            primal_scale=p_scale, dual_scale=d_scale, gap_scale=g_scale,
+        )
 
     def to_qpsolvers(self) -> Any:
         """Export as a :class:`qpsolvers.Problem` (requires the qpsolvers package)."""
         import qpsolvers
 
         return qpsolvers.Problem(self.P, self.q, self.G, self.h, self.A, self.b, self.lb, self.ub)
+
+
+def _amax(v: np.ndarray) -> float:
+    """‖v‖∞ (0 for an empty vector)."""
+    return float(np.abs(v).max()) if v.size else 0.0
+
+
+def _finite_amax(v: np.ndarray) -> float:
+    """Largest finite |entry| (0 when there is none)."""
+    a = np.abs(v)
+    m = float(a.max()) if a.size else 0.0
+    if m == np.inf:
+        fin = a[np.isfinite(a)]
+        m = float(fin.max()) if fin.size else 0.0
+    return m
 
 
 def _finite_dot(bound: np.ndarray, mult: np.ndarray) -> float:
@@ -195,6 +297,11 @@ class Residuals:
     dual: float
     gap: float
     objective: float = field(default=float("nan"), compare=False, repr=False)
+    complementarity: float = field(default=float("inf"), compare=False, repr=False)
+    sign: float = field(default=float("inf"), compare=False, repr=False)
+    primal_scale: float = field(default=0.0, compare=False, repr=False)
+    dual_scale: float = field(default=0.0, compare=False, repr=False)
+    gap_scale: float = field(default=0.0, compare=False, repr=False)
 
     def within(self, tol: float, *, gap_tol: float | None = None) -> bool:
         """Return True when primal and dual residuals are ≤ tol and the gap ≤ gap_tol (or tol)."""

@@ -129,7 +129,13 @@ def to_float_array(value: Any, name: str) -> np.ndarray:
     Complex and non-numeric input are rejected (numpy would raise a bare TypeError/ValueError
     or silently drop the imaginary part).
     """
-    if np.iscomplexobj(value):
+    try:
+        complex_input = np.iscomplexobj(value)
+    except (TypeError, ValueError):  # ragged nested lists: numpy cannot even inspect them
+        raise ValidationError(
+            f"{name} must be a numeric array with rows of equal length, got {value!r}"
+        ) from None
+    if complex_input:
         raise ValidationError(f"{name} must be real, got complex values {value!r}")
     try:
         return np.asarray(value, dtype=float)

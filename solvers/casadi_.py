@@ -23,10 +23,13 @@ PLUGIN_QUIET_OPTIONS: dict[str, dict[str, Any]] = {
     "qpoases": {"printLevel": "none"},
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}},
-    "proxqp": {"proxqp": {"eps_abs": 1e-7}},
-    "highs": {"highs": {"output_flag": False}},
+    "proxqp": {"proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0}},
+    "highs": {"highs": {"output_flag": False, "qp_regularization_value": 0.0}},
     "daqp": {},
 }
+# Accuracy options (not verbosity): proxqp's eps_abs 1e-12 and highs without its default 1e-7
+# QP regularisation, else their answers fail the toolkit's gap/complementarity check (measured on
+# tests/conftest.random_qp and LIPMWALK0: gap 3e-4 and 2e-5).
 # Not probed: "ipqp" (in CasADi 3.8.2 it fails on QPs with equality constraints, "LDL
 # factorization has zeros in D", and floods stderr) and "superscs" (a conic solver that reports
 # no return_status and whose multipliers do not satisfy the QP's dual residual).
