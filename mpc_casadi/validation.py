@@ -136,8 +136,10 @@ def to_float_array(value: Any, name: str) -> np.ndarray:
         raise ValidationError(f"{name} must be numeric, got the text {value!r}")
     try:
         raw = np.asarray(value)
-    except (TypeError, ValueError):
-        raise ValidationError(f"{name} must be numeric, got {value!r}") from None
+    except (TypeError, ValueError):  # ragged nested lists: numpy cannot even build them
+        raise ValidationError(
+            f"{name} must be a numeric array with rows of equal length, got {value!r}"
+        ) from None
     if raw.dtype.kind in "US" or (
         raw.dtype.kind == "O" and any(isinstance(v, (str, bytes)) for v in raw.flat)
     ):
