@@ -279,7 +279,9 @@ class HildrethBackend(QPBackend):
         )
         primal = max(0.0, -float(K.min())) if m else 0.0
         objective = 0.5 * float(self.problem.q @ x_unc)
-        sol.info["known_residuals"] = Residuals(primal, 0.0, 0.0, objective=objective)
+        sol.info["known_residuals"] = Residuals(
+            primal, 0.0, 0.0, objective=objective, complementarity=0.0, sign=0.0
+        )
         return sol
 
     def _solve(self) -> QPSolution:
