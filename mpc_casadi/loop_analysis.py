@@ -21,8 +21,9 @@ STABILITY_TOLERANCE = 1e-9
 class LoopMargins:
     """Classical margins of one plant-input channel (loop broken there, the others closed).
 
-    ``gain_margin`` is a factor (``inf`` when the phase never crosses −180°), ``phase_margin`` in
-    degrees, ``stability_margin`` the smallest distance of the Nyquist curve from −1; the
+    ``gain_margin`` is a factor (``inf`` when the phase never crosses −180°; below 1 it is a
+    *lower* margin: the loop goes unstable when the gain drops to that factor), ``phase_margin``
+    in degrees, ``stability_margin`` the smallest distance of the Nyquist curve from −1; the
     crossover frequencies are in rad/s. ``disk_margin`` is python-control's symmetric disk
     margin α of the same SISO loop.
     """
