@@ -204,5 +204,6 @@ def as_linear_model(value: Any, name: str = "plant") -> LinearModel:
     if module.split(".")[0] == "control":
         return LinearModel.from_control(value)
     raise ValidationError(
-        f"{name} must be a LinearModel or a control.StateSpace, got {type(value).__name__}"
+        f"{name} must be a LinearModel, got {type(value).__name__} "
+        "(a python-control StateSpace with D = 0 is accepted too)"
     )

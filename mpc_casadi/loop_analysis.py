@@ -37,7 +37,7 @@ class LoopMargins:
     disk_margin: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class UnconstrainedLoop:
     r"""Plant, observer and unconstrained receding-horizon law as one discrete linear system.
 
@@ -50,8 +50,9 @@ class UnconstrainedLoop:
     The law is the first move of eq. (11), ``Δu = K_r r − K_x x̂`` with
     ``[K_x\; K_r]`` the first ``nu`` rows of ``E⁻¹[F_q\; R_q]``, i.e. exactly what the
     controller applies whenever no constraint is active. ``controller`` (a python-control
-    :class:`~control.StateSpace` from ``y`` to ``u`` at ``r = 0``) and ``loop_at_input`` (the
-    ``nu × nu`` loop transfer ``−K P`` broken at the plant input) are built on demand.
+    :class:`~control.StateSpace` from ``y`` to ``u`` at ``r = 0``, from the
+    ``controller_matrices`` (A, B, C, D) on the state ``[u(k−1); x̂]``) and ``loop_at_input``
+    (the ``nu × nu`` loop transfer ``−K P`` broken at the plant input) are built on demand.
     """
 
     A: np.ndarray
@@ -66,7 +67,7 @@ class UnconstrainedLoop:
     input_names: tuple[str, ...]
     output_names: tuple[str, ...]
     plant: LinearModel
-    K_ctrl: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    controller_matrices: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
     def to_control(self) -> Any:
         """The closed loop (``r → [y; u]``) as a discrete :class:`control.StateSpace`."""
@@ -86,7 +87,7 @@ class UnconstrainedLoop:
     def controller(self) -> Any:
         """The controller (observer + law + input integrator) from ``y`` to ``u`` at ``r = 0``."""
         ct = _control()
-        Ak, Bk, Ck, Dk = self.K_ctrl
+        Ak, Bk, Ck, Dk = self.controller_matrices
         p = self.plant
         return ct.ss(
             Ak, Bk, Ck, Dk, self.dt, inputs=list(p.output_names), outputs=list(p.input_names)
@@ -255,5 +256,5 @@ def unconstrained_loop(
         input_names=tuple(f"r_{y}" for y in p.output_names),
         output_names=tuple(p.output_names) + tuple(p.input_names),
         plant=p,
-        K_ctrl=(Ak, Bk, Ck, Dk),
+        controller_matrices=(Ak, Bk, Ck, Dk),
     )

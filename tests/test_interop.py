@@ -73,7 +73,7 @@ def test_from_control_rejects_feedthrough_and_unknown_dt():
         LinearModel.from_control(ct.ss([[-1.0]], [[1.0]], [[1.0]], [[0.5]]))
     with pytest.raises(ValidationError, match="unspecified sample time"):
         LinearModel.from_control(ct.ss([[0.5]], [[1.0]], [[1.0]], [[0.0]], True))
-    with pytest.raises(ValidationError, match="plant must be a LinearModel or a control"):
+    with pytest.raises(ValidationError, match="plant must be a LinearModel, got ndarray"):
         as_linear_model(np.eye(2))
     with pytest.raises(ValidationError, match="feed-through"):
         MPCController(ct.ss([[0.5]], [[1.0]], [[1.0]], [[1.0]], 0.1), MPCSettings(5, 2))
