@@ -353,9 +353,7 @@ def check_claims(
             text += f"; onboard preset {onboard[0]['overshoot_pct']:.1f} %"
         frac = len(below) / len(all_stable)
         verdict = "holds" if frac == 1 else "partly" if frac >= 0.5 else "does not hold"
-        checks.append(
-            ClaimCheck("stable runs overshoot ≈ 5 % (below 10 %)", text, verdict)
-        )
+        checks.append(ClaimCheck("stable runs overshoot ≈ 5 % (below 10 %)", text, verdict))
     weights = sorted({r["r"] for r in paper})
     good, bad = [], []
     for w in weights:

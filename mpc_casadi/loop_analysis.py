@@ -171,8 +171,9 @@ def unconstrained_loop(
     controller on a nonlinear plant can differ: saturation (e.g. one-sided thrust limits) can
     destabilise a loop that is stable here or bound one that diverges here, and model mismatch
     moves every pole. A pole outside the unit circle means the unconstrained linear loop
-    diverges (asymptotically by ``spectral_radius`` per step) from any start that excites it.
-    Measured on the Delphin2 tank study (seed 0, 36 Np/R̄ cases and the onboard preset): the
+    diverges (asymptotically by ``spectral_radius`` per step) from any start that excites it;
+    a pole on the unit circle (e.g. an input direction that no output sees) counts as not
+    stable. Measured on the Delphin2 tank study (seed 0, 36 Np/R̄ cases and the onboard preset): the
     nonlinear, constrained simulation found the same stable/unstable split in every case
     (Np = 25 unstable at every R̄, Np = 50 stable up to R̄ = 2.2, Np = 75 up to 21, Np = 100
     everywhere); the instability is that of the finite-horizon state feedback ``A − B K_x``
