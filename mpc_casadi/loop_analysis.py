@@ -21,8 +21,9 @@ STABILITY_TOLERANCE = 1e-9
 class LoopMargins:
     """Classical margins of one plant-input channel (loop broken there, the others closed).
 
-    ``gain_margin`` is a factor (``inf`` when the phase never crosses −180°), ``phase_margin`` in
-    degrees, ``stability_margin`` the smallest distance of the Nyquist curve from −1; the
+    ``gain_margin`` is a factor (``inf`` when the phase never crosses −180°; below 1 it is a
+    *lower* margin: the loop goes unstable when the gain drops to that factor), ``phase_margin``
+    in degrees, ``stability_margin`` the smallest distance of the Nyquist curve from −1; the
     crossover frequencies are in rad/s. ``disk_margin`` is python-control's symmetric disk
     margin α of the same SISO loop.
     """
@@ -36,7 +37,7 @@ class LoopMargins:
     disk_margin: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class UnconstrainedLoop:
     r"""Plant, observer and unconstrained receding-horizon law as one discrete linear system.
 
@@ -49,8 +50,9 @@ class UnconstrainedLoop:
     The law is the first move of eq. (11), ``Δu = K_r r − K_x x̂`` with
     ``[K_x\; K_r]`` the first ``nu`` rows of ``E⁻¹[F_q\; R_q]``, i.e. exactly what the
     controller applies whenever no constraint is active. ``controller`` (a python-control
-    :class:`~control.StateSpace` from ``y`` to ``u`` at ``r = 0``) and ``loop_at_input`` (the
-    ``nu × nu`` loop transfer ``−K P`` broken at the plant input) are built on demand.
+    :class:`~control.StateSpace` from ``y`` to ``u`` at ``r = 0``, from the
+    ``controller_matrices`` (A, B, C, D) on the state ``[u(k−1); x̂]``) and ``loop_at_input``
+    (the ``nu × nu`` loop transfer ``−K P`` broken at the plant input) are built on demand.
     """
 
     A: np.ndarray
@@ -65,7 +67,7 @@ class UnconstrainedLoop:
     input_names: tuple[str, ...]
     output_names: tuple[str, ...]
     plant: LinearModel
-    K_ctrl: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    controller_matrices: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
     def to_control(self) -> Any:
         """The closed loop (``r → [y; u]``) as a discrete :class:`control.StateSpace`."""
@@ -85,7 +87,7 @@ class UnconstrainedLoop:
     def controller(self) -> Any:
         """The controller (observer + law + input integrator) from ``y`` to ``u`` at ``r = 0``."""
         ct = _control()
-        Ak, Bk, Ck, Dk = self.K_ctrl
+        Ak, Bk, Ck, Dk = self.controller_matrices
         p = self.plant
         return ct.ss(
             Ak, Bk, Ck, Dk, self.dt, inputs=list(p.output_names), outputs=list(p.input_names)
@@ -169,8 +171,9 @@ def unconstrained_loop(
     controller on a nonlinear plant can differ: saturation (e.g. one-sided thrust limits) can
     destabilise a loop that is stable here or bound one that diverges here, and model mismatch
     moves every pole. A pole outside the unit circle means the unconstrained linear loop
-    diverges (asymptotically by ``spectral_radius`` per step) from any start that excites it.
-    Measured on the Delphin2 tank study (seed 0, 36 Np/R̄ cases and the onboard preset): the
+    diverges (asymptotically by ``spectral_radius`` per step) from any start that excites it;
+    a pole on the unit circle (e.g. an input direction that no output sees) counts as not
+    stable. Measured on the Delphin2 tank study (seed 0, 36 Np/R̄ cases and the onboard preset): the
     nonlinear, constrained simulation found the same stable/unstable split in every case
     (Np = 25 unstable at every R̄, Np = 50 stable up to R̄ = 2.2, Np = 75 up to 21, Np = 100
     everywhere); the instability is that of the finite-horizon state feedback ``A − B K_x``
@@ -254,5 +257,5 @@ def unconstrained_loop(
         input_names=tuple(f"r_{y}" for y in p.output_names),
         output_names=tuple(p.output_names) + tuple(p.input_names),
         plant=p,
-        K_ctrl=(Ak, Bk, Ck, Dk),
+        controller_matrices=(Ak, Bk, Ck, Dk),
     )
