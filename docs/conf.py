@@ -107,10 +107,16 @@ def _escape_bars(app, what, name, obj, options, lines: list[str]) -> None:
     """Escape ``|`` outside literals and roles, so ``|u − u_ref|`` renders as written.
 
     The docstrings write absolute values and norms with bars (``|f − f_ref|``); reST would read
-    them as undefined substitutions, an error under ``-W``. Lines that look like table rows are
-    left alone, and so is everything between backticks (literals, ``:math:`` roles).
+    them as undefined substitutions, an error under ``-W``. Left alone: everything between
+    backticks (literals, ``:math:`` roles), lines that look like table rows, and the indented
+    body of a block that a line ending in ``::`` opens (``.. math::``, literal blocks).
     """
+    block_indent: int | None = None
     for i, line in enumerate(lines):
+        indent = len(line) - len(line.lstrip())
+        if block_indent is not None and (not line.strip() or indent > block_indent):
+            continue
+        block_indent = indent if line.rstrip().endswith("::") else None
         if "|" not in line or _TABLE_ROW.match(line):
             continue
         parts = _LITERAL.split(line)
