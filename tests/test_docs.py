@@ -61,7 +61,9 @@ def test_every_experiment_folder_has_a_page_that_includes_its_readme():
     folders = experiment_folders()
     assert folders
     pages = {p.stem for p in (DOCS / "experiments").glob("*.md") if p.name != "index.md"}
-    assert pages == {f.name for f in folders}
+    missing = sorted({f.name for f in folders} - pages)
+    assert not missing, f"add docs/experiments/<name>.md (it includes the README) for {missing}"
+    assert pages == {f.name for f in folders}, "a docs/experiments page without its folder"
     for folder in folders:
         text = (DOCS / "experiments" / f"{folder.name}.md").read_text()
         assert f"```{{include}} ../../experiments/{folder.name}/README.md\n```" in text
@@ -80,6 +82,8 @@ def test_every_package_is_in_the_api_reference():
     # regular packages (with an __init__.py); data folders such as codegen/templates are not
     code_packages = [p for p in packages if importlib.import_module(p).__file__ is not None]
     assert "mpc_casadi.codegen" in code_packages
+    missing = sorted(set(code_packages) - set(listed))
+    assert not missing, f"add one line per package to docs/api/index.rst: {missing}"
     assert sorted(listed) == sorted(code_packages)
 
 
