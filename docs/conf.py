@@ -64,20 +64,32 @@ def _api_packages() -> list[str]:
 
 
 def _reexported(packages: list[str]) -> dict[str, list[str]]:
-    """Classes and functions a package exports, keyed by the module that defines them.
+    """Names each page must leave out, so that every class and function is documented once.
 
-    Each object is documented once: on its package's page when the package exports it (that is
-    the name users import), otherwise on its module's page. Documenting it on both pages would
-    make every cross-reference to it ambiguous.
+    An object is documented on the page of the first package (in docs/api/index.rst order) that
+    exports it in ``__all__`` — that is the name users import — and otherwise on its module's
+    page. Returns, for each module and each later package that also exports it, the names to
+    leave out: an object documented twice would make every cross-reference to it ambiguous.
     """
-    out: dict[str, list[str]] = {}
+    exports = []
     for pkg in packages:
         mod = importlib.import_module(pkg)
         for name in getattr(mod, "__all__", ()):
             obj = getattr(mod, name)
-            home = getattr(obj, "__module__", None)
-            if (inspect.isclass(obj) or inspect.isfunction(obj)) and home not in (None, pkg):
-                out.setdefault(home, []).append(name)
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                exports.append((pkg, name, obj))
+    # objects defined in a listed package's own __init__ belong to that package's page
+    claimed = {(o.__module__, o.__qualname__) for pkg, _, o in exports if o.__module__ == pkg}
+    out: dict[str, list[str]] = {}
+    for pkg, name, obj in exports:
+        key = (obj.__module__, obj.__qualname__)
+        if obj.__module__ == pkg:
+            continue
+        if key in claimed:
+            out.setdefault(pkg, []).append(name)
+        else:
+            claimed.add(key)
+            out.setdefault(obj.__module__, []).append(name)
     return out
 
 
