@@ -55,7 +55,8 @@ def run_closed_loop(
 
     At sample k the simulator's measurement is passed (optionally through
     ``measurement_filter(k, y)``, e.g. to inject dropouts or spikes) to the controller with the
-    set-point ``r(t_k)``; the returned input is applied for one period. ``events`` are
+    set-point ``r(t_k)`` (a vector, or a reference preview of shape (Np, ny) whose first row is
+    recorded in ``r``); the returned input is applied for one period. ``events`` are
     ``(time, action)`` pairs; the action is called once on the simulator when that time is
     reached (e.g. ``sim.replace_model(...)``).
     """
@@ -94,9 +95,11 @@ def run_closed_loop(
         while pending and pending[0][0] <= t + 1e-12:
             pending.pop(0)[1](simulator)
         y_used = measurement_filter(k, y) if measurement_filter is not None else y
-        r = np.asarray(r_fn(t), dtype=float).reshape(-1)
+        r_given = np.asarray(r_fn(t), dtype=float)
+        # a preview (Np, ny) goes to the controller as it is; its first row is recorded
+        r = r_given[0] if r_given.ndim == 2 else r_given.reshape(-1)
         u_prev = controller.u
-        u = controller.make_step(y_used, r)
+        u = controller.make_step(y_used, r_given if r_given.ndim == 2 else r)
         rec = controller.log[-1] if controller.record else None
         out["y_true"].append(simulator.model.output(simulator.x))
         out["y_meas"].append(np.asarray(y_used, dtype=float))

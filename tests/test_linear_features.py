@@ -145,6 +145,8 @@ def test_riccati_terminal_cost_stabilises_the_short_horizon(r):
     plain = delphin2_controller(tuning)
     settings = dataclasses.replace(tuning.settings(), terminal_weight="riccati")
     term = mc.MPCController(plain.plant, settings, plain.constraints)
+    # the study found Np = 25 unstable at every weight: so is its linear unconstrained loop
+    assert np.max(np.abs(_unconstrained_poles(plain))) > 1.0
     assert np.max(np.abs(_unconstrained_poles(term))) < 1.0
     # the terminal cost moves the slowest pole inwards
     assert (
@@ -340,14 +342,29 @@ def test_hard_output_constraints_in_generated_c(tmp_path, precision, tol):
     assert (abs_err if precision == "double" else rel_err) <= tol, (abs_err, rel_err)
 
 
+@pytest.mark.parametrize("precision,tol", [("double", 1e-12), ("float", 1e-4)])
 @pytest.mark.parametrize("param", [dict(move_blocks=(2, 2, 4)), dict(laguerre=(0.5, 3))])
-def test_parameterised_controllers_are_refused_by_codegen(tmp_path, param):
+def test_parameterised_controllers_in_generated_c(tmp_path, param, precision, tol):
     base = delphin2_controller(PAPER_FIG2)
     ctrl = mc.MPCController(
-        base.plant, dataclasses.replace(base.settings, **param), base.constraints
+        base.plant,
+        dataclasses.replace(base.settings, **param),
+        base.constraints,
+        backend="hildreth",
+        backend_settings=base.backend.settings,
+        fallback=base.fallback,
+        u0=base.initial_input,
     )
-    with pytest.raises(CodegenError, match="not supported by the generated C"):
-        generate(ctrl, tmp_path / "c")
+    abs_err, rel_err = _c_roundtrip(tmp_path, ctrl, precision)
+    assert (abs_err if precision == "double" else rel_err) <= tol, (abs_err, rel_err)
+
+
+def test_parameterised_controllers_are_refused_by_the_osqp_variant(tmp_path):
+    base = delphin2_controller(PAPER_FIG2)
+    settings = dataclasses.replace(base.settings, laguerre=(0.5, 3), formulation="sparse")
+    ctrl = mc.MPCController(base.plant, settings, base.constraints, backend="osqp")
+    with pytest.raises(CodegenError, match="not supported by variant 'osqp'"):
+        generate(ctrl, tmp_path / "c", variant="osqp")
 
 
 def test_make_backend_sees_the_reduced_rows():

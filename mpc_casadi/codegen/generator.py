@@ -160,11 +160,10 @@ def _validate(
     one_of(precision, "precision", PRECISIONS)
     one_of(variant, "variant", VARIANTS)
     form = controller.formulation
-    if form.settings.parameterised:
+    if form.settings.parameterised and variant != "hildreth":
         raise CodegenError(
-            "move blocking and Laguerre parameterisations are not supported by the generated C "
-            "step (its decision vector is ΔU itself); build the controller without "
-            "MPCSettings.move_blocks / laguerre to generate C"
+            f"move blocking and Laguerre parameterisations are not supported by variant "
+            f"{variant!r}; use variant='hildreth' with the condensed formulation"
         )
     if variant == "osqp" and getattr(form, "G_out", None) is not None:
         raise CodegenError(
@@ -200,13 +199,17 @@ def _validate(
     aug = form.augmented
     cond = _condensed(controller)
     ndu = form.settings.Nc * aug.nu
-    if cond.n_du != ndu or cond.n_var != ndu + cond.n_slack:
-        raise CodegenError("the formulation's decision vector is not [ΔU (Nc·nu); slacks]")
+    nth = int(cond.n_du)
+    if (cond.T is None and nth != ndu) or cond.n_var != nth + cond.n_slack:
+        raise CodegenError("the formulation's decision vector is not [ΔU (or θ); slacks]")
+    if cond.T is not None and cond.T.shape != (ndu, nth):
+        raise CodegenError(f"the move matrix T must be {ndu}x{nth}")
     dims = {
         "nx": aug.nx,
         "ny": aug.ny,
         "nu": aug.nu,
         "ndu": ndu,
+        "nth": nth,
         "ns": int(cond.n_slack),
         "nqp": int(cond.n_var),
         "nm": int(cond.constraints.M.shape[0]),
@@ -368,7 +371,10 @@ def _export_hildreth(spec: _Spec) -> None:
         CHECK_DUAL=int(bool(verify.check_dual)),
         HAS_Q0=int(has_q0),
         HAS_GX=int(has_gx),
+        HAS_T=int(cond.T is not None),
     )
+    if cond.T is not None:  # ΔU = T θ (move blocking, Laguerre): the plan is T times the answer
+        spec.arrays.append(("T", _finite("T", cond.T)))
     spec.settings.update(
         max_iter=int(s.max_iter),
         tol=float(s.tol),
@@ -437,6 +443,7 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         "NY": d["ny"],
         "NU": d["nu"],
         "NDU": d["ndu"],
+        "NTH": d["nth"],
         "NS": d["ns"],
         "NQP": d["nqp"],
         "NM": d["nm"],
@@ -504,6 +511,7 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         FLAG_INVALID_MEASUREMENT=f"{P}_FLAG_INVALID_MEASUREMENT",
         FLAG_INVALID_SETPOINT=f"{P}_FLAG_INVALID_SETPOINT",
     )
+    cfg.setdefault("HAS_T", 0)
     cfg.update(spec.config)
     files["mpcg_config.h"] = render_template(
         "config.h.in", **common, config_defines=_defines("MPCG", cfg)

@@ -280,10 +280,23 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
     }
     /* MPCController._choose: the plan is formulation.delta_u(sol), the first NDU entries */
     if (solved && accepted(ws, status)) {
+#if MPCG_HAS_T
+        /* CondensedFormulation.delta_u with a move matrix: plan = T theta */
+        for (i = 0; i < NDU; ++i) {
+            int j;
+            mpcg_real s = MPCG_C(0.0);
+            for (j = 0; j < MPCG_NTH; ++j) {
+                s += D.T[(long)i * MPCG_NTH + j] * ws->sol[j];
+            }
+            ws->du_plan[i] = s;
+            ws->plan[i] = s;
+        }
+#else
         for (i = 0; i < NDU; ++i) {
             ws->du_plan[i] = ws->sol[i];
             ws->plan[i] = ws->sol[i];
         }
+#endif
         ws->plan_moves = MPCG_NC_HORIZON;
         source = MPCG_SRC_QP;
     } else {
