@@ -53,6 +53,7 @@ def main() -> None:
                 "overshoot_pct": round(run.overshoot_pct, 2),
                 "settling_s": None if not run.stable else round(run.settling_s, 2),
                 "stable": run.stable,
+                "reached_target": bool(run.result.y_true[:, 0].max() >= 0.9),
                 "final_pitch_deg": round(run.final_pitch_deg, 3),
                 "median_step_us": round(run.median_step_us, 1),
                 "max_iterations": run.max_iterations,
@@ -85,10 +86,25 @@ def main() -> None:
     for label, _, _ in CASES:
         mine = [r for r in rows if r["case"] == label]
         rs = [r["r"] for r in mine]
-        axes[0].semilogx(rs, [r["overshoot_pct"] for r in mine], "o-", label=label)
+        reached = [r for r in mine if r["reached_target"]]
+        (line,) = axes[0].semilogx(
+            [r["r"] for r in reached], [r["overshoot_pct"] for r in reached], "o-", label=label
+        )
         axes[1].semilogx(rs, [r["spectral_radius"] for r in mine], "o-", label=label)
-        bad = [r for r in mine if not r["stable"]]
+        bad = [r for r in reached if not r["stable"]]
         axes[0].semilogx([r["r"] for r in bad], [r["overshoot_pct"] for r in bad], "kx", ms=9)
+        missed = [r for r in mine if not r["reached_target"]]
+        axes[0].semilogx(
+            [r["r"] for r in missed],
+            [-8.0] * len(missed),
+            "o",
+            mfc="none",
+            color=line.get_color(),
+            ms=9,
+        )
+    axes[0].plot(
+        [], [], "o", mfc="none", color="grey", ms=9, label="never reached 0.9 m (drawn below 0)"
+    )
     axes[0].plot([], [], "kx", label="did not settle (±10 % band)")
     axes[0].axhline(5.0, color="grey", ls=":", label="paper's ≈ 5 %")
     axes[0].set(
