@@ -50,7 +50,7 @@ def c_step_time(ctrl, work: Path, tag: str, repeat: int) -> tuple[float, int]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", type=Path, default=Path("results/laguerre"))
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--repeat", type=int, default=20, help="C benchmark passes")
     ap.add_argument("--quick", action="store_true", help="two Laguerre cases only")
     args = ap.parse_args()

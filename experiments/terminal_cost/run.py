@@ -32,7 +32,7 @@ CASES = (
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", type=Path, default=Path("results/terminal_cost"))
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--quick", action="store_true", help="three weights only")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
