@@ -1,8 +1,6 @@
-"""The OSQP variant (sparse formulation, OSQP's embedded code) against Python OSQP and Hildreth."""
+"""The OSQP variant (condensed QP, OSQP's embedded code) against Python OSQP and Hildreth."""
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 import pytest
@@ -12,18 +10,18 @@ from mpc_casadi.codegen.build import compile_objects, nm_undefined
 from mpc_casadi.codegen.osqp_variant import embedded_settings
 from mpc_casadi.codegen.verify import errors, record, replay
 from mpc_casadi.controller import MPCController
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
+from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 from mpc_casadi.solvers.osqp_ import OSQPSettings
 
 STEPS = 150
-RHO = 10.0  # fixed ADMM step (embedded mode 1 has no adaptive rho)
-SETTINGS = OSQPSettings(eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, rho=RHO)
+RHO = 0.1  # fixed ADMM step (embedded mode 1 has no adaptive rho): OSQP's default
+SETTINGS = OSQPSettings(eps_abs=1e-6, eps_rel=1e-6, max_iter=4000, rho=RHO)
 # Stated tolerances. Same algorithm, same data, same order of operations as Python OSQP:
-# observed ≈ 1e-9 N (double); 1e-6 N leaves room for ADMM's amplification of rounding.
-TOL_VS_PY_OSQP = {"double": 1e-6, "float": 5e-2}
-# Against the exact condensed QP (Hildreth, every answer SOLVED here) the gap is OSQP's own
-# accuracy at eps 1e-5 on this ill-conditioned sparse problem: observed ≈ 1e-2 N.
-TOL_VS_EXACT = 5e-2
+# observed 3e-14 N (double) and 1.5e-5 N (float, binary32 rounding inside ADMM).
+TOL_VS_PY_OSQP = {"double": 1e-9, "float": 1e-4}
+# Against the exact condensed QP (Hildreth, every answer SOLVED here): OSQP's own accuracy at
+# eps 1e-6 on the same QP, observed 9e-7 N (double).
+TOL_VS_EXACT = {"double": 1e-5, "float": 1e-4}
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +30,7 @@ def case():
     tr = record(ctrl, STEPS)
     assert set(tr.statuses) == {"solved"}  # the reference is the exact QP optimum
     py = MPCController(
-        ctrl.plant, dataclasses.replace(ctrl.settings, formulation="sparse"), ctrl.constraints,
+        ctrl.plant, ctrl.settings, ctrl.constraints,
         backend="osqp", backend_settings=embedded_settings(SETTINGS),
         observer=ctrl.observer, u0=ctrl.constraints.u_min, fallback=ctrl.fallback,
     )
@@ -71,21 +69,43 @@ def test_osqp_variant_against_python_osqp_and_exact(tmp_path, case, precision):
     ctrl, tr, py_out = case
     res = generate(ctrl, tmp_path / "b", variant="osqp", precision=precision, prefix="mo",
                    osqp_settings=SETTINGS)
-    assert res.dims["nz"] == 16 + 50 * 8 and res.settings["osqp_polishing"] is False
+    assert res.dims["nz"] == 16 and res.settings["osqp_polishing"] is False  # ΔU only
     cc = CompiledController(res, build_shared(res))
-    if precision == "float":  # binary32 cannot meet eps 1e-5: every solve runs 20000 iterations
-        n = 40
-        tr = dataclasses.replace(tr, y=tr.y[:n], r=tr.r[:n], u=tr.u[:n])
-        py_out = {k: v[:n] for k, v in py_out.items()}
     out = replay(cc, tr)
     err_py, _ = errors(out["u"], py_out["u"])
     err_exact, _ = errors(out["u"], tr.u)
     print(f"\nosqp {precision}: vs python osqp {err_py:.3g}, vs exact {err_exact:.3g}, "
           f"iterations mean {out['iterations'].mean():.0f}")
     assert err_py <= TOL_VS_PY_OSQP[precision]
-    assert err_exact <= TOL_VS_EXACT
+    assert err_exact <= TOL_VS_EXACT[precision]
     if precision == "double":
         assert out["statuses"] == py_out["statuses"]
         np.testing.assert_array_equal(out["iterations"], py_out["iterations"])
     objs = compile_objects(res, tmp_path / "obj")
     assert not nm_undefined(objs) & {"malloc", "calloc", "realloc", "free"}
+
+
+@pytest.mark.parametrize("tuning", [ONBOARD, PAPER_FIG2], ids=["onboard", "paper"])
+def test_both_variants_agree_in_closed_loop_on_the_presets(tmp_path, tuning):
+    """Each compiled variant drives its own tank plant (same noise) with default settings."""
+    from mpc_casadi.models.delphin2_mpc import tank_simulator
+
+    ctrl = delphin2_controller(tuning)
+    runs = {}
+    for variant in ("hildreth", "osqp"):
+        res = generate(ctrl, tmp_path / variant, variant=variant, prefix="cl")
+        cc = CompiledController(res, build_shared(res))
+        sim = tank_simulator(seed=3, u0=ctrl.initial_input)
+        y, u, it, st = sim.measure(), [], [], []
+        for _ in range(300):
+            u.append(cc.make_step(y, [1.0, 0.0]))
+            it.append(cc.iterations)
+            st.append(cc.status)
+            y = sim.make_step(u[-1])
+        runs[variant] = (np.array(u), np.array(it), st)
+    u_h, _, _ = runs["hildreth"]
+    u_o, it_o, st_o = runs["osqp"]
+    assert {s.value for s in st_o} == {"solved"}
+    assert it_o.max() < embedded_settings().max_iter  # converged on every step
+    assert np.max(np.abs(u_o - u_h)) <= 1e-4
+    assert np.max(np.abs(u_o[0] - u_h[0])) <= 1e-4  # the first input too (was 0.772 vs 0.988)

@@ -1,4 +1,4 @@
-"""The "osqp" variant: the sparse formulation solved by OSQP's own embedded C code generation."""
+"""The "osqp" variant: the condensed QP solved by OSQP's own embedded C code generation."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mpc_casadi.errors import CodegenError, ValidationError
-from mpc_casadi.formulation import SparseFormulation
+from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
 from mpc_casadi.status import SolverStatus
 
 OSQP_DIR = "osqp"
@@ -21,12 +21,13 @@ def embedded_settings(settings: Any = None) -> Any:
     """OSQP settings usable by embedded code (``parameters="vectors"``).
 
     Polishing is not part of OSQP's embedded code and adaptive ρ needs a refactorisation that
-    embedded mode 1 (``parameters="vectors"``) cannot do, so both are switched off; choose a
-    fixed ρ instead (the settings' ``rho`` field, or ``osqp_rho`` of
-    :func:`~mpc_casadi.codegen.generate`, which overrides it). Embedded mode 2
-    (``"matrices"``) was tried with adaptive ρ: osqp 1.1.3's generated code then takes a different
-    iterate path than the Python solver (20000 vs 6800 iterations on the same Delphin2 QP), so
-    it is not used. Returns an :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
+    embedded mode 1 (``parameters="vectors"``) cannot do, so both are switched off; the fixed ρ
+    is the settings' ``rho`` field (OSQP's default 0.1), or ``osqp_rho`` of
+    :func:`~mpc_casadi.codegen.generate`, which overrides it. The variant solves the condensed
+    QP (ΔU only, the one the Hildreth variant solves): on the Delphin2 presets ρ = 0.1 converges
+    in 25–50 iterations per step at eps 1e-6, where the sparse formulation (states as
+    variables, Np = 100) ran into the 20000-iteration cap on every step. Returns an
+    :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
     """
     from mpc_casadi.solvers.osqp_ import OSQPSettings
 
@@ -41,19 +42,10 @@ def embedded_settings(settings: Any = None) -> Any:
     return dataclasses.replace(settings, polishing=False, adaptive_rho=False, verbose=False)
 
 
-def sparse_formulation(controller: Any) -> SparseFormulation:
-    """The sparse formulation of a controller's plant, tuning and limits."""
+def condensed_formulation(controller: Any) -> CondensedFormulation:
+    """The condensed formulation of a controller (the QP the Hildreth variant solves)."""
     form = controller.formulation
-    if isinstance(form, SparseFormulation):
-        return form
-    settings = dataclasses.replace(controller.settings, formulation="sparse")
-    return SparseFormulation.build(controller.plant, settings, controller.constraints)
-
-
-def _csc(prefix: str, M: np.ndarray) -> tuple[sp.csc_matrix, list[tuple[str, np.ndarray]]]:
-    S = sp.csc_matrix(M)
-    S.sort_indices()
-    return S, [(f"{prefix}_p", S.indptr.astype(int)), (f"{prefix}_i", S.indices.astype(int))]
+    return form.condensed if isinstance(form, SparseFormulation) else form
 
 
 def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[Path]]:
@@ -69,6 +61,8 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
 
     from mpc_casadi.solvers._common import stack
 
+    from .generator import _finite
+
     c = spec.controller
     settings = embedded_settings(
         spec.osqp if spec.osqp is not None
@@ -77,31 +71,13 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     rho = spec.config.pop("_osqp_rho", None)
     if rho is not None:
         settings = dataclasses.replace(settings, rho=float(rho))
-    sf = sparse_formulation(c)
-    aug = sf.augmented
-    n = aug.nx
-    ndu = sf.condensed.n_var
-    nm = sf.condensed.constraints.M.shape[0]
-    template = sf.template()
+    cond = condensed_formulation(c)
+    template = cond.template()
     st = stack(template)
-    if st.m_ineq != nm or st.n_box:
-        raise CodegenError("unexpected stacking of the sparse problem (box rows or wrong G)")
-    # the structure the C glue relies on: q = -CtQ r per stage, b = [A x; 0]
-    CtQ = -sf.qy_stack[ndu : ndu + n]
-    expect_q = np.zeros_like(sf.qy_stack)
-    for i in range(spec.dims["np"]):
-        expect_q[ndu + i * n : ndu + (i + 1) * n] = -CtQ
-    expect_b = np.zeros_like(sf.Bx0)
-    expect_b[:n] = aug.A
-    if not (np.array_equal(expect_q, sf.qy_stack) and np.array_equal(expect_b, sf.Bx0)):
-        raise CodegenError("the sparse formulation's vector maps do not have the expected form")
-    nz = template.n
-    neq = template.m_eq
-    Pfull, p_idx = _csc("P", template.P)
-    Aeq, a_idx = _csc("Aeq", template.A)
-    G = template.G[:, :ndu] if nm else np.zeros((0, ndu))
-    if nm and np.any(template.G[:, ndu:]):
-        raise CodegenError("constraint rows touch state variables; not supported")
+    nz, nm = template.n, st.m_ineq
+    if st.m_eq or st.n_box or nz != spec.dims["ndu"] or nm != spec.dims["nm"]:
+        raise CodegenError("unexpected condensed problem (equalities, box rows or slacks)")
+    G = template.G if nm else np.zeros((0, nz))
     # OSQP's embedded solver, set up exactly like OSQPBackend._setup
     solver = osqp.OSQP(algebra="builtin")
     solver.setup(
@@ -127,13 +103,11 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         smap[k] = statuses.index(v)
     verify = c.backend.verify
     spec.arrays += [
-        ("negCtQ", -CtQ),
-        ("Ab", aug.A.copy()),
-        ("G", G),
-        ("P_x", Pfull.data),
-        ("Aeq_x", Aeq.data),
+        ("Fq", _finite("Fq", cond.Fq)),
+        ("Rq", _finite("Rq", cond.Rq)),
+        ("G", _finite("G", G)),
+        ("P", _finite("P", template.P)),
     ]
-    spec.int_arrays += [(nm_, arr, "int") for nm_, arr in p_idx + a_idx]
     spec.int_arrays.append(("status_map", smap, "int"))
     spec.scalars += [("primal_tol", float(verify.primal_tol)), ("dual_tol", float(verify.dual_tol))]
     spec.config.update(
@@ -148,6 +122,5 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     )
     spec.osqp = settings
     spec.settings["osqp_rho"] = float(settings.rho)
-    extra = {"nz": nz, "neq": neq, "ncon": nm + neq, "ncon_alloc": max(nm + neq, 1),
-             "ntmp": max(nz, nm + neq, 1)}
+    extra = {"nz": nz, "ncon": nm, "ncon_alloc": max(nm, 1), "ntmp": max(nz, nm, 1)}
     return extra, vendor, includes
