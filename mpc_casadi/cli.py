@@ -3,9 +3,44 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import os
+import re
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, NoReturn
+
+from .errors import MpcCasadiError, ValidationError
+
+PROG = "mpc-casadi"
+
+_SPEC = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
+
+
+class UsageError(ValidationError):
+    """A command-line argument is wrong (exit code 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _checked_out(path: Path) -> Path:
+    """Create the output folder and check it is writable, before any work is done."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise UsageError(
+            f"--out {str(path)!r} is not a writable folder ({exc.strerror or exc})"
+        ) from None
+    return path
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -16,12 +51,13 @@ def _reproduce(args: argparse.Namespace) -> int:
         run_study,
     )
 
+    out = _checked_out(args.out)
     cfg = StudyConfig.quick() if args.quick else StudyConfig()
     if args.depth_offset:
         from dataclasses import replace
 
         cfg = replace(cfg, depth_offset=args.depth_offset)
-    result = run_study(cfg, args.out, progress=not args.no_progress)
+    result = run_study(cfg, out, progress=not args.no_progress)
     print(format_table(result.rows))
     print()
     print(claims_summary(result.rows))
@@ -31,40 +67,52 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _backend_specs(text: str) -> list[Any]:
+    """The ``--backends`` list, every name checked against the installed backends."""
+    from mpc_casadi.crossval import BackendSpec, default_specs
+    from mpc_casadi.solvers import available_backends
+
+    if not text:
+        return default_specs()
+    names = [b.strip() for b in text.split(",")]
+    available = available_backends()
+    unknown = [b for b in names if b not in available]
+    if unknown:
+        raise UsageError(
+            f"--backends: unknown or unavailable {unknown}; available here: "
+            f"{', '.join(available)}"
+        )
+    return [BackendSpec.of(b) for b in names]
+
+
 def _compare(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from mpc_casadi.crossval import BackendSpec, default_specs
     from mpc_casadi.loop_compare import compare_closed_loop, step_time_vs_horizon, write_outputs
     from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE, constrained_dive, controller_for
-    from mpc_casadi.quiet import c_stdout_silenced
 
+    specs = _backend_specs(args.backends)
+    out = _checked_out(args.out)
     duration = 20.0 if args.quick else 60.0
     scenario = constrained_dive(duration=duration, buoyancy_change_at=duration / 2)
-    specs = (
-        default_specs()
-        if not args.backends
-        else [BackendSpec.of(b) for b in args.backends.split(",")]
-    )
     horizons = (25, 50) if args.quick else (25, 50, 100, 200, 400)
     timed = [s for s in specs if s.name in ("hildreth", "osqp", "proxqp", "qpsolvers:daqp")]
-    with c_stdout_silenced():  # OSQP prints "Polishing not needed" from C at every solve
-        result = compare_closed_loop(scenario, specs, progress=not args.no_progress)
-        ref_run = result.runs[result.reference]
-        times = step_time_vs_horizon(
-            lambda spec, n: controller_for(spec, replace(AGGRESSIVE, Np=n)),
-            ref_run.y_meas,
-            ref_run.r,
-            horizons,
-            timed,
-            progress=not args.no_progress,
-        )
+    result = compare_closed_loop(scenario, specs, progress=not args.no_progress)
+    ref_run = result.runs[result.reference]
+    times = step_time_vs_horizon(
+        lambda spec, n: controller_for(spec, replace(AGGRESSIVE, Np=n)),
+        ref_run.y_meas,
+        ref_run.r,
+        horizons,
+        timed,
+        progress=not args.no_progress,
+    )
     print(result.table())
     print("\nmedian controller step [µs] against Np (replaying the reference run's measurements):")
     print(f"{'backend':22}" + "".join(f"{n:>9}" for n in horizons))
     for label, by_n in times.items():
         print(f"{label:22}" + "".join(f"{by_n[n] * 1e6:>9.0f}" for n in horizons))
-    files = write_outputs(result, args.out, times)
+    files = write_outputs(result, out, times)
     print()
     for name, path in files.items():
         print(f"wrote {name:11s} {path}")
@@ -75,29 +123,117 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_controller(spec: str) -> Any:
+    """Call the factory named by ``spec`` (``package.module:function``) and return its controller.
+
+    Raises
+    ------
+    UsageError
+        If the spec is malformed, the module or function does not exist, the call fails, or it
+        does not return an :class:`~mpc_casadi.MPCController`.
+
+    """
+    from mpc_casadi.controller import MPCController
+
+    if not isinstance(spec, str) or not _SPEC.match(spec):
+        raise UsageError(
+            f"--controller must look like package.module:function, got {spec!r}"
+        )
+    module_name, func_name = spec.split(":")
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise UsageError(f"--controller {spec!r}: cannot import {module_name!r} ({exc})") from None
+    for part in func_name.split("."):
+        if not hasattr(obj, part):
+            raise UsageError(f"--controller {spec!r}: {module_name!r} has no {func_name!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise UsageError(f"--controller {spec!r}: {func_name!r} is not callable")
+    try:
+        ctrl = obj()
+    except MpcCasadiError:
+        raise
+    except Exception as exc:
+        raise UsageError(
+            f"--controller {spec!r}: calling {func_name}() failed: {type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(ctrl, MPCController):
+        raise UsageError(
+            f"--controller {spec!r}: {func_name}() must return an MPCController, "
+            f"got {type(ctrl).__name__}"
+        )
+    return ctrl
+
+
+def _osqp_settings(args: argparse.Namespace, ctrl: Any) -> Any:
+    """The controller's (or default) OSQPSettings with the ``--osqp-*`` options (None: none)."""
+    from dataclasses import replace
+
+    from mpc_casadi.solvers.osqp_ import OSQPSettings
+
+    given = {
+        k: v
+        for k, v in (
+            ("rho", args.osqp_rho),
+            ("max_iter", args.osqp_max_iter),
+            ("eps_abs", args.osqp_eps_abs),
+            ("eps_rel", args.osqp_eps_rel),
+        )
+        if v is not None
+    }
+    if not given:
+        return None
+    if args.variant != "osqp":
+        raise UsageError(f"--osqp-* options need --variant osqp, got --variant {args.variant}")
+    base = ctrl.backend.settings if ctrl.backend_name == "osqp" else OSQPSettings()
+    try:
+        return replace(base, **given)
+    except ValidationError as exc:
+        raise UsageError(f"--osqp-*: {exc}") from None
+
+
 def _codegen(args: argparse.Namespace) -> int:
     import subprocess
 
     from mpc_casadi.codegen import generate
-    from mpc_casadi.models import delphin2_model
-    from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 
-    tuning = {"onboard": ONBOARD, "paper": PAPER_FIG2}[args.tuning]
-    ctrl = delphin2_controller(tuning)
-    model = delphin2_model(thruster_lag=True) if args.with_model else None
+    if args.controller and args.with_model:
+        raise UsageError("--with-model adds the Delphin2 model: use --tuning, not --controller")
+    if args.controller:
+        ctrl = load_controller(args.controller)
+        model = None
+        label = args.controller
+    else:
+        from mpc_casadi.models import delphin2_model
+        from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
+
+        tuning = args.tuning or "onboard"
+        ctrl = delphin2_controller({"onboard": ONBOARD, "paper": PAPER_FIG2}[tuning])
+        model = delphin2_model(thruster_lag=True) if args.with_model else None
+        label = f"{tuning} controller"
+    osqp_settings = _osqp_settings(args, ctrl)
+    out = _checked_out(args.out)
     result = generate(
         ctrl,
-        args.out,
+        out,
         prefix=args.prefix,
         precision=args.precision,
         variant=args.variant,
         include_model=model,
+        osqp_settings=osqp_settings,
     )
     print(
         f"generated {len(result.files)} files in {result.out_dir} "
-        f"({args.tuning} controller, {args.variant}, {args.precision}, prefix {args.prefix!r})"
+        f"({label}, {args.variant}, {args.precision}, prefix {args.prefix!r})"
     )
     print("dims: " + ", ".join(f"{k}={v}" for k, v in result.dims.items()))
+    if args.variant == "osqp":
+        st = result.settings
+        print(
+            f"osqp: rho={st['osqp_rho']:g}, max_iter={st['osqp_max_iter']}, "
+            f"eps_abs={st['osqp_eps_abs']:g}, eps_rel={st['osqp_eps_rel']:g}"
+        )
     if args.build:
         proc = subprocess.run(["make", "-C", str(result.out_dir)], capture_output=True, text=True)
         if proc.returncode != 0:
@@ -112,52 +248,105 @@ def _codegen(args: argparse.Namespace) -> int:
 
 
 def _add_out(p: argparse.ArgumentParser, default: str, what: str = "output folder") -> None:
-    p.add_argument("--out", type=Path, default=Path(default), help=f"{what} (default: %(default)s)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path(default),
+        metavar="DIR",
+        help=f"{what}, created if missing and checked before any work (default: %(default)s)",
+    )
+
+
+def _add_no_progress(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with all sub-commands."""
-    parser = argparse.ArgumentParser(
-        prog="mpc-casadi",
+    from mpc_casadi import __version__
+
+    parser = _Parser(
+        prog=PROG,
         description="Build, cross-check and deploy MPC controllers from CasADi models.",
+    )
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {__version__}",
+        help="print the version and exit",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p = sub.add_parser("reproduce", help="reproduce the Delphin2 paper's tank study in simulation")
-    _add_out(p, "results/paper_reproduction", "output folder")
-    p.add_argument("--quick", action="store_true", help="small grid (smoke test)")
+    _add_out(p, "results/paper_reproduction")
+    p.add_argument("--quick", action="store_true", help="small grid: Np ∈ {25, 50}, 40 s runs")
     p.add_argument(
         "--depth-offset",
         type=float,
         default=0.0,
-        help="constant depth transducer offset in m (default 0)",
+        metavar="M",
+        help="constant depth transducer offset in m (default: %(default)s)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_no_progress(p)
     p.set_defaults(func=_reproduce)
     p = sub.add_parser("compare", help="cross-validate QP backends on the Delphin2 controller")
-    _add_out(p, "results/compare", "output folder")
+    _add_out(p, "results/compare")
     p.add_argument(
         "--backends",
         default="",
+        metavar="A,B",
         help="comma-separated backend names (default: every available backend)",
     )
     p.add_argument("--quick", action="store_true", help="20 s scenario, Np ∈ {25, 50} timing")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_no_progress(p)
     p.set_defaults(func=_compare)
     p = sub.add_parser("codegen", help="generate the controller step as a C99 library")
     _add_out(p, "results/codegen", "bundle folder")
-    p.add_argument(
+    which = p.add_mutually_exclusive_group()
+    which.add_argument(
         "--tuning",
         choices=("onboard", "paper"),
-        default="onboard",
-        help="Delphin2 preset: onboard (4-state, Np=100) or paper (Fig. 2, 6-state)",
+        default=None,
+        help="Delphin2 preset: onboard (4-state, Np=100) or paper (Fig. 2, 6-state) "
+        "(default: onboard)",
     )
-    p.add_argument("--precision", choices=("double", "float"), default="double")
-    p.add_argument("--variant", choices=("hildreth", "osqp"), default="hildreth")
+    which.add_argument(
+        "--controller",
+        metavar="MODULE:FUNCTION",
+        help="your own controller: a callable (e.g. mypkg.tuning:make_controller) that takes no "
+        "arguments and returns an MPCController; the module is imported from sys.path",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("double", "float"),
+        default="double",
+        help="C floating-point type of the generated code (default: %(default)s)",
+    )
+    p.add_argument(
+        "--variant",
+        choices=("hildreth", "osqp"),
+        default="hildreth",
+        help="QP solver in C: hildreth (the paper's procedure; needs backend='hildreth') or osqp "
+        "(OSQP's embedded code on the same condensed QP) (default: %(default)s)",
+    )
     p.add_argument("--prefix", default="mpc", help="symbol prefix (default: %(default)s)")
+    p.add_argument(
+        "--osqp-rho", type=float, metavar="RHO",
+        help="variant osqp: fixed ADMM step ρ (default: the controller's OSQP settings, or 0.1)",
+    )
+    p.add_argument(
+        "--osqp-max-iter", type=int, metavar="N",
+        help="variant osqp: ADMM iteration cap (default: 20000)",
+    )
+    p.add_argument(
+        "--osqp-eps-abs", type=float, metavar="EPS",
+        help="variant osqp: absolute tolerance (default: 1e-6)",
+    )
+    p.add_argument(
+        "--osqp-eps-rel", type=float, metavar="EPS",
+        help="variant osqp: relative tolerance (default: 1e-6)",
+    )
     p.add_argument(
         "--with-model",
         action="store_true",
-        help="add CasADi-generated C of the nonlinear model for on-board prediction",
+        help="add CasADi-generated C of the nonlinear Delphin2 model for on-board prediction",
     )
     p.add_argument(
         "--build",
@@ -168,14 +357,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``mpc-casadi`` console script."""
+    """Entry point of the ``mpc-casadi`` console script.
+
+    Returns 0 on success, 1 when the work failed (one line on stderr, no traceback), 2 for a
+    wrong command line; ``MPC_CASADI_TRACEBACK=1`` re-raises errors with their traceback.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"{PROG} {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except (MpcCasadiError, OSError, ValueError, RuntimeError) as exc:
+        if os.environ.get("MPC_CASADI_TRACEBACK") == "1":
+            raise
+        print(
+            f"{PROG} {args.command}: error: {type(exc).__name__}: {_one_line(exc)}",
+            file=sys.stderr,
+        )
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -134,3 +136,193 @@ def test_qpsolvers_daqp_reports_primal_infeasible(kw):
     assert sol.native_status == "exitflag -1"
     feasible = solve_qp(QPProblem(np.eye(2), np.ones(2), lb=-np.ones(2)), "qpsolvers:daqp")
     assert feasible.status is SolverStatus.SOLVED
+
+
+# -- 2./3. the command line ----------------------------------------------------------------------
+
+
+def _cli(*args, env=None, timeout=300):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-m", "mpc_casadi.cli", *args],
+        capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})},
+    )
+
+
+def test_cli_version_and_usage_errors_are_one_line():
+    from mpc_casadi import __version__
+
+    proc = _cli("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"mpc-casadi {__version__}"
+    usage_errors = (["compare", "--nope"], ["codegen", "--variant", "cuda"], ["reproduce", "-q"])
+    for args in usage_errors:
+        proc = _cli(*args)
+        assert proc.returncode == 2, args
+        assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr, args
+
+
+def test_cli_unknown_backend_is_an_error_listing_the_available_ones(tmp_path):
+    from mpc_casadi.solvers import available_backends
+
+    proc = _cli("compare", "--backends", "hildreth,nosuch", "--out", str(tmp_path / "c"))
+    assert proc.returncode == 2
+    line = proc.stderr.strip()
+    assert len(line.splitlines()) == 1 and "'nosuch'" in line
+    assert all(name in line for name in available_backends())
+    assert not (tmp_path / "c").exists()  # nothing ran, nothing written
+
+
+def test_cli_unwritable_out_fails_before_any_simulation(tmp_path, capsys):
+    import os
+    import time
+
+    from mpc_casadi.cli import main
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for cmd in (["reproduce", "--no-progress"], ["compare", "--quick"], ["codegen"]):
+        t0 = time.perf_counter()
+        assert main([*cmd, "--out", str(blocker / "out")]) == 2
+        assert time.perf_counter() - t0 < 5.0  # the full study takes minutes
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "not a writable folder" in err, err
+    if os.geteuid() != 0:  # root writes anywhere
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        assert main(["reproduce", "--out", str(ro), "--no-progress"]) == 2
+
+
+def test_cli_runtime_errors_are_one_line_without_traceback(tmp_path):
+    (tmp_path / "broken_factory.py").write_text(
+        "from mpc_casadi import MPCController, LinearModel, MPCSettings\n"
+        "def make():\n"
+        "    plant = LinearModel([[1.0]], [[1.0]], [[1.0]], 0.1)\n"
+        "    return MPCController(plant, MPCSettings(Np=5, Nc=2), backend='osqp')\n"
+    )
+    # the Hildreth variant needs backend='hildreth': a CodegenError, reported in one line
+    proc = _cli("codegen", "--controller", "broken_factory:make", "--out", str(tmp_path / "b"),
+                env={"PYTHONPATH": str(tmp_path)})
+    assert proc.returncode == 1
+    assert proc.stderr.startswith("mpc-casadi codegen: error: CodegenError: variant 'hildreth'")
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_every_cli_option_has_help():
+    import argparse
+
+    from mpc_casadi.cli import build_parser
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(subs.choices) >= {"reproduce", "compare", "codegen"}
+    for name, sub in [("", parser), *subs.choices.items()]:
+        for action in sub._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                continue
+            assert action.help and action.help.strip(), (name, action.option_strings)
+
+
+def test_readme_commands_table_shows_the_real_defaults():
+    import re
+    from pathlib import Path
+
+    from mpc_casadi.cli import build_parser
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    rows = {m.group(1): m.group(0) for m in re.finditer(r"^\| `mpc-casadi (\w+).*$", text, re.M)}
+    parser = build_parser()
+    for cmd, default_out in (
+        ("reproduce", "results/paper_reproduction"),
+        ("compare", "results/compare"),
+        ("codegen", "results/codegen"),
+    ):
+        args = parser.parse_args([cmd])
+        assert str(args.out) == default_out
+        assert "[--out DIR]" in rows[cmd] and f"`--out {default_out}`" in rows[cmd], cmd
+    assert "--controller MODULE:FUNCTION" in rows["codegen"]
+    args = parser.parse_args(["codegen"])
+    assert (args.precision, args.variant) == ("double", "hildreth")
+
+
+FACTORY = '''
+import re
+
+import casadi as ca
+from mpc_casadi import InputConstraints, Model, MPCController, MPCSettings
+
+
+def make_controller():
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    rhs = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 0.3 * x[1] + u[0])
+    model = Model(x, u, rhs, x[0:1], name="pendulum")
+    return MPCController.from_casadi(
+        model, [0.3, 0.0], [2.0 * 0.29552020666133955], 0.05,
+        MPCSettings(Np=30, Nc=3, input_weight=0.1), InputConstraints(-1.5, 1.5, -0.2, 0.2),
+    )
+
+
+not_a_function = 3
+'''
+
+
+def test_codegen_of_the_users_own_controller(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    from mpc_casadi.cli import main
+
+    pkg = tmp_path / "userpkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "tuning.py").write_text(FACTORY)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "bundle"
+    build = shutil.which("make") is not None and shutil.which("gcc") is not None
+    args = ["codegen", "--controller", "userpkg.tuning:make_controller", "--out", str(out),
+            "--prefix", "pend"]
+    assert main(args + (["--build"] if build else [])) == 0
+    text = capsys.readouterr().out
+    assert "userpkg.tuning:make_controller" in text and "nx=3, ny=1, nu=1" in text
+    assert (out / "pend.h").exists() and (out / "pend_data.c").exists()
+    if build:
+        steps = [line for line in text.splitlines() if line.startswith("step ")]
+        assert steps and all(" rc 0 " in line for line in steps)
+    # the same factory through the OSQP variant, with its settings from the command line
+    assert main(["codegen", "--controller", "userpkg.tuning:make_controller", "--variant", "osqp",
+                 "--osqp-rho", "0.2", "--osqp-max-iter", "500", "--out", str(tmp_path / "o")]) == 0
+    assert "osqp: rho=0.2, max_iter=500" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("userpkg.tuning", "must look like package.module:function"),
+        ("userpkg.tuning:", "must look like package.module:function"),
+        ("userpkg/tuning:make_controller", "must look like package.module:function"),
+        ("userpkg.nosuch:make_controller", "cannot import 'userpkg.nosuch'"),
+        ("userpkg.tuning:nosuch", "has no 'nosuch'"),
+        ("userpkg.tuning:not_a_function", "is not callable"),
+        ("userpkg.tuning:ca", "is not callable"),
+    ],
+)
+def test_wrong_controller_spec_is_a_typed_one_line_error(tmp_path, monkeypatch, capsys, spec,
+                                                         message):
+    from mpc_casadi.cli import UsageError, load_controller, main
+    from mpc_casadi.errors import ValidationError
+
+    pkg = tmp_path / "userpkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "tuning.py").write_text(FACTORY)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(UsageError, match=re.escape(message)):
+        load_controller(spec)
+    assert issubclass(UsageError, ValidationError)
+    assert main(["codegen", "--controller", spec, "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "b").exists()
