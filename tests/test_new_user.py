@@ -326,3 +326,58 @@ def test_wrong_controller_spec_is_a_typed_one_line_error(tmp_path, monkeypatch, 
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not (tmp_path / "b").exists()
+
+
+# -- 4. quiet by default ---------------------------------------------------------------------------
+
+QUIET_BACKENDS = ["osqp", "qpsolvers:osqp", "casadi:osqp", "casadi:qpoases", "qpsolvers:qpoases"]
+
+QUIET_SCRIPT = '''
+import dataclasses
+import sys
+import numpy as np
+from mpc_casadi.closed_loop import run_closed_loop
+from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.qp import QPProblem
+from mpc_casadi.solvers import make_backend
+
+P = np.array([[4.0, 1.0], [1.0, 2.0]])
+box = dict(G=np.array([[1.0, 1.0]]), h=np.array([1.0]), lb=-np.ones(2), ub=np.ones(2))
+for name in sys.argv[1:]:
+    for q in ([1.0, 1.0], [-10.0, -10.0]):  # optimum inside the box, then on its corner
+        sol = make_backend(name, QPProblem(P, np.array(q), **box)).solve()
+        assert sol.status.has_iterate, (name, sol.status)  # qpsolvers:osqp: loose defaults
+    ctrl = delphin2_controller(dataclasses.replace(PAPER_FIG2, backend=name))
+    res = run_closed_loop(ctrl, tank_simulator(seed=1, u0=ctrl.u), [1.0, 0.0], 100)
+    sys.stderr.write(f"{name}: {res.sources.count('qp')} qp steps\\n")
+'''
+
+
+def test_solvers_print_nothing_on_stdout():
+    import subprocess
+    import sys
+
+    from mpc_casadi.solvers import available_backends
+
+    names = [b for b in QUIET_BACKENDS if b in available_backends()]
+    assert "osqp" in names
+    proc = subprocess.run(
+        [sys.executable, "-c", QUIET_SCRIPT, *names], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    assert all(f"{name}: 100 qp steps" in proc.stderr for name in names), proc.stderr
+
+
+def test_osqp_still_polishes_when_a_constraint_is_active():
+    from mpc_casadi.qp import QPProblem
+    from mpc_casadi.solvers import solve_qp
+
+    P = np.array([[4.0, 1.0], [1.0, 2.0]])
+    box = dict(G=np.array([[1.0, 1.0]]), h=np.array([1.0]), lb=-np.ones(2), ub=np.ones(2))
+    active = solve_qp(QPProblem(P, np.array([-10.0, -10.0]), **box), "osqp")
+    assert active.info["status_polish"] == 1  # polished: the exact active-set answer
+    np.testing.assert_allclose(active.x, [0.25, 0.75], atol=1e-12)  # on x1 + x2 = 1
+    inactive = solve_qp(QPProblem(P, np.array([1.0, 1.0]), **box), "osqp")
+    assert inactive.info["status_polish"] == 0  # nothing to polish, nothing printed
+    np.testing.assert_allclose(inactive.x, np.linalg.solve(P, [-1.0, -1.0]), atol=1e-6)
