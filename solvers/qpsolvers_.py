@@ -153,7 +153,10 @@ def _native_status(
     if sol.found:
         return _SOLVED, "found"
     if solver == "daqp":
-        flag = daqp_exitflag(sol.problem, options or {})
+        try:
+            flag = daqp_exitflag(sol.problem, options or {})
+        except Exception as exc:  # the flag is a diagnosis: failing to read it is not an error
+            return SolverStatus.UNKNOWN, f"not found (exit flag unreadable: {exc})"
         return map_status(DAQP_STATUS_MAP, flag), f"exitflag {flag}"
     if solver == "quadprog":
         if messages:

@@ -181,7 +181,7 @@ def _validate(
     if variant == "osqp" and getattr(_condensed_of(form), "soft", None) is not None:
         raise CodegenError(
             "soft output constraints are supported by variant 'hildreth' only "
-            "(the sparse formulation has no slacks)"
+            "(the OSQP variant exports the QP without slacks)"
         )
     if not isinstance(form, (CondensedFormulation, SparseFormulation)):
         raise CodegenError(f"unsupported formulation {type(form).__name__}")
@@ -584,8 +584,8 @@ def generate(
         the Hildreth backend (the step is then the same operations in the same order; soft output
         constraints are supported: the QP variables are ``[ΔU; ε]``, with the constant ``q0``
         and the state-dependent rows ``Gx`` exported);
-        ``variant="osqp"`` accepts any controller and solves its problem in the sparse
-        formulation with OSQP's own embedded code.
+        ``variant="osqp"`` accepts any controller and solves its condensed QP (the one the
+        Hildreth variant solves) with OSQP's own embedded code.
     out_dir
         Bundle directory (created).
     prefix
@@ -606,8 +606,8 @@ def generate(
         :func:`~mpc_casadi.codegen.osqp_variant.embedded_settings`).
     osqp_rho
         Fixed ADMM step ρ of the OSQP variant, overriding ``osqp_settings.rho`` (None: the
-        settings' ``rho``, OSQP's default 0.1 unless set). For the Delphin2 problems ρ = 10
-        converges in about 10³ iterations where 0.1 hits 20000.
+        settings' ``rho``, OSQP's default 0.1 unless set). On the Delphin2 presets ρ = 0.1
+        converges in 25–100 ADMM iterations per step (eps 1e-6).
     overwrite
         Allow writing into an existing non-empty directory.
 

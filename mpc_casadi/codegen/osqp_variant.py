@@ -25,7 +25,7 @@ def embedded_settings(settings: Any = None) -> Any:
     is the settings' ``rho`` field (OSQP's default 0.1), or ``osqp_rho`` of
     :func:`~mpc_casadi.codegen.generate`, which overrides it. The variant solves the condensed
     QP (ΔU only, the one the Hildreth variant solves): on the Delphin2 presets ρ = 0.1 converges
-    in 25–50 iterations per step at eps 1e-6, where the sparse formulation (states as
+    in 25–100 iterations per step at eps 1e-6, where the sparse formulation (states as
     variables, Np = 100) ran into the 20000-iteration cap on every step. Returns an
     :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
     """
