@@ -15,6 +15,7 @@ from typing import Any, NoReturn
 from .errors import MpcCasadiError, ValidationError
 
 PROG = "mpc-casadi"
+TRACEBACK_HINT = " (MPC_CASADI_TRACEBACK=1 shows the traceback)"
 
 _SPEC = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 
@@ -378,11 +379,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(f"{PROG} {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except (MpcCasadiError, OSError, ValueError, RuntimeError) as exc:
+    except Exception as exc:  # one line, never a traceback (unless asked for)
         if os.environ.get("MPC_CASADI_TRACEBACK") == "1":
             raise
+        hint = "" if isinstance(exc, (MpcCasadiError, OSError)) else TRACEBACK_HINT
         print(
-            f"{PROG} {args.command}: error: {type(exc).__name__}: {_one_line(exc)}",
+            f"{PROG} {args.command}: error: {type(exc).__name__}: {_one_line(exc)}{hint}",
             file=sys.stderr,
         )
         return 1

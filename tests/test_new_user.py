@@ -381,3 +381,18 @@ def test_osqp_still_polishes_when_a_constraint_is_active():
     inactive = solve_qp(QPProblem(P, np.array([1.0, 1.0]), **box), "osqp")
     assert inactive.info["status_polish"] == 0  # nothing to polish, nothing printed
     np.testing.assert_allclose(inactive.x, np.linalg.solve(P, [-1.0, -1.0]), atol=1e-6)
+
+
+def test_cli_unexpected_errors_are_one_line_too(monkeypatch, capsys):
+    import mpc_casadi.cli as cli
+
+    def boom(args):
+        raise KeyError("x_hat")
+
+    monkeypatch.setattr(cli, "_reproduce", boom)
+    assert cli.main(["reproduce"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == "mpc-casadi reproduce: error: KeyError: 'x_hat'" + cli.TRACEBACK_HINT
+    monkeypatch.setenv("MPC_CASADI_TRACEBACK", "1")
+    with pytest.raises(KeyError):
+        cli.main(["reproduce"])
