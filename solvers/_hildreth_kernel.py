@@ -36,6 +36,9 @@ typedef struct {
     double tol, infeas_tol, omega, time_limit;
     int it, status;
     double d2;
+    double *L, *lam_a, *fin;
+    int *act, *cand;
+    double finish_tol;
 } mpc_casadi_hildreth_ws;
 
 static int is_certificate(mpc_casadi_hildreth_ws *w)
@@ -145,6 +148,142 @@ int mpc_casadi_hildreth_solve(mpc_casadi_hildreth_ws *w)
     w->status = 0;
     return w->it;
 }
+
+/* Row k of the Cholesky factor L (n x n, row-major) of H over act[0..k-1] and i; 0 when row i
+   is dependent (pivot <= 1e-10 H_ii). */
+static int chol_add(const mpc_casadi_hildreth_ws *w, const int *act, int k, int i)
+{
+    const int m = w->m, n = w->n;
+    double *L = w->L;
+    double hii = w->H[(long)i * m + i];
+    double piv = hii;
+    int a, b;
+    for (a = 0; a < k; ++a) {
+        double c = w->H[(long)act[a] * m + i];
+        for (b = 0; b < a; ++b) {
+            c = c - L[a * n + b] * L[k * n + b];
+        }
+        c = c / L[a * n + a];
+        L[k * n + a] = c;
+        piv = piv - c * c;
+    }
+    if (!(piv > 1e-10 * hii)) {
+        return 0;
+    }
+    L[k * n + k] = sqrt(piv);
+    return 1;
+}
+
+/* Finish on the set detected in lam: see HildrethBackend._finish (the same operations in the
+   same order). Returns the size of the accepted set (fin = its multipliers), 0 on failure. */
+int mpc_casadi_hildreth_finish(mpc_casadi_hildreth_ws *w)
+{
+    const int m = w->m, n = w->n;
+    const double *H = w->H, *K = w->K, *lam = w->lam;
+    double *L = w->L, *v = w->lam_a;
+    int *act = w->act, *cand = w->cand;
+    int nc = 0, k = 0, r, a, b, it;
+    for (r = 0; r < w->nrows; ++r) {      /* positive multipliers, largest first (stable) */
+        int i = w->rows[r], pos;
+        if (!(lam[i] > 0.0)) {
+            continue;
+        }
+        pos = nc;
+        while (pos > 0 && lam[cand[pos - 1]] < lam[i]) {
+            cand[pos] = cand[pos - 1];
+            --pos;
+        }
+        cand[pos] = i;
+        ++nc;
+    }
+    for (r = 0; r < nc && k < n; ++r) {
+        if (chol_add(w, act, k, cand[r])) {
+            act[k++] = cand[r];
+        }
+    }
+    if (k == 0) {
+        return 0;
+    }
+    for (it = 0; it < 4 * n + 4; ++it) {
+        int worst = -1, amin = 0;
+        double smin = 0.0;
+        for (a = 0; a < k; ++a) {         /* H_AA v = -K_A with L: forward, then backward */
+            double s = -K[act[a]];
+            for (b = 0; b < a; ++b) {
+                s = s - L[a * n + b] * v[b];
+            }
+            v[a] = s / L[a * n + a];
+        }
+        for (a = k - 1; a >= 0; --a) {
+            double s = v[a];
+            for (b = a + 1; b < k; ++b) {
+                s = s - L[b * n + a] * v[b];
+            }
+            v[a] = s / L[a * n + a];
+        }
+        for (a = 1; a < k; ++a) {
+            if (v[a] < v[amin]) {
+                amin = a;
+            }
+        }
+        if (!(v[amin] > 0.0)) {           /* drop the most negative multiplier, refactor */
+            for (a = amin; a < k - 1; ++a) {
+                act[a] = act[a + 1];
+            }
+            --k;
+            if (k == 0) {
+                return 0;
+            }
+            for (a = 0; a < k; ++a) {
+                if (!chol_add(w, act, a, act[a])) {
+                    return 0;
+                }
+            }
+            continue;
+        }
+        for (r = 0; r < w->nrows; ++r) {  /* slack of every row in use: (H_A v + K)_j */
+            int j = w->rows[r];
+            double s = K[j];
+            for (a = 0; a < k; ++a) {
+                s = s + H[(long)j * m + act[a]] * v[a];
+            }
+            if (worst < 0 || s < smin) {
+                worst = j;
+                smin = s;
+            }
+        }
+        if (smin >= -w->finish_tol) {
+            for (r = 0; r < m; ++r) {
+                w->fin[r] = 0.0;
+            }
+            for (a = 0; a < k; ++a) {
+                w->fin[act[a]] = v[a];
+            }
+            return k;
+        }
+        for (a = 0; a < k; ++a) {
+            if (act[a] == worst) {
+                return 0;
+            }
+        }
+        if (k >= n) {                     /* a full set: worst replaces the smallest multiplier */
+            for (a = amin; a < k - 1; ++a) {
+                act[a] = act[a + 1];
+            }
+            --k;
+            for (a = 0; a < k; ++a) {
+                if (!chol_add(w, act, a, act[a])) {
+                    return 0;
+                }
+            }
+        }
+        if (!chol_add(w, act, k, worst)) {
+            return 0;
+        }
+        act[k++] = worst;
+    }
+    return 0;
+}
 """
 
 _D = ctypes.POINTER(ctypes.c_double)
@@ -199,9 +338,10 @@ def load() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(target))
     except (OSError, subprocess.SubprocessError):
         return None
-    fn = lib.mpc_casadi_hildreth_solve
-    fn.argtypes = [ctypes.c_void_p]
-    fn.restype = ctypes.c_int
+    for name in ("mpc_casadi_hildreth_solve", "mpc_casadi_hildreth_finish"):
+        fn = getattr(lib, name)
+        fn.argtypes = [ctypes.c_void_p]
+        fn.restype = ctypes.c_int
     return lib
 
 
@@ -220,6 +360,9 @@ class Workspace(ctypes.Structure):
         ("it", ctypes.c_int),
         ("status", ctypes.c_int),
         ("d2", ctypes.c_double),
+        *((f, _D) for f in ("L", "lam_a", "fin")),
+        *((f, _I) for f in ("act", "cand")),
+        ("finish_tol", ctypes.c_double),
     ]
 
 
@@ -245,6 +388,7 @@ class SolveKernel:
         omega: float,
     ) -> None:
         self._fn = lib.mpc_casadi_hildreth_solve
+        self._finish = lib.mpc_casadi_hildreth_finish
         m, n = G.shape
         self.H = np.ascontiguousarray(H, dtype=np.float64)
         self.diag = np.ascontiguousarray(diag, dtype=np.float64)
@@ -256,11 +400,18 @@ class SolveKernel:
         self.before = np.zeros(m)
         self.gtd = np.zeros(max(n, 1))
         self.rows = np.zeros(max(m, 1), dtype=np.intc)
+        self.L = np.zeros(max(n * n, 1))
+        self.lam_a = np.zeros(max(n, 1))
+        self.fin = np.zeros(max(m, 1))
+        self.act = np.zeros(max(n, 1), dtype=np.intc)
+        self.cand = np.zeros(max(m, 1), dtype=np.intc)
         ws = Workspace(m=m, n=n, max_iter=max_iter, check_every=check_every, tol=tol,
                        infeas_tol=infeas_tol, omega=omega)
-        for name in ("H", "diag", "G", "hfin", "K", "lam", "g", "before", "gtd"):
+        for name in ("H", "diag", "G", "hfin", "K", "lam", "g", "before", "gtd", "L", "lam_a",
+                     "fin"):
             setattr(ws, name, getattr(self, name).ctypes.data_as(_D))
-        ws.rows = self.rows.ctypes.data_as(_I)
+        for name in ("rows", "act", "cand"):
+            setattr(ws, name, getattr(self, name).ctypes.data_as(_I))
         self.ws = ws
         self._ref = ctypes.c_void_p(ctypes.addressof(ws))
 
@@ -279,3 +430,12 @@ class SolveKernel:
         ws.next_try = next_try
         self._fn(self._ref)
         return ws.it, ws.status, ws.d2
+
+    def finish(self, tol: float) -> np.ndarray | None:
+        """Finish on the set detected in :attr:`lam` (rows of the last :meth:`run`).
+
+        Returns the exact multipliers (a view of :attr:`fin`) when they pass the KKT test at the
+        absolute tolerance ``tol``, else None.
+        """
+        self.ws.finish_tol = tol
+        return self.fin if self._finish(self._ref) > 0 else None

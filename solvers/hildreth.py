@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import ClassVar
@@ -364,9 +365,18 @@ class HildrethBackend(QPBackend):
 
             def current() -> np.ndarray:
                 return kern.lam
+
+            def finish() -> np.ndarray | None:
+                tol_abs = s.finish_tol * (1.0 + float(np.abs(K[rows]).max()))
+                fin = kern.finish(tol_abs)
+                return None if fin is None else fin.copy()
         else:
-            state = _PythonState(self, K, lam0, rows.tolist(), hbar, m)
+            rows_l = rows.tolist()
+            state = _PythonState(self, K, lam0, rows_l, hbar, m)
             run, current = state.run, state.current
+
+            def finish() -> np.ndarray | None:
+                return self._finish(K, state.current(), rows_l)
         settle = s.finish_after if s.finish else 0
         next_try = 2 * settle
         it = 0
@@ -377,7 +387,7 @@ class HildrethBackend(QPBackend):
             it, st, d2 = run(it, settle, next_try, left)
             if st not in (4, 5):
                 break
-            lam_fin = self._finish(K, current(), use) if s.finish else None
+            lam_fin = finish() if s.finish else None
             if lam_fin is not None:
                 n_act = int(np.count_nonzero(lam_fin))
                 return lam_fin, it, SolverStatus.SOLVED, (
@@ -402,51 +412,89 @@ class HildrethBackend(QPBackend):
             )
         return lam, it, SolverStatus.MAX_ITER, f"max_iter={s.max_iter} sweeps reached"
 
-    def _finish(self, K: np.ndarray, lam: np.ndarray, use: np.ndarray) -> np.ndarray | None:
+    def _finish(self, K: np.ndarray, lam: np.ndarray, rows: list[int]) -> np.ndarray | None:
         """Exact multipliers on the set detected in ``lam`` if they satisfy KKT, else None.
 
         The set starts as the positive multipliers, largest first, that are linearly
-        independent (a row is skipped when its Cholesky pivot in H_AA falls below 1e-10·H_ii);
-        then at most 4n + 4 repairs: drop the most negative exact multiplier, or add the most
-        violated row. The answer is accepted only when λ_A > 0 and every row in use is
-        feasible to ``finish_tol``.
+        independent (a row is skipped when its pivot in the Cholesky factor of H_AA falls below
+        1e-10·H_ii); then at most 4n + 4 repairs: drop the most negative exact multiplier, or
+        add the most violated row (in place of the smallest multiplier when the set is full).
+        The answer is accepted only when λ_A > 0 and every row in use is feasible to
+        ``finish_tol``·(1 + ‖K‖∞). Pure-Python floats in the compiled kernel's order of
+        operations (so both give the same numbers).
         """
         n = self.problem.n
-        H = self._H
-        cand = np.flatnonzero(lam > 0.0)
-        cand = cand[np.argsort(-lam[cand], kind="stable")]
+        H = self._H_rows
+        Kl = K.tolist()
+        lam_l = lam.tolist()
+        tol = self.settings.finish_tol * (1.0 + max(abs(Kl[j]) for j in rows))
+        cand = sorted((i for i in rows if lam_l[i] > 0.0), key=lambda i: -lam_l[i])
+        L: list[list[float]] = []
         act: list[int] = []
-        for i in cand.tolist():
+        for i in cand:
             if len(act) >= n:
                 break
-            if _independent(H, act, i):
+            row = _chol_row(H, L, act, i)
+            if row is not None:
+                L.append(row)
                 act.append(i)
         if not act:
             return None
-        tol = self.settings.finish_tol * (1.0 + float(np.abs(K[use]).max()))
-        rows_in_use = np.flatnonzero(use)
         for _ in range(4 * n + 4):
-            idx = np.asarray(act)
-            try:
-                fac = cho_factor(H[np.ix_(idx, idx)], lower=True, check_finite=False)
-            except LinAlgError:
-                return None
-            lam_a = cho_solve(fac, -K[idx], check_finite=False)
-            if not np.all(lam_a > 0.0):
-                del act[int(np.argmin(lam_a))]
+            k = len(act)
+            v = [0.0] * k
+            for a in range(k):
+                s = -Kl[act[a]]
+                for b in range(a):
+                    s = s - L[a][b] * v[b]
+                v[a] = s / L[a][a]
+            for a in range(k - 1, -1, -1):
+                s = v[a]
+                for b in range(a + 1, k):
+                    s = s - L[b][a] * v[b]
+                v[a] = s / L[a][a]
+            amin = 0
+            for a in range(1, k):
+                if v[a] < v[amin]:
+                    amin = a
+            if not v[amin] > 0.0:
+                del act[amin]
                 if not act:
                     return None
+                L = []
+                for a in range(len(act)):
+                    row = _chol_row(H, L, act[:a], act[a])
+                    if row is None:
+                        return None
+                    L.append(row)
                 continue
-            slack = H[rows_in_use][:, idx] @ lam_a + K[rows_in_use]  # −(Ḡx − h̄) ≥ 0 wanted
-            worst = int(np.argmin(slack))
-            if slack[worst] >= -tol:
-                out = np.zeros_like(lam)
-                out[idx] = lam_a
+            worst, smin = -1, 0.0
+            for j in rows:
+                s = Kl[j]
+                Hj = H[j]
+                for a in range(k):
+                    s = s + Hj[act[a]] * v[a]
+                if worst < 0 or s < smin:
+                    worst, smin = j, s
+            if smin >= -tol:
+                out = np.zeros(lam.shape[0])
+                out[act] = v
                 return out
-            i = int(rows_in_use[worst])
-            if len(act) >= n or i in act or not _independent(H, act, i):
+            if worst in act:
                 return None
-            act.append(i)
+            if k >= n:  # a full set: the violated row replaces the smallest multiplier
+                del act[amin]
+                L = []
+                for a in range(len(act)):
+                    row = _chol_row(H, L, act[:a], act[a])
+                    if row is None:
+                        return None
+                    L.append(row)
+            row = _chol_row(H, L, act, worst)
+            if row is None:
+                return None
+            L.append(row)
+            act.append(worst)
         return None
 
     def _is_certificate(self, delta: np.ndarray, hbar: np.ndarray) -> bool:
@@ -531,17 +579,23 @@ class _PythonState:
         return max(start, s.max_iter), 0, d2
 
 
-def _independent(H: np.ndarray, act: list[int], i: int) -> bool:
-    """Whether row i of the dual Hessian is independent of the rows ``act`` (pivot test)."""
-    if not act:
-        return bool(H[i, i] > 0.0)
-    idx = np.asarray(act)
-    try:
-        c = np.linalg.solve(H[np.ix_(idx, idx)], H[idx, i])
-    except np.linalg.LinAlgError:
-        return False
-    pivot = H[i, i] - float(H[i, idx] @ c)
-    return bool(pivot > 1e-10 * H[i, i])
+def _chol_row(H: list[list[float]], L: list[list[float]], act: list[int], i: int) -> list | None:
+    """Next row of the Cholesky factor of H over ``act`` + [i]; None when row i is dependent."""
+    hii = H[i][i]
+    piv = hii
+    k = len(act)
+    row = [0.0] * (k + 1)
+    for a in range(k):
+        c = H[act[a]][i]
+        for b in range(a):
+            c = c - L[a][b] * row[b]
+        c = c / L[a][a]
+        row[a] = c
+        piv = piv - c * c
+    if not piv > 1e-10 * hii:
+        return None
+    row[k] = math.sqrt(piv)
+    return row
 
 
 def _cholesky_pivots(P: np.ndarray) -> np.ndarray:

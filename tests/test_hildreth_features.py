@@ -5,7 +5,7 @@ import pytest
 
 from mpc_casadi.errors import ValidationError
 from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import make_backend
+from mpc_casadi.solvers import _hildreth_kernel, make_backend
 from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
 from mpc_casadi.status import SolverStatus as S
 from mpc_casadi.testsets import load_testset
@@ -52,16 +52,19 @@ def test_finish_compiled_equals_python(testset, monkeypatch):
         np.testing.assert_array_equal(a.x, b.x)
 
 
-def test_failed_finish_keeps_sweeping(monkeypatch):
+@pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
+def test_failed_finish_keeps_sweeping(use_kernel, monkeypatch):
     # when no settled set passes the KKT test the answer is the sweeps' own, tried again later
+    monkeypatch.setattr(HildrethBackend, "use_kernel", use_kernel)
     p = _active_qp()
     plain = HildrethBackend(p, HildrethSettings()).solve()
     calls = []
 
-    def refuse(self, K, lam, use):
-        calls.append(lam.copy())
+    def refuse(self, *args):
+        calls.append(args)
 
     monkeypatch.setattr(HildrethBackend, "_finish", refuse)
+    monkeypatch.setattr(_hildreth_kernel.SolveKernel, "finish", refuse)
     never = HildrethBackend(p, HildrethSettings(finish=True)).solve()
     assert never.status is plain.status is S.SOLVED
     assert never.native_status.startswith("converged") and len(calls) >= 1
