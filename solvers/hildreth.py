@@ -119,8 +119,8 @@ class HildrethSettings:
 
     @classmethod
     def fast(cls) -> HildrethSettings:
-        """Return :meth:`accurate` plus finishing on the detected active set (exact answers)."""
-        return cls(finish=True)
+        """Return :meth:`accurate` plus finishing on the active set after each settled sweep."""
+        return cls(finish=True, finish_after=1)
 
 
 class HildrethBackend(QPBackend):
@@ -217,6 +217,7 @@ class HildrethBackend(QPBackend):
         """Bind the compiled iteration's buffers once (None: use the pure-Python loop)."""
         lib = _hildreth_kernel.load() if self.use_kernel else None
         self._kernel_flag = self.use_kernel
+        self._rows_all = False
         if lib is None or not self._G.shape[0]:
             self._kernel = None
             return
@@ -300,26 +301,29 @@ class HildrethBackend(QPBackend):
         x_unc = -x_unc
         hbar = self._rhs()
         K = hbar - self._G @ x_unc
-        if not self._any_zero_row and m and np.isfinite(hbar).all() and K.min() >= -s.feas_tol:
+        use: np.ndarray | None = None  # None: every row is in use (finite, non-zero)
+        if not self._any_zero_row and m and np.isfinite(hbar).all():
             # the common case, decided with three vector operations
-            return self._unconstrained(x_unc, K, m)
-        finite = np.isfinite(hbar)
-        bad_zero = self._zero_row & finite & (hbar < -s.feas_tol)
-        if np.any(bad_zero):
-            i = int(np.flatnonzero(bad_zero)[0])
-            return self._solution(
-                x_unc,
-                np.zeros(m),
-                SolverStatus.PRIMAL_INFEASIBLE,
-                f"constraint row {i} is zero but its right-hand side is {hbar[i]:.3g} < 0",
-                0,
-            )
-        use = finite & ~self._zero_row
-        if not np.any(use) or np.all(K[use] >= -s.feas_tol):
-            return self._unconstrained(x_unc, np.where(use, K, np.inf), m)
+            if K.min() >= -s.feas_tol:
+                return self._unconstrained(x_unc, K, m)
+        else:
+            finite = np.isfinite(hbar)
+            bad_zero = self._zero_row & finite & (hbar < -s.feas_tol)
+            if np.any(bad_zero):
+                i = int(np.flatnonzero(bad_zero)[0])
+                return self._solution(
+                    x_unc,
+                    np.zeros(m),
+                    SolverStatus.PRIMAL_INFEASIBLE,
+                    f"constraint row {i} is zero but its right-hand side is {hbar[i]:.3g} < 0",
+                    0,
+                )
+            use = finite & ~self._zero_row
+            if not np.any(use) or np.all(K[use] >= -s.feas_tol):
+                return self._unconstrained(x_unc, np.where(use, K, np.inf), m)
         lam0 = None
         if s.warm_start and self._warm is not None:
-            lam0 = np.where(use, self._warm["lam"], 0.0)
+            lam0 = self._warm["lam"] if use is None else np.where(use, self._warm["lam"], 0.0)
         lam_arr, iters, status, native = self._iterate(K, lam0, use, hbar)
         if not np.all(np.isfinite(lam_arr)):
             return self._solution(
@@ -335,30 +339,41 @@ class HildrethBackend(QPBackend):
         return self._solution(x, lam_arr, status, native, iters)
 
     def _iterate(
-        self, K: np.ndarray, lam0: np.ndarray | None, use: np.ndarray, hbar: np.ndarray
+        self, K: np.ndarray, lam0: np.ndarray | None, use: np.ndarray | None, hbar: np.ndarray
     ) -> tuple[np.ndarray, int, SolverStatus, str]:
         """Sweep (compiled or Python), finishing on settled active sets; return (λ, sweeps, …).
 
-        The compiled iteration of :mod:`._hildreth_kernel` does the same operations in the same
-        order as :meth:`_run_python`, so both give the same numbers.
+        ``use`` marks the rows in use (None: all, with a finite ``hbar``). The compiled
+        iteration of :mod:`._hildreth_kernel` does the same operations in the same order as
+        :class:`_PythonState`, so both give the same numbers.
         """
         s = self.settings
         m = self._G.shape[0]
         if self._kernel_flag != self.use_kernel:  # the class-wide switch changed (tests)
             self._make_kernel()
-        rows = np.flatnonzero(use)
         kern = self._kernel
         if kern is not None:
             np.copyto(kern.K, K)
-            np.copyto(kern.hfin, np.where(np.isfinite(hbar), hbar, 0.0))
-            kern.rows[: rows.shape[0]] = rows
+            if use is None:
+                np.copyto(kern.hfin, hbar)
+                nrows = m
+                if not self._rows_all:
+                    kern.rows[:m] = np.arange(m)
+                    self._rows_all = True
+                k_scale = float(np.abs(K).max())
+            else:
+                rows = np.flatnonzero(use)
+                np.copyto(kern.hfin, np.where(np.isfinite(hbar), hbar, 0.0))
+                kern.rows[: rows.shape[0]] = rows
+                self._rows_all = False
+                nrows = rows.shape[0]
+                k_scale = float(np.abs(K[rows]).max())
             if lam0 is not None and lam0.any():
                 np.copyto(kern.lam, lam0)
                 np.copyto(kern.g, self._H @ lam0)
             else:
                 kern.lam.fill(0.0)
                 kern.g.fill(0.0)
-            nrows = rows.shape[0]
 
             def run(start: int, settle: int, next_try: int, left: float) -> tuple[int, int, float]:
                 return kern.run(nrows, start, settle, next_try, left)
@@ -367,11 +382,10 @@ class HildrethBackend(QPBackend):
                 return kern.lam
 
             def finish() -> np.ndarray | None:
-                tol_abs = s.finish_tol * (1.0 + float(np.abs(K[rows]).max()))
-                fin = kern.finish(tol_abs)
+                fin = kern.finish(s.finish_tol * (1.0 + k_scale))
                 return None if fin is None else fin.copy()
         else:
-            rows_l = rows.tolist()
+            rows_l = list(range(m)) if use is None else np.flatnonzero(use).tolist()
             state = _PythonState(self, K, lam0, rows_l, hbar, m)
             run, current = state.run, state.current
 
