@@ -8,7 +8,7 @@ import pytest
 
 from mpc_casadi.codegen.runtime import CompiledRuntime
 from mpc_casadi.codegen.verify import record
-from mpc_casadi.controller import FallbackSettings
+from mpc_casadi.controller import FallbackSettings, MPCController
 from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
 from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
 from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE
@@ -67,10 +67,34 @@ def test_reset_and_signal_checks(constrained):
 def test_unsupported_features_raise_typed_errors():
     with pytest.raises(CodegenError, match="backend='hildreth'"):
         delphin2_controller(replace(PAPER_FIG2, backend="daqp")).compile()
-    with pytest.raises(CodegenError, match="finish"):
-        delphin2_controller(PAPER_FIG2, backend_settings=HildrethSettings.fast()).compile()
-    with pytest.raises(CodegenError, match="omega"):
-        delphin2_controller(PAPER_FIG2, backend_settings=HildrethSettings(omega=1.5)).compile()
+    with pytest.raises(CodegenError, match="time_limit"):
+        budgeted = HildrethSettings(time_limit=0.01)
+        delphin2_controller(PAPER_FIG2, backend_settings=budgeted).compile()
+    ctrl = delphin2_controller(PAPER_FIG2)
+    sparse = MPCController(ctrl.plant, replace(ctrl.settings, formulation="sparse"),
+                           ctrl.constraints)
+    with pytest.raises(CodegenError, match="condensed"):
+        sparse.compile()
+
+
+@pytest.mark.parametrize(
+    "settings", [HildrethSettings.fast(), HildrethSettings(finish=True, finish_after=3, omega=1.3)],
+    ids=["fast", "finish+omega"],
+)
+def test_finishing_step_in_c_equals_python(settings):
+    ctrl = delphin2_controller(AGGRESSIVE, backend_settings=settings, fallback=FallbackSettings())
+    trace = record(ctrl, 200, "stress")
+    py_log = list(ctrl.log)
+    rt = ctrl.compile(record=True)
+    u = np.array([rt.make_step(y, r) for y, r in zip(trace.y, trace.r, strict=True)])
+    np.testing.assert_allclose(u, trace.u, atol=1e-12, rtol=0)
+    assert [r.status for r in rt.log] == [r.status for r in py_log]
+    finished = [r for r in py_log if r.iterations > 0]
+    assert len(finished) > 50
+    # the C step's K comes from C loops, the Python one's from LAPACK/BLAS: when the finishing
+    # attempt fires may differ by a sweep on a few steps, the answer (exact) does not
+    same = sum(a.iterations == b.iterations for a, b in zip(rt.log, py_log, strict=True))
+    assert same >= 0.95 * len(py_log)
 
 
 def test_invalid_input_raise_policy():

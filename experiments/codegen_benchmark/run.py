@@ -73,17 +73,15 @@ def record(tuning, kind, steps):
     return run.y_meas, run.r, run.iterations > 0
 
 
-def build(result, solver_sources, extra_includes, out: Path) -> Path:
-    """Compile bundle + bench harness (+ the peer's QP sources) into one executable."""
-    own = [s for s in result.sources if not (solver_sources and s.name == "hildreth.c")]
-    incs = [f"-I{d}" for d in (*result.include_dirs, *extra_includes)]
+def build(result, out: Path, peer: Path | None = None, vendor=(), includes=()) -> Path:
+    """Compile bundle + bench harness into one executable; ``peer`` replaces ``hildreth.c``."""
+    own = [s for s in result.sources if not (peer is not None and s.name == "hildreth.c")]
+    own.append(HERE / "bench_steps.c")
+    incs = [f"-I{d}" for d in (*result.include_dirs, *includes)]
     objs = []
-    for src in [*own, HERE / "bench_steps.c", *solver_sources]:
+    for src, flags in [(s, CFLAGS) for s in own] + [(s, ("-O2", "-w")) for s in
+                                                      ([peer] if peer else []) + list(vendor)]:
         obj = out.parent / f"{out.name}__{src.stem}.o"
-        flags = CFLAGS if src.parent != solver_sources[-1].parent or not solver_sources else \
-            ("-O2", "-w")
-        if solver_sources and src.parent == solver_sources[-1].parent:
-            flags = ("-O2", "-w")
         subprocess.run(["gcc", *flags, *incs, "-c", str(src), "-o", str(obj)], check=True)
         objs.append(str(obj))
     subprocess.run(["gcc", *objs, "-lm", "-o", str(out)], check=True)
@@ -109,7 +107,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
         csrc = fetch_daqp(work / "daqp")
-        daqp_srcs = [HERE / "hildreth_daqp.c", *sorted((csrc / "src").glob("*.c"))]
+        daqp_srcs = sorted((csrc / "src").glob("*.c"))
         for name, tuning, kind in tqdm(cases(), desc="cases"):
             ys, rs, active = record(tuning, kind, args.steps)
             trace = write_trace_file(work / "trace.txt", ys, rs)
@@ -117,11 +115,10 @@ def main() -> None:
             for label, settings in (("C hildreth (accurate)", HildrethSettings()),
                                     ("C hildreth (paper)", HildrethSettings.paper())):
                 res = generate(controller(tuning, settings), work / f"b_{len(exes)}")
-                exes[label] = build(res, [], [], work / f"exe_{len(exes)}")
+                exes[label] = build(res, work / f"exe_{len(exes)}")
             res = generate(controller(tuning, HildrethSettings()), work / "b_daqp")
-            # DAQP's sources first in the list, hildreth_daqp.c among them (compiled like them)
             exes[f"C with DAQP {DAQP_VERSION}"] = build(
-                res, [*daqp_srcs[1:], daqp_srcs[0]], [csrc / "include"], work / "exe_daqp"
+                res, work / "exe_daqp", HERE / "hildreth_daqp.c", daqp_srcs, [csrc / "include"]
             )
             times = {k: [] for k in exes}
             iters = {}

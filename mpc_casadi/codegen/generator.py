@@ -297,15 +297,10 @@ def _export_hildreth(spec: _Spec) -> None:
     s = backend.settings
     p = backend.problem
     cond = _condensed(c)
-    extras = {
-        k: getattr(s, k)
-        for k, plain in (("omega", 1.0), ("finish", False), ("time_limit", 0.0))
-        if getattr(s, k, plain) != plain
-    }
-    if extras:
+    if getattr(s, "time_limit", 0.0):
         raise CodegenError(
-            f"the generated Hildreth step runs the paper's sweep only; unsupported settings "
-            f"{extras} (use omega=1.0, finish=False, time_limit=0.0)"
+            f"the generated Hildreth step has no clock: time_limit={s.time_limit!r} is not "
+            "supported (use max_iter as the budget, time_limit=0.0)"
         )
     G = np.zeros((0, p.n)) if p.G is None else p.G
     try:
@@ -357,6 +352,8 @@ def _export_hildreth(spec: _Spec) -> None:
         ("infeas_tol", float(s.infeas_tol)),
         ("primal_tol", float(verify.primal_tol)),
         ("dual_tol", float(verify.dual_tol)),
+        ("omega", float(getattr(s, "omega", 1.0))),
+        ("finish_tol", float(getattr(s, "finish_tol", 1e-9))),
     ]
     if s.max_iter > 2**31 - 1 or s.infeas_check_every > 2**31 - 1:
         raise CodegenError("max_iter / infeas_check_every exceed the C int range")
@@ -364,6 +361,9 @@ def _export_hildreth(spec: _Spec) -> None:
         MAX_ITER=int(s.max_iter),
         INFEAS_EVERY=int(s.infeas_check_every),
         WARM_START=int(bool(s.warm_start)),
+        FINISH=int(bool(getattr(s, "finish", False))),
+        FINISH_AFTER=int(getattr(s, "finish_after", 1)),
+        OVERRELAX=int(float(getattr(s, "omega", 1.0)) != 1.0),
         CHECK_DUAL=int(bool(verify.check_dual)),
         HAS_Q0=int(has_q0),
         HAS_GX=int(has_gx),
@@ -464,6 +464,11 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
             )
             + f"\n    int rows[{P}_NM_ALLOC];\n    int n_rows;"
         )
+        if spec.config.get("FINISH"):  # HildrethSettings.finish: the finishing step's buffers
+            solver_fields += (
+                f"\n    {real} fin_L[{P}_NQP * {P}_NQP];\n    {real} fin_v[{P}_NQP];"
+                f"\n    int fin_act[{P}_NQP];\n    int fin_cand[{P}_NM_ALLOC];"
+            )
     else:
         solver_fields = "\n".join(
             f"    {real} {name}[{P}_{size}];"

@@ -1,6 +1,7 @@
 /* Hildreth's QP procedure, the same operations in the same order as solvers/hildreth.py
  * (HildrethBackend._solve, _sweeps, _is_certificate) and QPBackend._verified (fixed source). */
 #include "hildreth.h"
+#include <math.h>
 #include "linalg.h"
 
 #define NQP MPCG_NQP /* QP variables: Delta-U, then the slacks */
@@ -49,12 +50,165 @@ static int is_certificate(MPCG(workspace)* ws)
     return gtd_max <= eps * size && hd < -eps * size;
 }
 
-/* _sweeps: Gauss-Seidel over the used rows, g = H lam kept up to date. */
+#if MPCG_FINISH
+/* Row k of the Cholesky factor L of H over act[0..k-1] and row i (HildrethBackend: _chol_row);
+ * 0 when row i is dependent (pivot <= 1e-10 H_ii). */
+static int chol_add(MPCG(workspace)* ws, int k, int i)
+{
+    mpcg_real* L = ws->fin_L;
+    const int* act = ws->fin_act;
+    mpcg_real hii = D.H[(long)i * NM + i];
+    mpcg_real piv = hii;
+    int a, b;
+    for (a = 0; a < k; ++a) {
+        mpcg_real c = D.H[(long)act[a] * NM + i];
+        for (b = 0; b < a; ++b) {
+            c = c - L[a * NQP + b] * L[k * NQP + b];
+        }
+        c = c / L[a * NQP + a];
+        L[k * NQP + a] = c;
+        piv = piv - c * c;
+    }
+    if (!(piv > MPCG_C(1e-10) * hii)) {
+        return 0;
+    }
+    L[k * NQP + k] = (mpcg_real)sqrt((double)piv);
+    return 1;
+}
+
+static int refactor(MPCG(workspace)* ws, int k)
+{
+    int a;
+    for (a = 0; a < k; ++a) {
+        if (!chol_add(ws, a, ws->fin_act[a])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* HildrethBackend._finish (the compiled kernel's mpc_casadi_hildreth_finish): exact multipliers
+ * on the set detected in lam, accepted when they satisfy KKT; written into lam. */
+static int finish(MPCG(workspace)* ws)
+{
+    const mpcg_real* lam = ws->lam;
+    mpcg_real* L = ws->fin_L;
+    mpcg_real* v = ws->fin_v;
+    int* act = ws->fin_act;
+    int* cand = ws->fin_cand;
+    int nc = 0, k = 0, r, a, b, it;
+    mpcg_real kmax = MPCG_C(0.0), tol;
+    for (r = 0; r < ws->n_rows; ++r) {
+        int i = ws->rows[r], pos;
+        mpcg_real ak = mpcg_abs(ws->K[i]);
+        if (r == 0 || ak > kmax) {
+            kmax = ak;
+        }
+        if (!(lam[i] > MPCG_C(0.0))) {
+            continue;
+        }
+        pos = nc;
+        while (pos > 0 && lam[cand[pos - 1]] < lam[i]) {
+            cand[pos] = cand[pos - 1];
+            --pos;
+        }
+        cand[pos] = i;
+        ++nc;
+    }
+    tol = D.finish_tol * (MPCG_C(1.0) + kmax);
+    for (r = 0; r < nc && k < NQP; ++r) {
+        if (chol_add(ws, k, cand[r])) {
+            act[k++] = cand[r];
+        }
+    }
+    if (k == 0) {
+        return 0;
+    }
+    for (it = 0; it < 4 * NQP + 4; ++it) {
+        int worst = -1, amin = 0;
+        mpcg_real smin = MPCG_C(0.0);
+        for (a = 0; a < k; ++a) {
+            mpcg_real t = -ws->K[act[a]];
+            for (b = 0; b < a; ++b) {
+                t = t - L[a * NQP + b] * v[b];
+            }
+            v[a] = t / L[a * NQP + a];
+        }
+        for (a = k - 1; a >= 0; --a) {
+            mpcg_real t = v[a];
+            for (b = a + 1; b < k; ++b) {
+                t = t - L[b * NQP + a] * v[b];
+            }
+            v[a] = t / L[a * NQP + a];
+        }
+        for (a = 1; a < k; ++a) {
+            if (v[a] < v[amin]) {
+                amin = a;
+            }
+        }
+        if (!(v[amin] > MPCG_C(0.0))) {
+            for (a = amin; a < k - 1; ++a) {
+                act[a] = act[a + 1];
+            }
+            --k;
+            if (k == 0 || !refactor(ws, k)) {
+                return 0;
+            }
+            continue;
+        }
+        for (r = 0; r < ws->n_rows; ++r) {
+            int j = ws->rows[r];
+            mpcg_real t = ws->K[j];
+            for (a = 0; a < k; ++a) {
+                t = t + D.H[(long)j * NM + act[a]] * v[a];
+            }
+            if (worst < 0 || t < smin) {
+                worst = j;
+                smin = t;
+            }
+        }
+        if (smin >= -tol) {
+            for (r = 0; r < NM; ++r) {
+                ws->lam[r] = MPCG_C(0.0);
+            }
+            for (a = 0; a < k; ++a) {
+                ws->lam[act[a]] = v[a];
+            }
+            return k;
+        }
+        for (a = 0; a < k; ++a) {
+            if (act[a] == worst) {
+                return 0;
+            }
+        }
+        if (k >= NQP) {
+            for (a = amin; a < k - 1; ++a) {
+                act[a] = act[a + 1];
+            }
+            --k;
+            if (!refactor(ws, k)) {
+                return 0;
+            }
+        }
+        if (!chol_add(ws, k, worst)) {
+            return 0;
+        }
+        act[k++] = worst;
+    }
+    return 0;
+}
+#endif
+
+/* _sweeps: Gauss-Seidel over the used rows, g = H lam kept up to date; with MPCG_FINISH the
+ * detected active set is finished exactly once it settles (HildrethSettings.finish). */
 static int sweeps(MPCG(workspace)* ws, int* iters)
 {
     int it, k, i, j, any = 0;
     const int max_iter = MPCG_MAX_ITER;
     const int check = MPCG_INFEAS_EVERY;
+#if MPCG_FINISH
+    int settle = MPCG_FINISH_AFTER, next_try = 2 * MPCG_FINISH_AFTER, steady = 0;
+#endif
     mpcg_real* lam = ws->lam;
     mpcg_real* g = ws->g;
     for (i = 0; i < NM; ++i) {
@@ -72,6 +226,9 @@ static int sweeps(MPCG(workspace)* ws, int* iters)
     for (it = 1; it <= max_iter; ++it) {
         const int testing = (it % check == 0) || (it == max_iter);
         mpcg_real d2 = MPCG_C(0.0);
+#if MPCG_FINISH
+        int crossed = 0;
+#endif
         if (testing) {
             for (i = 0; i < NM; ++i) {
                 ws->before[i] = lam[i];
@@ -82,12 +239,19 @@ static int sweeps(MPCG(workspace)* ws, int* iters)
             mpcg_real li, nw, d;
             i = ws->rows[k];
             li = lam[i];
+#if MPCG_OVERRELAX
+            nw = li - D.omega * ((ws->K[i] + g[i]) / D.H_diag[i]);
+#else
             nw = li - (ws->K[i] + g[i]) / D.H_diag[i];
+#endif
             if (nw < MPCG_C(0.0)) {
                 nw = MPCG_C(0.0);
             }
             d = nw - li;
             if (d != MPCG_C(0.0)) {
+#if MPCG_FINISH
+                crossed |= (li > MPCG_C(0.0)) != (nw > MPCG_C(0.0));
+#endif
                 lam[i] = nw;
                 d2 += d * d;
                 Hi = D.H + (long)i * NM;
@@ -108,6 +272,18 @@ static int sweeps(MPCG(workspace)* ws, int* iters)
             *iters = it;
             return MPCG_ST_PRIMAL_INFEASIBLE;
         }
+#if MPCG_FINISH
+        steady = crossed ? 0 : steady + 1;
+        if (steady >= settle || it >= next_try) {
+            if (finish(ws)) {
+                *iters = it;
+                return MPCG_ST_SOLVED;
+            }
+            settle = 2 * settle;
+            next_try = 2 * it;
+            steady = 0;
+        }
+#endif
     }
     *iters = max_iter;
     return MPCG_ST_MAX_ITER;
