@@ -250,6 +250,9 @@ class HildrethBackend(QPBackend):
         self, x: np.ndarray, lam: np.ndarray, status: SolverStatus, native: str, iters: int
     ) -> QPSolution:
         p = self.problem
+        if self._only_G:
+            return QPSolution(x=x, status=status, backend=self.name, z=lam,
+                              native_status=native, iterations=iters, info={"lambda": lam})
         k = p.m_ineq
         z = lam[:k] if p.G is not None else None
         z_box = None
@@ -360,15 +363,13 @@ class HildrethBackend(QPBackend):
                 if not self._rows_all:
                     kern.rows[:m] = np.arange(m)
                     self._rows_all = True
-                k_scale = float(np.abs(K).max())
             else:
                 rows = np.flatnonzero(use)
                 np.copyto(kern.hfin, np.where(np.isfinite(hbar), hbar, 0.0))
                 kern.rows[: rows.shape[0]] = rows
                 self._rows_all = False
                 nrows = rows.shape[0]
-                k_scale = float(np.abs(K[rows]).max())
-            if lam0 is not None and lam0.any():
+            if lam0 is not None:  # H @ 0 is exactly 0: no need to test for a zero start
                 np.copyto(kern.lam, lam0)
                 np.copyto(kern.g, self._H @ lam0)
             else:
@@ -382,6 +383,7 @@ class HildrethBackend(QPBackend):
                 return kern.lam
 
             def finish() -> np.ndarray | None:
+                k_scale = float(np.abs(K if use is None else K[use]).max())
                 fin = kern.finish(s.finish_tol * (1.0 + k_scale))
                 return None if fin is None else fin.copy()
         else:

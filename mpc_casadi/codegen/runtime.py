@@ -162,8 +162,8 @@ class CompiledRuntime:
         self.last_error = ""
 
     def _load(self, value: Any, name: str, buf: np.ndarray) -> None:
-        if isinstance(value, np.ndarray) and value.shape == buf.shape:
-            np.copyto(buf, value, casting="same_kind")
+        if type(value) is np.ndarray and value.shape == buf.shape:
+            np.copyto(buf, value)
             return
         try:
             arr = np.asarray(value, dtype=float).reshape(-1)
@@ -198,7 +198,7 @@ class CompiledRuntime:
                 )
             raise CodegenError(f"{self.result.prefix}_step returned error code {rc}")
         u_prev = self._u
-        u = self._u_out.copy()
+        u = self._u_out.copy()  # never modified in place: shared by the record and self._u
         self._u = u
         st_code, iters, src_code = self._info.tolist()
         status = _STATUSES[st_code]
@@ -208,16 +208,17 @@ class CompiledRuntime:
         c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
         y_ok = not rc & _FLAG_INVALID_MEASUREMENT
         r_ok = not rc & _FLAG_INVALID_SETPOINT
-        if not y_ok:
-            c.invalid_measurement += 1
-        if not r_ok:
-            c.invalid_setpoint += 1
-        c.reacquired = int(self._counts[6])
+        if rc:
+            c.invalid_measurement += not y_ok
+            c.invalid_setpoint += not r_ok
+            c.reacquired = int(self._counts[6])
+        elif self._counts[6] != c.reacquired:
+            c.reacquired = int(self._counts[6])
         if self.record:
             solved = status is not SolverStatus.INVALID_INPUT or iters > 0
             self.log.append(
                 StepRecord(
-                    u=u.copy(),
+                    u=u,
                     du_applied=u - u_prev,
                     du_solver=self._plan.copy(),
                     x_hat=self._x_step.copy(),
