@@ -323,7 +323,7 @@ class HildrethBackend(QPBackend):
                 )
             use = finite & ~self._zero_row
             if not np.any(use) or np.all(K[use] >= -s.feas_tol):
-                return self._unconstrained(x_unc, np.where(use, K, np.inf), m)
+                return self._unconstrained(x_unc, K, m)  # every row: −K = Ḡx − h̄
         lam0 = None
         if s.warm_start and self._warm is not None:
             lam0 = self._warm["lam"] if use is None else np.where(use, self._warm["lam"], 0.0)

@@ -124,7 +124,12 @@ def test_well_conditioned_P_is_accepted():
 
 def test_known_residuals_equal_recomputed(testset):
     checked = 0
-    for p in [*testset.values(), _active_qp().with_data(h=np.full(12, 100.0))]:
+    loose = _active_qp().with_data(h=np.full(12, 100.0))
+    G = np.vstack([loose.G, np.zeros((1, loose.n))])  # a zero row, and box and equality rows
+    x0 = np.linalg.solve(loose.P, -loose.q)
+    boxed = QPProblem(loose.P, loose.q, G, np.append(loose.h, 1e-13), A=np.eye(1, loose.n),
+                      b=x0[:1], lb=np.full(loose.n, -50.0), ub=np.full(loose.n, np.inf))
+    for p in [*testset.values(), loose, boxed]:
         sol = make_backend("hildreth", p).solve()
         if sol.iterations or sol.status is not S.SOLVED:
             continue
@@ -134,7 +139,7 @@ def test_known_residuals_equal_recomputed(testset):
         assert full.dual <= 1e-12 * scale and full.gap <= 1e-10 * scale**2
         assert sol.objective == pytest.approx(full.objective, rel=1e-12, abs=1e-12)
         checked += 1
-    assert checked >= 1
+    assert checked >= 2
 
 
 def soft_double_integrator(backend="hildreth", settings=None):

@@ -36,6 +36,7 @@ from mpc_casadi.solvers.hildreth import HildrethSettings
 HERE = Path(__file__).parent
 DAQP_VERSION = "0.11.0"
 CFLAGS = ("-std=c99", "-O2")
+HILDRETH_LABELS = ("C hildreth (accurate)", "C hildreth (paper)", "C hildreth (fast)")
 
 
 def fetch_daqp(tmp: Path) -> Path:
@@ -113,7 +114,8 @@ def main() -> None:
             trace = write_trace_file(work / "trace.txt", ys, rs)
             exes = {}
             for label, settings in (("C hildreth (accurate)", HildrethSettings()),
-                                    ("C hildreth (paper)", HildrethSettings.paper())):
+                                    ("C hildreth (paper)", HildrethSettings.paper()),
+                                    ("C hildreth (fast)", HildrethSettings.fast())):
                 res = generate(controller(tuning, settings), work / f"b_{len(exes)}")
                 exes[label] = build(res, work / f"exe_{len(exes)}")
             res = generate(controller(tuning, HildrethSettings()), work / "b_daqp")
@@ -146,7 +148,7 @@ def main() -> None:
           f"{args.inner} passes [ns]")
     for name, row in results.items():
         print(f"\n{name}: {row['active_steps']}/{row['steps']} active steps")
-        for label in ("C hildreth (accurate)", "C hildreth (paper)", dq):
+        for label in (*HILDRETH_LABELS, dq):
             r = row[label]
             q = "-" if r["quiet_ns"] is None else f"{r['quiet_ns']:.0f}"
             a = "-" if r["active_ns"] is None else f"{r['active_ns']:.0f}"
@@ -157,11 +159,11 @@ def main() -> None:
         for cls, lim in (("quiet_ns", 1.0), ("active_ns", 2.0)):
             if row[dq][cls] is None:
                 continue
-            for label in ("C hildreth (accurate)", "C hildreth (paper)"):
+            for label in HILDRETH_LABELS:
                 v = row[label][cls] / row[dq][cls]
                 goals.append((f"{name}: {label} / DAQP step, {cls[:-3]}", v, lim))
     n8, n32 = (results[c[0]] for c in cases()[2:])
-    for label in ("C hildreth (accurate)", "C hildreth (paper)", dq):
+    for label in (*HILDRETH_LABELS, dq):
         goals.append((f"{label}: Nc=32 / Nc=8, active", n32[label]["active_ns"]
                       / n8[label]["active_ns"], 4.0 if label != dq else None))
     print("\nratios (goal):")

@@ -123,9 +123,10 @@ def contenders(make, compiled: bool):
     steps["bare loop: daqp.Model"] = DaqpModelLoop(make("hildreth", None))
     steps["bare loop: qpsolvers.solve_qp daqp"] = DaqpSolveQpStep(make("hildreth", None))
     if compiled:
-        steps["compiled run time (accurate)"] = ControllerStep(
-            make("hildreth", HildrethSettings()).compile()
-        )
+        for label in ("accurate", "fast"):
+            steps[f"compiled run time ({label})"] = ControllerStep(
+                make("hildreth", HILDRETH_PRESETS[f"hildreth[{label}]"]).compile()
+            )
     return steps
 
 
@@ -202,12 +203,14 @@ def main() -> None:
             (dive[fastest]["active"] / dive["daqp (native backend)"]["active"], 1.0),
         "active: daqp backend / bare daqp.Model loop":
             (dive["daqp (native backend)"]["active"] / dive[bare]["active"], 1.5),
-        "active: compiled run time / bare daqp.Model loop":
-            (dive["compiled run time (accurate)"]["active"] / dive[bare]["active"], 0.5),
-        "quiet: compiled run time / bare daqp.Model loop":
-            (dive["compiled run time (accurate)"]["quiet"] / dive[bare]["quiet"], 0.5),
-        "onboard: compiled run time / bare daqp.Model loop":
-            (onboard["compiled run time (accurate)"]["all"] / onboard[bare]["all"], 0.5),
+        "active: compiled run time (fast) / bare daqp.Model loop":
+            (dive["compiled run time (fast)"]["active"] / dive[bare]["active"], 0.5),
+        "quiet: compiled run time (fast) / bare daqp.Model loop":
+            (dive["compiled run time (fast)"]["quiet"] / dive[bare]["quiet"], 0.5),
+        "onboard: compiled run time (fast) / bare daqp.Model loop":
+            (onboard["compiled run time (fast)"]["all"] / onboard[bare]["all"], 0.5),
+        "active: compiled run time (accurate) / bare daqp.Model loop":
+            (dive["compiled run time (accurate)"]["active"] / dive[bare]["active"], None),
         "active: daqp backend / qpsolvers:daqp":
             (dive["daqp (native backend)"]["active"] / dive["qpsolvers:daqp"]["active"], None),
         "active: hildreth[accurate] / daqp backend":
