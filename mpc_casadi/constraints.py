@@ -117,13 +117,13 @@ class SoftOutputConstraints:
     of order ``penalty`` next to the slack's weight ``quadratic``): plain Hildreth sweeps then
     converge very slowly — on a double integrator with a set-point above ``y_max`` (penalty
     1e4) the default ``HildrethSettings()`` hit its 20 000-sweep cap on 95 of 100 steps
-    (≈ 80 ms per step). Recommended, in this order (measured in
+    (median ≈ 90 ms per step, one run). Recommended, in this order (measured in
     ``experiments/step_benchmark/hildreth_variants.py``):
 
     1. ``backend="daqp"`` — DAQP's active-set method solves these QPs exactly in ≤ 9 iterations
-       (median step ≈ 0.09 ms in that run);
+       (median controller step ≈ 0.13 ms in that run);
     2. ``backend="hildreth"`` with ``HildrethSettings.fast()`` — finishing on the detected
-       active set solved all 100 steps exactly (median 2 sweeps, at most 2048);
+       active set solved all 100 steps (median 2 sweeps, at most 2048; median step ≈ 0.16 ms);
     3. any Hildreth settings with a bounded budget: ``max_iter`` (sweeps) and
        ``time_limit`` (seconds per solve, e.g. a fraction of the control period). A solve that
        uses up its budget is ``MAX_ITER``/``TIME_LIMIT``, the controller applies its fallback,
