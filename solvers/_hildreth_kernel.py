@@ -183,8 +183,13 @@ int mpc_casadi_hildreth_finish(mpc_casadi_hildreth_ws *w)
     double *L = w->L, *v = w->lam_a;
     int *act = w->act, *cand = w->cand;
     int nc = 0, k = 0, r, a, b, it;
+    double kmax = 0.0, tol;
     for (r = 0; r < w->nrows; ++r) {      /* positive multipliers, largest first (stable) */
         int i = w->rows[r], pos;
+        double ak = fabs(K[i]);
+        if (r == 0 || ak > kmax) {
+            kmax = ak;
+        }
         if (!(lam[i] > 0.0)) {
             continue;
         }
@@ -196,6 +201,7 @@ int mpc_casadi_hildreth_finish(mpc_casadi_hildreth_ws *w)
         cand[pos] = i;
         ++nc;
     }
+    tol = w->finish_tol * (1.0 + kmax);   /* finish_tol is relative to 1 + max |K_rows| */
     for (r = 0; r < nc && k < n; ++r) {
         if (chol_add(w, act, k, cand[r])) {
             act[k++] = cand[r];
@@ -252,7 +258,7 @@ int mpc_casadi_hildreth_finish(mpc_casadi_hildreth_ws *w)
                 smin = s;
             }
         }
-        if (smin >= -w->finish_tol) {
+        if (smin >= -tol) {
             for (r = 0; r < m; ++r) {
                 w->fin[r] = 0.0;
             }
@@ -431,11 +437,12 @@ class SolveKernel:
         self._fn(self._ref)
         return ws.it, ws.status, ws.d2
 
-    def finish(self, tol: float) -> np.ndarray | None:
+    def finish(self, tol: float) -> int:
         """Finish on the set detected in :attr:`lam` (rows of the last :meth:`run`).
 
-        Returns the exact multipliers (a view of :attr:`fin`) when they pass the KKT test at the
-        absolute tolerance ``tol``, else None.
+        ``tol`` is relative: a row passes when its slack ≥ −tol·(1 + max |K| over the rows).
+        Returns the size of the accepted set, its multipliers in :attr:`fin`; 0 when the
+        finishing point fails the KKT test.
         """
         self.ws.finish_tol = tol
-        return self.fin if self._finish(self._ref) > 0 else None
+        return self._finish(self._ref)

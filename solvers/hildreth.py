@@ -382,17 +382,17 @@ class HildrethBackend(QPBackend):
             def current() -> np.ndarray:
                 return kern.lam
 
-            def finish() -> np.ndarray | None:
-                k_scale = float(np.abs(K if use is None else K[use]).max())
-                fin = kern.finish(s.finish_tol * (1.0 + k_scale))
-                return None if fin is None else fin.copy()
+            def finish() -> tuple[np.ndarray | None, int]:
+                k = kern.finish(s.finish_tol)
+                return (kern.fin.copy() if k else None), k
         else:
             rows_l = list(range(m)) if use is None else np.flatnonzero(use).tolist()
             state = _PythonState(self, K, lam0, rows_l, hbar, m)
             run, current = state.run, state.current
 
-            def finish() -> np.ndarray | None:
-                return self._finish(K, state.current(), rows_l)
+            def finish() -> tuple[np.ndarray | None, int]:
+                fin = self._finish(K, state.current(), rows_l)
+                return fin, (0 if fin is None else int(np.count_nonzero(fin)))
         settle = s.finish_after if s.finish else 0
         next_try = 2 * settle
         it = 0
@@ -403,9 +403,8 @@ class HildrethBackend(QPBackend):
             it, st, d2 = run(it, settle, next_try, left)
             if st not in (4, 5):
                 break
-            lam_fin = finish() if s.finish else None
+            lam_fin, n_act = finish() if s.finish else (None, 0)
             if lam_fin is not None:
-                n_act = int(np.count_nonzero(lam_fin))
                 return lam_fin, it, SolverStatus.SOLVED, (
                     f"finished on the active set ({n_act} rows) after {it} sweeps"
                 )
