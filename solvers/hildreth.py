@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import ClassVar
@@ -118,8 +119,8 @@ class HildrethSettings:
 
     @classmethod
     def fast(cls) -> HildrethSettings:
-        """Return :meth:`accurate` plus finishing on the detected active set (exact answers)."""
-        return cls(finish=True)
+        """Return :meth:`accurate` plus finishing on the active set after each settled sweep."""
+        return cls(finish=True, finish_after=1)
 
 
 class HildrethBackend(QPBackend):
@@ -216,6 +217,7 @@ class HildrethBackend(QPBackend):
         """Bind the compiled iteration's buffers once (None: use the pure-Python loop)."""
         lib = _hildreth_kernel.load() if self.use_kernel else None
         self._kernel_flag = self.use_kernel
+        self._rows_all = False
         if lib is None or not self._G.shape[0]:
             self._kernel = None
             return
@@ -248,6 +250,9 @@ class HildrethBackend(QPBackend):
         self, x: np.ndarray, lam: np.ndarray, status: SolverStatus, native: str, iters: int
     ) -> QPSolution:
         p = self.problem
+        if self._only_G:
+            return QPSolution(x=x, status=status, backend=self.name, z=lam,
+                              native_status=native, iterations=iters, info={"lambda": lam})
         k = p.m_ineq
         z = lam[:k] if p.G is not None else None
         z_box = None
@@ -301,26 +306,29 @@ class HildrethBackend(QPBackend):
         x_unc = -x_unc
         hbar = self._rhs()
         K = hbar - self._G @ x_unc
-        if not self._any_zero_row and m and np.isfinite(hbar).all() and K.min() >= -s.feas_tol:
+        use: np.ndarray | None = None  # None: every row is in use (finite, non-zero)
+        if not self._any_zero_row and m and np.isfinite(hbar).all():
             # the common case, decided with three vector operations
-            return self._unconstrained(x_unc, K, m)
-        finite = np.isfinite(hbar)
-        bad_zero = self._zero_row & finite & (hbar < -s.feas_tol)
-        if np.any(bad_zero):
-            i = int(np.flatnonzero(bad_zero)[0])
-            return self._solution(
-                x_unc,
-                np.zeros(m),
-                SolverStatus.PRIMAL_INFEASIBLE,
-                f"constraint row {i} is zero but its right-hand side is {hbar[i]:.3g} < 0",
-                0,
-            )
-        use = finite & ~self._zero_row
-        if not np.any(use) or np.all(K[use] >= -s.feas_tol):
-            return self._unconstrained(x_unc, np.where(use, K, np.inf), m)
+            if K.min() >= -s.feas_tol:
+                return self._unconstrained(x_unc, K, m)
+        else:
+            finite = np.isfinite(hbar)
+            bad_zero = self._zero_row & finite & (hbar < -s.feas_tol)
+            if np.any(bad_zero):
+                i = int(np.flatnonzero(bad_zero)[0])
+                return self._solution(
+                    x_unc,
+                    np.zeros(m),
+                    SolverStatus.PRIMAL_INFEASIBLE,
+                    f"constraint row {i} is zero but its right-hand side is {hbar[i]:.3g} < 0",
+                    0,
+                )
+            use = finite & ~self._zero_row
+            if not np.any(use) or np.all(K[use] >= -s.feas_tol):
+                return self._unconstrained(x_unc, K, m)  # every row: −K = Ḡx − h̄
         lam0 = None
         if s.warm_start and self._warm is not None:
-            lam0 = np.where(use, self._warm["lam"], 0.0)
+            lam0 = self._warm["lam"] if use is None else np.where(use, self._warm["lam"], 0.0)
         lam_arr, iters, status, native = self._iterate(K, lam0, use, hbar)
         if not np.all(np.isfinite(lam_arr)):
             return self._solution(
@@ -336,39 +344,57 @@ class HildrethBackend(QPBackend):
         return self._solution(x, lam_arr, status, native, iters)
 
     def _iterate(
-        self, K: np.ndarray, lam0: np.ndarray | None, use: np.ndarray, hbar: np.ndarray
+        self, K: np.ndarray, lam0: np.ndarray | None, use: np.ndarray | None, hbar: np.ndarray
     ) -> tuple[np.ndarray, int, SolverStatus, str]:
         """Sweep (compiled or Python), finishing on settled active sets; return (λ, sweeps, …).
 
-        The compiled iteration of :mod:`._hildreth_kernel` does the same operations in the same
-        order as :meth:`_run_python`, so both give the same numbers.
+        ``use`` marks the rows in use (None: all, with a finite ``hbar``). The compiled
+        iteration of :mod:`._hildreth_kernel` does the same operations in the same order as
+        :class:`_PythonState`, so both give the same numbers.
         """
         s = self.settings
         m = self._G.shape[0]
         if self._kernel_flag != self.use_kernel:  # the class-wide switch changed (tests)
             self._make_kernel()
-        rows = np.flatnonzero(use)
         kern = self._kernel
         if kern is not None:
             np.copyto(kern.K, K)
-            np.copyto(kern.hfin, np.where(np.isfinite(hbar), hbar, 0.0))
-            kern.rows[: rows.shape[0]] = rows
-            if lam0 is not None and lam0.any():
+            if use is None:
+                np.copyto(kern.hfin, hbar)
+                nrows = m
+                if not self._rows_all:
+                    kern.rows[:m] = np.arange(m)
+                    self._rows_all = True
+            else:
+                rows = np.flatnonzero(use)
+                np.copyto(kern.hfin, np.where(np.isfinite(hbar), hbar, 0.0))
+                kern.rows[: rows.shape[0]] = rows
+                self._rows_all = False
+                nrows = rows.shape[0]
+            if lam0 is not None:  # H @ 0 is exactly 0: no need to test for a zero start
                 np.copyto(kern.lam, lam0)
                 np.copyto(kern.g, self._H @ lam0)
             else:
                 kern.lam.fill(0.0)
                 kern.g.fill(0.0)
-            nrows = rows.shape[0]
 
             def run(start: int, settle: int, next_try: int, left: float) -> tuple[int, int, float]:
                 return kern.run(nrows, start, settle, next_try, left)
 
             def current() -> np.ndarray:
                 return kern.lam
+
+            def finish() -> tuple[np.ndarray | None, int]:
+                k = kern.finish(s.finish_tol)
+                return (kern.fin.copy() if k else None), k
         else:
-            state = _PythonState(self, K, lam0, rows.tolist(), hbar, m)
+            rows_l = list(range(m)) if use is None else np.flatnonzero(use).tolist()
+            state = _PythonState(self, K, lam0, rows_l, hbar, m)
             run, current = state.run, state.current
+
+            def finish() -> tuple[np.ndarray | None, int]:
+                fin = self._finish(K, state.current(), rows_l)
+                return fin, (0 if fin is None else int(np.count_nonzero(fin)))
         settle = s.finish_after if s.finish else 0
         next_try = 2 * settle
         it = 0
@@ -379,9 +405,8 @@ class HildrethBackend(QPBackend):
             it, st, d2 = run(it, settle, next_try, left)
             if st not in (4, 5):
                 break
-            lam_fin = self._finish(K, current(), use) if s.finish else None
+            lam_fin, n_act = finish() if s.finish else (None, 0)
             if lam_fin is not None:
-                n_act = int(np.count_nonzero(lam_fin))
                 return lam_fin, it, SolverStatus.SOLVED, (
                     f"finished on the active set ({n_act} rows) after {it} sweeps"
                 )
@@ -404,51 +429,89 @@ class HildrethBackend(QPBackend):
             )
         return lam, it, SolverStatus.MAX_ITER, f"max_iter={s.max_iter} sweeps reached"
 
-    def _finish(self, K: np.ndarray, lam: np.ndarray, use: np.ndarray) -> np.ndarray | None:
+    def _finish(self, K: np.ndarray, lam: np.ndarray, rows: list[int]) -> np.ndarray | None:
         """Exact multipliers on the set detected in ``lam`` if they satisfy KKT, else None.
 
         The set starts as the positive multipliers, largest first, that are linearly
-        independent (a row is skipped when its Cholesky pivot in H_AA falls below 1e-10·H_ii);
-        then at most 4n + 4 repairs: drop the most negative exact multiplier, or add the most
-        violated row. The answer is accepted only when λ_A > 0 and every row in use is
-        feasible to ``finish_tol``.
+        independent (a row is skipped when its pivot in the Cholesky factor of H_AA falls below
+        1e-10·H_ii); then at most 4n + 4 repairs: drop the most negative exact multiplier, or
+        add the most violated row (in place of the smallest multiplier when the set is full).
+        The answer is accepted only when λ_A > 0 and every row in use is feasible to
+        ``finish_tol``·(1 + ‖K‖∞). Pure-Python floats in the compiled kernel's order of
+        operations (so both give the same numbers).
         """
         n = self.problem.n
-        H = self._H
-        cand = np.flatnonzero(lam > 0.0)
-        cand = cand[np.argsort(-lam[cand], kind="stable")]
+        H = self._H_rows
+        Kl = K.tolist()
+        lam_l = lam.tolist()
+        tol = self.settings.finish_tol * (1.0 + max(abs(Kl[j]) for j in rows))
+        cand = sorted((i for i in rows if lam_l[i] > 0.0), key=lambda i: -lam_l[i])
+        L: list[list[float]] = []
         act: list[int] = []
-        for i in cand.tolist():
+        for i in cand:
             if len(act) >= n:
                 break
-            if _independent(H, act, i):
+            row = _chol_row(H, L, act, i)
+            if row is not None:
+                L.append(row)
                 act.append(i)
         if not act:
             return None
-        tol = self.settings.finish_tol * (1.0 + float(np.abs(K[use]).max()))
-        rows_in_use = np.flatnonzero(use)
         for _ in range(4 * n + 4):
-            idx = np.asarray(act)
-            try:
-                fac = cho_factor(H[np.ix_(idx, idx)], lower=True, check_finite=False)
-            except LinAlgError:
-                return None
-            lam_a = cho_solve(fac, -K[idx], check_finite=False)
-            if not np.all(lam_a > 0.0):
-                del act[int(np.argmin(lam_a))]
+            k = len(act)
+            v = [0.0] * k
+            for a in range(k):
+                s = -Kl[act[a]]
+                for b in range(a):
+                    s = s - L[a][b] * v[b]
+                v[a] = s / L[a][a]
+            for a in range(k - 1, -1, -1):
+                s = v[a]
+                for b in range(a + 1, k):
+                    s = s - L[b][a] * v[b]
+                v[a] = s / L[a][a]
+            amin = 0
+            for a in range(1, k):
+                if v[a] < v[amin]:
+                    amin = a
+            if not v[amin] > 0.0:
+                del act[amin]
                 if not act:
                     return None
+                L = []
+                for a in range(len(act)):
+                    row = _chol_row(H, L, act[:a], act[a])
+                    if row is None:
+                        return None
+                    L.append(row)
                 continue
-            slack = H[rows_in_use][:, idx] @ lam_a + K[rows_in_use]  # −(Ḡx − h̄) ≥ 0 wanted
-            worst = int(np.argmin(slack))
-            if slack[worst] >= -tol:
-                out = np.zeros_like(lam)
-                out[idx] = lam_a
+            worst, smin = -1, 0.0
+            for j in rows:
+                s = Kl[j]
+                Hj = H[j]
+                for a in range(k):
+                    s = s + Hj[act[a]] * v[a]
+                if worst < 0 or s < smin:
+                    worst, smin = j, s
+            if smin >= -tol:
+                out = np.zeros(lam.shape[0])
+                out[act] = v
                 return out
-            i = int(rows_in_use[worst])
-            if len(act) >= n or i in act or not _independent(H, act, i):
+            if worst in act:
                 return None
-            act.append(i)
+            if k >= n:  # a full set: the violated row replaces the smallest multiplier
+                del act[amin]
+                L = []
+                for a in range(len(act)):
+                    row = _chol_row(H, L, act[:a], act[a])
+                    if row is None:
+                        return None
+                    L.append(row)
+            row = _chol_row(H, L, act, worst)
+            if row is None:
+                return None
+            L.append(row)
+            act.append(worst)
         return None
 
     def _is_certificate(self, delta: np.ndarray, hbar: np.ndarray) -> bool:
@@ -533,17 +596,23 @@ class _PythonState:
         return max(start, s.max_iter), 0, d2
 
 
-def _independent(H: np.ndarray, act: list[int], i: int) -> bool:
-    """Whether row i of the dual Hessian is independent of the rows ``act`` (pivot test)."""
-    if not act:
-        return bool(H[i, i] > 0.0)
-    idx = np.asarray(act)
-    try:
-        c = np.linalg.solve(H[np.ix_(idx, idx)], H[idx, i])
-    except np.linalg.LinAlgError:
-        return False
-    pivot = H[i, i] - float(H[i, idx] @ c)
-    return bool(pivot > 1e-10 * H[i, i])
+def _chol_row(H: list[list[float]], L: list[list[float]], act: list[int], i: int) -> list | None:
+    """Next row of the Cholesky factor of H over ``act`` + [i]; None when row i is dependent."""
+    hii = H[i][i]
+    piv = hii
+    k = len(act)
+    row = [0.0] * (k + 1)
+    for a in range(k):
+        c = H[act[a]][i]
+        for b in range(a):
+            c = c - L[a][b] * row[b]
+        c = c / L[a][a]
+        row[a] = c
+        piv = piv - c * c
+    if not piv > 1e-10 * hii:
+        return None
+    row[k] = math.sqrt(piv)
+    return row
 
 
 def _cholesky_pivots(P: np.ndarray) -> np.ndarray:

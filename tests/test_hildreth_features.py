@@ -5,7 +5,7 @@ import pytest
 
 from mpc_casadi.errors import ValidationError
 from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import make_backend
+from mpc_casadi.solvers import _hildreth_kernel, make_backend
 from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
 from mpc_casadi.status import SolverStatus as S
 from mpc_casadi.testsets import load_testset
@@ -52,16 +52,19 @@ def test_finish_compiled_equals_python(testset, monkeypatch):
         np.testing.assert_array_equal(a.x, b.x)
 
 
-def test_failed_finish_keeps_sweeping(monkeypatch):
+@pytest.mark.parametrize("use_kernel", [True, False], ids=["compiled", "python"])
+def test_failed_finish_keeps_sweeping(use_kernel, monkeypatch):
     # when no settled set passes the KKT test the answer is the sweeps' own, tried again later
+    monkeypatch.setattr(HildrethBackend, "use_kernel", use_kernel)
     p = _active_qp()
     plain = HildrethBackend(p, HildrethSettings()).solve()
     calls = []
 
-    def refuse(self, K, lam, use):
-        calls.append(lam.copy())
+    def refuse(self, *args):
+        calls.append(args)
 
     monkeypatch.setattr(HildrethBackend, "_finish", refuse)
+    monkeypatch.setattr(_hildreth_kernel.SolveKernel, "finish", refuse)
     never = HildrethBackend(p, HildrethSettings(finish=True)).solve()
     assert never.status is plain.status is S.SOLVED
     assert never.native_status.startswith("converged") and len(calls) >= 1
@@ -121,7 +124,12 @@ def test_well_conditioned_P_is_accepted():
 
 def test_known_residuals_equal_recomputed(testset):
     checked = 0
-    for p in [*testset.values(), _active_qp().with_data(h=np.full(12, 100.0))]:
+    loose = _active_qp().with_data(h=np.full(12, 100.0))
+    G = np.vstack([loose.G, np.zeros((1, loose.n))])  # a zero row, and box and equality rows
+    x0 = np.linalg.solve(loose.P, -loose.q)
+    boxed = QPProblem(loose.P, loose.q, G, np.append(loose.h, 1e-13), A=np.eye(1, loose.n),
+                      b=x0[:1], lb=np.full(loose.n, -50.0), ub=np.full(loose.n, np.inf))
+    for p in [*testset.values(), loose, boxed]:
         sol = make_backend("hildreth", p).solve()
         if sol.iterations or sol.status is not S.SOLVED:
             continue
@@ -131,7 +139,7 @@ def test_known_residuals_equal_recomputed(testset):
         assert full.dual <= 1e-12 * scale and full.gap <= 1e-10 * scale**2
         assert sol.objective == pytest.approx(full.objective, rel=1e-12, abs=1e-12)
         checked += 1
-    assert checked >= 1
+    assert checked >= 2
 
 
 def soft_double_integrator(backend="hildreth", settings=None):
