@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
 import time
 import traceback
 from collections.abc import Mapping
@@ -74,6 +75,38 @@ def _controller_model(linearisation: str, thruster_lag: bool) -> LinearModel:
     ).discretize(CONTROL_PERIOD)
 
 
+TUNING_KEYS = (
+    "Np", "Nc", "r", "r_T0", "r_T1", "q_depth", "q_pitch", "constrained_moves", "backend",
+    "thruster_lag", "linearisation",
+)
+
+
+def _tuning_key(p: Mapping[str, Any]) -> tuple[Any, ...]:
+    return tuple(p.get(k) for k in TUNING_KEYS)
+
+
+_LOCAL = threading.local()  # one controller cache per worker thread (threads scheduler)
+
+
+def case_controller(p: Mapping[str, Any]) -> MPCController:
+    """The controller of a case, built once per tuning and worker.
+
+    Cases that differ only in the plant, sensors or scenario reuse it after
+    :meth:`MPCController.reset` (the rows are the same as with a new controller: tested).
+    """
+    cache: dict[tuple[Any, ...], MPCController] = _LOCAL.__dict__.setdefault("controllers", {})
+    key = _tuning_key(p)
+    ctrl = cache.get(key)
+    if ctrl is None:
+        ctrl = build_controller(p)
+        if len(cache) >= 32:
+            cache.clear()
+        cache[key] = ctrl
+    else:
+        ctrl.reset()
+    return ctrl
+
+
 def build_controller(p: Mapping[str, Any]) -> MPCController:
     """The Delphin2 MPC of a case (nominal model; as :func:`delphin2_controller` builds it)."""
     r = [p.get("r_T0", p["r"]), p.get("r_T1", p["r"])]
@@ -131,7 +164,7 @@ def run_cases(jobs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[dict[st
 
 
 def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    ctrl = build_controller(p)
+    ctrl = case_controller(p)
     plant_p = plant_parameters(p)
     sim = case_simulator(
         plant_p,
