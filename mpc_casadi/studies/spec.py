@@ -244,6 +244,9 @@ class Study:
         Base tuning: ``"onboard"`` or ``"paper"`` (see :data:`PRESETS`).
     fixed
         Parameters held at one value (override the preset and :data:`DEFAULTS`).
+    points
+        Explicit parameter sets (TOML ``[[points]]``), each combined with every grid point
+        (e.g. candidate tunings that passed a screen).
     grid
         Parameters and their lists of values; every combination is a case.
     random
@@ -264,6 +267,7 @@ class Study:
     name: str = "study"
     preset: str = "onboard"
     fixed: Mapping[str, Any] = field(default_factory=dict)
+    points: Sequence[Mapping[str, Any]] = ()
     grid: Mapping[str, Sequence[Any]] = field(default_factory=dict)
     random: Mapping[str, Any] = field(default_factory=dict)
     samples: int = 0
@@ -297,6 +301,17 @@ class Study:
             if not isinstance(values, (list, tuple)) or not values:
                 raise StudySpecError(f"grid.{k} must be a non-empty list, got {values!r}")
             grid[k] = tuple(_coerce(k, v, f"grid.{k}") for v in values)
+        if not isinstance(self.points, (list, tuple)):
+            raise StudySpecError(f"points must be a list of tables, got {self.points!r}")
+        pts = []
+        for i, pt in enumerate(self.points):
+            if not isinstance(pt, Mapping) or not pt:
+                raise StudySpecError(f"points[{i}] must be a non-empty table, got {pt!r}")
+            pts.append({k: _coerce(k, v, f"points[{i}]") for k, v in pt.items()})
+            clash = sorted((set(pt) & set(fixed)) | (set(pt) & set(grid)))
+            if clash:
+                raise StudySpecError(f"points[{i}] and fixed/grid both set {clash[0]!r}")
+        object.__setattr__(self, "points", tuple(pts))
         rand = {
             k: v if isinstance(v, Distribution) else Distribution.parse(k, v)
             for k, v in dict(self.random).items()
@@ -316,7 +331,7 @@ class Study:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Study:
         """Build from the parsed TOML document (tables study, scenario, fixed, grid, random)."""
-        extra = set(data) - {"study", "scenario", "fixed", "grid", "random"}
+        extra = set(data) - {"study", "scenario", "fixed", "points", "grid", "random"}
         if extra:
             raise StudySpecError(f"unknown table(s) {sorted(extra)}")
         head = dict(data.get("study", {}))
@@ -331,6 +346,7 @@ class Study:
             **head,
             scenario=Scenario.parse(data.get("scenario", {})),
             fixed=data.get("fixed", {}),
+            points=data.get("points", []),
             grid=data.get("grid", {}),
             random=data.get("random", {}),
         )
@@ -362,24 +378,26 @@ class Study:
         return DEFAULTS | PRESETS[self.preset] | {"seed": self.seed} | dict(self.fixed)
 
     def cases(self) -> list[dict[str, Any]]:
-        """Every case as a parameter dictionary (grid × random draws), in a stable order."""
+        """Every case as a parameter dictionary (points × grid × random draws), stable order."""
         base = self.base()
         keys = list(self.grid)
         combos = itertools.product(*self.grid.values())
-        points = [dict(zip(keys, combo, strict=True)) for combo in combos]
+        grid_points = [dict(zip(keys, combo, strict=True)) for combo in combos]
         rng = np.random.default_rng(self.seed)
         out = []
-        for point in points:
-            draws = [{}] if not self.random else [
-                {k: d.draw(rng) for k, d in self.random.items()} for _ in range(self.samples)
-            ]
-            for draw in draws:
-                out.append(base | point | draw)
+        for explicit in self.points or ({},):
+            for point in grid_points:
+                draws = [{}] if not self.random else [
+                    {k: d.draw(rng) for k, d in self.random.items()} for _ in range(self.samples)
+                ]
+                for draw in draws:
+                    out.append(base | explicit | point | draw)
         return out
 
     def swept(self) -> list[str]:
         """Names of the parameters that vary between cases."""
-        return list(self.grid) + list(self.random)
+        keys = {k for p in self.points for k in p}
+        return sorted(keys) + list(self.grid) + list(self.random)
 
     def settings(self) -> dict[str, Any]:
         """Case-independent run settings passed to the workers with every case."""
