@@ -48,10 +48,36 @@ def test_small_study_rows_and_failing_case(serial_run):
     np.testing.assert_array_equal(t["Np"], [4, 4, 50, 50, 100, 100])  # study order
 
 
-def test_local_schedulers_give_identical_rows(serial_run, tmp_path):
-    for sched in ("threads", "processes"):
-        res = run_study(SMALL, tmp_path / sched, scheduler=sched, workers=2, progress=False)
-        pd.testing.assert_frame_equal(_comparable(res.table), _comparable(serial_run.table))
+@pytest.mark.parametrize("sched", ["threads", "processes", "local"])
+def test_local_schedulers_give_identical_rows(serial_run, tmp_path, sched):
+    res = run_study(SMALL, tmp_path, scheduler=sched, workers=2, progress=False)
+    assert res.execution.scheduler == sched and res.execution.workers == 2
+    pd.testing.assert_frame_equal(_comparable(res.table), _comparable(serial_run.table))
+
+
+def test_scheduler_address_comes_from_the_environment(monkeypatch):
+    from mpc_casadi.studies.schedulers import resolve_scheduler
+
+    monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
+    assert resolve_scheduler(None) == "local"
+    monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", "tcp://10.0.0.5:8786")
+    assert resolve_scheduler(None) == "tcp://10.0.0.5:8786"
+    assert resolve_scheduler("serial") == "serial"
+
+
+@pytest.mark.slow
+def test_random_study_on_a_local_cluster_equals_serial(tmp_path):
+    from dataclasses import replace
+    from pathlib import Path
+
+    import mpc_casadi.studies as st
+
+    study = Study.from_toml(Path(st.__file__).parent / "examples" / "tuning_random.toml")
+    study = replace(study, samples=60)
+    a = run_study(study, tmp_path / "a", scheduler="serial", progress=False)
+    b = run_study(study, tmp_path / "b", scheduler="local", workers=2, progress=False)
+    assert a.n_failed == 0 and len(a.table) == 60
+    pd.testing.assert_frame_equal(_comparable(a.table), _comparable(b.table))
 
 
 def test_two_worker_local_cluster_over_tcp_gives_identical_rows(serial_run, tmp_path):

@@ -175,7 +175,7 @@ def plot_pareto(
             ", ".join(f"{k}={r[k]:g}" for k in label_keys if k in r and np.isfinite(r[k])),
             (r[x], r[y]), xytext=(4, 4), textcoords="offset points", fontsize=7,
         )
-    for name, sel in (highlight or {}).items():
+    for n_mark, (name, sel) in enumerate((highlight or {}).items()):
         m = np.ones(len(assessed), dtype=bool)
         for k, v in sel.items():
             m &= np.isclose(assessed[k].astype(float), float(v))
@@ -183,7 +183,7 @@ def plot_pareto(
             r = assessed[m].iloc[0]
             xv = r[x] if np.isfinite(r[x]) else ax.get_xlim()[1]
             ax.plot(xv, r[y], marker="*", ms=16, color="red", ls="none")
-            ax.annotate(name, (xv, r[y]), xytext=(6, -12), textcoords="offset points",
+            ax.annotate(name, (xv, r[y]), xytext=(6, -12 - 11 * n_mark), textcoords="offset points",
                         color="red", weight="bold", fontsize=8)
     ax.axvline(spec.max_settling_s, color="k", ls=":", lw=1)
     ax.axhline(spec.max_overshoot_pct, color="k", ls=":", lw=1, label="spec limits")
