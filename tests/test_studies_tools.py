@@ -98,3 +98,17 @@ def test_points_combine_with_the_grid_and_are_validated(tmp_path):
     p.write_text("[[points]]\nNpx = 60\n")
     with pytest.raises(StudySpecError, match=r"points\[0\]: unknown parameter 'Npx'"):
         Study.from_toml(p)
+
+
+def test_study_rows_carry_the_pole_test_when_asked():
+    from mpc_casadi.studies.runner import run_case
+
+    study = Study(grid={"mass_scale": [0.8]}, fixed={"buoyancy_scale": 1.5}, poles=True,
+                  scenario={"duration": 5.0})
+    [params] = study.cases()
+    row = run_case(params, study.settings())
+    screen = screen_by_poles([{"Np": 100, "r": 12.0}], [{"buoyancy_scale": 1.5, "mass_scale": 0.8}])
+    assert row["error"] == ""
+    assert row["spectral_radius"] == pytest.approx(screen["worst_radius"].iloc[0], abs=1e-12)
+    row = run_case(params, Study(scenario={"duration": 5.0}).settings())
+    assert np.isnan(row["spectral_radius"])

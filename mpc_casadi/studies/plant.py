@@ -9,7 +9,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc_casadi.models.delphin2 import delphin2_model
+from mpc_casadi.linear import LinearModel
+from mpc_casadi.models.delphin2 import delphin2_linear, delphin2_model
 from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD
 from mpc_casadi.models.delphin2_parameters import Delphin2Parameters
 from mpc_casadi.simulator import SensorSettings, Simulator
@@ -53,6 +54,16 @@ def plant_parameters(values: dict[str, Any], base: Delphin2Parameters | None = N
         if key.startswith("plant."):
             changes[key[len("plant.") :]] = float(value)
     return p.with_changes(**changes) if changes else p
+
+
+@lru_cache(maxsize=128)
+def linearised_plant(params: Delphin2Parameters) -> LinearModel:
+    """Discrete exact linearisation of the nonlinear vehicle (6 states, thruster lag) at hover.
+
+    The quadratic drags have zero slope at rest, so this model has no damping: a pole test on
+    it is conservative.
+    """
+    return delphin2_linear(params, variant="exact", thruster_lag=True).discretize(CONTROL_PERIOD)
 
 
 def case_simulator(

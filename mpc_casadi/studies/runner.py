@@ -20,7 +20,7 @@ from mpc_casadi.models.delphin2 import delphin2_linear
 from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOARD_LIMITS
 from mpc_casadi.settings import MPCSettings
 
-from .plant import case_simulator, plant_parameters
+from .plant import case_simulator, linearised_plant, plant_parameters
 from .spec import case_id, case_seed
 
 SEGMENT_METRICS: dict[str, str] = {
@@ -243,8 +243,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     if s.get("poles"):
         from .poles import spectral_radius
 
-        plant_lin = delphin2_linear(plant_p, variant="paper", thruster_lag=True)
-        out["spectral_radius"] = spectral_radius(ctrl, plant_lin.discretize(CONTROL_PERIOD))
+        out["spectral_radius"] = spectral_radius(ctrl, linearised_plant(plant_p))
     return out
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -13,11 +12,9 @@ import numpy as np
 
 from mpc_casadi.errors import ValidationError
 from mpc_casadi.linear import LinearModel
-from mpc_casadi.models.delphin2 import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD
 from mpc_casadi.validation import positive_float, positive_int
 
-from .plant import plant_parameters
+from .plant import linearised_plant, plant_parameters
 from .poles import spectral_radius
 from .runner import TUNING_KEYS, build_controller
 from .spec import DEFAULTS, PRESETS
@@ -59,10 +56,9 @@ class TuningSpec:
         ]
 
 
-@lru_cache(maxsize=64)
 def _linear_plant(buoyancy_scale: float, mass_scale: float) -> LinearModel:
     p = plant_parameters({"buoyancy_scale": buoyancy_scale, "mass_scale": mass_scale})
-    return delphin2_linear(p, variant="exact", thruster_lag=True).discretize(CONTROL_PERIOD)
+    return linearised_plant(p)
 
 
 def screen_by_poles(
