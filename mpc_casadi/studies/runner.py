@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
 import time
 import traceback
 from collections.abc import Mapping
@@ -19,7 +20,7 @@ from mpc_casadi.models.delphin2 import delphin2_linear
 from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOARD_LIMITS
 from mpc_casadi.settings import MPCSettings
 
-from .plant import case_simulator, plant_parameters
+from .plant import case_simulator, linearised_plant, plant_parameters
 from .spec import case_id, case_seed
 
 SEGMENT_METRICS: dict[str, str] = {
@@ -72,6 +73,38 @@ def _controller_model(linearisation: str, thruster_lag: bool) -> LinearModel:
     return delphin2_linear(
         None, variant=linearisation, thruster_lag=thruster_lag
     ).discretize(CONTROL_PERIOD)
+
+
+TUNING_KEYS = (
+    "Np", "Nc", "r", "r_T0", "r_T1", "q_depth", "q_pitch", "constrained_moves", "backend",
+    "thruster_lag", "linearisation",
+)
+
+
+def _tuning_key(p: Mapping[str, Any]) -> tuple[Any, ...]:
+    return tuple(p.get(k) for k in TUNING_KEYS)
+
+
+_LOCAL = threading.local()  # one controller cache per worker thread (threads scheduler)
+
+
+def case_controller(p: Mapping[str, Any]) -> MPCController:
+    """The controller of a case, built once per tuning and worker.
+
+    Cases that differ only in the plant, sensors or scenario reuse it after
+    :meth:`MPCController.reset` (the rows are the same as with a new controller: tested).
+    """
+    cache: dict[tuple[Any, ...], MPCController] = _LOCAL.__dict__.setdefault("controllers", {})
+    key = _tuning_key(p)
+    ctrl = cache.get(key)
+    if ctrl is None:
+        ctrl = build_controller(p)
+        if len(cache) >= 32:
+            cache.clear()
+        cache[key] = ctrl
+    else:
+        ctrl.reset()
+    return ctrl
 
 
 def build_controller(p: Mapping[str, Any]) -> MPCController:
@@ -131,7 +164,7 @@ def run_cases(jobs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[dict[st
 
 
 def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    ctrl = build_controller(p)
+    ctrl = case_controller(p)
     plant_p = plant_parameters(p)
     sim = case_simulator(
         plant_p,
@@ -210,8 +243,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     if s.get("poles"):
         from .poles import spectral_radius
 
-        plant_lin = delphin2_linear(plant_p, variant="paper", thruster_lag=True)
-        out["spectral_radius"] = spectral_radius(ctrl, plant_lin.discretize(CONTROL_PERIOD))
+        out["spectral_radius"] = spectral_radius(ctrl, linearised_plant(plant_p))
     return out
 
 
