@@ -111,6 +111,25 @@ def _codegen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _nmpc(args: argparse.Namespace) -> int:
+    from mpc_casadi.models.delphin2_nmpc import (
+        NMPCTankConfig,
+        format_rows,
+        goal_summary,
+        run_tank_comparison,
+    )
+
+    cfg = NMPCTankConfig.quick() if args.quick else NMPCTankConfig()
+    result = run_tank_comparison(cfg, args.out, progress=not args.no_progress)
+    print(format_rows(result.rows))
+    print()
+    print(goal_summary(result.rows))
+    print()
+    for name, path in result.files.items():
+        print(f"wrote {name:7s} {path}")
+    return 1 if any(r["limit_violations"] for r in result.rows) else 0
+
+
 def _add_out(p: argparse.ArgumentParser, default: str, what: str = "output folder") -> None:
     p.add_argument("--out", type=Path, default=Path(default), help=f"{what} (default: %(default)s)")
 
@@ -165,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="compile the bundle with its Makefile and run the example",
     )
     p.set_defaults(func=_codegen)
+    p = sub.add_parser(
+        "nmpc", help="Delphin2 tank test: nonlinear MPC (RTI) against the linear MPC of the study"
+    )
+    _add_out(p, "results/nmpc_delphin2", "output folder")
+    p.add_argument("--quick", action="store_true", help="one case (Np = 50), 40 s (smoke test)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_nmpc)
     return parser
 
 

@@ -1,0 +1,272 @@
+"""Nonlinear MPC of the Delphin2 AUV against the paper's linear MPC: four experiments.
+
+1. the paper's tank test (surface → 1 m), NMPC (RTI) vs the study's linear MPC, same Np, Nc, R̄;
+2. depth 1 → 3 m with pitch demands of ±30° (outside the linear model's range);
+3. plant model errors: buoyancy ±50 %, heave mass ±20 %, thruster lag ×2;
+4. timing, interleaved in one run: RTI (feedback, preparation), SQP, IPOPT, do-mpc.
+
+Writes tables (CSV, JSON), figures and ``summary.txt`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD, ONBOARD_LIMITS
+from mpc_casadi.models.delphin2_nmpc import (
+    PAPER_TANK_TEST,
+    ControllerSpec,
+    NMPCTankConfig,
+    format_rows,
+    goal_summary,
+    model_error_tests,
+    pitch_manoeuvre,
+    plot_comparison,
+    run_tank_comparison,
+    run_tank_test,
+    write_rows,
+)
+
+HERE = Path(__file__).parent
+sys.path.insert(0, str(HERE))
+import dompc_peer  # noqa: E402  (the experiment's own helper module)
+
+
+# --------------------------------------------------------------------------- experiment 2
+def experiment_pitch(out: Path, quick: bool, lines: list[str]) -> list[dict]:
+    test = pitch_manoeuvre(30.0 if quick else 60.0)
+    cases = [(50, 1.25)] if quick else [(50, 1.25), (100, 3.8725)]
+    specs = []
+    for n, r in cases:
+        specs += [
+            ControllerSpec("linear", n, 8, r, constrained_moves=1),
+            ControllerSpec("linear", n, 8, r, constrained_moves=None),
+            ControllerSpec("nmpc", n, 8, r, solver="rti"),
+        ]
+    rows, runs = [], {}
+    for spec in tqdm(specs, desc="exp 2: ±30° pitch", unit="run"):
+        row, res = run_tank_test(spec, test)
+        rows.append(row)
+        if (spec.Np, spec.r) == cases[0] and not (
+            spec.kind == "linear" and spec.constrained_moves is None
+        ):
+            runs[spec.label] = res
+    write_rows(rows, out, "pitch_manoeuvre", config=asdict(test))
+    plot_comparison(
+        runs,
+        out / "pitch_manoeuvre.png",
+        title="Depth 1 → 3 m with pitch demands +30°, −30°, 0° (nonlinear plant)",
+    )
+    cols = ("controller", "depth_rms_m", "pitch_rms_deg", "max_abs_pitch_deg", "overshoot_pct",
+            "offset_m", "at_limit_pct", "limit_violations", "solved_pct")
+    lines += ["", "## Experiment 2: depth 1 → 3 m, pitch +30°/−30°/0°", format_rows(rows, cols)]
+    return rows
+
+
+# --------------------------------------------------------------------------- experiment 3
+def experiment_model_errors(out: Path, quick: bool, lines: list[str]) -> list[dict]:
+    base = replace(PAPER_TANK_TEST, duration=40.0 if quick else 80.0)
+    tests = model_error_tests(base)
+    if quick:
+        tests = tests[:2]
+    specs = [
+        ControllerSpec("linear", 50, 8, 1.25, constrained_moves=1),
+        ControllerSpec("nmpc", 50, 8, 1.25, solver="rti"),
+    ]
+    if not quick:
+        specs += [
+            ControllerSpec("linear", 100, 8, 3.8725, constrained_moves=1),
+            ControllerSpec("nmpc", 100, 8, 3.8725, solver="rti"),
+        ]
+    rows = []
+    jobs = [(t, s) for t in tests for s in specs]
+    for test, spec in tqdm(jobs, desc="exp 3: model errors", unit="run"):
+        rows.append(run_tank_test(spec, test)[0])
+    write_rows(rows, out, "model_errors", config={"duration_s": base.duration})
+    cols = ("test", "controller", "overshoot_pct", "settling_s", "offset_m", "final_depth_m",
+            "final_pitch_deg", "at_limit_pct", "limit_violations")
+    lines += ["", "## Experiment 3: plant model errors (controllers keep the nominal model)",
+              format_rows(rows, cols)]
+    return rows
+
+
+# --------------------------------------------------------------------------- experiment 4
+class DoMPCLoop:
+    """do-mpc's optimizer behind the same estimator as the NMPC (an output-disturbance EKF)."""
+
+    def __init__(self, spec: ControllerSpec, x0: np.ndarray, u0: np.ndarray) -> None:
+        from mpc_casadi.models import delphin2_model
+        from mpc_casadi.nmpc import DisturbanceEKF
+
+        model = delphin2_model(thruster_lag=True)
+        self.peer = dompc_peer.DoMPCPeer(
+            model, CONTROL_PERIOD, spec.Np, output_weight=1.0, du_weight=spec.r,
+            constraints=ONBOARD_LIMITS,
+        )
+        self.ekf = DisturbanceEKF(model, CONTROL_PERIOD, "output", x0=x0)
+        self.u = np.asarray(u0, dtype=float).copy()
+        self.solve_time = 0.0
+
+    def make_step(self, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+        self.ekf.correct(np.asarray(y, dtype=float))
+        u, self.solve_time = self.peer.solve(self.ekf.x_hat, self.u, r, self.ekf.d_hat)
+        u = ONBOARD_LIMITS.clamp(self.u, u - self.u)
+        self.ekf.predict(u)
+        self.u = u
+        return u
+
+
+def _timing_contenders(spec_kw: dict, test, with_dompc: bool) -> dict:
+    x0, u0 = test.initial_state(), test.initial_input()
+    ctrls = {
+        name: ControllerSpec("nmpc", solver=name, **spec_kw).build(u0=u0, x0=x0)
+        for name in ("rti", "sqp", "ipopt")
+    }
+    if with_dompc:
+        ctrls["do-mpc"] = DoMPCLoop(ControllerSpec("nmpc", **spec_kw), x0, u0)
+    return ctrls
+
+
+def experiment_timing(out: Path, quick: bool, repeats: int, lines: list[str]) -> dict:
+    """All contenders in lock-step closed loops (same plant, same noise), order rotated per step."""
+    spec_kw = {"Np": 50, "Nc": None, "r": 1.25}
+    test = replace(PAPER_TANK_TEST, duration=20.0 if quick else 60.0)
+    with_dompc = dompc_peer.available()
+    if not with_dompc:
+        print(f"exp 4: do-mpc skipped — {dompc_peer.INSTALL_HINT}", file=sys.stderr)
+    samples: dict[str, list[list[float]]] = {}
+    depth: dict[str, np.ndarray] = {}
+    inputs: dict[str, np.ndarray] = {}
+    statuses: dict[str, dict[str, int]] = {}
+    for rep in range(repeats):
+        ctrls = _timing_contenders(spec_kw, test, with_dompc)
+        sims = {name: test.simulator() for name in ctrls}
+        ys = {name: sims[name].measure() for name in ctrls}
+        names = list(ctrls)
+        keys = ["rti_step", "rti_feedback", "rti_prep", "sqp_step", "ipopt_step"]
+        keys += ["do-mpc_solve"] if with_dompc else []
+        rec = {k: [] for k in keys}
+        z = {name: [] for name in names}
+        uu = {name: [] for name in names}
+        st = {name: {} for name in names}
+        for k in tqdm(range(test.steps), desc=f"exp 4: timing {rep + 1}/{repeats}", unit="step"):
+            r = test.setpoint(k * CONTROL_PERIOD)
+            order = names[k % len(names):] + names[: k % len(names)]
+            for name in order:
+                ctrl = ctrls[name]
+                z[name].append(sims[name].x[0])
+                u = ctrl.make_step(ys[name], r)
+                uu[name].append(u.copy())
+                if name == "do-mpc":
+                    rec["do-mpc_solve"].append(ctrl.solve_time)
+                    s = ctrl.peer.last_status
+                else:
+                    log = ctrl.log[-1]
+                    rec[f"{name}_step"].append(log.step_time)
+                    if name == "rti":
+                        rec["rti_feedback"].append(log.feedback_time)
+                        rec["rti_prep"].append(log.prep_time)
+                    s = log.status.value
+                st[name][s] = st[name].get(s, 0) + 1
+                ys[name] = sims[name].make_step(u)
+        for key, vals in rec.items():
+            samples.setdefault(key, []).append(vals)
+        if rep == 0:
+            depth = {n: np.asarray(v) for n, v in z.items()}
+            inputs = {n: np.asarray(v) for n, v in uu.items()}
+            statuses = st
+    stats = {}
+    for key, reps in samples.items():
+        med = [float(np.median(v)) for v in reps]
+        p95 = [float(np.percentile(v, 95)) for v in reps]
+        stats[key] = {"median_ms": 1e3 * float(np.median(med)),
+                      "p95_ms": 1e3 * float(np.median(p95)),
+                      "median_ms_per_repeat": [1e3 * m for m in med]}
+    dz = {n: float(np.max(np.abs(depth[n] - depth["ipopt"]))) for n in depth}
+    du = {n: float(np.max(np.abs(inputs[n] - inputs["ipopt"]))) for n in inputs}
+    rti = stats["rti_step"]["median_ms"]
+    ratios = {
+        "ipopt_step / rti_step": stats["ipopt_step"]["median_ms"] / rti,
+        "sqp_step / rti_step": stats["sqp_step"]["median_ms"] / rti,
+        "ipopt_step / rti_feedback": stats["ipopt_step"]["median_ms"]
+        / stats["rti_feedback"]["median_ms"],
+    }
+    if with_dompc:
+        ratios["do-mpc_solve / rti_step"] = stats["do-mpc_solve"]["median_ms"] / rti
+        ratios["do-mpc_solve / rti_feedback"] = (
+            stats["do-mpc_solve"]["median_ms"] / stats["rti_feedback"]["median_ms"]
+        )
+    result = {
+        "problem": {**spec_kw, "Nc": "N (every move free)", "du_weight": spec_kw["r"],
+                    "limits": "0.7–10 N, ±2 N/step on every move", "duration_s": test.duration,
+                    "model": "nonlinear 6-state Delphin2, RK4 1 step per 0.1 s"},
+        "repeats": repeats,
+        "do_mpc_version": dompc_peer.version() if with_dompc else None,
+        "machine": platform.platform(),
+        "stats": stats,
+        "ratios": ratios,
+        "max_depth_diff_vs_ipopt_m": dz,
+        "max_input_diff_vs_ipopt_N": du,
+        "statuses": statuses,
+    }
+    (out / "timing.json").write_text(json.dumps(result, indent=2))
+    lines += ["", f"## Experiment 4: timing (Np = 50, every move free, {repeats} repeats, "
+              f"{test.steps} steps each, contenders interleaved)"]
+    for key, s in stats.items():
+        lines.append(f"  {key:14s} median {s['median_ms']:9.3f} ms   p95 {s['p95_ms']:9.3f} ms")
+    for key, v in ratios.items():
+        lines.append(f"  {key:28s} {v:8.1f}×")
+    for n in dz:
+        lines.append(f"  closed loop {n:7s}: max |Z − Z_ipopt| = {100 * dz[n]:.3f} cm, "
+                     f"max |u − u_ipopt| = {du[n]:.3f} N, statuses {statuses[n]}")
+    if with_dompc:
+        lines.append(f"  do-mpc {result['do_mpc_version']} (IPOPT via CasADi, discrete RK4 model, "
+                     "default warm start)")
+    else:
+        lines.append(f"  do-mpc skipped: {dompc_peer.INSTALL_HINT}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--quick", action="store_true", help="short version (about a minute)")
+    ap.add_argument("--only", default="1,2,3,4", help="experiments to run, e.g. 1,4")
+    ap.add_argument("--repeats", type=int, default=None, help="timing repeats (default 3, quick 1)")
+    args = ap.parse_args(argv)
+    which = {int(s) for s in args.only.split(",") if s.strip()}
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"# NMPC vs linear MPC, Delphin2 ({'quick' if args.quick else 'full'} run)"]
+    t0 = time.perf_counter()
+    if 1 in which:
+        cfg = NMPCTankConfig.quick() if args.quick else NMPCTankConfig()
+        res = run_tank_comparison(cfg, out)
+        lines += ["", "## Experiment 1: the paper's tank test (surface → 1 m)",
+                  format_rows(res.rows), "", goal_summary(res.rows)]
+    if 2 in which:
+        experiment_pitch(out, args.quick, lines)
+    if 3 in which:
+        experiment_model_errors(out, args.quick, lines)
+    if 4 in which:
+        repeats = args.repeats or (1 if args.quick else 3)
+        experiment_timing(out, args.quick, repeats, lines)
+    lines += ["", f"total wall time {time.perf_counter() - t0:.0f} s"]
+    text = "\n".join(lines)
+    print(text)
+    (out / "summary.txt").write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
