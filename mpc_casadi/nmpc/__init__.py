@@ -1,0 +1,23 @@
+"""Nonlinear MPC on CasADi models: multiple shooting, RTI/SQP/IPOPT, offset-free EKF."""
+
+from .controller import NMPCController, NMPCStepRecord
+from .dynamics import AugmentedDynamics, DiscreteModel
+from .estimator import DisturbanceEKF, StateFeedback
+from .nlp import IpoptOCP, NLPResult
+from .settings import NMPCSettings
+from .transcription import MultipleShootingOCP, StateBounds, SubQP
+
+__all__ = [
+    "AugmentedDynamics",
+    "DiscreteModel",
+    "DisturbanceEKF",
+    "IpoptOCP",
+    "MultipleShootingOCP",
+    "NLPResult",
+    "NMPCController",
+    "NMPCSettings",
+    "NMPCStepRecord",
+    "StateBounds",
+    "StateFeedback",
+    "SubQP",
+]

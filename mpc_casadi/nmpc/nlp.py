@@ -1,0 +1,139 @@
+"""The full multiple-shooting NLP solved by IPOPT through CasADi ``nlpsol`` (the reference)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..status import SolverStatus
+from .transcription import MultipleShootingOCP
+
+_IPOPT_STATUS = {
+    "Solve_Succeeded": SolverStatus.SOLVED,
+    "Solved_To_Acceptable_Level": SolverStatus.SOLVED_INACCURATE,
+    "Maximum_Iterations_Exceeded": SolverStatus.MAX_ITER,
+    "Maximum_CpuTime_Exceeded": SolverStatus.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": SolverStatus.TIME_LIMIT,
+    "Infeasible_Problem_Detected": SolverStatus.PRIMAL_INFEASIBLE,
+    "Diverging_Iterates": SolverStatus.DUAL_INFEASIBLE,
+}
+
+
+@dataclass
+class NLPResult:
+    """One IPOPT solve: nodes, moves, slacks, status and statistics."""
+
+    Z: np.ndarray
+    U: np.ndarray
+    eps: np.ndarray
+    status: SolverStatus
+    native_status: str
+    iterations: int
+    solve_time: float
+    constraint_violation: float
+    objective: float
+
+
+class IpoptOCP:
+    """The OCP of a :class:`MultipleShootingOCP` as one NLP in ``w = [U; z_1 … z_N; ε]``.
+
+    Parameters ``p = [z_0; r; u_prev]``. The dynamics are equalities, input rows and soft
+    output rows inequalities, state bounds and ``ε ≥ 0`` variable bounds; the cost is the same
+    as the QP subproblems' (exact, not Gauss–Newton). Built once; :meth:`solve` warm-starts from
+    the given guess.
+    """
+
+    def __init__(self, ocp: MultipleShootingOCP, options: dict[str, Any] | None = None) -> None:
+        self.ocp = ocp
+        s = ocp.settings
+        N, Nc, nz, nu, ny, nx = ocp.N, ocp.Nc, ocp.nz, ocp.nu, ocp.ny, ocp.nx
+        ns = ocp.n_slack
+        sym = ca.SX if ocp.step_fn.is_a("SXFunction") else ca.MX
+        Uv = sym.sym("U", Nc * nu)
+        Zv = sym.sym("Z", N * nz)
+        Ev = sym.sym("eps", ns)
+        z0 = sym.sym("z0", nz)
+        r = sym.sym("r", ny)
+        u_prev = sym.sym("u_prev", nu)
+        U = ca.reshape(Uv, nu, Nc)
+        Z = ca.horzcat(z0, ca.reshape(Zv, nz, N))
+        Fm = ocp.step_fn.map(N)
+        Uint = ca.horzcat(*[U[:, int(j)] for j in ocp.cidx])
+        dyn = Fm(Z[:, :N], Uint) - Z[:, 1:]
+        Y = ocp.dyn.output.map(N)(Z[:, 1:])
+        Qw = ca.DM(ocp.Qw.T)
+        E = Y - ca.repmat(r, 1, N)
+        J = 0.5 * ca.sum1(ca.sum2(Qw * E**2))
+        if np.any(ocp.Wx > 0):
+            X = Z[:nx, 1:] - ca.repmat(ca.DM(ocp.x_ref), 1, N)
+            J += 0.5 * ca.sum1(ca.sum2(ca.repmat(ca.DM(ocp.Wx), 1, N) * X**2))
+        du = ca.mtimes(ca.DM(ocp.D), Uv) - ca.vertcat(u_prev, ca.DM.zeros((Nc - 1) * nu))
+        J += 0.5 * ca.dot(ca.DM(ocp.Rbar) * du, du)
+        if np.any(ocp.Wubar > 0):
+            ue = Uv - ca.DM(np.tile(ocp.u_ref, Nc))
+            J += 0.5 * ca.dot(ca.DM(ocp.Wubar) * ue, ue)
+        g = [ca.vec(dyn)]
+        lbg = [np.zeros(N * nz)]
+        ubg = [np.zeros(N * nz)]
+        if ocp.G_in.shape[0]:
+            g.append(ca.mtimes(ca.DM(ocp.G_in), Uv) - ca.mtimes(ca.DM(ocp.Gam_in), u_prev))
+            lbg.append(np.full(ocp.G_in.shape[0], -np.inf))
+            ubg.append(ocp.h0_in)
+        if ns:
+            soft = ocp.soft
+            J += ca.dot(ca.DM(ocp.soft_pen), Ev) + 0.5 * ocp.soft_quad * ca.dot(Ev, Ev)
+            for rows, sign in ((ocp.soft_up, 1.0), (ocp.soft_lo, -1.0)):
+                for i, j, k in rows:
+                    g.append(sign * Y[int(j), int(i)] - Ev[int(k)])
+                    lbg.append(np.array([-np.inf]))
+                    ubg.append(np.array([sign * (soft.y_max[j] if sign > 0 else soft.y_min[j])]))
+        lbx = np.full(Nc * nu + N * nz + ns, -np.inf)
+        ubx = np.full_like(lbx, np.inf)
+        sb = ocp.state_bounds
+        if sb is not None:
+            for i in range(N):
+                base = Nc * nu + i * nz
+                lbx[base : base + nx] = sb.x_min
+                ubx[base : base + nx] = sb.x_max
+        if ns:
+            lbx[-ns:] = 0.0
+        self.lbx, self.ubx = lbx, ubx
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        nlp = {"x": ca.vertcat(Uv, Zv, Ev), "p": ca.vertcat(z0, r, u_prev), "f": J,
+               "g": ca.vertcat(*g)}
+        opts: dict[str, Any] = {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.tol": min(1e-8, s.tol), "ipopt.max_iter": 200,
+        }
+        opts.update(s.ipopt_options or {})
+        opts.update(options or {})
+        self.solver = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
+
+    def solve(
+        self, z0: np.ndarray, r: np.ndarray, u_prev: np.ndarray, Z: np.ndarray, U: np.ndarray,
+        eps: np.ndarray,
+    ) -> NLPResult:
+        """Solve from the guess ``(Z, U, eps)`` (``Z[0]`` is ignored: the parameter z0 is used)."""
+        ocp = self.ocp
+        w0 = np.concatenate([U.reshape(-1), Z[1:].reshape(-1), eps])
+        t0 = time.perf_counter()
+        sol = self.solver(x0=w0, p=np.concatenate([z0, r, u_prev]), lbx=self.lbx,
+                          ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        elapsed = time.perf_counter() - t0
+        stats = self.solver.stats()
+        w = np.asarray(sol["x"]).reshape(-1)
+        nU = ocp.n_du
+        Un = w[:nU].reshape(ocp.Nc, ocp.nu)
+        Zn = np.vstack([z0, w[nU : nU + ocp.N * ocp.nz].reshape(ocp.N, ocp.nz)])
+        epsn = w[nU + ocp.N * ocp.nz :]
+        gval = np.asarray(sol["g"]).reshape(-1)
+        viol = float(max(np.max(gval - self.ubg, initial=0.0), np.max(self.lbg - gval,
+                                                                       initial=0.0)))
+        native = str(stats.get("return_status", ""))
+        status = _IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
+        return NLPResult(Zn, Un, epsn, status, native, int(stats.get("iter_count", 0)),
+                         elapsed, viol, float(sol["f"]))

@@ -1,0 +1,450 @@
+"""Multiple shooting: linearise the OCP along a trajectory and build its condensed or sparse QP."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from ..constraints import InputConstraints, SoftOutputConstraints
+from ..errors import DimensionError, ValidationError
+from ..qp import QPProblem
+from ..validation import as_vector
+from .compile import maybe_compile
+from .dynamics import AugmentedDynamics, with_jacobians
+from .settings import NMPCSettings
+
+
+@dataclass(frozen=True)
+class StateBounds:
+    """Hard bounds ``x_min ≤ x_i ≤ x_max`` on the predicted states, i = 1 … N (±inf: none)."""
+
+    x_min: np.ndarray
+    x_max: np.ndarray
+
+    @classmethod
+    def of(cls, value: object, nx: int) -> StateBounds | None:
+        """From None, a StateBounds or a pair ``(x_min, x_max)`` (scalars broadcast)."""
+        if value is None:
+            return None
+        if isinstance(value, StateBounds):
+            lo, hi = value.x_min, value.x_max
+        else:
+            try:
+                lo, hi = value  # type: ignore[misc]
+            except (TypeError, ValueError):
+                raise ValidationError(
+                    f"state_bounds must be None, a StateBounds or a pair (x_min, x_max), got "
+                    f"{value!r}"
+                ) from None
+        lo = as_vector(lo, "x_min", nx, allow_inf=True)
+        hi = as_vector(hi, "x_max", nx, allow_inf=True)
+        bad = np.flatnonzero(lo > hi)
+        if bad.size:
+            raise ValidationError(f"x_min must be ≤ x_max; violated for states {bad.tolist()}")
+        return cls(lo, hi)
+
+
+@dataclass
+class Linearization:
+    """The OCP linearised along a trajectory (``Z`` nodes 0…N, ``U`` moves 0…Nc−1)."""
+
+    Z: np.ndarray  # (N+1, nz)
+    U: np.ndarray  # (Nc, nu)
+    A: np.ndarray  # (N, nz, nz)
+    B: np.ndarray  # (N, nz, nu)
+    defects: np.ndarray  # (N, nz): F(z_i, u_i) − z_{i+1}
+    y: np.ndarray  # (N, ny): outputs at nodes 1…N
+    C: np.ndarray  # (N, ny, nz)
+
+
+@dataclass
+class SubQP:
+    """One QP subproblem in the step ``w = [δU; (δz_1…δz_N); ε]``, affine in ``δz_0`` and ``r``.
+
+    ``q = q0 + Qz δz_0 + Qr r``, ``h = h0 + Hz δz_0``, ``b = b0 + Bz δz_0`` (blocks that do not
+    exist are None). The preparation phase builds it; the feedback phase only evaluates these
+    affine maps.
+    """
+
+    kind: str
+    P: np.ndarray
+    q0: np.ndarray
+    Qz: np.ndarray | None
+    Qr: np.ndarray
+    G: np.ndarray | None
+    h0: np.ndarray | None
+    Hz: np.ndarray | None
+    A: np.ndarray | None
+    b0: np.ndarray | None
+    Bz: np.ndarray | None
+    lin: Linearization
+    n_du: int
+    n_slack: int
+    cond: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (Psi, Gam, c), condensed
+
+    def vectors(self, dz0: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
+        """The QP vectors for an initial-state step ``dz0`` and a set-point ``r``."""
+        q = self.q0 + self.Qr @ r
+        if self.Qz is not None:
+            q = q + self.Qz @ dz0
+        out = {"q": q}
+        if self.G is not None:
+            out["h"] = self.h0 if self.Hz is None else self.h0 + self.Hz @ dz0
+        if self.A is not None:
+            out["b"] = self.b0 + self.Bz @ dz0
+        return out
+
+    def template(self) -> QPProblem:
+        """The QP with its matrices and the vectors at ``δz_0 = 0`` and r = 0."""
+        kw = {}
+        if self.G is not None:
+            kw.update(G=self.G, h=self.h0)
+        if self.A is not None:
+            kw.update(A=self.A, b=self.b0)
+        return QPProblem(self.P, self.q0, **kw)
+
+    def problem(self, dz0: np.ndarray, r: np.ndarray) -> QPProblem:
+        """The full QP for ``dz0`` and ``r``."""
+        return self.template().with_data(**self.vectors(dz0, r))
+
+    def step(self, x: np.ndarray, dz0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The solution as ``(δU (Nc, nu), δZ (N+1, nz), ε)``."""
+        lin = self.lin
+        Nc, nu = lin.U.shape
+        N1, nz = lin.Z.shape
+        dU = x[: self.n_du].reshape(Nc, nu)
+        eps = x[x.shape[0] - self.n_slack :] if self.n_slack else np.zeros(0)
+        dZ = np.empty((N1, nz))
+        dZ[0] = dz0
+        if self.kind == "condensed":
+            Psi, Gam, c = self.cond  # type: ignore[misc]
+            dZ[1:] = Psi @ dz0 + Gam @ x[: self.n_du] + c
+        else:
+            dZ[1:] = x[self.n_du : self.n_du + (N1 - 1) * nz].reshape(N1 - 1, nz)
+        return dU, dZ, eps
+
+
+class MultipleShootingOCP:
+    """The nonlinear OCP of :class:`NMPCSettings` on a disturbance-augmented model.
+
+    All CasADi functions (the interval map with its Jacobians for all N intervals at once, the
+    outputs with theirs, the forward simulation) are built once here; the per-step work is
+    numpy on their results.
+    """
+
+    def __init__(
+        self,
+        dynamics: AugmentedDynamics,
+        settings: NMPCSettings,
+        constraints: InputConstraints,
+        state_bounds: StateBounds | None = None,
+        soft: SoftOutputConstraints | None = None,
+    ) -> None:
+        s = settings
+        self.dyn, self.settings = dynamics, s
+        self.constraints = constraints
+        self.state_bounds = state_bounds
+        self.soft = soft
+        N, Nc = s.N, s.Nc
+        nz, nu, ny, nx = dynamics.nz, dynamics.nu, dynamics.ny, dynamics.nx
+        self.N, self.Nc, self.nz, self.nu, self.ny, self.nx = N, Nc, nz, nu, ny, nx
+        self.n_du = Nc * nu
+        self.step_fn = dynamics.step_function(s.shooting_dt, s.substeps, s.integrator)
+        self.step_jac = with_jacobians(self.step_fn)
+        jac_map = self.step_jac.map(N, "serial")
+        out_map = dynamics.output_jac.map(N, "serial")
+        sim = self.step_fn.mapaccum("simulate", N)
+        self.jac_map = maybe_compile(jac_map, "nmpc_jac_map", s.compile)
+        self.out_map = maybe_compile(out_map, "nmpc_out_map", s.compile)
+        self.simulate_fn = maybe_compile(sim, "nmpc_simulate", s.compile)
+        self.cidx = np.minimum(np.arange(N), Nc - 1)  # move used on each interval
+        # weights
+        qy = s.vector("output_weight", ny, "outputs")
+        Qw = np.tile(qy, (N, 1))
+        if s.terminal_weight is not None:
+            Qw[-1] += s.vector("terminal_weight", ny, "outputs")
+        self.Qw = Qw
+        self.Wx = s.vector("state_weight", nx, "states")
+        self.x_ref = s.vector("state_ref", nx, "states")
+        self.Wu = s.vector("input_weight", nu, "inputs")
+        self.u_ref = s.vector("input_ref", nu, "inputs")
+        self.Rd = s.vector("du_weight", nu, "inputs")
+        counts = np.bincount(self.cidx, minlength=Nc).astype(float)
+        self.counts = counts
+        D = np.eye(self.n_du) - np.eye(self.n_du, k=-nu)
+        self.D = D
+        Rbar = np.tile(self.Rd, Nc)
+        Wubar = np.kron(counts, self.Wu)
+        self.Hu = D.T @ (Rbar[:, None] * D) + np.diag(Wubar)
+        self.Rbar, self.Wubar = Rbar, Wubar
+        if not np.all(np.linalg.eigvalsh(self.Hu) > 0) and not np.any(qy > 0):
+            raise ValidationError("the cost must weigh outputs, inputs or input increments")
+        self._build_input_rows()
+        self._build_state_rows()
+        self._build_soft_rows()
+
+    # -- constant row structure -----------------------------------------------------------------
+    def _build_input_rows(self) -> None:
+        """Rows ``G_in U ≤ h0_in + Γ_in u_prev`` on the absolute moves (finite bounds only)."""
+        c, s = self.constraints, self.settings
+        nu, n = self.nu, self.n_du
+        m = s.steps_per_interval
+        rows, h0, gam = [], [], []
+        for j in range(s.n_constrained):
+            scale = 1.0 if j == 0 else float(m)
+            for k in range(nu):
+                e = np.zeros(n)
+                e[j * nu + k] = 1.0
+                d = e.copy()
+                g = np.zeros(nu)
+                if j > 0:
+                    d[(j - 1) * nu + k] = -1.0
+                else:
+                    g[k] = 1.0
+                for vec, bound, sign, gv in (
+                    (e, c.u_max[k], 1.0, np.zeros(nu)),
+                    (e, c.u_min[k], -1.0, np.zeros(nu)),
+                    (d, c.du_max[k] * scale, 1.0, g),
+                    (d, c.du_min[k] * scale, -1.0, -g),
+                ):
+                    if np.isfinite(bound):
+                        rows.append(sign * vec)
+                        h0.append(sign * bound)
+                        gam.append(gv)
+        self.G_in = np.array(rows).reshape(-1, n)
+        self.h0_in = np.array(h0)
+        self.Gam_in = np.array(gam).reshape(-1, nu)
+
+    def _build_state_rows(self) -> None:
+        sb = self.state_bounds
+        self.sb_up: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))
+        self.sb_lo: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))
+        if sb is None:
+            return
+        N = self.N
+        up = np.flatnonzero(np.isfinite(sb.x_max))
+        lo = np.flatnonzero(np.isfinite(sb.x_min))
+        self.sb_up = (np.repeat(np.arange(N), up.size), np.tile(up, N))
+        self.sb_lo = (np.repeat(np.arange(N), lo.size), np.tile(lo, N))
+
+    def _build_soft_rows(self) -> None:
+        soft = self.soft
+        self.n_slack = 0
+        if soft is None:
+            return
+        if soft.ny != self.ny:
+            raise DimensionError(
+                f"soft output constraints are for {soft.ny} outputs, the model has {self.ny}"
+            )
+        horizon = self.N if soft.horizon is None else soft.horizon
+        if horizon > self.N:
+            raise ValidationError(f"soft constraint horizon must be ≤ N={self.N}, got {horizon}")
+        outs = soft.constrained_outputs
+        self.n_slack = len(outs)
+        up, lo = [], []
+        for s_idx, j in enumerate(outs):
+            for i in range(horizon):
+                if np.isfinite(soft.y_max[j]):
+                    up.append((i, j, s_idx))
+                if np.isfinite(soft.y_min[j]):
+                    lo.append((i, j, s_idx))
+        self.soft_up = np.array(up, dtype=int).reshape(-1, 3)
+        self.soft_lo = np.array(lo, dtype=int).reshape(-1, 3)
+        self.soft_pen = soft.penalty[outs]
+        self.soft_quad = soft.quadratic
+
+    @property
+    def n_var_condensed(self) -> int:
+        """Number of variables of the condensed QP."""
+        return self.n_du + self.n_slack
+
+    # -- numerics ------------------------------------------------------------------------------
+    def simulate(self, z0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Nodes ``(N+1, nz)`` of the trajectory from ``z0`` under the moves ``U (Nc, nu)``."""
+        Zs = np.asarray(self.simulate_fn(z0, U[self.cidx].T))
+        return np.vstack([z0, Zs.T])
+
+    def linearize(self, Z: np.ndarray, U: np.ndarray) -> Linearization:
+        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (two CasADi calls)."""
+        N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
+        zf, A, B = self.jac_map(Z[:-1].T, U[self.cidx].T)
+        A = np.asarray(A).reshape(nz, N, nz).transpose(1, 0, 2)
+        B = np.asarray(B).reshape(nz, N, nu).transpose(1, 0, 2)
+        defects = np.asarray(zf).T - Z[1:]
+        y, C = self.out_map(Z[1:].T)
+        C = np.asarray(C).reshape(ny, N, nz).transpose(1, 0, 2)
+        return Linearization(Z.copy(), U.copy(), A, B, defects, np.asarray(y).T, C)
+
+    def _input_terms(self, U: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient of the input cost at U, and the input-row right-hand sides in δU."""
+        u = U.reshape(-1)
+        du = self.D @ u
+        du[: self.nu] -= u_prev
+        g = self.D.T @ (self.Rbar * du) + self.Wubar * (u - np.tile(self.u_ref, self.Nc))
+        h = self.h0_in + self.Gam_in @ u_prev - self.G_in @ u
+        return g, h
+
+    def condensed(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
+        """The condensed QP in ``[δU; ε]`` (states eliminated along the linearisation)."""
+        N, nz, nu, nx = self.N, self.nz, self.nu, self.nx
+        nU = self.n_du
+        A, B, a = lin.A, lin.B, lin.defects
+        Psi = np.empty((N + 1, nz, nz))
+        Gam = np.zeros((N + 1, nz, nU))
+        c = np.zeros((N + 1, nz))
+        Psi[0] = np.eye(nz)
+        for i in range(N):
+            Ai = A[i]
+            Psi[i + 1] = Ai @ Psi[i]
+            np.matmul(Ai, Gam[i], out=Gam[i + 1])
+            j = self.cidx[i] * nu
+            Gam[i + 1, :, j : j + nu] += B[i]
+            c[i + 1] = Ai @ c[i] + a[i]
+        Psi, Gam, c = Psi[1:], Gam[1:], c[1:]
+        Phi = lin.C @ Gam  # (N, ny, nU)
+        Psiy = lin.C @ Psi  # (N, ny, nz)
+        e0 = lin.y + np.einsum("iyz,iz->iy", lin.C, c)
+        PhiQ = Phi * self.Qw[:, :, None]
+        H = np.einsum("iyu,iyv->uv", PhiQ, Phi) + self.Hu
+        gu, h_in = self._input_terms(lin.U, u_prev)
+        q0 = np.einsum("iyu,iy->u", PhiQ, e0) + gu
+        Qz = np.einsum("iyu,iyz->uz", PhiQ, Psiy)
+        Qr = -PhiQ.sum(axis=0).T
+        if np.any(self.Wx > 0):
+            Gx = Gam[:, :nx] * self.Wx[None, :, None]
+            H += np.einsum("ixu,ixv->uv", Gx, Gam[:, :nx])
+            ex = lin.Z[1:, :nx] + c[:, :nx] - self.x_ref
+            q0 += np.einsum("ixu,ix->u", Gx, ex)
+            Qz += np.einsum("ixu,ixz->uz", Gx, Psi[:, :nx])
+        ns = self.n_slack
+        G_rows, h_rows, Hz_rows = [np.hstack([self.G_in, np.zeros((self.G_in.shape[0], ns))])], \
+            [h_in], [np.zeros((self.G_in.shape[0], nz))]
+        xb = lin.Z[1:, :nx] + c[:, :nx]
+        sb = self.state_bounds
+        for (ii, ss), sign in ((self.sb_up, 1.0), (self.sb_lo, -1.0)):
+            if ii.size:
+                bound = sb.x_max[ss] if sign > 0 else sb.x_min[ss]
+                G_rows.append(np.hstack([sign * Gam[ii, ss], np.zeros((ii.size, ns))]))
+                h_rows.append(sign * (bound - xb[ii, ss]))
+                Hz_rows.append(-sign * Psi[ii, ss])
+        if ns:
+            soft = self.soft
+            for rows, sign in ((self.soft_up, 1.0), (self.soft_lo, -1.0)):
+                if rows.shape[0]:
+                    ii, jj, kk = rows.T
+                    bound = soft.y_max[jj] if sign > 0 else soft.y_min[jj]
+                    E = np.zeros((ii.size, ns))
+                    E[np.arange(ii.size), kk] = -1.0
+                    G_rows.append(np.hstack([sign * Phi[ii, jj], E]))
+                    h_rows.append(sign * (bound - e0[ii, jj]))
+                    Hz_rows.append(-sign * Psiy[ii, jj])
+            G_rows.append(np.hstack([np.zeros((ns, nU)), -np.eye(ns)]))
+            h_rows.append(np.zeros(ns))
+            Hz_rows.append(np.zeros((ns, nz)))
+            H = scipy.linalg.block_diag(H, self.soft_quad * np.eye(ns))
+            q0 = np.concatenate([q0, self.soft_pen])
+            Qz = np.vstack([Qz, np.zeros((ns, nz))])
+            Qr = np.vstack([Qr, np.zeros((ns, self.ny))])
+        G = np.vstack(G_rows)
+        has_g = G.shape[0] > 0
+        return SubQP(
+            "condensed", 0.5 * (H + H.T), q0, Qz, Qr,
+            G if has_g else None, np.concatenate(h_rows) if has_g else None,
+            np.vstack(Hz_rows) if has_g else None, None, None, None, lin, nU, ns,
+            (Psi, Gam, c),
+        )
+
+    def sparse(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
+        """The sparse QP in ``[δU; δz_1 … δz_N; ε]`` with the linearised dynamics as equalities."""
+        N, nz, nu, nx, ny = self.N, self.nz, self.nu, self.nx, self.ny
+        nU, ns = self.n_du, self.n_slack
+        n = nU + N * nz + ns
+        off = nU
+        P = np.zeros((n, n))
+        P[:nU, :nU] = self.Hu
+        CQ = lin.C * self.Qw[:, :, None]  # (N, ny, nz)
+        blocks = np.einsum("iyz,iyw->izw", CQ, lin.C)
+        blocks[:, np.arange(nx), np.arange(nx)] += self.Wx
+        for i in range(N):
+            sl = slice(off + i * nz, off + (i + 1) * nz)
+            P[sl, sl] = blocks[i]
+        gu, h_in = self._input_terms(lin.U, u_prev)
+        qz = np.einsum("iyz,iy->iz", CQ, lin.y)
+        qz[:, :nx] += self.Wx * (lin.Z[1:, :nx] - self.x_ref)
+        q0 = np.concatenate([gu, qz.reshape(-1), np.zeros(ns)])
+        Qr = np.zeros((n, ny))
+        Qr[off : off + N * nz] = -CQ.transpose(0, 2, 1).reshape(N * nz, ny)
+        Aeq = np.zeros((N * nz, n))
+        for i in range(N):
+            rows = slice(i * nz, (i + 1) * nz)
+            Aeq[rows, off + i * nz : off + (i + 1) * nz] = np.eye(nz)
+            j = self.cidx[i] * nu
+            Aeq[rows, j : j + nu] = -lin.B[i]
+            if i > 0:
+                Aeq[rows, off + (i - 1) * nz : off + i * nz] = -lin.A[i]
+        b0 = lin.defects.reshape(-1).copy()
+        Bz = np.zeros((N * nz, nz))
+        Bz[:nz] = lin.A[0]
+        G_rows = [np.hstack([self.G_in, np.zeros((self.G_in.shape[0], n - nU))])]
+        h_rows = [h_in]
+        sb = self.state_bounds
+        for (ii, ss), sign in ((self.sb_up, 1.0), (self.sb_lo, -1.0)):
+            if ii.size:
+                bound = sb.x_max[ss] if sign > 0 else sb.x_min[ss]
+                R = np.zeros((ii.size, n))
+                R[np.arange(ii.size), off + ii * nz + ss] = sign
+                G_rows.append(R)
+                h_rows.append(sign * (bound - lin.Z[1 + ii, ss]))
+        if ns:
+            soft = self.soft
+            for rows, sign in ((self.soft_up, 1.0), (self.soft_lo, -1.0)):
+                if rows.shape[0]:
+                    ii, jj, kk = rows.T
+                    bound = soft.y_max[jj] if sign > 0 else soft.y_min[jj]
+                    R = np.zeros((ii.size, n))
+                    for r_idx in range(ii.size):
+                        i = ii[r_idx]
+                        R[r_idx, off + i * nz : off + (i + 1) * nz] = sign * lin.C[i, jj[r_idx]]
+                        R[r_idx, n - ns + kk[r_idx]] = -1.0
+                    G_rows.append(R)
+                    h_rows.append(sign * (bound - lin.y[ii, jj]))
+            R = np.zeros((ns, n))
+            R[:, n - ns :] = -np.eye(ns)
+            G_rows.append(R)
+            h_rows.append(np.zeros(ns))
+            P[n - ns :, n - ns :] = self.soft_quad * np.eye(ns)
+            q0[n - ns :] = self.soft_pen
+        G = np.vstack(G_rows)
+        has_g = G.shape[0] > 0
+        return SubQP(
+            "sparse", P, q0, None, Qr, G if has_g else None,
+            np.concatenate(h_rows) if has_g else None, None, Aeq, b0, Bz, lin, nU, ns,
+        )
+
+    def subproblem(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
+        """The QP of ``settings.formulation``."""
+        if self.settings.formulation == "sparse":
+            return self.sparse(lin, u_prev)
+        return self.condensed(lin, u_prev)
+
+    # -- the NLP cost, for checks --------------------------------------------------------------
+    def cost(
+        self, Z: np.ndarray, U: np.ndarray, eps: np.ndarray, r: np.ndarray, u_prev: np.ndarray
+    ) -> float:
+        """The OCP cost of a trajectory (nodes ``Z`` 0…N, moves ``U``, slacks ``eps``)."""
+        y = np.asarray(self.dyn.output.map(self.N)(Z[1:].T)).T
+        val = 0.5 * float(np.sum(self.Qw * (y - r) ** 2))
+        val += 0.5 * float(np.sum(self.Wx * (Z[1:, : self.nx] - self.x_ref) ** 2))
+        u = U.reshape(-1)
+        du = self.D @ u
+        du[: self.nu] -= u_prev
+        val += 0.5 * float(self.Rbar @ du**2)
+        val += 0.5 * float(self.Wubar @ (u - np.tile(self.u_ref, self.Nc)) ** 2)
+        if self.n_slack:
+            val += float(self.soft_pen @ eps) + 0.5 * self.soft_quad * float(eps @ eps)
+        return val
+
+
+__all__ = ["Linearization", "MultipleShootingOCP", "StateBounds", "SubQP"]
