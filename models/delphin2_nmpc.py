@@ -74,9 +74,14 @@ class ControllerSpec:
     thruster_lag
         Linear only: the 6-state model (True) or the 4-state onboard model (False).
     backend
-        QP backend (linear MPC; NMPC with ``rti``/``sqp``).
+        QP backend; None: ``"hildreth"`` (the paper's) for the linear MPC, ``"proxqp"`` for the
+        NMPC's RTI/SQP subproblems (its backend is set up once per step, where Hildreth's
+        set-up dominates).
     max_iter
         NMPC only: SQP / IPOPT iteration limit.
+    shooting_dt
+        NMPC only: length of a shooting interval [s], a multiple of 0.1 s (None: 0.1 s). A
+        coarser grid stretches the horizon to ``Np·shooting_dt`` at the same problem size.
 
     """
 
@@ -87,8 +92,9 @@ class ControllerSpec:
     solver: str = "rti"
     constrained_moves: int | None = None
     thruster_lag: bool = True
-    backend: str = "hildreth"
+    backend: str | None = None
     max_iter: int = 20
+    shooting_dt: float | None = None
 
     def __post_init__(self) -> None:
         one_of(self.kind, "kind", CONTROLLER_KINDS)
@@ -102,6 +108,22 @@ class ControllerSpec:
             raise ValidationError("the linear MPC needs an explicit Nc, got Nc=None")
         positive_float(self.r, "r")
         positive_int(self.max_iter, "max_iter")
+        if self.shooting_dt is not None:
+            if self.kind == "linear":
+                raise ValidationError("shooting_dt applies to the NMPC only")
+            positive_float(self.shooting_dt, "shooting_dt")
+
+    @property
+    def qp_backend(self) -> str:
+        """The QP backend used: :attr:`backend`, or the default of :attr:`kind`."""
+        if self.backend is not None:
+            return self.backend
+        return "hildreth" if self.kind == "linear" else "proxqp"
+
+    @property
+    def horizon_s(self) -> float:
+        """Prediction horizon in seconds."""
+        return self.Np * (self.shooting_dt or CONTROL_PERIOD)
 
     @property
     def label(self) -> str:
@@ -111,7 +133,8 @@ class ControllerSpec:
             moves = "" if self.constrained_moves == 1 else " all-move limits"
             return f"linear Np={self.Np} r={self.r:g}{extra}{moves}"
         moves = "" if self.constrained_moves is None else f" limits on {self.constrained_moves}"
-        return f"NMPC-{self.solver.upper()} Np={self.Np} r={self.r:g}{moves}"
+        grid = "" if self.shooting_dt is None else f" grid {self.shooting_dt:g} s"
+        return f"NMPC-{self.solver.upper()} Np={self.Np} r={self.r:g}{grid}{moves}"
 
     def linear_tuning(self) -> Delphin2Tuning:
         """The :class:`Delphin2Tuning` of a linear spec."""
@@ -121,7 +144,7 @@ class ControllerSpec:
             r=self.r,
             thruster_lag=self.thruster_lag,
             constrained_moves=self.constrained_moves,
-            backend=self.backend,
+            backend=self.qp_backend,
         )
 
     def build(
@@ -186,12 +209,13 @@ def delphin2_nmpc(
         Nc=spec.Nc,
         output_weight=1.0,
         du_weight=spec.r,
+        shooting_dt=spec.shooting_dt,
         solver=spec.solver,
         max_iter=spec.max_iter,
         constrained_moves=spec.constrained_moves,
     )
     return NMPCController(
-        model, settings, constraints=constraints, backend=spec.backend, x0=x0, u0=u0, **kwargs
+        model, settings, constraints=constraints, backend=spec.qp_backend, x0=x0, u0=u0, **kwargs
     )
 
 
@@ -369,9 +393,11 @@ def run_tank_test(
         "test": test.name,
         "controller": spec.label,
         "kind": spec.kind,
-        "solver": spec.solver if spec.kind == "nmpc" else "hildreth-qp",
+        "solver": spec.solver if spec.kind == "nmpc" else "qp",
+        "qp_backend": spec.qp_backend if spec.solver != "ipopt" or spec.kind == "linear" else "-",
         "Np": spec.Np,
         "r": spec.r,
+        "horizon_s": round(spec.horizon_s, 3),
         "overshoot_pct": round(m.overshoot_pct, 3),
         "settling_s": _round(m.settling_time, 2),
         "stable": m.stable,
@@ -396,15 +422,18 @@ class NMPCTankConfig:
 
     ``cases`` are (Np, r) pairs run by both controllers at Nc = 8; ``linear_all_moves`` adds the
     linear MPC with its limits on all Nc moves (the NMPC's default), to separate the effect of the
-    model from that of the constraint horizon.
+    model from that of the constraint horizon. ``coarse_grid_dt`` adds, for each case, the NMPC
+    with the same number of shooting intervals on a coarser grid (a longer horizon in seconds at
+    the same problem size; None: not run).
     """
 
     cases: tuple[tuple[int, float], ...] = ((50, 1.25), (75, 1.25), (100, 3.8725), (100, 12.0))
     Nc: int = 8
     nmpc_solver: str = "rti"
     linear_all_moves: bool = True
+    coarse_grid_dt: float | None = 0.2
     test: TankTest = PAPER_TANK_TEST
-    figure_case: tuple[int, float] = (50, 1.25)
+    figure_cases: tuple[tuple[int, float], ...] = ((50, 1.25), (100, 3.8725))
 
     def __post_init__(self) -> None:
         if not self.cases:
@@ -415,12 +444,17 @@ class NMPCTankConfig:
             if n < self.Nc:
                 raise ValidationError(f"every Np must be ≥ Nc={self.Nc}, got Np={n}")
         one_of(self.nmpc_solver, "nmpc_solver", NMPC_SOLVERS)
+        if self.coarse_grid_dt is not None:
+            positive_float(self.coarse_grid_dt, "coarse_grid_dt")
 
     @classmethod
     def quick(cls) -> NMPCTankConfig:
         """One case (Np = 50, r = 1.25), 40 s, no all-move linear run: a smoke test."""
         quick_test = replace(PAPER_TANK_TEST, duration=40.0)
-        return cls(cases=((50, 1.25),), linear_all_moves=False, test=quick_test)
+        return cls(
+            cases=((50, 1.25),), linear_all_moves=False, test=quick_test,
+            figure_cases=((50, 1.25),),
+        )
 
     def specs(self) -> list[ControllerSpec]:
         """Every controller of the experiment, in run order."""
@@ -430,15 +464,22 @@ class NMPCTankConfig:
             if self.linear_all_moves:
                 out.append(ControllerSpec("linear", n, self.Nc, r, constrained_moves=None))
             out.append(ControllerSpec("nmpc", n, self.Nc, r, solver=self.nmpc_solver))
+            if self.coarse_grid_dt is not None:
+                out.append(
+                    ControllerSpec(
+                        "nmpc", n, self.Nc, r, solver=self.nmpc_solver,
+                        shooting_dt=self.coarse_grid_dt,
+                    )
+                )
         return out
 
 
 @dataclass
 class NMPCTankResult:
-    """Rows of experiment 1, the runs of the figure case, and the files written."""
+    """Rows of experiment 1, the runs of the figure cases ((Np, r) → label → run), the files."""
 
     rows: list[dict[str, Any]]
-    figure_runs: dict[str, ClosedLoopResult]
+    figure_runs: dict[tuple[int, float], dict[str, ClosedLoopResult]]
     files: dict[str, Path] = field(default_factory=dict)
 
 
@@ -469,15 +510,15 @@ def run_tank_comparison(
 
     cfg = cfg or NMPCTankConfig()
     rows: list[dict[str, Any]] = []
-    figure_runs: dict[str, ClosedLoopResult] = {}
+    figure_runs: dict[tuple[int, float], dict[str, ClosedLoopResult]] = {}
     specs = cfg.specs()
     for spec in tqdm(specs, desc="tank tests", unit="run", disable=not progress):
         row, res = run_tank_test(spec, cfg.test)
         rows.append(row)
-        if (spec.Np, spec.r) == cfg.figure_case and not (
+        if (spec.Np, spec.r) in cfg.figure_cases and not (
             spec.kind == "linear" and spec.constrained_moves is None
         ):
-            figure_runs[spec.label] = res
+            figure_runs.setdefault((spec.Np, spec.r), {})[spec.label] = res
     result = NMPCTankResult(rows, figure_runs)
     if out_dir is not None:
         out = Path(out_dir)
@@ -485,11 +526,10 @@ def run_tank_comparison(
         result.files = write_rows(rows, out, "tank_test", config=asdict(cfg))
         result.files["summary"] = out / "tank_test_goals.txt"
         result.files["summary"].write_text(goal_summary(rows) + "\n")
-        if figure_runs:
-            n, r = cfg.figure_case
-            result.files["figure"] = plot_comparison(
-                figure_runs,
-                out / "tank_test.png",
+        for (n, r), runs in figure_runs.items():
+            result.files[f"figure_Np{n}"] = plot_comparison(
+                runs,
+                out / f"tank_test_Np{n}_r{r:g}.png",
                 title=(
                     f"Tank test 0 → {cfg.test.depth_setpoint:g} m, Np = {n}, R̄ = {r:g}·I: "
                     "linear MPC vs NMPC (nonlinear plant)"
@@ -536,25 +576,29 @@ def format_rows(rows: Sequence[dict[str, Any]], cols: Sequence[str] | None = Non
 
 
 def goal_summary(rows: Sequence[dict[str, Any]], max_overshoot_pct: float = 5.0) -> str:
-    """Experiment 1's goals per (Np, r): NMPC overshoot ≤ 5 %, settling no slower than linear."""
+    """Experiment 1's goals per (Np, r): NMPC overshoot ≤ 5 %, settling no slower than linear.
+
+    Every NMPC row is set against the linear MPC (limits on the first move, as onboard) of the
+    same (Np, r).
+    """
     lines = [f"goal: NMPC overshoot ≤ {max_overshoot_pct:g} %, settling no slower than linear"]
-    keys = sorted({(r["Np"], r["r"]) for r in rows})
-    for n, w in keys:
+    for n, w in sorted({(r["Np"], r["r"]) for r in rows}):
         sel = [r for r in rows if (r["Np"], r["r"]) == (n, w)]
-        lin = next((r for r in sel if r["kind"] == "linear" and "all-move" not in r["controller"]),
-                   None)
-        nm = next((r for r in sel if r["kind"] == "nmpc"), None)
-        if lin is None or nm is None:
-            continue
-        os_ok = nm["overshoot_pct"] <= max_overshoot_pct
-        ts_lin, ts_nm = lin["settling_s"], nm["settling_s"]
-        ts_ok = ts_nm is not None and (ts_lin is None or ts_nm <= ts_lin)
-        lines.append(
-            f"  Np={n:3d} r={w:<7g} overshoot linear {lin['overshoot_pct']:6.2f} % → NMPC "
-            f"{nm['overshoot_pct']:6.2f} % [{'met' if os_ok else 'NOT met'}]; settling linear "
-            f"{'-' if ts_lin is None else ts_lin} s → NMPC {'-' if ts_nm is None else ts_nm} s "
-            f"[{'met' if ts_ok else 'NOT met'}]"
+        lin = next(
+            (r for r in sel if r["kind"] == "linear" and "all-move" not in r["controller"]), None
         )
+        if lin is None:
+            continue
+        for nm in (r for r in sel if r["kind"] == "nmpc"):
+            os_ok = nm["overshoot_pct"] <= max_overshoot_pct
+            ts_lin, ts_nm = lin["settling_s"], nm["settling_s"]
+            ts_ok = ts_nm is not None and (ts_lin is None or ts_nm <= ts_lin)
+            lines.append(
+                f"  {nm['controller']}: overshoot {lin['overshoot_pct']:.2f} % (linear) → "
+                f"{nm['overshoot_pct']:.2f} % [{'met' if os_ok else 'NOT met'}]; settling "
+                f"{'-' if ts_lin is None else ts_lin} s → {'-' if ts_nm is None else ts_nm} s "
+                f"[{'met' if ts_ok else 'NOT met'}]"
+            )
     return "\n".join(lines)
 
 

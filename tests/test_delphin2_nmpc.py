@@ -1,5 +1,4 @@
 import dataclasses
-import importlib.util
 import json
 
 import numpy as np
@@ -25,9 +24,6 @@ from mpc_casadi.models.delphin2_nmpc import (
 )
 from mpc_casadi.models.delphin2_study import StudyConfig, run_case
 
-HAS_NMPC = importlib.util.find_spec("mpc_casadi.nmpc.controller") is not None
-needs_nmpc = pytest.mark.skipif(not HAS_NMPC, reason="mpc_casadi.nmpc controller not built yet")
-
 
 @pytest.mark.parametrize(
     "kwargs",
@@ -38,6 +34,8 @@ needs_nmpc = pytest.mark.skipif(not HAS_NMPC, reason="mpc_casadi.nmpc controller
         {"kind": "linear", "Nc": None},
         {"r": 0.0},
         {"Np": 0},
+        {"kind": "linear", "shooting_dt": 0.2},
+        {"shooting_dt": -0.1},
     ],
 )
 def test_controller_spec_rejects_bad_values(kwargs):
@@ -54,6 +52,11 @@ def test_controller_spec_labels_and_linear_tuning():
     assert ControllerSpec("linear", 50, 8, 1.25).label == "linear Np=50 r=1.25 all-move limits"
     assert NMPC_FIG2.label == "NMPC-RTI Np=50 r=1.25"
     assert ControllerSpec(solver="ipopt", constrained_moves=1).label.endswith("limits on 1")
+    coarse = ControllerSpec(shooting_dt=0.2)
+    assert coarse.label == "NMPC-RTI Np=50 r=1.25 grid 0.2 s"
+    assert coarse.horizon_s == pytest.approx(10.0)
+    assert (lin.qp_backend, coarse.qp_backend) == ("hildreth", "proxqp")
+    assert ControllerSpec(backend="osqp").qp_backend == "osqp"
 
 
 def test_linear_spec_reproduces_the_study_tank_test():
@@ -119,15 +122,19 @@ def test_model_error_tests_vary_only_the_plant():
 
 def test_config_specs_and_validation():
     cfg = NMPCTankConfig(cases=((50, 1.25),))
-    kinds = [(s.kind, s.constrained_moves) for s in cfg.specs()]
-    assert kinds == [("linear", 1), ("linear", None), ("nmpc", None)]
-    assert len(NMPCTankConfig.quick().specs()) == 2
+    kinds = [(s.kind, s.constrained_moves, s.shooting_dt) for s in cfg.specs()]
+    assert kinds == [("linear", 1, None), ("linear", None, None), ("nmpc", None, None),
+                     ("nmpc", None, 0.2)]
+    assert [s.horizon_s for s in cfg.specs()] == pytest.approx([5.0, 5.0, 5.0, 10.0])
+    assert len(NMPCTankConfig.quick().specs()) == 3
     with pytest.raises(ValidationError):
         NMPCTankConfig(cases=())
     with pytest.raises(ValidationError):
         NMPCTankConfig(cases=((5, 1.0),))
     with pytest.raises(ValidationError):
         NMPCTankConfig(nmpc_solver="bfgs")
+    with pytest.raises(ValidationError):
+        NMPCTankConfig(coarse_grid_dt=0.0)
 
 
 def _row(kind, label, os_, ts, n=50, r=1.25):
@@ -138,10 +145,14 @@ def _row(kind, label, os_, ts, n=50, r=1.25):
 def test_goal_summary_says_met_and_not_met():
     rows = [_row("linear", "linear", 30.0, 19.0), _row("nmpc", "NMPC", 2.0, 12.0),
             _row("linear", "linear", 10.0, 15.0, n=100), _row("nmpc", "NMPC", 6.0, 16.0, n=100)]
-    text = goal_summary(rows)
-    lines = text.splitlines()
-    assert "Np= 50" in lines[1] and lines[1].count("[met]") == 2
-    assert "Np=100" in lines[2] and lines[2].count("[NOT met]") == 2
+    rows.append(_row("nmpc", "NMPC slow", 1.0, None))
+    lines = goal_summary(rows).splitlines()
+    assert len(lines) == 4
+    assert lines[1].startswith("  NMPC:") and lines[1].count("[met]") == 2
+    assert lines[2].startswith("  NMPC slow:") and "[met]; settling" in lines[2]
+    assert lines[2].endswith("[NOT met]")  # never settled
+    assert "30.00 % (linear)" in lines[1]
+    assert lines[3].count("[NOT met]") == 2
 
 
 def test_write_rows_and_format(tmp_path):
@@ -158,6 +169,26 @@ def test_plot_comparison_writes_a_figure(tmp_path):
     _, res = run_tank_test(ControllerSpec("linear", 50, 8, 1.25, constrained_moves=1), test)
     path = plot_comparison({"a": res, "b": res}, tmp_path / "f.png", title="t")
     assert path.stat().st_size > 10_000
+
+
+def test_delphin2_nmpc_builds_the_spec():
+    spec = ControllerSpec("nmpc", 30, 5, 2.0, solver="sqp", shooting_dt=0.2, max_iter=7)
+    ctrl = delphin2_nmpc(spec)
+    s = ctrl.settings
+    assert (s.N, s.Nc, s.dt, s.shooting_dt, s.solver, s.max_iter) == (30, 5, 0.1, 0.2, "sqp", 7)
+    np.testing.assert_allclose(s.vector("du_weight", 2, "inputs"), [2.0, 2.0])
+    np.testing.assert_allclose(s.vector("output_weight", 2, "outputs"), [1.0, 1.0])
+    assert ctrl.backend_name == "proxqp"
+    np.testing.assert_allclose(ctrl.u, ONBOARD_LIMITS.u_min)
+    np.testing.assert_allclose(ctrl.x_hat, [0, 0, 0, 0, 0.7, 0.7])
+    np.testing.assert_allclose(ctrl.constraints.du_max, [2.0, 2.0])
+    # The NMPC's model is the nonlinear plant itself (quadratic drag): same RHS at a test point.
+    from mpc_casadi.models import delphin2_model
+
+    x, u = np.array([0.5, 0.3, 0.2, -0.1, 3.0, 4.0]), np.array([2.0, 5.0])
+    np.testing.assert_allclose(
+        np.asarray(ctrl.model.f(x, u)).ravel(), np.asarray(delphin2_model().f(x, u)).ravel()
+    )
 
 
 def test_delphin2_nmpc_rejects_a_linear_spec():
