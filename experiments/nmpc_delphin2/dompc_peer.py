@@ -21,6 +21,13 @@ import numpy as np
 from mpc_casadi.quiet import c_stdout_silenced
 
 INSTALL_HINT = "do-mpc is not installed: pip install 'mpc_casadi[bench]' (or pip install do-mpc)"
+SETTINGS = (
+    "discrete model x⁺ = RK4(f, x, u) (1 step per 0.1 s, the NMPC's own discretisation) plus a "
+    "previous-input state for the rate limits; IPOPT via CasADi nlpsol (do-mpc defaults: "
+    "tol 1e-8, MUMPS), print_level 0, store_full_solution False; warm start: do-mpc's own "
+    "(previous solution as the initial guess); estimator: the NMPC's output-disturbance EKF; "
+    "timed: mpc.make_step only"
+)
 
 
 def available() -> bool:

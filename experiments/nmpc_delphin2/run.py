@@ -52,6 +52,8 @@ def experiment_pitch(out: Path, quick: bool, lines: list[str]) -> list[dict]:
             ControllerSpec("linear", n, 8, r, constrained_moves=None),
             ControllerSpec("nmpc", n, 8, r, solver="rti"),
         ]
+        if n == 50:
+            specs.append(ControllerSpec("nmpc", n, 8, r, solver="rti", shooting_dt=0.2))
     rows, runs = [], {}
     for spec in tqdm(specs, desc="exp 2: ±30° pitch", unit="run"):
         row, res = run_tank_test(spec, test)
@@ -74,13 +76,13 @@ def experiment_pitch(out: Path, quick: bool, lines: list[str]) -> list[dict]:
 
 # --------------------------------------------------------------------------- experiment 3
 def experiment_model_errors(out: Path, quick: bool, lines: list[str]) -> list[dict]:
-    base = replace(PAPER_TANK_TEST, duration=40.0 if quick else 80.0)
+    base = replace(PAPER_TANK_TEST, duration=40.0 if quick else 60.0)
     tests = model_error_tests(base)
     if quick:
         tests = tests[:2]
     specs = [
         ControllerSpec("linear", 50, 8, 1.25, constrained_moves=1),
-        ControllerSpec("nmpc", 50, 8, 1.25, solver="rti"),
+        ControllerSpec("nmpc", 50, 8, 1.25, solver="rti", shooting_dt=0.2),
     ]
     if not quick:
         specs += [
@@ -125,65 +127,74 @@ class DoMPCLoop:
         return u
 
 
-def _timing_contenders(spec_kw: dict, test, with_dompc: bool) -> dict:
+def _fast_backend() -> str:
+    """daqp when installed (fastest dense active-set backend here), else proxqp (core)."""
+    from mpc_casadi.solvers import available_backends
+
+    return "qpsolvers:daqp" if "qpsolvers:daqp" in available_backends() else "proxqp"
+
+
+def _contenders(names, spec_kw: dict, test) -> dict:
     x0, u0 = test.initial_state(), test.initial_input()
-    ctrls = {
-        name: ControllerSpec("nmpc", solver=name, **spec_kw).build(u0=u0, x0=x0)
-        for name in ("rti", "sqp", "ipopt")
-    }
-    if with_dompc:
-        ctrls["do-mpc"] = DoMPCLoop(ControllerSpec("nmpc", **spec_kw), x0, u0)
+    ctrls = {}
+    for name in names:
+        if name == "do-mpc":
+            ctrls[name] = DoMPCLoop(ControllerSpec("nmpc", **spec_kw), x0, u0)
+        else:
+            spec = ControllerSpec("nmpc", solver=name, **spec_kw)
+            ctrls[name] = spec.build(u0=u0, x0=x0)
     return ctrls
 
 
-def experiment_timing(out: Path, quick: bool, repeats: int, lines: list[str]) -> dict:
-    """All contenders in lock-step closed loops (same plant, same noise), order rotated per step."""
-    spec_kw = {"Np": 50, "Nc": None, "r": 1.25}
-    test = replace(PAPER_TANK_TEST, duration=20.0 if quick else 60.0)
-    with_dompc = dompc_peer.available()
-    if not with_dompc:
-        print(f"exp 4: do-mpc skipped — {dompc_peer.INSTALL_HINT}", file=sys.stderr)
+def _lockstep(names, spec_kw: dict, test, repeats: int, desc: str):
+    """Closed loops of every contender stepped together; per-step order rotated.
+
+    Returns the per-repeat timing samples, and the depth, inputs and statuses of the first
+    repeat (every repeat uses the same plant and noise, so the runs are comparable).
+    """
     samples: dict[str, list[list[float]]] = {}
-    depth: dict[str, np.ndarray] = {}
-    inputs: dict[str, np.ndarray] = {}
-    statuses: dict[str, dict[str, int]] = {}
+    first = None
     for rep in range(repeats):
-        ctrls = _timing_contenders(spec_kw, test, with_dompc)
+        ctrls = _contenders(names, spec_kw, test)
         sims = {name: test.simulator() for name in ctrls}
         ys = {name: sims[name].measure() for name in ctrls}
-        names = list(ctrls)
-        keys = ["rti_step", "rti_feedback", "rti_prep", "sqp_step", "ipopt_step"]
-        keys += ["do-mpc_solve"] if with_dompc else []
-        rec = {k: [] for k in keys}
+        rec: dict[str, list[float]] = {}
         z = {name: [] for name in names}
         uu = {name: [] for name in names}
         st = {name: {} for name in names}
-        for k in tqdm(range(test.steps), desc=f"exp 4: timing {rep + 1}/{repeats}", unit="step"):
+        for k in tqdm(range(test.steps), desc=f"{desc} {rep + 1}/{repeats}", unit="step"):
             r = test.setpoint(k * CONTROL_PERIOD)
             order = names[k % len(names):] + names[: k % len(names)]
             for name in order:
                 ctrl = ctrls[name]
                 z[name].append(sims[name].x[0])
+                c0, w0 = time.process_time(), time.perf_counter()
                 u = ctrl.make_step(ys[name], r)
+                w1, c1 = time.perf_counter(), time.process_time()
+                rec.setdefault(f"{name} step wall", []).append(w1 - w0)
+                rec.setdefault(f"{name} step cpu", []).append(c1 - c0)
                 uu[name].append(u.copy())
                 if name == "do-mpc":
-                    rec["do-mpc_solve"].append(ctrl.solve_time)
+                    rec.setdefault("do-mpc make_step wall", []).append(ctrl.solve_time)
                     s = ctrl.peer.last_status
                 else:
                     log = ctrl.log[-1]
-                    rec[f"{name}_step"].append(log.step_time)
                     if name == "rti":
-                        rec["rti_feedback"].append(log.feedback_time)
-                        rec["rti_prep"].append(log.prep_time)
+                        rec.setdefault("rti feedback wall", []).append(log.feedback_time)
+                        rec.setdefault("rti prep wall", []).append(log.prep_time)
                     s = log.status.value
                 st[name][s] = st[name].get(s, 0) + 1
                 ys[name] = sims[name].make_step(u)
         for key, vals in rec.items():
             samples.setdefault(key, []).append(vals)
-        if rep == 0:
-            depth = {n: np.asarray(v) for n, v in z.items()}
-            inputs = {n: np.asarray(v) for n, v in uu.items()}
-            statuses = st
+        if first is None:
+            first = ({n: np.asarray(v) for n, v in z.items()},
+                     {n: np.asarray(v) for n, v in uu.items()}, st)
+    return samples, first
+
+
+def _timing_problem(title, names, spec_kw, test, repeats, desc, lines) -> dict:
+    samples, (depth, inputs, statuses) = _lockstep(names, spec_kw, test, repeats, desc)
     stats = {}
     for key, reps in samples.items():
         med = [float(np.median(v)) for v in reps]
@@ -191,48 +202,64 @@ def experiment_timing(out: Path, quick: bool, repeats: int, lines: list[str]) ->
         stats[key] = {"median_ms": 1e3 * float(np.median(med)),
                       "p95_ms": 1e3 * float(np.median(p95)),
                       "median_ms_per_repeat": [1e3 * m for m in med]}
-    dz = {n: float(np.max(np.abs(depth[n] - depth["ipopt"]))) for n in depth}
-    du = {n: float(np.max(np.abs(inputs[n] - inputs["ipopt"]))) for n in inputs}
-    rti = stats["rti_step"]["median_ms"]
-    ratios = {
-        "ipopt_step / rti_step": stats["ipopt_step"]["median_ms"] / rti,
-        "sqp_step / rti_step": stats["sqp_step"]["median_ms"] / rti,
-        "ipopt_step / rti_feedback": stats["ipopt_step"]["median_ms"]
-        / stats["rti_feedback"]["median_ms"],
-    }
-    if with_dompc:
-        ratios["do-mpc_solve / rti_step"] = stats["do-mpc_solve"]["median_ms"] / rti
-        ratios["do-mpc_solve / rti_feedback"] = (
-            stats["do-mpc_solve"]["median_ms"] / stats["rti_feedback"]["median_ms"]
-        )
-    result = {
-        "problem": {**spec_kw, "Nc": "N (every move free)", "du_weight": spec_kw["r"],
-                    "limits": "0.7–10 N, ±2 N/step on every move", "duration_s": test.duration,
-                    "model": "nonlinear 6-state Delphin2, RK4 1 step per 0.1 s"},
-        "repeats": repeats,
-        "do_mpc_version": dompc_peer.version() if with_dompc else None,
-        "machine": platform.platform(),
-        "stats": stats,
-        "ratios": ratios,
-        "max_depth_diff_vs_ipopt_m": dz,
-        "max_input_diff_vs_ipopt_N": du,
-        "statuses": statuses,
-    }
-    (out / "timing.json").write_text(json.dumps(result, indent=2))
-    lines += ["", f"## Experiment 4: timing (Np = 50, every move free, {repeats} repeats, "
-              f"{test.steps} steps each, contenders interleaved)"]
+    ref = "ipopt"
+    dz = {n: float(np.max(np.abs(depth[n] - depth[ref]))) for n in depth}
+    du = {n: float(np.max(np.abs(inputs[n] - inputs[ref]))) for n in inputs}
+    med = {k: v["median_ms"] for k, v in stats.items()}
+    ratios = {}
+    for name in ("sqp", "ipopt", "do-mpc"):
+        if f"{name} step cpu" in med:
+            ratios[f"{name} / rti, step CPU"] = med[f"{name} step cpu"] / med["rti step cpu"]
+            ratios[f"{name} / rti, step wall"] = med[f"{name} step wall"] / med["rti step wall"]
+            ratios[f"{name} step wall / rti feedback wall"] = (
+                med[f"{name} step wall"] / med["rti feedback wall"]
+            )
+    result = {"problem": {**spec_kw, "backend": spec_kw.get("backend"),
+                          "duration_s": test.duration, "steps": test.steps},
+              "contenders": list(names), "repeats": repeats, "stats": stats, "ratios": ratios,
+              "max_depth_diff_vs_ipopt_m": dz, "max_input_diff_vs_ipopt_N": du,
+              "statuses": statuses}
+    lines += ["", f"### {title}", f"  {repeats} repeats × {test.steps} steps, contenders "
+              f"interleaved (order rotated each step); medians over repeats of per-run medians;",
+              "  'step' = make_step incl. estimator, timed around the call (CPU = process time, "
+              "robust to the shared machine's preemption); do-mpc make_step = optimizer only"]
     for key, s in stats.items():
-        lines.append(f"  {key:14s} median {s['median_ms']:9.3f} ms   p95 {s['p95_ms']:9.3f} ms")
+        lines.append(f"  {key:22s} median {s['median_ms']:9.3f} ms   p95 {s['p95_ms']:9.3f} ms")
     for key, v in ratios.items():
-        lines.append(f"  {key:28s} {v:8.1f}×")
+        lines.append(f"  {key:38s} {v:8.1f}×")
     for n in dz:
         lines.append(f"  closed loop {n:7s}: max |Z − Z_ipopt| = {100 * dz[n]:.3f} cm, "
-                     f"max |u − u_ipopt| = {du[n]:.3f} N, statuses {statuses[n]}")
+                     f"max |u − u_ipopt| = {du[n]:.4f} N, statuses {statuses[n]}")
+    return result
+
+
+def experiment_timing(out: Path, quick: bool, repeats: int, lines: list[str]) -> dict:
+    """Two problems: A, the experiment-1 NMPC (Nc = 8); B, every move free (do-mpc's form)."""
+    backend = _fast_backend()
+    with_dompc = dompc_peer.available()
+    lines += ["", "## Experiment 4: timing (wall clock, this machine, same process)"]
+    test_a = replace(PAPER_TANK_TEST, duration=20.0 if quick else 60.0)
+    test_b = replace(PAPER_TANK_TEST, duration=10.0 if quick else 20.0)
+    kw_a = {"Np": 50, "Nc": 8, "r": 1.25, "backend": backend}
+    kw_b = {"Np": 50, "Nc": None, "r": 1.25, "backend": backend}
+    res_a = _timing_problem(
+        f"A: Np = 50, Nc = 8, R̄ = 1.25·I, limits on every move, QP backend {backend}",
+        ["rti", "sqp", "ipopt"], kw_a, test_a, repeats, "exp 4A", lines,
+    )
+    names_b = ["rti", "ipopt"] + (["do-mpc"] if with_dompc else [])
+    res_b = _timing_problem(
+        f"B: Np = 50, every move free (Nc = N, as do-mpc), R̄ = 1.25·I, backend {backend}",
+        names_b, kw_b, test_b, repeats, "exp 4B", lines,
+    )
     if with_dompc:
-        lines.append(f"  do-mpc {result['do_mpc_version']} (IPOPT via CasADi, discrete RK4 model, "
-                     "default warm start)")
+        lines.append(f"  do-mpc {dompc_peer.version()}: {dompc_peer.SETTINGS}")
     else:
+        print(f"exp 4: do-mpc skipped — {dompc_peer.INSTALL_HINT}", file=sys.stderr)
         lines.append(f"  do-mpc skipped: {dompc_peer.INSTALL_HINT}")
+    result = {"A": res_a, "B": res_b, "machine": platform.platform(),
+              "do_mpc_version": dompc_peer.version() if with_dompc else None,
+              "do_mpc_settings": dompc_peer.SETTINGS if with_dompc else None}
+    (out / "timing.json").write_text(json.dumps(result, indent=2))
     return result
 
 
@@ -241,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--quick", action="store_true", help="short version (about a minute)")
     ap.add_argument("--only", default="1,2,3,4", help="experiments to run, e.g. 1,4")
-    ap.add_argument("--repeats", type=int, default=None, help="timing repeats (default 3, quick 1)")
+    ap.add_argument("--repeats", type=int, default=None, help="timing repeats (default 2, quick 1)")
     args = ap.parse_args(argv)
     which = {int(s) for s in args.only.split(",") if s.strip()}
     out = args.out
@@ -258,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     if 3 in which:
         experiment_model_errors(out, args.quick, lines)
     if 4 in which:
-        repeats = args.repeats or (1 if args.quick else 3)
+        repeats = args.repeats or (1 if args.quick else 2)
         experiment_timing(out, args.quick, repeats, lines)
     lines += ["", f"total wall time {time.perf_counter() - t0:.0f} s"]
     text = "\n".join(lines)
