@@ -1,0 +1,270 @@
+"""Nonlinear MPC on Delphin2: SQP = IPOPT, AD = finite differences, EKF, offset-free, QP hooks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpc_casadi import (
+    DimensionError,
+    FallbackSettings,
+    InputConstraints,
+    SoftOutputConstraints,
+    ValidationError,
+    run_closed_loop,
+)
+from mpc_casadi.crossval import run_crossval
+from mpc_casadi.models import ONBOARD_LIMITS, Delphin2Parameters, delphin2_model, tank_simulator
+from mpc_casadi.nmpc import DisturbanceEKF, NMPCController, NMPCSettings
+from mpc_casadi.nmpc.dynamics import AugmentedDynamics, with_jacobians
+from mpc_casadi.simulator import Simulator
+
+DT = 0.1
+X_REST = np.array([0.0, 0.0, 0.0, 0.0, 0.7, 0.7])
+U_REST = np.array([0.7, 0.7])
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return delphin2_model()
+
+
+def _settings(**kw) -> NMPCSettings:
+    base = {"N": 20, "dt": DT, "Nc": 5, "output_weight": [20.0, 50.0], "du_weight": 1.0}
+    base.update(kw)
+    return NMPCSettings(**base)
+
+
+def _random_states(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Random states inside the envelope, inputs inside the limits, set-points."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        x = np.array([
+            rng.uniform(0.0, 3.0), rng.uniform(-0.3, 0.3), rng.uniform(-0.4, 0.4),
+            rng.uniform(-0.2, 0.2), *rng.uniform(0.7, 6.0, 2),
+        ])
+        u = rng.uniform(0.7, 6.0, 2)
+        r = np.array([rng.uniform(0.0, 3.0), rng.uniform(-0.2, 0.2)])
+        out.append((x, u, r))
+    return out
+
+
+def test_sqp_converges_to_ipopt(plant):
+    """Converged Gauss–Newton SQP and IPOPT solve the same NLP: same decision variables."""
+    states = _random_states(50, seed=7)
+    kw = {"N": 10, "Nc": 4, "output_weight": [2000.0, 5000.0], "du_weight": 0.1}
+    sqp = NMPCController(plant, _settings(solver="sqp", tol=1e-11, max_iter=60, **kw),
+                         ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST,
+                         estimator="state", record=False)
+    ipopt = NMPCController(plant, _settings(solver="ipopt", tol=1e-12, **kw), ONBOARD_LIMITS,
+                           x0=X_REST, estimator="state", record=False)
+    worst, active = 0.0, 0
+    for x, u, r in states:
+        Zs, Us = sqp.solve_ocp(x, r, u)
+        assert sqp.last_info["converged"]
+        Zi, Ui = ipopt.solve_ocp(x, r, u)
+        err = max(np.abs(Us - Ui).max(), np.abs(Zs - Zi).max())
+        worst = max(worst, err)
+        dU = np.diff(np.vstack([u, Us]), axis=0)
+        active += int(np.any(np.isclose(Us, 0.7, atol=1e-7) | np.isclose(Us, 10.0, atol=1e-7)
+                             | np.isclose(np.abs(dU), 2.0, atol=1e-7)))
+    assert worst <= 1e-6, worst
+    assert active >= 10  # thrust amplitude or rate limits are active at many of the states
+
+
+def test_jacobians_match_finite_differences(plant):
+    dyn = AugmentedDynamics(plant, "input")
+    jac = with_jacobians(dyn.step_function(0.2, 2))
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        z = np.r_[rng.uniform(-0.5, 0.5, 4), rng.uniform(1, 5, 2), rng.uniform(-0.5, 0.5, 2)]
+        u = rng.uniform(1, 5, 2)
+        _f0, A, B = (np.asarray(v) for v in jac(z, u))
+        h = 1e-6
+        A_fd = np.column_stack([
+            (np.asarray(jac(z + h * e, u)[0]) - np.asarray(jac(z - h * e, u)[0])).ravel() / (2 * h)
+            for e in np.eye(z.size)
+        ])
+        B_fd = np.column_stack([
+            (np.asarray(jac(z, u + h * e)[0]) - np.asarray(jac(z, u - h * e)[0])).ravel() / (2 * h)
+            for e in np.eye(u.size)
+        ])
+        np.testing.assert_allclose(A, A_fd, atol=1e-7)
+        np.testing.assert_allclose(B, B_fd, atol=1e-7)
+    C = np.asarray(dyn.output_jac(z)[1])
+    np.testing.assert_allclose(C[:, :6], [[1, 0, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0]])
+
+
+def test_condensed_and_sparse_give_the_same_step(plant):
+    """The same RTI subproblem in both forms, on every step of a nonlinear run."""
+    ctrls = {
+        form: NMPCController(plant, _settings(formulation=form), ONBOARD_LIMITS,
+                             backend="qpsolvers:daqp" if form == "condensed" else "qpsolvers:piqp",
+                             x0=X_REST, u0=U_REST)
+        for form in ("condensed", "sparse")
+    }
+    runs = {form: run_closed_loop(c, tank_simulator(), [1.0, 0.0], 25) for form, c in ctrls.items()}
+    np.testing.assert_allclose(runs["sparse"].u, runs["condensed"].u, atol=1e-5)
+    assert set(runs["sparse"].sources) == {"qp"}
+
+
+def test_ekf_converges_on_the_nonlinear_model_with_noise(plant):
+    sim = Simulator(plant, DT, [1.0, 0.0, 0.1, 0.0, 3.0, 2.0], substeps=5,
+                    sensors=__import__("mpc_casadi").SensorSettings(noise_std=[0.01, 0.0035]))
+    ekf = DisturbanceEKF(plant, DT, "input", R=np.diag([1e-4, 1.2e-5]),
+                         x0=[0.5, 0.0, 0.0, 0.0, 2.5, 2.5], substeps=5)
+    u = np.array([3.0, 2.0])
+    errs = []
+    y = sim.measure()
+    for _ in range(300):
+        errs.append(np.abs(ekf.predicted_output() - plant.output(sim.x)))
+        ekf.correct(y)
+        ekf.predict(u)
+        y = sim.make_step(u)
+    errs = np.array(errs)
+    assert errs[:5].max() > 0.1  # it started wrong
+    assert errs[-100:, 0].mean() < 0.01 and errs[-100:, 1].mean() < 0.005
+    assert np.abs(ekf.d_hat).max() < 0.05  # no model error: no disturbance
+
+
+def test_offset_free_under_a_buoyancy_error():
+    """The controller's model has the nominal buoyancy; the plant has lost 1 N: zero offset.
+
+    An input disturbance (the output kind is not detectable on the depth integrator).
+    """
+    kind = "input"
+    model = delphin2_model()
+    plant = delphin2_model(Delphin2Parameters(B=-4.0))
+    ctrl = NMPCController(model, _settings(N=20, Nc=4, output_weight=[300.0, 300.0]),
+                          ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST, u0=U_REST,
+                          estimator=kind)
+    sim = Simulator(plant, DT, X_REST, substeps=2)
+    r = np.array([1.0, 0.0])
+    res = run_closed_loop(ctrl, sim, r, 700)
+    final = res.y_true[-20:]
+    assert np.abs(final - r).max() < 1e-3, np.abs(final - r).max()
+    assert res.limit_violations() == 0
+    # the disturbance estimate explains the error (output kind: a steady offset in y)
+    assert np.abs(ctrl.d_hat).max() > 1e-3
+
+
+def test_state_feedback_without_disturbance_model_has_an_offset():
+    """The anchor of the previous test: without the disturbance state the offset stays."""
+    model = delphin2_model()
+    plant = delphin2_model(Delphin2Parameters(B=-4.0))
+    ctrl = NMPCController(model, _settings(N=20, Nc=4), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+                          x0=X_REST, u0=U_REST, estimator="state", record=False)
+    sim = Simulator(plant, DT, X_REST, substeps=2)
+    for _ in range(400):
+        ctrl.make_step(sim.x.copy(), [1.0, 0.0])
+        sim.make_step(ctrl.u)
+    assert abs(plant.output(sim.x)[0] - 1.0) > 5e-3
+
+
+def test_recorded_subproblems_cross_validate(plant):
+    ctrl = NMPCController(plant, _settings(N=15), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+                          x0=X_REST, u0=U_REST)
+    run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 6)
+    problems = ctrl.solved_problems()
+    assert len(problems) == 6 and ctrl.last_problem is problems[-1]
+    res = run_crossval(problems, ["hildreth", "qpsolvers:quadprog", "osqp"],
+                       reference="qpsolvers:daqp")
+    for s in res.summaries:
+        assert s.agree == 6, s
+
+
+def test_rti_phases_are_timed_and_limits_hold(plant):
+    ctrl = NMPCController(plant, _settings(), ONBOARD_LIMITS, backend="hildreth", x0=X_REST,
+                          u0=U_REST)
+    sim = tank_simulator()
+    y = sim.measure()
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        ctrl.prepare()
+        assert ctrl.prepared
+        u_prev = ctrl.u
+        u = ctrl.feedback(y, [rng.uniform(0, 3), rng.uniform(-0.3, 0.3)])
+        c = ctrl.constraints
+        assert np.all(u >= c.u_min - 1e-12) and np.all(u <= c.u_max + 1e-12)
+        assert np.all(np.abs(u - u_prev) <= c.du_max + 1e-12)
+        y = sim.make_step(u)
+    rec = ctrl.log[-1]
+    assert rec.prep_time > 0 and rec.feedback_time > 0 and rec.sqp_iterations == 1
+    assert ctrl.counters.qp == 40
+
+
+def test_fallback_shifts_the_plan_then_holds(plant):
+    ctrl = NMPCController(plant, _settings(), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+                          x0=X_REST, u0=U_REST, fallback=FallbackSettings(accept=()))
+    for _ in range(3):
+        u = ctrl.make_step([0.0, 0.0], [1.0, 0.0])
+        np.testing.assert_array_equal(u, U_REST)  # nothing accepted, no plan: hold
+    assert ctrl.counters.hold == 3
+    ok = NMPCController(plant, _settings(), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+                        x0=X_REST, u0=U_REST)
+    ok.make_step([0.0, 0.0], [1.0, 0.0])
+    ok.fallback = FallbackSettings(accept=())
+    ok.make_step([0.0, 0.0], [1.0, 0.0])
+    assert ok.log[-1].source == "shifted_plan"
+
+
+def test_soft_output_constraints_and_state_bounds(plant):
+    soft = SoftOutputConstraints(y_min=[-np.inf, -0.05], y_max=[np.inf, 0.05], penalty=1e3)
+    kw = {"x0": X_REST, "u0": U_REST, "output_constraints": soft,
+          "state_bounds": ([-np.inf, -0.2, -np.inf, -np.inf, -np.inf, -np.inf],
+                           [np.inf, 0.2, np.inf, np.inf, np.inf, np.inf])}
+    ctrl = NMPCController(plant, _settings(N=15), ONBOARD_LIMITS, backend="qpsolvers:daqp", **kw)
+    res = run_closed_loop(ctrl, tank_simulator(), [2.0, 0.0], 30)
+    assert set(res.sources) == {"qp"} and res.limit_violations() == 0
+    x = np.array([0.5, 0.15, 0.12, 0.0, 3.0, 0.7])
+    sols = {}
+    for name, solver, form, backend in (
+        ("sqp_condensed", "sqp", "condensed", "qpsolvers:daqp"),
+        ("sqp_sparse", "sqp", "sparse", "qpsolvers:piqp"),
+        ("ipopt", "ipopt", "condensed", "hildreth"),
+    ):
+        c = NMPCController(plant, _settings(N=15, solver=solver, formulation=form, tol=1e-10,
+                                            max_iter=50),
+                           ONBOARD_LIMITS, backend=backend, estimator="state", **kw)
+        sols[name] = c.solve_ocp(x, [2.0, 0.0], U_REST)
+    for name in ("sqp_sparse", "ipopt"):
+        np.testing.assert_allclose(sols[name][1], sols["sqp_condensed"][1], atol=1e-5)
+    Z = sols["sqp_condensed"][0]
+    assert Z[1:, 1].max() <= 0.2 + 1e-7  # the hard heave-velocity bound holds
+    assert Z[2:, 2].max() > 0.05  # the soft pitch limit is exceeded early (ε > 0) ...
+
+
+def test_typed_errors(plant):
+    with pytest.raises(ValidationError, match="Nc"):
+        NMPCSettings(N=5, dt=0.1, Nc=6)
+    with pytest.raises(ValidationError, match="shooting_dt"):
+        NMPCSettings(N=5, dt=0.1, shooting_dt=0.25)
+    with pytest.raises(ValidationError, match="solver"):
+        NMPCSettings(N=5, dt=0.1, solver="newton")
+    with pytest.raises(ValidationError, match="output_weight"):
+        NMPCSettings(N=5, dt=0.1, output_weight=-1.0)
+    with pytest.raises(ValidationError, match="model"):
+        NMPCController("not a model", _settings(), x0=X_REST)
+    with pytest.raises(DimensionError):
+        NMPCController(plant, _settings(), x0=np.zeros(3))
+    with pytest.raises(ValidationError, match="estimator"):
+        NMPCController(plant, _settings(), x0=X_REST, estimator="magic")
+    ctrl = NMPCController(plant, _settings(), ONBOARD_LIMITS, x0=X_REST, u0=U_REST)
+    with pytest.raises(DimensionError, match="y"):
+        ctrl.make_step([0.0], [1.0, 0.0])
+    u = ctrl.make_step([np.nan, 0.0], [1.0, 0.0])  # a NaN measurement: skipped, flagged
+    assert ctrl.counters.invalid_measurement == 1 and np.all(u >= 0.7)
+    strict = NMPCController(plant, _settings(), ONBOARD_LIMITS, x0=X_REST, u0=U_REST,
+                            fallback=FallbackSettings(on_invalid_input="raise"))
+    with pytest.raises(ValidationError, match="NaN"):
+        strict.make_step([0.0, 0.0], [np.nan, 0.0])
+
+
+def test_coarse_shooting_grid_and_input_limits(plant):
+    ctrl = NMPCController(plant, _settings(N=10, shooting_dt=0.3, substeps=2),
+                          InputConstraints(u_min=0.7, u_max=10.0, du_min=-2.0, du_max=2.0),
+                          backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
+    res = run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 150)
+    assert res.limit_violations() == 0
+    assert res.y_true[-1, 0] > 0.3  # on its way down to 1 m
