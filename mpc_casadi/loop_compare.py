@@ -105,7 +105,14 @@ class LoopCompareResult:
 
 
 def recorded_problems(ctrl: MPCController, run: ClosedLoopResult) -> list[QPProblem]:
-    """The QP of every step of a recorded run (from the logged estimates and inputs)."""
+    """The QP of every step of a recorded run (from the logged estimates and inputs).
+
+    A controller that keeps the QPs it solved (a ``solved_problems()`` method, e.g. the NMPC,
+    whose matrices change every step) is asked for them instead.
+    """
+    hook = getattr(ctrl, "solved_problems", None)
+    if callable(hook):
+        return list(hook())
     f = ctrl.formulation
     u_prev = np.vstack([ctrl.initial_input, run.u[:-1]])
     return [f.problem(rec.x_hat, run.r[k], u_prev[k]) for k, rec in enumerate(ctrl.log)]
@@ -117,6 +124,31 @@ def _vectors(prob: QPProblem) -> dict[str, np.ndarray]:
     }
 
 
+def _same_matrices(a: QPProblem, b: QPProblem) -> bool:
+    """Whether two QPs share their matrices (then a backend is updated, not rebuilt)."""
+    for key in ("P", "G", "A", "lb", "ub"):
+        x, y = getattr(a, key), getattr(b, key)
+        if x is y:
+            continue
+        if key in ("lb", "ub"):
+            if (x is None) != (y is None):
+                return False
+            continue
+        if x is None or y is None or x.shape != y.shape or not np.array_equal(x, y):
+            return False
+    return True
+
+
+def _load(backend: Any, name: str, settings: Any, prob: QPProblem) -> Any:
+    """``backend`` updated with the vectors of ``prob``, or a new one when its matrices differ."""
+    from mpc_casadi.solvers import make_backend
+
+    if backend is None or not _same_matrices(backend.problem, prob):
+        return make_backend(name, prob, settings)
+    backend.update(**_vectors(prob))
+    return backend
+
+
 def _scaled_error(x: np.ndarray, ref: np.ndarray) -> float:
     if not np.all(np.isfinite(x)):
         return float("inf")
@@ -126,12 +158,10 @@ def _scaled_error(x: np.ndarray, ref: np.ndarray) -> float:
 def _replay(
     spec: BackendSpec, problems: list[QPProblem], refs: list[np.ndarray], ref_obj: list[float]
 ) -> dict[str, Any]:
-    from mpc_casadi.solvers import make_backend
-
-    backend = make_backend(spec.name, problems[0], spec.settings)
+    backend = None
     xerr, viol, gaps, times, iters, statuses = [], [], [], [], [], {}
     for prob, x_ref, f_ref in zip(problems, refs, ref_obj, strict=True):
-        backend.update(**_vectors(prob))
+        backend = _load(backend, spec.name, spec.settings, prob)
         t0 = time.perf_counter()
         sol = backend.solve()
         times.append(time.perf_counter() - t0)
@@ -192,11 +222,9 @@ def compare_closed_loop(
     )
     problems = recorded_problems(ref_ctrl, ref_run)
     refs, ref_obj = [], []
-    from mpc_casadi.solvers import make_backend
-
-    ref_backend = make_backend(ref_name, problems[0])
+    ref_backend = None
     for prob in problems:
-        ref_backend.update(**_vectors(prob))
+        ref_backend = _load(ref_backend, ref_name, None, prob)
         sol = ref_backend.solve()
         refs.append(sol.x.copy())
         ref_obj.append(sol.objective)

@@ -268,3 +268,18 @@ def test_coarse_shooting_grid_and_input_limits(plant):
     res = run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 150)
     assert res.limit_violations() == 0
     assert res.y_true[-1, 0] > 0.3  # on its way down to 1 m
+
+
+def test_loop_compare_runs_nonlinear_controllers(plant):
+    from mpc_casadi.loop_compare import Scenario, compare_closed_loop
+
+    def make(spec):
+        return NMPCController(plant, _settings(N=10, Nc=3), ONBOARD_LIMITS, backend=spec.name,
+                              backend_settings=spec.settings, x0=X_REST, u0=U_REST)
+
+    scen = Scenario("nmpc", make, tank_simulator, [1.0, 0.0], 8)
+    res = compare_closed_loop(scen, ["hildreth", "qpsolvers:daqp"], reference="qpsolvers:quadprog")
+    for row in res.rows:
+        assert not row.error, row.error
+        assert row.replay_agree == row.replay_steps == 8
+        assert row.loop_limit_violations == 0 and row.loop_max_du_diff < 1e-6
