@@ -131,9 +131,10 @@ def test_ekf_converges_on_the_nonlinear_model_with_noise(plant):
 def test_offset_free_under_a_buoyancy_error():
     """The controller's model has the nominal buoyancy; the plant has lost 1 N: zero offset.
 
-    An input disturbance (the output kind is not detectable on the depth integrator).
+    The default estimator picks an input disturbance (the output kind is not detectable on the
+    depth integrator).
     """
-    kind = "input"
+    kind = None
     model = delphin2_model()
     plant = delphin2_model(Delphin2Parameters(B=-4.0))
     ctrl = NMPCController(model, _settings(N=20, Nc=4, output_weight=[300.0, 300.0]),
@@ -141,6 +142,7 @@ def test_offset_free_under_a_buoyancy_error():
                           estimator=kind)
     sim = Simulator(plant, DT, X_REST, substeps=2)
     r = np.array([1.0, 0.0])
+    assert ctrl.estimator.kind == "input"
     res = run_closed_loop(ctrl, sim, r, 700)
     final = res.y_true[-20:]
     assert np.abs(final - r).max() < 1e-3, np.abs(final - r).max()
@@ -283,3 +285,15 @@ def test_loop_compare_runs_nonlinear_controllers(plant):
         assert not row.error, row.error
         assert row.replay_agree == row.replay_steps == 8
         assert row.loop_limit_violations == 0 and row.loop_max_du_diff < 1e-6
+
+
+def test_default_disturbance_kind_is_output_when_detectable():
+    from mpc_casadi import LinearModel
+    from mpc_casadi.nmpc import DiscreteModel
+    from mpc_casadi.nmpc.estimator import offset_free_kinds
+
+    stable = LinearModel(np.array([[0.9, 0.1], [0.0, 0.8]]), np.eye(2), np.eye(2), DT)
+    model = DiscreteModel.from_linear(stable)
+    assert offset_free_kinds(model, DT, np.zeros(2), np.zeros(2)) == ["output", "input"]
+    ctrl = NMPCController(model, _settings(N=5, Nc=2), x0=np.zeros(2))
+    assert ctrl.estimator.kind == "output"

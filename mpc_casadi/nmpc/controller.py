@@ -78,9 +78,10 @@ class NMPCController:
         Initial input, inside the amplitude limits (default: the point of [u_min, u_max]
         nearest 0).
     estimator
-        None or ``"output"`` (output-disturbance EKF, offset-free), ``"input"``
-        (input-disturbance EKF), ``"state"`` (the measurement is the full state), or a
-        :class:`DisturbanceEKF` / :class:`StateFeedback` instance.
+        None (an output-disturbance EKF, or an input-disturbance one when the output kind is
+        not detectable, e.g. an integrating output: always offset-free), ``"output"``,
+        ``"input"`` (EKFs with that disturbance model), ``"state"`` (the measurement is the
+        full state), or a :class:`DisturbanceEKF` / :class:`StateFeedback` instance.
     state_bounds
         Hard state bounds ``(x_min, x_max)`` on the predicted states (±inf: none).
     output_constraints
@@ -127,6 +128,7 @@ class NMPCController:
         self.model = model
         self.settings = settings
         nu = model.nu
+        self._nx, self._nu, self._ny = model.nx, model.nu, model.ny
         if constraints is not None and not isinstance(constraints, InputConstraints):
             raise ValidationError(
                 f"constraints must be InputConstraints, got {type(constraints).__name__}"
@@ -145,8 +147,10 @@ class NMPCController:
         self._x0 = x0
         m = settings.steps_per_interval
         est_sub = max(1, -(-settings.substeps // m))
+        c = self.constraints
+        self._u0 = np.clip(np.zeros(nu), c.u_min, c.u_max) if u0 is None else c.check_input(u0)
         self.estimator: DisturbanceEKF | StateFeedback = make_estimator(
-            estimator, model, settings.dt, x0, est_sub, settings.integrator
+            estimator, model, settings.dt, x0, est_sub, settings.integrator, self._u0
         )
         self.ocp = MultipleShootingOCP(
             self.estimator.dynamics, settings, self.constraints,
@@ -164,8 +168,6 @@ class NMPCController:
         self._r_min = _per_signal(fb.setpoint_min, "setpoint_min", model.ny)
         self._r_max = _per_signal(fb.setpoint_max, "setpoint_max", model.ny)
         self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
-        c = self.constraints
-        self._u0 = np.clip(np.zeros(nu), c.u_min, c.u_max) if u0 is None else c.check_input(u0)
         if isinstance(record, bool):
             self._log_size = DEFAULT_LOG_SIZE if record else 0
         else:
@@ -177,12 +179,12 @@ class NMPCController:
     @property
     def nu(self) -> int:
         """Number of inputs."""
-        return self.model.nu
+        return self._nu
 
     @property
     def ny(self) -> int:
         """Number of outputs (set-point length)."""
-        return self.model.ny
+        return self._ny
 
     @property
     def u(self) -> np.ndarray:
@@ -196,7 +198,7 @@ class NMPCController:
 
     @property
     def x_hat(self) -> np.ndarray:
-        """Current state estimate (after the last step: the prediction for the next one)."""
+        """The state estimate used by the last step (the prediction after :meth:`prepare`)."""
         return self.estimator.x_hat
 
     @property
@@ -238,7 +240,7 @@ class NMPCController:
         self._problems: list[QPProblem] = []
         self._gated: list[np.ndarray] = []
         self._r_last: np.ndarray | None = None
-        self._nlp_warm: dict[str, np.ndarray] | None = None
+        self._pending: np.ndarray | None = None
         self.last_error = ""
         self.log: list[NMPCStepRecord] = []
         self.counters = StepCounters()
@@ -258,7 +260,13 @@ class NMPCController:
         backend, so that :meth:`feedback` only evaluates vectors and solves.
         """
         t0 = time.perf_counter()
+        if self._pending is not None:  # the time update of the last step, then the shift
+            self.estimator.predict(self._pending)
+            self._pending = None
+            self._shift_guess()
         self._Z[0] = self.estimator.z_hat
+        if self._gate is not None:
+            self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         built: Any = None
         if self.settings.solver != "ipopt":
             try:
@@ -374,8 +382,7 @@ class NMPCController:
         du_plan = target - u_prev
         u = self.constraints.clamp(u_prev, du_plan)
         self._u = u
-        self.estimator.predict(u)
-        self._shift_guess()
+        self._pending = u  # predict and shift in the next preparation phase
         c = self.counters
         setattr(c, source, getattr(c, source) + 1)
         c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
@@ -384,12 +391,12 @@ class NMPCController:
             self.log.append(
                 NMPCStepRecord(
                     u=u.copy(), du_applied=u - u_prev, du_solver=du_plan[:nu].copy(),
-                    x_hat=z[: self.model.nx].copy(), status=status,
+                    x_hat=z[: self._nx].copy(), status=status,
                     iterations=int(info["iterations"]), source=source,
                     solve_time=float(info["solve_time"]), step_time=fb_time,
                     primal_residual=float(info["residual"]), measurement_ok=y_ok,
                     setpoint_ok=r_ok, prep_time=float(prep_time), feedback_time=fb_time,
-                    sqp_iterations=int(info["qps"]), d_hat=z[self.model.nx :].copy(),
+                    sqp_iterations=int(info["qps"]), d_hat=z[self._nx :].copy(),
                     converged=bool(info["converged"]), step_norm=float(info["step_norm"]),
                 )
             )

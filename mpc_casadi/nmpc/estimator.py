@@ -125,6 +125,7 @@ class DisturbanceEKF:
         x = self._x0 if x0 is None else as_vector(x0, "x0", dyn.nx)
         d = self._d0 if d0 is None else as_vector(d0, "d0", dyn.nd)
         self._z = np.concatenate([x, d])
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
         self._P = self.P0.copy()
 
     def reinitialize(self, y: np.ndarray) -> None:
@@ -132,19 +133,26 @@ class DisturbanceEKF:
         self._P = self.P0.copy()
         self.correct(y)
 
+    def _output(self) -> tuple[np.ndarray, np.ndarray]:
+        """h(ẑ) and its Jacobian, evaluated once per estimate (the preparation phase may)."""
+        if self._cache is None:
+            yh, C = self._out(self._z)
+            self._cache = (np.asarray(yh).reshape(-1), np.asarray(C))
+        return self._cache
+
     def predicted_output(self) -> np.ndarray:
         """The output expected now, h(ẑ)."""
-        return np.asarray(self._out(self._z)[0]).reshape(-1)
+        return self._output()[0].copy()
 
     def correct(self, y: np.ndarray | None) -> np.ndarray:
         """Measurement update with ``y`` (validated, length ny; None: no measurement)."""
         if y is not None:
-            yh, C = self._out(self._z)
-            C = np.asarray(C)
+            yh, C = self._output()
             PCt = self._P @ C.T
             S = C @ PCt + self.R
             K = np.linalg.solve(S, PCt.T).T
-            self._z = self._z + K @ (y - np.asarray(yh).reshape(-1))
+            self._z = self._z + K @ (y - yh)
+            self._cache = None
             IKC = self._eye - K @ C
             P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
             self._P = 0.5 * (P + P.T)
@@ -155,6 +163,7 @@ class DisturbanceEKF:
         zf, A, _ = self._step(self._z, u)
         A = np.asarray(A)
         self._z = np.asarray(zf).reshape(-1)
+        self._cache = None
         P = A @ self._P @ A.T + self.Q
         self._P = 0.5 * (P + P.T)
         return self._z.copy()
@@ -223,14 +232,45 @@ class StateFeedback:
         return self._z.copy()
 
 
+def offset_free_kinds(
+    model: Model | DiscreteModel, dt: float, x0: np.ndarray, u0: np.ndarray, *,
+    substeps: int = 1, integrator: str = "rk4",
+) -> list[str]:
+    """Disturbance kinds whose augmented model is detectable at ``(x0, u0)``.
+
+    The constant disturbance mode (eigenvalue 1) must be observable: ``rank [A_z − I; C_z] =
+    nz`` for the one-period Jacobians of the augmented model. An output disturbance fails this
+    on a plant with an integrating output (Delphin2's depth): a force error then makes a ramp,
+    not an offset, and only an input disturbance can explain it.
+    """
+    kinds = []
+    for kind in ("output", "input"):
+        dyn = AugmentedDynamics(model, kind)
+        jac = with_jacobians(dyn.step_function(dt, substeps, integrator))
+        z0 = np.concatenate([x0, np.zeros(dyn.nd)])
+        A = np.asarray(jac(z0, u0)[1])
+        C = np.asarray(dyn.output_jac(z0)[1])
+        M = np.vstack([A - np.eye(dyn.nz), C])
+        if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, float(np.abs(M).max()))) == dyn.nz:
+            kinds.append(kind)
+    return kinds
+
+
 def make_estimator(
     spec: Any, model: Model | DiscreteModel, dt: float, x0: np.ndarray, substeps: int,
-    integrator: str,
+    integrator: str, u0: np.ndarray | None = None,
 ) -> DisturbanceEKF | StateFeedback:
-    """The controller's estimator from a spec: None (output-disturbance EKF), a kind, or one."""
-    if spec is None or spec == "output" or spec == "input":
-        return DisturbanceEKF(model, dt, spec or "output", x0=x0, substeps=substeps,
-                              integrator=integrator)
+    """The controller's estimator from a spec, a kind, or an instance.
+
+    None: an output-disturbance EKF, or an input-disturbance one when only that is detectable
+    (:func:`offset_free_kinds`), so that the controller is offset-free.
+    """
+    if spec is None:
+        u = np.zeros(model.nu) if u0 is None else u0
+        kinds = offset_free_kinds(model, dt, x0, u, substeps=substeps, integrator=integrator)
+        spec = kinds[0] if kinds else "output"
+    if spec == "output" or spec == "input":
+        return DisturbanceEKF(model, dt, spec, x0=x0, substeps=substeps, integrator=integrator)
     if spec == "state":
         return StateFeedback(model, dt, x0, substeps=substeps, integrator=integrator)
     if isinstance(spec, (DisturbanceEKF, StateFeedback)):
@@ -246,4 +286,4 @@ def make_estimator(
     )
 
 
-__all__ = ["DisturbanceEKF", "StateFeedback", "make_estimator"]
+__all__ = ["DisturbanceEKF", "StateFeedback", "make_estimator", "offset_free_kinds"]
