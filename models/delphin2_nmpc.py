@@ -30,6 +30,7 @@ from .delphin2_parameters import Delphin2Parameters
 
 __all__ = [
     "CONTROLLER_KINDS",
+    "NMPC_ESTIMATORS",
     "NMPC_FIG2",
     "NMPC_SOLVERS",
     "ControllerSpec",
@@ -51,6 +52,9 @@ CONTROLLER_KINDS: tuple[str, ...] = ("linear", "nmpc")
 
 NMPC_SOLVERS: tuple[str, ...] = ("rti", "sqp", "ipopt")
 """Allowed values of :attr:`ControllerSpec.solver` for the NMPC."""
+
+NMPC_ESTIMATORS: tuple[str, ...] = ("input", "output")
+"""Allowed values of :attr:`ControllerSpec.estimator`: where the EKF's constant disturbance acts."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,12 @@ class ControllerSpec:
     shooting_dt
         NMPC only: length of a shooting interval [s], a multiple of 0.1 s (None: 0.1 s). A
         coarser grid stretches the horizon to ``Np·shooting_dt`` at the same problem size.
+    estimator
+        NMPC only: ``"input"`` (EKF with a constant input-disturbance force on each thruster, the
+        default here) or ``"output"`` (the NMPC's generic output-disturbance EKF). Depth
+        integrates the heave force, so a buoyancy error is a ramp at the output: only the input
+        disturbance removes its offset (measured in experiment 3 of
+        ``experiments/nmpc_delphin2``: 0.64 m offset with ``"output"`` at −50 % buoyancy).
 
     """
 
@@ -95,6 +105,7 @@ class ControllerSpec:
     backend: str | None = None
     max_iter: int = 20
     shooting_dt: float | None = None
+    estimator: str = "input"
 
     def __post_init__(self) -> None:
         one_of(self.kind, "kind", CONTROLLER_KINDS)
@@ -108,6 +119,7 @@ class ControllerSpec:
             raise ValidationError("the linear MPC needs an explicit Nc, got Nc=None")
         positive_float(self.r, "r")
         positive_int(self.max_iter, "max_iter")
+        one_of(self.estimator, "estimator", NMPC_ESTIMATORS)
         if self.shooting_dt is not None:
             if self.kind == "linear":
                 raise ValidationError("shooting_dt applies to the NMPC only")
@@ -134,7 +146,8 @@ class ControllerSpec:
             return f"linear Np={self.Np} r={self.r:g}{extra}{moves}"
         moves = "" if self.constrained_moves is None else f" limits on {self.constrained_moves}"
         grid = "" if self.shooting_dt is None else f" grid {self.shooting_dt:g} s"
-        return f"NMPC-{self.solver.upper()} Np={self.Np} r={self.r:g}{grid}{moves}"
+        est = "" if self.estimator == "input" else f" {self.estimator}-disturbance EKF"
+        return f"NMPC-{self.solver.upper()} Np={self.Np} r={self.r:g}{grid}{moves}{est}"
 
     def linear_tuning(self) -> Delphin2Tuning:
         """The :class:`Delphin2Tuning` of a linear spec."""
@@ -175,6 +188,9 @@ def delphin2_nmpc(
 ) -> Any:
     """Build the Delphin2 NMPC: full nonlinear model, Q = I on (Z, θ), R̄ = r·I on the moves.
 
+    Offset-free through an EKF of the model with a constant disturbance (``spec.estimator``,
+    default: a force on each thruster).
+
     Parameters
     ----------
     spec
@@ -188,7 +204,7 @@ def delphin2_nmpc(
     x0
         Initial state guess (default: at rest on the surface with the actual thrust at ``u0``).
     **kwargs
-        Passed on to :class:`mpc_casadi.nmpc.NMPCController` (e.g. ``estimator``, ``record``).
+        Passed on to :class:`mpc_casadi.nmpc.NMPCController` (e.g. ``record``, ``fallback``).
 
     Returns
     -------
@@ -214,6 +230,7 @@ def delphin2_nmpc(
         max_iter=spec.max_iter,
         constrained_moves=spec.constrained_moves,
     )
+    kwargs.setdefault("estimator", spec.estimator)
     return NMPCController(
         model, settings, constraints=constraints, backend=spec.qp_backend, x0=x0, u0=u0, **kwargs
     )

@@ -35,6 +35,7 @@ from mpc_casadi.models.delphin2_study import StudyConfig, run_case
         {"r": 0.0},
         {"Np": 0},
         {"kind": "linear", "shooting_dt": 0.2},
+        {"estimator": "kalman"},
         {"shooting_dt": -0.1},
     ],
 )
@@ -57,6 +58,7 @@ def test_controller_spec_labels_and_linear_tuning():
     assert coarse.horizon_s == pytest.approx(10.0)
     assert (lin.qp_backend, coarse.qp_backend) == ("hildreth", "proxqp")
     assert ControllerSpec(backend="osqp").qp_backend == "osqp"
+    assert ControllerSpec(estimator="output").label.endswith(" output-disturbance EKF")
 
 
 def test_linear_spec_reproduces_the_study_tank_test():
@@ -179,6 +181,8 @@ def test_delphin2_nmpc_builds_the_spec():
     np.testing.assert_allclose(s.vector("du_weight", 2, "inputs"), [2.0, 2.0])
     np.testing.assert_allclose(s.vector("output_weight", 2, "outputs"), [1.0, 1.0])
     assert ctrl.backend_name == "proxqp"
+    assert ctrl.estimator.kind == "input"  # a thrust bias: offset-free for buoyancy errors
+    assert delphin2_nmpc(ControllerSpec(estimator="output")).estimator.kind == "output"
     np.testing.assert_allclose(ctrl.u, ONBOARD_LIMITS.u_min)
     np.testing.assert_allclose(ctrl.x_hat, [0, 0, 0, 0, 0.7, 0.7])
     np.testing.assert_allclose(ctrl.constraints.du_max, [2.0, 2.0])
@@ -194,3 +198,22 @@ def test_delphin2_nmpc_builds_the_spec():
 def test_delphin2_nmpc_rejects_a_linear_spec():
     with pytest.raises(ValidationError):
         delphin2_nmpc(ControllerSpec("linear", 50, 8, 1.25))
+
+
+def _buoyancy_run(estimator):
+    test = dataclasses.replace(model_error_tests()[1], duration=40.0)  # buoyancy −50 %
+    assert test.name == "buoyancy_-50pct"
+    spec = ControllerSpec("nmpc", 50, 8, 1.25, shooting_dt=0.2, estimator=estimator)
+    return run_tank_test(spec, test)
+
+
+def test_nmpc_preset_is_offset_free_under_a_buoyancy_error():
+    row, res = _buoyancy_run("input")
+    assert abs(float(np.mean(res.y_true[-100:, 0])) - 1.0) < 0.01
+    assert row["limit_violations"] == 0 and row["solved_pct"] == 100.0
+
+
+def test_output_disturbance_ekf_leaves_a_buoyancy_offset():
+    # Depth integrates the force error: an output offset cannot absorb it (measured 0.64 m).
+    _, res = _buoyancy_run("output")
+    assert float(np.mean(res.y_true[-100:, 0])) - 1.0 > 0.3

@@ -2,8 +2,9 @@
 
 Only the optimizer is wrapped (``DoMPCPeer.solve(x, u_prev, r, d)``): the state and output
 disturbance estimate come from the toolkit's controller, so both solve the same problem at the
-same point. The problem: discrete model x⁺ = RK4(f, x, u) with ``substeps`` RK4 steps per
-``dt`` (the same CasADi ``rhs``), cost Σ_{k=1..N} q‖g(x_k) + d − r‖² + Σ_{k=0..N−1} ρ‖Δu_k‖²,
+same point. The problem: discrete model x⁺ = RK4(f, x, u + d) with ``substeps`` RK4 steps per
+``dt`` (the same CasADi ``rhs``; an output disturbance instead: x⁺ = RK4(f, x, u), y = g(x) + d),
+cost Σ_{k=1..N} q‖y_k − r‖² + Σ_{k=0..N−1} ρ‖Δu_k‖²,
 u_min ≤ u_k ≤ u_max and du_min ≤ Δu_k ≤ du_max on every move (Δu via an extra state holding the
 previous input), every move free (do-mpc has no control horizon).
 """
@@ -25,7 +26,7 @@ SETTINGS = (
     "discrete model x⁺ = RK4(f, x, u) (1 step per 0.1 s, the NMPC's own discretisation) plus a "
     "previous-input state for the rate limits; IPOPT via CasADi nlpsol (do-mpc defaults: "
     "tol 1e-8, MUMPS), print_level 0, store_full_solution False; warm start: do-mpc's own "
-    "(previous solution as the initial guess); estimator: the NMPC's output-disturbance EKF; "
+    "(previous solution as the initial guess); estimator: the NMPC's input-disturbance EKF; "
     "timed: mpc.make_step only"
 )
 
@@ -77,6 +78,9 @@ class DoMPCPeer:
         q and ρ of the cost (scalars).
     constraints
         :class:`mpc_casadi.constraints.InputConstraints` (amplitude and rate, every move).
+    disturbance
+        ``"input"`` (d added to u in the model) or ``"output"`` (d added to g(x)), as the
+        estimator that supplies d.
     ipopt_options
         Extra IPOPT options (``"ipopt.xxx"`` keys).
 
@@ -92,6 +96,7 @@ class DoMPCPeer:
         output_weight: float = 1.0,
         du_weight: float = 1.0,
         constraints: Any,
+        disturbance: str = "input",
         ipopt_options: dict[str, Any] | None = None,
     ) -> None:
         do_mpc = _import_quietly()
@@ -102,14 +107,18 @@ class DoMPCPeer:
         x = m.set_variable("_x", "x", shape=(nx, 1))
         up = m.set_variable("_x", "u_prev", shape=(nu, 1))
         u = m.set_variable("_u", "u", shape=(nu, 1))
+        if disturbance not in ("input", "output"):
+            raise ValueError(f"disturbance must be 'input' or 'output', got {disturbance!r}")
+        nd = nu if disturbance == "input" else ny
         r = m.set_variable("_tvp", "r", shape=(ny, 1))
-        d = m.set_variable("_tvp", "d", shape=(ny, 1))
-        m.set_rhs("x", F(x, u))
+        d = m.set_variable("_tvp", "d", shape=(nd, 1))
+        m.set_rhs("x", F(x, u + d) if disturbance == "input" else F(x, u))
         m.set_rhs("u_prev", u)
         del r, d
         m.setup()
         # After setup, expressions must use the model's own (rebuilt) symbol structures.
-        err = g(m.x["x"]) + m.tvp["d"] - m.tvp["r"]
+        y = g(m.x["x"]) + (m.tvp["d"] if disturbance == "output" else 0)
+        err = y - m.tvp["r"]
         u, up = m.u["u"], m.x["u_prev"]
         mpc = do_mpc.controller.MPC(m)
         opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
@@ -129,7 +138,7 @@ class DoMPCPeer:
         mpc.set_nl_cons("du_min", up - u, ub=-np.asarray(c.du_min, dtype=float))
         self._tvp = mpc.get_tvp_template()
         self._r = np.zeros(ny)
-        self._d = np.zeros(ny)
+        self._d = np.zeros(nd)
         self._N = int(N)
 
         def tvp_fun(_t: float) -> Any:

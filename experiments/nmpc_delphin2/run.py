@@ -83,6 +83,7 @@ def experiment_model_errors(out: Path, quick: bool, lines: list[str]) -> list[di
     specs = [
         ControllerSpec("linear", 50, 8, 1.25, constrained_moves=1),
         ControllerSpec("nmpc", 50, 8, 1.25, solver="rti", shooting_dt=0.2),
+        ControllerSpec("nmpc", 50, 8, 1.25, solver="rti", shooting_dt=0.2, estimator="output"),
     ]
     if not quick:
         specs += [
@@ -103,7 +104,7 @@ def experiment_model_errors(out: Path, quick: bool, lines: list[str]) -> list[di
 
 # --------------------------------------------------------------------------- experiment 4
 class DoMPCLoop:
-    """do-mpc's optimizer behind the same estimator as the NMPC (an output-disturbance EKF)."""
+    """do-mpc's optimizer behind the same estimator as the NMPC (an input-disturbance EKF)."""
 
     def __init__(self, spec: ControllerSpec, x0: np.ndarray, u0: np.ndarray) -> None:
         from mpc_casadi.models import delphin2_model
@@ -112,9 +113,9 @@ class DoMPCLoop:
         model = delphin2_model(thruster_lag=True)
         self.peer = dompc_peer.DoMPCPeer(
             model, CONTROL_PERIOD, spec.Np, output_weight=1.0, du_weight=spec.r,
-            constraints=ONBOARD_LIMITS,
+            constraints=ONBOARD_LIMITS, disturbance=spec.estimator,
         )
-        self.ekf = DisturbanceEKF(model, CONTROL_PERIOD, "output", x0=x0)
+        self.ekf = DisturbanceEKF(model, CONTROL_PERIOD, spec.estimator, x0=x0)
         self.u = np.asarray(u0, dtype=float).copy()
         self.solve_time = 0.0
 
