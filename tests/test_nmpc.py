@@ -297,3 +297,83 @@ def test_default_disturbance_kind_is_output_when_detectable():
     assert offset_free_kinds(model, DT, np.zeros(2), np.zeros(2)) == ["output", "input"]
     ctrl = NMPCController(model, _settings(N=5, Nc=2), x0=np.zeros(2))
     assert ctrl.estimator.kind == "output"
+
+
+def _nonlinear_subproblems(plant):
+    """One RTI subproblem of Delphin2 (off the trim, limits active) in both forms."""
+    from mpc_casadi.nmpc.transcription import MultipleShootingOCP
+
+    ocp = MultipleShootingOCP(AugmentedDynamics(plant, "input"),
+                              _settings(N=12, Nc=4, output_weight=[500.0, 2000.0]),
+                              ONBOARD_LIMITS)
+    z0 = np.array([0.3, 0.1, 0.2, 0.05, 3.0, 1.0, 0.1, -0.1])
+    U = np.tile([2.0, 3.0], (4, 1))
+    lin = ocp.linearize(ocp.simulate(z0, U) + 0.01, U)  # with defects: a real multiple-shooting QP
+    dz0 = np.full(8, 0.02)
+    r = np.array([1.5, 0.0])
+    return {form: (getattr(ocp, form)(lin, U[0]), dz0, r) for form in ("condensed", "sparse")}
+
+
+@pytest.mark.parametrize("name", __import__("mpc_casadi.solvers", fromlist=["x"])
+                         .available_backends())
+def test_nonlinear_subproblem_same_step_in_both_forms_on_every_backend(plant, name):
+    from conftest import X_TOL, settings_for
+    from test_nmpc_anchor import DU_TOL, _supports_equalities
+
+    from mpc_casadi.quiet import c_stdout_silenced
+    from mpc_casadi.solvers import make_backend
+
+    if name == "casadi:proxqp":
+        pytest.skip("casadi's proxqp plugin stops early on these QPs (see test_nmpc_anchor)")
+    subs = _nonlinear_subproblems(plant)
+    ref_qp, dz0, r = subs["condensed"]
+    ref = make_backend("qpsolvers:quadprog", ref_qp.problem(dz0, r)).solve()
+    assert ref.status.value == "solved"
+    prob = ref_qp.problem(dz0, r)
+    assert int(np.sum(prob.G @ ref.x - prob.h > -1e-9)) >= 2  # limits shape this step
+    dU_ref = ref_qp.step(ref.x, dz0)[0]
+    tol = max(DU_TOL.get(name, 1e-7), X_TOL.get(name, 1e-7)) * (1 + np.abs(dU_ref).max())
+    for form, (qp, _, _) in subs.items():
+        if form == "sparse" and (name == "casadi:highs" or not _supports_equalities(name)):
+            continue  # no sparse form on this backend (see test_nmpc_anchor)
+        with c_stdout_silenced():
+            sol = make_backend(name, qp.problem(dz0, r), settings_for(name)).solve()
+        assert sol.status.has_iterate, (form, sol.status)
+        np.testing.assert_allclose(qp.step(sol.x, dz0)[0], dU_ref, atol=tol, err_msg=form)
+
+
+def test_compiled_functions_give_the_same_run(plant):
+    runs = []
+    for comp in (False, True):
+        ctrl = NMPCController(plant, _settings(N=10, compile=comp), ONBOARD_LIMITS,
+                              backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
+        runs.append(run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 10).u)
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-12)
+
+
+def test_casadi_integrator_matches_rk4(plant):
+    outs = []
+    for integ, sub in (("rk4", 20), ("cvodes", 1)):
+        ctrl = NMPCController(plant, _settings(N=6, Nc=2, integrator=integ, substeps=sub),
+                              ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST, u0=U_REST,
+                              estimator="state")
+        outs.append(ctrl.solve_ocp([0.2, 0.05, 0.1, 0.0, 2.0, 2.0], [1.0, 0.0], [2.0, 2.0])[1])
+    np.testing.assert_allclose(outs[1], outs[0], atol=1e-5)
+
+
+def test_limits_hold_under_random_bad_measurements(plant):
+    """Spikes, NaNs and jumping set-points: the applied input always respects the limits."""
+    rng = np.random.default_rng(4)
+    ctrl = NMPCController(plant, _settings(N=10, Nc=3, output_weight=[1e3, 1e3]),
+                          ONBOARD_LIMITS, backend="hildreth", x0=X_REST, u0=U_REST,
+                          fallback=FallbackSettings(max_innovation=[0.5, 0.3]))
+    c = ctrl.constraints
+    for _ in range(60):
+        y = rng.normal([1.0, 0.0], [2.0, 0.5])
+        if rng.random() < 0.2:
+            y[rng.integers(2)] = np.nan
+        u_prev = ctrl.u
+        u = ctrl.make_step(y, rng.uniform([-1, -1], [4, 1]))
+        assert np.all(u >= c.u_min) and np.all(u <= c.u_max)
+        assert np.all(u - u_prev >= c.du_min - 1e-12) and np.all(u - u_prev <= c.du_max + 1e-12)
+    assert ctrl.counters.invalid_measurement > 5
