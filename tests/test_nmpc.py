@@ -377,3 +377,28 @@ def test_limits_hold_under_random_bad_measurements(plant):
         assert np.all(u >= c.u_min) and np.all(u <= c.u_max)
         assert np.all(u - u_prev >= c.du_min - 1e-12) and np.all(u - u_prev <= c.du_max + 1e-12)
     assert ctrl.counters.invalid_measurement > 5
+
+
+def test_every_cost_term_is_the_same_in_sqp_both_forms_and_ipopt(plant):
+    """State, input and terminal weights: condensed SQP = sparse SQP = IPOPT."""
+    kw = {"N": 8, "Nc": 3, "state_weight": [0, 5.0, 0, 2.0, 0, 0], "input_weight": 0.3,
+          "input_ref": [2.4, 2.6], "terminal_weight": [50.0, 10.0], "tol": 1e-11,
+          "max_iter": 60}
+    ctrls = {
+        "condensed": NMPCController(plant, _settings(solver="sqp", **kw), ONBOARD_LIMITS,
+                                    backend="qpsolvers:daqp", x0=X_REST, estimator="state"),
+        "sparse": NMPCController(plant, _settings(solver="sqp", formulation="sparse", **kw),
+                                 ONBOARD_LIMITS, backend="casadi:qrqp", x0=X_REST,
+                                 estimator="state"),
+        "ipopt": NMPCController(plant, _settings(solver="ipopt", **{**kw, "tol": 1e-12}),
+                                ONBOARD_LIMITS, x0=X_REST, estimator="state"),
+    }
+    for x, u, r in _random_states(4, seed=2):
+        U = {k: c.solve_ocp(x, r, u)[1] for k, c in ctrls.items()}
+        np.testing.assert_allclose(U["sparse"], U["condensed"], atol=1e-6)
+        np.testing.assert_allclose(U["ipopt"], U["condensed"], atol=1e-6)
+    # the weights matter: without them the answer differs
+    plain = NMPCController(plant, _settings(solver="sqp", N=8, Nc=3, tol=1e-11, max_iter=60),
+                           ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST,
+                           estimator="state")
+    assert np.abs(plain.solve_ocp(x, r, u)[1] - U["condensed"]).max() > 1e-3
