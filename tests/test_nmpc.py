@@ -402,3 +402,14 @@ def test_every_cost_term_is_the_same_in_sqp_both_forms_and_ipopt(plant):
                            ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST,
                            estimator="state")
     assert np.abs(plain.solve_ocp(x, r, u)[1] - U["condensed"]).max() > 1e-3
+
+
+def test_compile_falls_back_without_a_compiler(plant, monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(shutil, "which", lambda _name: None)
+    with pytest.warns(RuntimeWarning, match="compiling"):
+        ctrl = NMPCController(plant, _settings(N=5, Nc=2, compile=True), ONBOARD_LIMITS,
+                              backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
+    u = ctrl.make_step([0.0, 0.0], [1.0, 0.0])
+    assert np.all(u >= 0.7) and ctrl.log[-1].source == "qp"
