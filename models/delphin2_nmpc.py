@@ -331,8 +331,8 @@ def pitch_manoeuvre(duration: float = 60.0) -> TankTest:
     """Depth 1 → 3 m with pitch demands +30°, −30°, then 0°, each for a third of the run.
 
     At ±30° the linear model's cos θ ≈ 1 overestimates the vertical thrust by 1/cos 30° − 1 =
-    15 % (1 − cos 30° = 13.4 % of the thrust). A steady hover at more than about ±18° is outside
-    the 0.7–10 N thrust limits, so holding ±30° needs the vehicle to move in heave: the
+    15 % (1 − cos 30° = 13.4 % of the thrust). A steady hover beyond +18.2° / −22.2° needs a
+    thrust below the 0.7 N floor, so ±30° can only be approached while moving in heave: the
     constraints are active by design.
     """
     third = positive_float(duration, "duration") / 3.0
