@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
+from .disturbance import augment_disturbance, disturbance_matrix
 from .errors import DimensionError, ValidationError
 from .formulation import Formulation, build_formulation
 from .linear import LinearModel
@@ -51,6 +52,13 @@ class FallbackSettings:
     set-point is replaced by the last valid one; both are flagged in the step record) or
     ``"raise"`` (a :class:`ValidationError`). A wrong shape always raises
     :class:`DimensionError`.
+
+    ``partial_measurements``: multi-rate sensors. False (the default): a NaN in any output makes
+    the whole measurement invalid. True: NaN in some outputs means "no sample of these outputs
+    this period"; the observer corrects with the available outputs only
+    (:meth:`AugmentedObserver.gain_for`) and the innovation gate is applied to each available
+    output (a partial measurement failing it is skipped; re-acquisition and initialisation
+    need complete measurements). Infinite entries, or NaN in every output, stay invalid.
     """
 
     accept: tuple[str, ...] = ("solved", "solved_inaccurate", "max_iter")
@@ -61,6 +69,7 @@ class FallbackSettings:
     init_samples: int = 1
     setpoint_min: Any = -np.inf
     setpoint_max: Any = np.inf
+    partial_measurements: bool = False
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
@@ -98,6 +107,10 @@ class FallbackSettings:
                 f"max_primal_residual must be > 0 (inf: any), got {self.max_primal_residual!r}"
             )
         one_of(self.on_invalid_input, "on_invalid_input", INVALID_INPUT_POLICIES)
+        if not isinstance(self.partial_measurements, (bool, np.bool_)):
+            raise ValidationError(
+                f"partial_measurements must be True or False, got {self.partial_measurements!r}"
+            )
 
     @classmethod
     def onboard(cls) -> FallbackSettings:
@@ -165,6 +178,8 @@ class StepCounters:
     hold: int = 0
     invalid_measurement: int = 0
     invalid_setpoint: int = 0
+    invalid_disturbance: int = 0
+    partial_measurement: int = 0
     reacquired: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
 
@@ -200,6 +215,12 @@ class MPCController:
         Keep a :class:`StepRecord` per step in :attr:`log`: ``True`` keeps the last
         :data:`DEFAULT_LOG_SIZE` records (so a long deployment does not grow without bound), an
         integer keeps that many, ``False`` none. :attr:`counters` always count every step.
+    measured_disturbance
+        The plant's measured-disturbance input matrix ``B_d`` (nx × nd, discrete, e.g. from
+        :func:`mpc_casadi.disturbance.split_inputs`): the plant is
+        ``x(k+1) = A x + B u + B_d d``. The measured ``d(k)`` given to :meth:`make_step` is fed
+        forward over the horizon (held constant) and into the observer's time update.
+        None (default): no measured disturbance.
 
     """
 
@@ -216,6 +237,7 @@ class MPCController:
         fallback: FallbackSettings | None = None,
         record: bool | int = True,
         output_constraints: Any = None,
+        measured_disturbance: Any = None,
     ) -> None:
         from .solvers import make_backend
 
@@ -232,9 +254,14 @@ class MPCController:
         )
         self.fallback = fallback or FallbackSettings()
         soft, hard = _split_output_constraints(output_constraints)
+        Bd = None
+        if measured_disturbance is not None:
+            Bd = disturbance_matrix(measured_disturbance, plant)
+        self.measured_disturbance = Bd
         self.formulation: Formulation = build_formulation(
-            plant, settings, self.constraints, soft, hard
+            plant, settings, self.constraints, soft, hard, Bd
         )
+        self._Bda = None if Bd is None else augment_disturbance(plant, Bd)
         aug = self.formulation.augmented
         if observer is None:
             observer = AugmentedObserver.dual_lqr(aug)
@@ -314,6 +341,7 @@ class MPCController:
         self._init_candidates: list[np.ndarray] = []
         self.last_error = ""
         self._r_last: np.ndarray | None = None
+        self._d_last: np.ndarray | None = None
         self.log: list[StepRecord] = []
         self.counters = StepCounters()
 
@@ -349,11 +377,51 @@ class MPCController:
             raise ValidationError("r contains NaN or infinite entries")
         return None, False
 
-    def make_step(self, y: Any, r: Any) -> np.ndarray:
+    def _disturbance_move(self, d: Any) -> np.ndarray | None:
+        """Δd(k) of the measured disturbance (None: no move, or no disturbance configured)."""
+        if self._Bda is None:
+            if d is not None:
+                raise ValidationError(
+                    "d was given but the controller has no measured disturbance; build it "
+                    "with MPCController(..., measured_disturbance=Bd)"
+                )
+            return None
+        if d is None:
+            return None
+        d_arr, ok = self._check_signal(d, "d", self._Bda.shape[1])
+        if not ok:  # "hold": keep the last valid value (no move)
+            self.counters.invalid_disturbance += 1
+            return None
+        last, self._d_last = self._d_last, d_arr.copy()
+        return None if last is None else d_arr - last
+
+    def _check_partial(self, y: Any) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
+        """A measurement in which NaN marks outputs without a sample (``partial_measurements``)."""
+        arr = None if y is None else to_float_array(y, "y").reshape(-1)
+        if arr is None or arr.shape[0] != self.ny:
+            got = None if arr is None else arr.shape
+            raise DimensionError(f"y must be a vector of length {self.ny}, got {got}")
+        missing = np.isnan(arr)
+        if not missing.any() or missing.all() or np.any(np.isinf(arr)):
+            return (*self._check_signal(arr, "y", self.ny), None)
+        mask = ~missing
+        gate = self._gate
+        if self.observer.initialized and gate is not None:
+            innov = arr[mask] - self.observer.predicted_output()[mask]
+            if not np.all(np.abs(innov) <= gate[mask]):
+                return None, False, None
+        self.counters.partial_measurement += 1
+        return arr, True, mask
+
+    def make_step(self, y: Any, r: Any, d: Any = None) -> np.ndarray:
         """One control step: measured outputs ``y`` and set-point ``r`` in, applied input out.
 
         ``r`` is a constant set-point (length ny) or a preview of the reference over the
         prediction horizon, shape (Np, ny): row i is the set-point for y(k+i+1).
+        ``d`` is the measured disturbance d(k) (length nd; only with ``measured_disturbance``):
+        its move since the last step is fed forward; None, or a NaN with the ``"hold"`` policy,
+        means no move. With ``FallbackSettings(partial_measurements=True)`` a NaN in some
+        outputs of ``y`` means that those outputs have no sample this period.
 
         Returns
         -------
@@ -362,9 +430,14 @@ class MPCController:
 
         """
         t0 = time.perf_counter()
-        y_arr, y_ok = self._check_signal(y, "y", self.ny)
+        mask = None
+        if self.fallback.partial_measurements:
+            y_arr, y_ok, mask = self._check_partial(y)
+        else:
+            y_arr, y_ok = self._check_signal(y, "y", self.ny)
         r_arr, r_ok = self._check_setpoint(r)
-        if y_ok and not self._plausible(y_arr):
+        dd = self._disturbance_move(d)
+        if y_ok and mask is None and not self._plausible(y_arr):
             y_arr, y_ok = None, False
         if not y_ok:
             self.counters.invalid_measurement += 1
@@ -373,7 +446,9 @@ class MPCController:
             r_arr = self._r_last
         elif self._clip_setpoint:
             r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
-        x_hat = self.observer.make_step(y_arr)
+        x_hat = self.observer.make_step(y_arr) if mask is None else (
+            self.observer.make_step(y_arr, mask)
+        )
         u_prev = self._u
         nu = self.nu
         sol: QPSolution | None = None
@@ -382,7 +457,7 @@ class MPCController:
             # never solve on an estimate that no valid measurement has ever informed
             self._r_last = r_arr.copy()
             try:
-                self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
+                self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev, dd))
                 sol = self.backend.solve()
                 status = sol.status
             except Exception as exc:  # a failing backend must not stop the loop: fall back
@@ -391,7 +466,7 @@ class MPCController:
         du_plan, source = self._choose(sol)
         u = self.constraints.clamp(u_prev, du_plan[:nu])
         du_applied = u - u_prev
-        self.observer.predict(du_applied)
+        self.observer.predict(du_applied, None if dd is None else self._Bda @ dd)
         self._u = u
         c = self.counters
         setattr(c, source, getattr(c, source) + 1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,12 +18,18 @@ from .constraints import (
     check_dimensions,
     condense_input_constraints,
 )
+from .disturbance import augment_disturbance
 from .errors import DimensionError, ValidationError
 from .linear import LinearModel
 from .prediction import prediction_matrices
 from .qp import QPProblem
 from .settings import MPCSettings
 from .terminal import terminal_weight_matrix
+
+
+def _with_b(model: LinearModel, B: np.ndarray, C: np.ndarray) -> LinearModel:
+    """``model`` with another input matrix and output matrix (for Φ_d-style predictions)."""
+    return LinearModel(model.A, B, C, model.dt)
 
 
 def _reduce_rows(cons: CondensedConstraints) -> CondensedConstraints:
@@ -115,6 +122,9 @@ class CondensedFormulation:
     terminal: np.ndarray | None = None  # terminal weight on the augmented state error
     Rq_preview: np.ndarray | None = None  # q = Fq x − Rq_preview r_stack for a preview r
     hard: OutputConstraints | None = None
+    Bd_aug: np.ndarray | None = None  # measured disturbance: B_da = [B_d; C B_d]
+    Fqd: np.ndarray | None = None  # q += Fqd Δd(k)
+    Gd: np.ndarray | None = None  # h += Gd Δd(k) (output rows)
 
     kind = "condensed"
 
@@ -126,6 +136,7 @@ class CondensedFormulation:
         input_constraints: InputConstraints,
         soft: SoftOutputConstraints | None = None,
         hard: OutputConstraints | None = None,
+        disturbance: np.ndarray | None = None,
     ) -> CondensedFormulation:
         """Compute every constant matrix once, for a discrete plant model.
 
@@ -134,11 +145,23 @@ class CondensedFormulation:
         output rows have state-dependent right-hand sides ``Gx x``. θ is ΔU itself, or its
         parameters when ``settings`` blocks the moves or uses Laguerre functions (ΔU = T θ).
         A terminal weight adds ``½ eᵀPe`` on the augmented state error at Np.
+
+        ``disturbance`` is the plant's measured-disturbance matrix ``B_d`` (nx × nd): the
+        measured move Δd(k) is fed forward over the horizon with d held constant afterwards
+        (Δd(k+i) = 0, i ≥ 1), so ``Y = F x + Φ ΔU + Φ_d Δd(k)`` with ``Φ_d`` stacking
+        ``C A^i B_da``; it enters ``q`` through ``Fqd`` and the output rows through ``Gd``.
         """
         check_dimensions(input_constraints, plant.nu)
         aug = augment(plant)
         Np, Nc, ny, nu = settings.Np, settings.Nc, plant.ny, plant.nu
         F, Phi = prediction_matrices(aug, Np, Nc)
+        nx = aug.nx
+        Bda = None if disturbance is None else augment_disturbance(plant, disturbance)
+        # Fe = [F, Φ_d]: the measured Δd(k) acts like extra state columns of every term
+        Fe = F
+        if Bda is not None:
+            Fe = np.hstack([F, prediction_matrices(_with_b(aug, Bda, aug.C), Np, 1)[1]])
+        nxe = Fe.shape[1]
         qy = settings.output_weights(ny)
         ru = settings.input_weights(nu)
         Qbar = np.tile(qy, Np)
@@ -149,12 +172,15 @@ class CondensedFormulation:
             Phi = Phi @ T
         PhiTQ = Phi.T * Qbar
         E = PhiTQ @ Phi + (np.diag(Rbar) if T is None else (T.T * Rbar) @ T)
-        Fq = PhiTQ @ F
+        Fq = PhiTQ @ Fe
         Rpre = PhiTQ.copy()
         if Pt is not None:
             states = LinearModel(aug.A, aug.B, np.eye(aug.nx), aug.dt)
             Fx, Phix = prediction_matrices(states, Np, Nc)
             FxN, PhixN = Fx[-aug.nx :], Phix[-aug.nx :]
+            if Bda is not None:
+                states_d = _with_b(aug, Bda, np.eye(nx))
+                FxN = np.hstack([FxN, prediction_matrices(states_d, Np, 1)[1][-nx:]])
             if T is not None:
                 PhixN = PhixN @ T
             PhNP = PhixN.T @ Pt
@@ -162,7 +188,7 @@ class CondensedFormulation:
             Fq = Fq + PhNP @ FxN
             Rpre[:, -ny:] += PhNP[:, -ny:]  # e_N = x_N − [0; r_N]
         E = 0.5 * (E + E.T)
-        Rq = Fq[:, -ny:].copy()  # = Rpre summed over the horizon: A^i keeps [0; y] fixed
+        Rq = Fq[:, nx - ny : nx].copy()  # = Rpre summed over the horizon: A^i keeps [0; y]
         cons = condense_input_constraints(input_constraints, Nc, settings.n_constrained)
         if T is not None:
             cons = _reduce_rows(
@@ -175,9 +201,9 @@ class CondensedFormulation:
             "hard": hard,
         }
         if hard is not None:
-            cons = _with_output_rows(cons, hard, F, Phi, ny, Np, aug.nx)
+            cons = _with_output_rows(cons, hard, Fe, Phi, ny, Np, nxe)
         if soft is None:
-            return cls(
+            return cls._split_disturbance(
                 plant,
                 aug,
                 settings,
@@ -196,6 +222,7 @@ class CondensedFormulation:
                 np.zeros(0, dtype=int),
                 E,
                 Rq_preview=Rpre,
+                Bd_aug=Bda,
                 **common,
             )
         if soft.ny != ny:
@@ -213,7 +240,7 @@ class CondensedFormulation:
             e = np.zeros(ns)
             e[s_idx] = 1.0
             for i in range(horizon):
-                phi, f = Phi[i * ny + j], F[i * ny + j]
+                phi, f = Phi[i * ny + j], Fe[i * ny + j]
                 if np.isfinite(soft.y_max[j]):
                     rows.append(np.concatenate([phi, -e]))
                     g0.append(soft.y_max[j])
@@ -226,10 +253,10 @@ class CondensedFormulation:
                     labels.append(f"y{j}[{i + 1}] >= y_min - eps{j}")
             rows.append(np.concatenate([np.zeros(n_du), -e]))
             g0.append(0.0)
-            Gx.append(np.zeros(aug.nx))
+            Gx.append(np.zeros(nxe))
             labels.append(f"eps{j} >= 0")
         m_in = cons.M.shape[0]
-        Gx_in = np.zeros((m_in, aug.nx)) if cons.Gx is None else cons.Gx
+        Gx_in = np.zeros((m_in, nxe)) if cons.Gx is None else cons.Gx
         full = CondensedConstraints(
             M=np.vstack([M_in, np.array(rows)]),
             gamma0=np.concatenate([cons.gamma0, g0]),
@@ -238,12 +265,12 @@ class CondensedFormulation:
             Gx=np.vstack([Gx_in, np.array(Gx)]),
         )
         E_full = scipy.linalg.block_diag(E, soft.quadratic * np.eye(ns))
-        Fq_full = np.vstack([Fq, np.zeros((ns, aug.nx))])
+        Fq_full = np.vstack([Fq, np.zeros((ns, nxe))])
         Rq_full = np.vstack([Rq, np.zeros((ns, ny))])
         Rpre_full = np.vstack([Rpre, np.zeros((ns, Rpre.shape[1]))])
         q0 = np.concatenate([np.zeros(n_du), soft.penalty[outs]])
         soft_rows = np.arange(m_in, m_in + len(rows))
-        return cls(
+        return cls._split_disturbance(
             plant,
             aug,
             settings,
@@ -262,7 +289,24 @@ class CondensedFormulation:
             soft_rows,
             E,
             Rq_preview=Rpre_full,
+            Bd_aug=Bda,
             **common,
+        )
+
+    @classmethod
+    def _split_disturbance(cls, *args: object, **kwargs: object) -> CondensedFormulation:
+        """Construct, splitting the Δd columns of ``Fq`` and ``Gx`` off into ``Fqd``, ``Gd``."""
+        form = cls(*args, **kwargs)  # type: ignore[arg-type]
+        if form.Bd_aug is None:
+            return form
+        nx = form.augmented.nx
+        cons = form.constraints
+        Gd = None
+        if cons.Gx is not None:
+            Gd = cons.Gx[:, nx:].copy()
+            cons = dataclasses.replace(cons, Gx=cons.Gx[:, :nx].copy())
+        return dataclasses.replace(
+            form, Fq=form.Fq[:, :nx].copy(), Fqd=form.Fq[:, nx:].copy(), constraints=cons, Gd=Gd
         )
 
     @property
@@ -291,11 +335,14 @@ class CondensedFormulation:
             return QPProblem(self.E, np.zeros(self.n_var))
         return QPProblem(self.E, np.zeros(self.n_var), self.constraints.M, np.zeros(m))
 
-    def vectors(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> dict[str, np.ndarray]:
+    def vectors(
+        self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray, dd: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         """The per-step vectors ``q`` (and ``h`` when constrained) for state, set-point, input.
 
         ``r`` is a constant set-point (ny,) or a preview of the reference over the horizon
-        (Np, ny): row i is the set-point for y(k+i+1).
+        (Np, ny): row i is the set-point for y(k+i+1). ``dd`` is the move Δd(k) of the measured
+        disturbance (ignored without one; None: no move).
         """
         if r.ndim == 2:
             q = self.Fq @ x - self.Rq_preview @ r.reshape(-1)
@@ -303,14 +350,20 @@ class CondensedFormulation:
             q = self.Fq @ x - self.Rq @ r
         if self.soft is not None:
             q = q + self.q0
+        feed = dd is not None and self.Fqd is not None
+        if feed:
+            q = q + self.Fqd @ dd
         out = {"q": q}
         if self.constraints.M.shape[0]:
-            out["h"] = self.constraints.gamma(u_prev, x)
+            h = self.constraints.gamma(u_prev, x)
+            out["h"] = h + self.Gd @ dd if feed and self.Gd is not None else h
         return out
 
-    def problem(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> QPProblem:
+    def problem(
+        self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray, dd: np.ndarray | None = None
+    ) -> QPProblem:
         """The full QP for one step (for inspection, export and cross-validation)."""
-        return self.template().with_data(**self.vectors(x, r, u_prev))
+        return self.template().with_data(**self.vectors(x, r, u_prev, dd))
 
     def delta_u(self, solution_x: np.ndarray) -> np.ndarray:
         """The ΔU plan (Nc·nu) contained in a solution vector (T θ when parameterised)."""
@@ -392,6 +445,7 @@ class SparseFormulation:
     qy_preview: np.ndarray | None = None  # maps a preview r_stack (Np·ny) -> linear term
     G_out: np.ndarray | None = None  # hard output rows on the predicted states
     h_out: np.ndarray | None = None
+    Bd0: np.ndarray | None = None  # maps the measured Δd(k) -> b (first block B_da)
 
     kind = "sparse"
 
@@ -402,9 +456,16 @@ class SparseFormulation:
         settings: MPCSettings,
         input_constraints: InputConstraints,
         hard: OutputConstraints | None = None,
+        disturbance: np.ndarray | None = None,
     ) -> SparseFormulation:
-        """Assemble the sparse matrices once (variables ``[θ; x_1 … x_Np]``, ΔU = T θ)."""
-        cond = CondensedFormulation.build(plant, settings, input_constraints)
+        """Assemble the sparse matrices once (variables ``[θ; x_1 … x_Np]``, ΔU = T θ).
+
+        A measured disturbance ``B_d`` enters the first equality only:
+        ``x_1 = A x_0 + B Δu_0 + B_da Δd(k)``.
+        """
+        cond = CondensedFormulation.build(
+            plant, settings, input_constraints, disturbance=disturbance
+        )
         aug = cond.augmented
         n, nu, ny = aug.nx, aug.nu, aug.ny
         Np, Nc = settings.Np, settings.Nc
@@ -463,7 +524,11 @@ class SparseFormulation:
                         h_vals.append(-hard.y_min[j])
             if g_rows:
                 G_out, h_out = np.array(g_rows), np.array(h_vals)
-        return cls(cond, P, Aeq, qy_stack, Bx0, qy_preview, G_out, h_out)
+        Bd0 = None
+        if cond.Bd_aug is not None:
+            Bd0 = np.zeros((Np * n, cond.Bd_aug.shape[1]))
+            Bd0[:n] = cond.Bd_aug
+        return cls(cond, P, Aeq, qy_stack, Bx0, qy_preview, G_out, h_out, Bd0)
 
     @property
     def n_var(self) -> int:
@@ -511,18 +576,28 @@ class SparseFormulation:
             np.vstack([self.Aeq, self._G()])
         )
 
-    def vectors(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> dict[str, np.ndarray]:
-        """Per-step vectors ``q``, ``b`` and ``h`` (``r``: (ny,) or a preview (Np, ny))."""
+    def vectors(
+        self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray, dd: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
+        """Per-step vectors ``q``, ``b`` and ``h`` (``r``: (ny,) or a preview (Np, ny)).
+
+        ``dd``: the measured disturbance move Δd(k) (ignored without one).
+        """
         q = self.qy_preview @ r.reshape(-1) if r.ndim == 2 else self.qy_stack @ r
-        out = {"q": q, "b": self.Bx0 @ x}
+        b = self.Bx0 @ x
+        if dd is not None and self.Bd0 is not None:
+            b = b + self.Bd0 @ dd
+        out = {"q": q, "b": b}
         if self._n_rows():
             h = self.condensed.constraints.gamma(u_prev)
             out["h"] = h if self.h_out is None else np.concatenate([h, self.h_out])
         return out
 
-    def problem(self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray) -> QPProblem:
+    def problem(
+        self, x: np.ndarray, r: np.ndarray, u_prev: np.ndarray, dd: np.ndarray | None = None
+    ) -> QPProblem:
         """The full QP for one step."""
-        return self.template().with_data(**self.vectors(x, r, u_prev))
+        return self.template().with_data(**self.vectors(x, r, u_prev, dd))
 
     def delta_u(self, solution_x: np.ndarray) -> np.ndarray:
         """The ΔU plan (Nc·nu) contained in a solution vector."""
@@ -538,13 +613,19 @@ def build_formulation(
     input_constraints: InputConstraints,
     soft: SoftOutputConstraints | None = None,
     hard: OutputConstraints | None = None,
+    disturbance: np.ndarray | None = None,
 ) -> Formulation:
-    """Build the formulation named by ``settings.formulation``."""
+    """Build the formulation named by ``settings.formulation``.
+
+    ``disturbance``: the plant's measured-disturbance input matrix ``B_d`` (nx × nd) or None.
+    """
     if settings.formulation == "sparse":
         if soft is not None:
             raise ValidationError(
                 "soft output constraints are supported by the condensed formulation only; "
                 "use MPCSettings(formulation='condensed')"
             )
-        return SparseFormulation.build(plant, settings, input_constraints, hard)
-    return CondensedFormulation.build(plant, settings, input_constraints, soft, hard)
+        return SparseFormulation.build(plant, settings, input_constraints, hard, disturbance)
+    return CondensedFormulation.build(
+        plant, settings, input_constraints, soft, hard, disturbance
+    )

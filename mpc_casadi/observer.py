@@ -25,11 +25,35 @@ class AugmentedObserver:
     then ``x̂(k+1) = A x̂(k|k) + B Δu``.
 
     The loop calls :meth:`make_step` with the measurement (returns the estimate to control with),
-    then :meth:`predict` with the input change actually applied. A measurement of ``None`` (a
-    dropout) skips the correction.
+    then :meth:`predict` with the input change actually applied (and the known state increment
+    of a measured disturbance, ``B_da Δd``). A measurement of ``None`` (a dropout) skips the
+    correction; a measurement with an output mask (multi-rate sensors) corrects with the
+    available outputs only, through :meth:`gain_for`.
+
+    Parameters
+    ----------
+    model
+        The discrete augmented model.
+    gain
+        Observer gain L (n × ny).
+    form
+        ``"predictor"`` or ``"filter"``.
+    prior_covariance, measurement_noise
+        The Riccati design (steady-state prior covariance P, n × n, and R, ny × ny) behind
+        ``gain``, set by :meth:`dual_lqr` and :meth:`kalman`; used to recompute the gain for a
+        subset of the outputs. None: a subset uses the matching columns of ``L``.
+
     """
 
-    def __init__(self, model: LinearModel, gain: Any, form: str = "predictor") -> None:
+    def __init__(
+        self,
+        model: LinearModel,
+        gain: Any,
+        form: str = "predictor",
+        *,
+        prior_covariance: Any = None,
+        measurement_noise: Any = None,
+    ) -> None:
         if not model.is_discrete:
             raise ValidationError("the observer needs a discrete (augmented) model")
         self.model = model
@@ -39,6 +63,15 @@ class AugmentedObserver:
         self._innovation = np.zeros(model.ny)
         self._initialized = False
         self._ny = model.ny
+        if (prior_covariance is None) != (measurement_noise is None):
+            raise ValidationError("give prior_covariance and measurement_noise together")
+        self._P = None
+        self._R = None
+        if prior_covariance is not None:
+            self._P = as_matrix(prior_covariance, "prior_covariance", (model.nx, model.nx))
+            self._R = as_matrix(measurement_noise, "measurement_noise", (model.ny, model.ny))
+        self._gains: dict[bytes, np.ndarray] = {}
+        self._partial: np.ndarray | None = None  # correction of a masked measurement
 
     # -- constructors ----------------------------------------------------------------------------
     @classmethod
@@ -62,7 +95,7 @@ class AugmentedObserver:
         gain = (
             model.A @ PCt_Sinv if one_of(form, "form", OBSERVER_FORMS) == "predictor" else PCt_Sinv
         )
-        return cls(model, gain, form)
+        return cls(model, gain, form, prior_covariance=P, measurement_noise=R)
 
     @classmethod
     def kalman(
@@ -86,6 +119,29 @@ class AugmentedObserver:
         """The output the observer expects to measure now, ``C x̂``."""
         return self.model.C @ self.x_hat
 
+    def gain_for(self, mask: np.ndarray) -> np.ndarray:
+        """The gain (n × number of available outputs) that corrects with the outputs in ``mask``.
+
+        With a Riccati design it is the measurement update of the steady-state prior P on the
+        available rows ``C_s`` of C: ``P C_sᵀ (C_s P C_sᵀ + R_s)⁻¹`` (times A for the predictor
+        form), which is ``L`` itself for the full mask; without one, the columns of ``L``.
+        Cached per mask.
+        """
+        mask = np.asarray(mask, dtype=bool)
+        key = mask.tobytes()
+        gain = self._gains.get(key)
+        if gain is None:
+            if self._P is None or self._R is None:
+                gain = self.L[:, mask].copy()
+            else:
+                Cs = self.model.C[mask]
+                S = Cs @ self._P @ Cs.T + self._R[np.ix_(mask, mask)]
+                gain = scipy.linalg.solve(S, Cs @ self._P, assume_a="pos").T
+                if self.form == "predictor":
+                    gain = self.model.A @ gain
+            self._gains[key] = gain
+        return gain
+
     # -- loop -----------------------------------------------------------------------------------
     def reset(self, x_hat: Any = None) -> None:
         """Set the estimate (default: uninitialised; the first measurement fills the y part)."""
@@ -96,6 +152,7 @@ class AugmentedObserver:
             self.x_hat = as_vector(x_hat, "x_hat", self.model.nx).copy()
             self._initialized = True
         self._innovation = np.zeros(self._ny)
+        self._partial = None
 
     def reinitialize(self, y: np.ndarray) -> None:
         """Restart the estimate at rest on the measurement ``y`` (Δx = 0, outputs = y)."""
@@ -104,11 +161,25 @@ class AugmentedObserver:
         self._innovation = np.zeros(self._ny)
         self._initialized = True
 
-    def make_step(self, y: np.ndarray | None) -> np.ndarray:
+    def make_step(self, y: np.ndarray | None, mask: np.ndarray | None = None) -> np.ndarray:
         """Take the measurement of this step and return the estimate to control with.
 
         ``y`` must already be validated (finite, length ny); ``None`` means no measurement.
+        ``mask`` (bool, length ny): only these outputs were sampled this period (the others
+        may be NaN); the correction uses them alone (:meth:`gain_for`). An uninitialised
+        observer waits for a complete measurement.
         """
+        self._partial = None
+        if mask is not None and y is not None and not np.all(mask):
+            self._innovation = np.zeros(self._ny)
+            if not self._initialized or not np.any(mask):
+                return self.x_hat
+            corr = self.gain_for(mask) @ (y[mask] - self.model.C[mask] @ self.x_hat)
+            if self.form == "filter":
+                self.x_hat = self.x_hat + corr
+            else:
+                self._partial = corr
+            return self.x_hat
         if y is not None and not self._initialized:
             self.x_hat[-self._ny :] = y
             self._initialized = True
@@ -121,11 +192,19 @@ class AugmentedObserver:
             self._innovation = np.zeros(self._ny)
         return self.x_hat
 
-    def predict(self, du_applied: np.ndarray) -> None:
-        """Time update with the input change that was actually applied."""
+    def predict(self, du_applied: np.ndarray, feedforward: np.ndarray | None = None) -> None:
+        """Time update with the input change that was actually applied.
+
+        ``feedforward``: a known extra state increment, e.g. ``B_da Δd(k)`` of a measured
+        disturbance (None: none).
+        """
         m = self.model
-        self.x_hat = m.A @ self.x_hat + m.B @ du_applied + self.L @ self._innovation
+        corr = self.L @ self._innovation if self._partial is None else self._partial
+        self.x_hat = m.A @ self.x_hat + m.B @ du_applied + corr
+        if feedforward is not None:
+            self.x_hat = self.x_hat + feedforward
         self._innovation = np.zeros(self._ny)
+        self._partial = None
 
 
 def _cov(value: Any, n: int, name: str) -> np.ndarray:

@@ -160,6 +160,18 @@ def _validate(
     one_of(precision, "precision", PRECISIONS)
     one_of(variant, "variant", VARIANTS)
     form = controller.formulation
+    if getattr(controller, "measured_disturbance", None) is not None:
+        raise CodegenError(
+            "measured disturbances (MPCController(measured_disturbance=...)) are not supported "
+            "by the generated C step, which takes no disturbance argument; generate the "
+            "controller without measured_disturbance"
+        )
+    if getattr(controller.fallback, "partial_measurements", False):
+        raise CodegenError(
+            "multi-rate outputs (FallbackSettings(partial_measurements=True)) are not supported "
+            "by the generated C step, which treats any NaN output as an invalid measurement; "
+            "generate with partial_measurements=False"
+        )
     if form.settings.parameterised and variant != "hildreth":
         raise CodegenError(
             f"move blocking and Laguerre parameterisations are not supported by variant "
