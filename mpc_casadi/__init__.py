@@ -3,6 +3,8 @@
 from .closed_loop import ClosedLoopResult, run_closed_loop
 from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
 from .controller import FallbackSettings, MPCController, StepRecord
+from .delay import with_input_delay
+from .disturbance import split_inputs
 from .errors import (
     BackendNotAvailableError,
     CodegenError,
@@ -46,7 +48,9 @@ __all__ = [
     "StepRecord",
     "ValidationError",
     "run_closed_loop",
+    "split_inputs",
     "step_metrics",
+    "with_input_delay",
 ]
 
 __version__ = "0.1.0"

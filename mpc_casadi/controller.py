@@ -466,7 +466,10 @@ class MPCController:
         du_plan, source = self._choose(sol)
         u = self.constraints.clamp(u_prev, du_plan[:nu])
         du_applied = u - u_prev
-        self.observer.predict(du_applied, None if dd is None else self._Bda @ dd)
+        if dd is None:
+            self.observer.predict(du_applied)
+        else:
+            self.observer.predict(du_applied, self._Bda @ dd)
         self._u = u
         c = self.counters
         setattr(c, source, getattr(c, source) + 1)

@@ -142,6 +142,34 @@ class AugmentedObserver:
             self._gains[key] = gain
         return gain
 
+    def schedule_radius(self, masks: Any) -> float:
+        """Spectral radius of the estimation-error transition over one period of a schedule.
+
+        ``masks`` lists, for each period of a repeating sampling pattern, which outputs have a
+        sample (rows of booleans, ``ny`` each; a row of all True is a complete measurement).
+        The masked gain (:meth:`gain_for`) uses the steady-state prior, which is not optimal
+        for long gaps: a radius < 1 means the estimate converges under that schedule; an
+        aggressive design (large process / small measurement noise) can exceed 1 although it
+        converges with every output sampled every period.
+        """
+        rows = np.atleast_2d(np.asarray(masks, dtype=bool))
+        if rows.shape[1] != self._ny or rows.shape[0] < 1:
+            raise ValidationError(
+                f"masks must have one row of {self._ny} booleans per period, got {rows.shape}"
+            )
+        m = self.model
+        n = m.nx
+        M = np.eye(n)
+        for mask in rows:
+            if not mask.any():
+                step = m.A
+            elif self.form == "filter":
+                step = m.A @ (np.eye(n) - self.gain_for(mask) @ m.C[mask])
+            else:
+                step = m.A - self.gain_for(mask) @ m.C[mask]
+            M = step @ M
+        return float(np.max(np.abs(np.linalg.eigvals(M))))
+
     # -- loop -----------------------------------------------------------------------------------
     def reset(self, x_hat: Any = None) -> None:
         """Set the estimate (default: uninitialised; the first measurement fills the y part)."""
