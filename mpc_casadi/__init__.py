@@ -6,6 +6,8 @@ from .casadi_export import casadi_step
 from .closed_loop import ClosedLoopResult, run_closed_loop
 from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
 from .controller import FallbackSettings, MPCController, StepRecord
+from .delay import with_input_delay
+from .disturbance import split_inputs
 from .errors import (
     BackendNotAvailableError,
     CodegenError,
@@ -54,8 +56,10 @@ __all__ = [
     "as_linear_model",
     "casadi_step",
     "run_closed_loop",
+    "split_inputs",
     "step_metrics",
     "unconstrained_loop",
+    "with_input_delay",
 ]
 
 __version__ = "0.1.0"
