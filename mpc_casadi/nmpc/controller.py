@@ -436,7 +436,14 @@ class NMPCController:
                 dz0 = z - Z[0]
             else:
                 Z[0] = z
-                qp, backend = self._build(Z, U)
+                try:
+                    qp, backend = self._build(Z, U)
+                except Exception as exc:  # keep the last accepted iterate
+                    if best is None:
+                        raise
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                    status = SolverStatus.NUMERICAL_ERROR
+                    break
                 dz0 = np.zeros_like(z)
             backend.update(**qp.vectors(dz0, r))
             sol = backend.solve()
