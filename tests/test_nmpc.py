@@ -69,7 +69,7 @@ def test_sqp_converges_to_ipopt(plant):
         dU = np.diff(np.vstack([u, Us]), axis=0)
         active += int(np.any(np.isclose(Us, 0.7, atol=1e-7) | np.isclose(Us, 10.0, atol=1e-7)
                              | np.isclose(np.abs(dU), 2.0, atol=1e-7)))
-    assert worst <= 1e-6, worst
+    assert worst <= 1e-8, worst  # measured 4.6e-10
     assert active >= 10  # thrust amplitude or rate limits are active at many of the states
 
 

@@ -43,8 +43,8 @@ class IpoptOCP:
 
     Parameters ``p = [z_0; r; u_prev]``. The dynamics are equalities, input rows and soft
     output rows inequalities, state bounds and ``ε ≥ 0`` variable bounds; the cost is the same
-    as the QP subproblems' (exact, not Gauss–Newton). Built once; :meth:`solve` warm-starts from
-    the given guess.
+    as the QP subproblems' (exact Hessian, not Gauss–Newton). Built once; :meth:`solve`
+    warm-starts from the given guess. Bounds are not relaxed (``bound_relax_factor = 0``).
     """
 
     def __init__(self, ocp: MultipleShootingOCP, options: dict[str, Any] | None = None) -> None:
@@ -108,6 +108,9 @@ class IpoptOCP:
         opts: dict[str, Any] = {
             "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
             "ipopt.tol": min(1e-8, s.tol), "ipopt.max_iter": 200,
+            # IPOPT relaxes every bound by 1e-8 relative by default (1e-7 N at the 10 N thrust
+            # limit, measured); the accuracy reference keeps the limits exact
+            "ipopt.bound_relax_factor": 0.0,
         }
         opts.update(s.ipopt_options or {})
         opts.update(options or {})
