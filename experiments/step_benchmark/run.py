@@ -115,6 +115,43 @@ class DaqpSolveQpStep(DaqpModelLoop):
         return u
 
 
+class OnboardStyleStep(DaqpModelLoop):
+    """The step as the onboard Python code does it: E inverted, H formed, Hildreth in loops.
+
+    Per step: ``E⁻¹`` by ``np.linalg.inv``, ``ΦᵀF x``, the unconstrained ΔU, and when a
+    constraint is violated ``H = M E⁻¹ Mᵀ`` and Hildreth's element loops (30 sweeps,
+    Δλ² < 1e-7), as in Wang's book code that the vehicle software followed.
+    """
+
+    def __call__(self, y, r):
+        x = self.c.observer.make_step(y)
+        f = self.f
+        E = f.Phi.T @ f.Phi + np.diag(f.Rbar)
+        Einv = np.linalg.inv(E)
+        PhiT_F = f.Phi.T @ f.F
+        Fvec = -(PhiT_F[:, -f.plant.ny:] @ r - PhiT_F @ x)
+        du = -Einv @ Fvec
+        gamma = self.g0 + self.Gam @ self.u
+        M = self.M
+        if np.any(M @ du > gamma):
+            H = M @ Einv @ M.T
+            K = M @ Einv @ Fvec + gamma
+            lam = np.zeros(K.shape[0])
+            for _ in range(30):
+                lam_p = lam.copy()
+                for i in range(K.shape[0]):
+                    w = H[i, :] @ lam - H[i, i] * lam[i] + K[i]
+                    lam[i] = max(0.0, -w / H[i, i])
+                if (lam - lam_p) @ (lam - lam_p) < 10e-8:
+                    break
+            du = -Einv @ (Fvec + M.T @ lam)
+        nu = self.u.shape[0]
+        u = self.lim.clamp(self.u, du[:nu])
+        self.c.observer.predict(u - self.u)
+        self.u = u
+        return u
+
+
 def contenders(make, compiled: bool):
     """All steps to time, built by ``make(backend, settings)`` for one scenario."""
     steps = {label: ControllerStep(make("hildreth", s)) for label, s in HILDRETH_PRESETS.items()}
@@ -122,6 +159,7 @@ def contenders(make, compiled: bool):
     steps["qpsolvers:daqp"] = ControllerStep(make("qpsolvers:daqp", None))
     steps["bare loop: daqp.Model"] = DaqpModelLoop(make("hildreth", None))
     steps["bare loop: qpsolvers.solve_qp daqp"] = DaqpSolveQpStep(make("hildreth", None))
+    steps["peer: onboard-style Python step"] = OnboardStyleStep(make("hildreth", None))
     if compiled:
         for label in ("accurate", "fast"):
             steps[f"compiled run time ({label})"] = ControllerStep(
@@ -196,7 +234,8 @@ def main() -> None:
                                          "onboard preset"), active_o)
     out["onboard_us"] = onboard
 
-    fastest = min(HILDRETH_PRESETS, key=lambda k: dive[k]["active"])
+    # the fastest preset that solves exactly (the paper preset stops after 30 sweeps)
+    fastest = min(("hildreth[accurate]", "hildreth[fast]"), key=lambda k: dive[k]["active"])
     bare = "bare loop: daqp.Model"
     ratios = {
         f"active: fastest hildreth ({fastest}) / daqp backend":
@@ -211,6 +250,11 @@ def main() -> None:
             (onboard["compiled run time (fast)"]["all"] / onboard[bare]["all"], 0.5),
         "active: compiled run time (accurate) / bare daqp.Model loop":
             (dive["compiled run time (accurate)"]["active"] / dive[bare]["active"], None),
+        f"active: onboard-style Python step / {fastest}":
+            (dive["peer: onboard-style Python step"]["active"] / dive[fastest]["active"], None),
+        "active: onboard-style Python step / compiled run time (fast)":
+            (dive["peer: onboard-style Python step"]["active"]
+             / dive["compiled run time (fast)"]["active"], None),
         "active: daqp backend / qpsolvers:daqp":
             (dive["daqp (native backend)"]["active"] / dive["qpsolvers:daqp"]["active"], None),
         "active: hildreth[accurate] / daqp backend":
