@@ -430,7 +430,7 @@ class MPCController:
 
         A thin entry point to :class:`mpc_casadi.codegen.runtime.CompiledRuntime` (keyword
         arguments are passed on: ``record``, ``work_dir``, ``cc``); needs a C compiler, the
-        condensed formulation and the Hildreth backend with the paper's sweep.
+        condensed formulation and the Hildreth backend (any settings but a ``time_limit``).
 
         Raises
         ------

@@ -34,7 +34,9 @@ class CompiledRuntime:
     """An :class:`~mpc_casadi.controller.MPCController` whose step runs as generated C code.
 
     Built by :meth:`MPCController.compile`: the controller is generated (Hildreth variant,
-    double precision), compiled into a shared library in a temporary folder, and loaded once.
+    double precision; with ``HildrethSettings.finish`` the C step finishes on the detected
+    active set as the Python backend does), compiled into a shared library in a temporary
+    folder, and loaded once.
     :meth:`make_step` then copies ``y`` and ``r`` into buffers bound at build time, makes one C
     call, and keeps the same :attr:`log` (:class:`StepRecord`) and :attr:`counters`
     (:class:`StepCounters`) as the Python controller; the numbers agree with the Python step to
@@ -57,7 +59,7 @@ class CompiledRuntime:
     ------
     CodegenError
         When the controller uses a feature the generated step lacks (another backend, the
-        sparse formulation, Hildreth settings beyond the paper's sweep, …) or the build fails.
+        sparse formulation, a Hildreth ``time_limit``, …) or the build fails.
 
     """
 
