@@ -238,7 +238,9 @@ def experiment_timing(out: Path, quick: bool, repeats: int, lines: list[str]) ->
     """Two problems: A, the experiment-1 NMPC (Nc = 8); B, every move free (do-mpc's form)."""
     backend = _fast_backend()
     with_dompc = dompc_peer.available()
-    lines += ["", "## Experiment 4: timing (wall clock, this machine, same process)"]
+    if not with_dompc:
+        print(f"exp 4: do-mpc skipped — {dompc_peer.INSTALL_HINT}", file=sys.stderr)
+    lines += ["", "## Experiment 4: timing (wall clock and CPU, this machine, same process)"]
     test_a = replace(PAPER_TANK_TEST, duration=20.0 if quick else 60.0)
     test_b = replace(PAPER_TANK_TEST, duration=10.0 if quick else 20.0)
     kw_a = {"Np": 50, "Nc": 8, "r": 1.25, "backend": backend}
@@ -255,7 +257,6 @@ def experiment_timing(out: Path, quick: bool, repeats: int, lines: list[str]) ->
     if with_dompc:
         lines.append(f"  do-mpc {dompc_peer.version()}: {dompc_peer.SETTINGS}")
     else:
-        print(f"exp 4: do-mpc skipped — {dompc_peer.INSTALL_HINT}", file=sys.stderr)
         lines.append(f"  do-mpc skipped: {dompc_peer.INSTALL_HINT}")
     result = {"A": res_a, "B": res_b, "machine": platform.platform(),
               "do_mpc_version": dompc_peer.version() if with_dompc else None,
