@@ -214,7 +214,54 @@ def test_observer_time_update_adds_the_disturbance_move():
     np.testing.assert_allclose(c.observer.x_hat, expected, atol=1e-14)
 
 
-def test_generated_c_refuses_a_measured_disturbance(tmp_path):
-    c = _ctrl(measured_disturbance=BD)
+def _c_trace(ctrl, steps=200):
+    """Python closed loop with disturbance steps, a NaN disturbance sample and a d-less step."""
+    x = np.zeros(PLANT.nx)
+    rows = []
+    for k in range(steps):
+        d_true = np.array([0.0 if k < 40 else (0.3 if k < 120 else -0.2)])
+        d_meas = None if k == 70 else (np.array([np.nan]) if k == 90 else d_true)
+        y = PLANT.C @ x
+        u = ctrl.make_step(y, R, d_meas)
+        rows.append((y, d_meas, u))
+        x = PLANT.A @ x + PLANT.B @ u + BD @ d_true
+    return rows
+
+
+# double: the ceiling is active (below the set-point), so the Gd rows matter. float: an active
+# ceiling makes float Hildreth differ by ~2e-4 with or without a disturbance (iteration limit),
+# so float runs with the ceiling just above the set-point (rows and Gd exported, inactive).
+@pytest.mark.parametrize("precision,tol,y_max", [("double", 1e-12, 0.19), ("float", 1e-4, 0.21)])
+def test_measured_disturbance_in_generated_c(tmp_path, precision, tol, y_max):
+    from mpc_casadi.codegen import CompiledController, build_shared
+
+    ceiling = mc.OutputConstraints(y_min=[-np.inf, -np.inf], y_max=[y_max, np.inf], horizon=8)
+    ctrl = _ctrl(measured_disturbance=BD, output_constraints=ceiling)
+    rows = _c_trace(ctrl)
+    assert ctrl.counters.qp == 200 and ctrl.counters.invalid_disturbance == 1
+    res = generate(ctrl, tmp_path / precision, precision=precision)
+    assert res.dims["nd"] == 1
+    cc = CompiledController(res, build_shared(res))
+    u_c = np.array([cc.make_step(y, R, d) for y, d, _ in rows])
+    u_py = np.array([u for *_, u in rows])
+    err = np.abs(u_c - u_py).max()
+    assert err <= tol, err  # |u| ≤ 1: the float bound is relative to the input range
+    with pytest.raises(DimensionError):
+        cc.make_step(rows[0][0], R, [0.1, 0.2])
+
+
+def test_generated_c_without_disturbance_refuses_d(tmp_path):
+    from mpc_casadi.codegen import CompiledController, build_shared
+
+    res = generate(_ctrl(), tmp_path / "c")
+    assert res.dims["nd"] == 0
+    cc = CompiledController(res, build_shared(res))
+    with pytest.raises(ValidationError, match="without a measured disturbance"):
+        cc.make_step([0.0, 0.0], R, [0.1])
+
+
+def test_osqp_variant_refuses_a_measured_disturbance(tmp_path):
+    c = _ctrl(dataclasses.replace(BASE, formulation="sparse"), backend="osqp",
+              measured_disturbance=BD)
     with pytest.raises(CodegenError, match="measured disturbances"):
-        generate(c, tmp_path / "c")
+        generate(c, tmp_path / "c", variant="osqp")

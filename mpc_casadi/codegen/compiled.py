@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from mpc_casadi.controller import STEP_SOURCES
-from mpc_casadi.errors import CodegenError, DimensionError
+from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
 from mpc_casadi.status import SolverStatus
 
 from .generator import CodegenResult
@@ -43,11 +43,13 @@ class CompiledController:
         self.ny = int(result.dims["ny"])
         self.nu = int(result.dims["nu"])
         self.nx = int(result.dims["nx"])
+        self.nd = int(result.dims.get("nd", 0))
         ptr = ctypes.POINTER(self._real)
         fns = {
             "init": ([ctypes.c_void_p], ctypes.c_int),
             "reset": ([ctypes.c_void_p], ctypes.c_int),
             "step": ([ctypes.c_void_p, ptr, ptr, ptr], ctypes.c_int),
+            "set_disturbance": ([ctypes.c_void_p, ptr], ctypes.c_int),
             "iterations": ([ctypes.c_void_p], ctypes.c_int),
             "solver_status": ([ctypes.c_void_p], ctypes.c_int),
             "source": ([ctypes.c_void_p], ctypes.c_int),
@@ -68,6 +70,7 @@ class CompiledController:
         self._y = np.zeros(self.ny, dtype=self._dtype)
         self._r = np.zeros(self.ny, dtype=self._dtype)
         self._u = np.zeros(self.nu, dtype=self._dtype)
+        self._d = np.zeros(max(self.nd, 1), dtype=self._dtype)
         self.last_rc = 0
         if self._fn["init"](ctypes.byref(self._ws)) != 0:
             raise CodegenError("init failed")
@@ -79,17 +82,35 @@ class CompiledController:
         """Restart from the generated initial input (as :meth:`MPCController.reset`)."""
         self._fn["reset"](ctypes.byref(self._ws))
 
-    def make_step(self, y: Any, r: Any) -> np.ndarray:
+    def make_step(self, y: Any, r: Any, d: Any = None) -> np.ndarray:
         """One control step in C; returns the applied input (float64 copy).
+
+        ``d``: the measured disturbance (``<prefix>_set_disturbance`` before the step), as in
+        :meth:`MPCController.make_step`.
 
         Raises
         ------
+        ValidationError
+            When ``d`` is given to a controller generated without a measured disturbance.
         DimensionError
-            When ``y`` or ``r`` has the wrong length.
+            When ``y``, ``r`` or ``d`` has the wrong length.
         CodegenError
             When the C step returns an error code (NaN input with ``on_invalid_input="raise"``).
 
         """
+        if d is not None:
+            if self.nd == 0:
+                raise ValidationError(
+                    "d was given but the controller was generated without a measured disturbance"
+                )
+            arr = np.asarray(d, dtype=float).reshape(-1)
+            if arr.shape[0] != self.nd:
+                raise DimensionError(f"d must be a vector of length {self.nd}, got {arr.shape}")
+            with np.errstate(over="ignore"):
+                self._d[: self.nd] = arr.astype(self._dtype)
+            rc = int(self._fn["set_disturbance"](ctypes.byref(self._ws), self._as_ptr(self._d)))
+            if rc < 0:
+                raise CodegenError(f"{self.result.prefix}_set_disturbance returned error {rc}")
         for name, val, buf in (("y", y, self._y), ("r", r, self._r)):
             arr = np.asarray(val, dtype=float).reshape(-1)
             if arr.shape[0] != self.ny:

@@ -77,8 +77,8 @@ class CodegenResult:
     dims
         Fixed sizes: ``nx`` (augmented state), ``ny``, ``nu``, ``ndu`` (Nc·nu), ``ns`` (slacks of
         soft output constraints), ``nqp`` (QP variables, ``ndu + ns``), ``nm`` (constraint rows:
-        input rows, then soft output rows), and for OSQP ``nz`` (variables) and ``nc``
-        (constraint rows).
+        input rows, then soft output rows), ``nd`` (measured disturbances), and for OSQP ``nz``
+        (variables) and ``nc`` (constraint rows).
     model_functions
         Names of the CasADi-generated model functions (empty without ``include_model``).
     settings
@@ -160,11 +160,10 @@ def _validate(
     one_of(precision, "precision", PRECISIONS)
     one_of(variant, "variant", VARIANTS)
     form = controller.formulation
-    if getattr(controller, "measured_disturbance", None) is not None:
+    if variant != "hildreth" and getattr(controller, "measured_disturbance", None) is not None:
         raise CodegenError(
-            "measured disturbances (MPCController(measured_disturbance=...)) are not supported "
-            "by the generated C step, which takes no disturbance argument; generate the "
-            "controller without measured_disturbance"
+            f"measured disturbances (MPCController(measured_disturbance=...)) are not supported "
+            f"by variant {variant!r}; use variant='hildreth' with the condensed formulation"
         )
     if getattr(controller.fallback, "partial_measurements", False):
         raise CodegenError(
@@ -227,6 +226,7 @@ def _validate(
         "nm": int(cond.constraints.M.shape[0]),
         "np": form.settings.Np,
         "nc_horizon": form.settings.Nc,
+        "nd": 0 if cond.Bd_aug is None else int(cond.Bd_aug.shape[1]),
     }
     if obs.model.nx != aug.nx:
         raise CodegenError("observer and formulation disagree on the augmented state size")
@@ -387,6 +387,18 @@ def _export_hildreth(spec: _Spec) -> None:
     )
     if cond.T is not None:  # ΔU = T θ (move blocking, Laguerre): the plan is T times the answer
         spec.arrays.append(("T", _finite("T", cond.T)))
+    has_gd = False
+    if cond.Bd_aug is not None:  # measured disturbance: q += Fqd dd, h += Gd dd, x += B_da dd
+        nd = spec.dims["nd"]
+        if cond.Fqd is None or cond.Fqd.shape != (nqp, nd):
+            raise CodegenError(f"Fqd must be {nqp}x{nd}")
+        spec.arrays += [("Fqd", _finite("Fqd", cond.Fqd)), ("Bda", _finite("B_da", cond.Bd_aug))]
+        has_gd = has_gx and cond.Gd is not None
+        if has_gd:
+            if cond.Gd.shape != (nm, nd):
+                raise CodegenError(f"Gd must be {nm}x{nd}")
+            spec.arrays.append(("Gd", _finite("Gd", cond.Gd)))
+    spec.config["HAS_GD"] = int(has_gd)
     spec.settings.update(
         max_iter=int(s.max_iter),
         tol=float(s.tol),
@@ -463,6 +475,8 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         "NTMP": max(d["nm"], d["nqp"], 1),
         "NP": d["np"],
         "NC_HORIZON": d["nc_horizon"],
+        "NDIST": d["nd"],
+        "NDIST_ALLOC": max(d["nd"], 1),
     }
     dim_values.update({k.upper(): v for k, v in extra_dims.items()})
     files: dict[str, str] = {}
@@ -522,8 +536,11 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         ERR_INVALID_INPUT=f"{P}_ERR_INVALID_INPUT",
         FLAG_INVALID_MEASUREMENT=f"{P}_FLAG_INVALID_MEASUREMENT",
         FLAG_INVALID_SETPOINT=f"{P}_FLAG_INVALID_SETPOINT",
+        FLAG_INVALID_DISTURBANCE=f"{P}_FLAG_INVALID_DISTURBANCE",
+        ERR_NO_DISTURBANCE=f"{P}_ERR_NO_DISTURBANCE",
     )
     cfg.setdefault("HAS_T", 0)
+    cfg.setdefault("HAS_GD", 0)
     cfg.update(spec.config)
     files["mpcg_config.h"] = render_template(
         "config.h.in", **common, config_defines=_defines("MPCG", cfg)

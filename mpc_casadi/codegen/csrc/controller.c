@@ -69,6 +69,13 @@ int MPCG(reset)(MPCG(workspace)* ws)
     ws->count_hold = 0;
     ws->count_invalid_measurement = 0;
     ws->count_invalid_setpoint = 0;
+    for (i = 0; i < MPCG_NDIST_ALLOC; ++i) {
+        ws->d_last[i] = MPCG_C(0.0);
+        ws->dd[i] = MPCG_C(0.0);
+    }
+    ws->has_d_last = 0;
+    ws->has_dd = 0;
+    ws->count_invalid_disturbance = 0;
     MPCG(qp_reset_warm)(ws);
     return MPCG_OK;
 }
@@ -117,9 +124,50 @@ static void observer_predict(MPCG(workspace)* ws, const mpcg_real* du)
     for (i = 0; i < NX; ++i) {
         ws->x_hat[i] = ws->tmp_x[i] + ws->tmp_x2[i];
     }
+#if MPCG_NDIST > 0
+    /* the measured disturbance's move: x += B_da dd */
+    if (ws->has_dd) {
+        MPCG(gemv)(NX, MPCG_NDIST, D.Bda, ws->dd, ws->tmp_x2);
+        for (i = 0; i < NX; ++i) {
+            ws->x_hat[i] = ws->x_hat[i] + ws->tmp_x2[i];
+        }
+    }
+#endif
     for (i = 0; i < NY; ++i) {
         ws->innov[i] = MPCG_C(0.0);
     }
+}
+
+/* MPCController._disturbance_move, for the next step */
+int MPCG(set_disturbance)(MPCG(workspace)* ws, const mpcg_real* d)
+{
+    if (ws == 0 || d == 0) {
+        return MPCG_ERR_NULL;
+    }
+#if MPCG_NDIST > 0
+    {
+        int i;
+        if (!MPCG(all_finite)(MPCG_NDIST, d)) {
+            if (MPCG_ON_INVALID_RAISE) {
+                return MPCG_ERR_INVALID_INPUT;
+            }
+            ws->count_invalid_disturbance++;
+            ws->has_dd = 0;
+            return MPCG_FLAG_INVALID_DISTURBANCE;
+        }
+        ws->has_dd = ws->has_d_last;
+        for (i = 0; i < MPCG_NDIST; ++i) {
+            if (ws->has_d_last) {
+                ws->dd[i] = d[i] - ws->d_last[i];
+            }
+            ws->d_last[i] = d[i];
+        }
+        ws->has_d_last = 1;
+        return MPCG_OK;
+    }
+#else
+    return MPCG_ERR_NO_DISTURBANCE;
+#endif
 }
 
 /* MPCController._plausible: innovation gate with re-acquisition. */
@@ -337,6 +385,7 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
         ws->du_applied[i] = u - ws->u_prev[i];
     }
     observer_predict(ws, ws->du_applied);
+    ws->has_dd = 0;
     ws->status = status;
     ws->source = source;
     ws->steps++;

@@ -1,5 +1,6 @@
-/* QP glue of the "hildreth" variant: q = Fq x - Rq r (+ q0), h = gamma0 + Gamma u_prev (+ Gx x),
- * Hildreth solve. q0 and Gx exist with soft output constraints (MPCG_HAS_Q0, MPCG_HAS_GX). */
+/* QP glue of the "hildreth" variant: q = Fq x - Rq r (+ q0) (+ Fqd dd),
+ * h = gamma0 + Gamma u_prev (+ Gx x) (+ Gd dd), Hildreth solve. q0 and Gx exist with output
+ * constraints (MPCG_HAS_Q0, MPCG_HAS_GX); Fqd and Gd with a measured disturbance. */
 #include "mpcg_config.h"
 #include "linalg.h"
 #include "hildreth.h"
@@ -26,6 +27,15 @@ int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real*
         ws->q[i] = ws->q[i] + D.q0[i];
     }
 #endif
+#if MPCG_NDIST > 0
+    /* the measured disturbance's move fed forward: q += Fqd dd */
+    if (ws->has_dd) {
+        MPCG(gemv)(MPCG_NQP, MPCG_NDIST, D.Fqd, ws->dd, ws->tmp2);
+        for (i = 0; i < MPCG_NQP; ++i) {
+            ws->q[i] = ws->q[i] + ws->tmp2[i];
+        }
+    }
+#endif
 #if MPCG_NM > 0
     /* CondensedConstraints.gamma */
     MPCG(gemv)(MPCG_NM, MPCG_NU, D.Gamma, u_prev, ws->tmp);
@@ -36,6 +46,15 @@ int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real*
     MPCG(gemv)(MPCG_NM, MPCG_NX, D.Gx, x_hat, ws->tmp);
     for (i = 0; i < MPCG_NM; ++i) {
         ws->h[i] = ws->h[i] + ws->tmp[i];
+    }
+#endif
+#if MPCG_HAS_GD
+    /* h += Gd dd (output rows see the disturbance prediction) */
+    if (ws->has_dd) {
+        MPCG(gemv)(MPCG_NM, MPCG_NDIST, D.Gd, ws->dd, ws->tmp);
+        for (i = 0; i < MPCG_NM; ++i) {
+            ws->h[i] = ws->h[i] + ws->tmp[i];
+        }
     }
 #endif
 #else
