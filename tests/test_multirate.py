@@ -142,7 +142,44 @@ def test_partial_measurements_setting_is_validated():
         mc.FallbackSettings(partial_measurements="yes")
 
 
-def test_generated_c_refuses_partial_measurements(tmp_path):
-    c = mc.MPCController(PLANT, SETTINGS, LIMITS, fallback=PARTIAL)
-    with pytest.raises(CodegenError, match="partial_measurements"):
+def _stress(k, y):
+    """Slow depth, a pitch spike on a partial sample, an all-NaN and an infinite sample."""
+    y = _slow_depth(k, y)
+    if k == 57:
+        y[1] += 1.0
+    elif k == 80:
+        y[:] = np.nan
+    elif k == 95:
+        y[0] = np.inf
+    return y
+
+
+@pytest.mark.parametrize("form", ["predictor", "filter"])
+@pytest.mark.parametrize("precision,tol", [("double", 1e-12), ("float", 1e-4)])
+def test_partial_measurements_in_generated_c(tmp_path, form, precision, tol):
+    from mpc_casadi.codegen import CompiledController, build_shared
+
+    obs = mc.AugmentedObserver.dual_lqr(augment(PLANT), form=form)
+    fb = mc.FallbackSettings(max_innovation=[0.5, 0.3], partial_measurements=True)
+    c = mc.MPCController(PLANT, SETTINGS, LIMITS, fallback=fb, observer=obs)
+    x = np.zeros(PLANT.nx)
+    ys, us = [], []
+    for k in range(200):
+        y = _stress(k, PLANT.C @ x)
+        u = c.make_step(y, R)
+        ys.append(y)
+        us.append(u)
+        x = PLANT.A @ x + PLANT.B @ (u + np.array([0.1, -0.05]))
+    assert c.counters.invalid_measurement == 3 and c.counters.partial_measurement == 159
+    res = generate(c, tmp_path / f"{form}_{precision}", precision=precision)
+    cc = CompiledController(res, build_shared(res))
+    u_c = np.array([cc.make_step(y, R) for y in ys])
+    err = np.abs(u_c - np.array(us)).max()
+    assert err <= tol, err  # |u| ≤ 1: the float bound is relative to the input range
+
+
+def test_generated_c_refuses_partial_measurements_for_many_outputs(tmp_path):
+    big = mc.LinearModel(np.eye(7) * 0.9, np.ones((7, 1)), np.eye(7), 0.1)
+    c = mc.MPCController(big, mc.MPCSettings(Np=5, Nc=2), fallback=PARTIAL)
+    with pytest.raises(CodegenError, match="at most 6 outputs"):
         generate(c, tmp_path / "c")

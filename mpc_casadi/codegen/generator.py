@@ -25,6 +25,8 @@ from .cformat import PRECISIONS, c_array, c_int_array, c_real
 __all__ = ["PRECISIONS", "VARIANTS", "CodegenResult", "generate"]
 
 VARIANTS = ("hildreth", "osqp")
+MAX_PARTIAL_OUTPUTS = 6
+"""Most outputs for which partial measurements are generated (2**ny observer gains)."""
 C_KEYWORDS = frozenset(
     "auto break case char const continue default do double else enum extern float for goto if "
     "inline int long register restrict return short signed sizeof static struct switch typedef "
@@ -166,11 +168,13 @@ def _validate(
             f"by variant {variant!r}; use variant='hildreth' with the condensed formulation"
         )
     if getattr(controller.fallback, "partial_measurements", False):
-        raise CodegenError(
-            "multi-rate outputs (FallbackSettings(partial_measurements=True)) are not supported "
-            "by the generated C step, which treats any NaN output as an invalid measurement; "
-            "generate with partial_measurements=False"
-        )
+        ny = controller.formulation.augmented.ny
+        if ny > MAX_PARTIAL_OUTPUTS:
+            raise CodegenError(
+                f"multi-rate outputs (FallbackSettings(partial_measurements=True)) are generated "
+                f"with one gain per output mask, for at most {MAX_PARTIAL_OUTPUTS} outputs; "
+                f"the model has {ny}"
+            )
     if form.settings.parameterised and variant != "hildreth":
         raise CodegenError(
             f"move blocking and Laguerre parameterisations are not supported by variant "
@@ -276,6 +280,14 @@ def _export_common(spec: _Spec) -> None:
             f"state-dependent constraint rows (Gx) are not supported by variant {spec.variant!r}"
         )
     spec.arrays.append(("max_innovation", gate))
+    partial = bool(getattr(fb, "partial_measurements", False))
+    if partial:  # AugmentedObserver.gain_for, per mask bit pattern (zero columns: not sampled)
+        ny, nx = aug_ny(c), obs.model.nx
+        lmask = np.zeros((2**ny, nx, ny))
+        for bits in range(1, 2**ny - 1):
+            mask = np.array([(bits >> i) & 1 for i in range(ny)], dtype=bool)
+            lmask[bits][:, mask] = obs.gain_for(mask)
+        spec.arrays.append(("Lmask", _finite("observer Lmask", lmask.reshape(2**ny * nx, ny))))
     r_min = np.broadcast_to(np.asarray(fb.setpoint_min, dtype=float), (aug_ny(c),))
     r_max = np.broadcast_to(np.asarray(fb.setpoint_max, dtype=float), (aug_ny(c),))
     clip = bool(np.any(np.isfinite(r_min) | np.isfinite(r_max)))
@@ -298,6 +310,7 @@ def _export_common(spec: _Spec) -> None:
         REACQUIRE_AFTER=int(fb.reacquire_after),
         INIT_SAMPLES=int(fb.init_samples),
         CLIP_SETPOINT=int(clip),
+        PARTIAL=int(partial),
     )
     spec.settings.update(
         accept=tuple(fb.accept),

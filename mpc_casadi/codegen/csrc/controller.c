@@ -76,6 +76,8 @@ int MPCG(reset)(MPCG(workspace)* ws)
     ws->has_d_last = 0;
     ws->has_dd = 0;
     ws->count_invalid_disturbance = 0;
+    ws->partial_mask = 0;
+    ws->count_partial_measurement = 0;
     MPCG(qp_reset_warm)(ws);
     return MPCG_OK;
 }
@@ -111,16 +113,94 @@ static void observer_correct(MPCG(workspace)* ws, const mpcg_real* y)
 #endif
 }
 
+#if MPCG_PARTIAL
+/* AugmentedObserver.make_step with an output mask: correct with the sampled outputs only,
+ * through the gain of that mask (Lmask, zero columns for the missing outputs). */
+static void observer_correct_partial(MPCG(workspace)* ws, const mpcg_real* y, int mask)
+{
+    int i;
+    for (i = 0; i < NY; ++i) {
+        ws->innov[i] = MPCG_C(0.0);
+    }
+    if (!ws->initialized) {
+        ws->partial_mask = 0;
+        return;
+    }
+    MPCG(gemv)(NY, NX, D.C, ws->x_hat, ws->tmp_y);
+    for (i = 0; i < NY; ++i) {
+        if ((mask >> i) & 1) {
+            ws->innov[i] = y[i] - ws->tmp_y[i];
+        }
+    }
+#if MPCG_FILTER_FORM
+    MPCG(gemv)(NX, NY, &D.Lmask[(long)mask * NX * NY], ws->innov, ws->tmp_x);
+    for (i = 0; i < NX; ++i) {
+        ws->x_hat[i] = ws->x_hat[i] + ws->tmp_x[i];
+    }
+    for (i = 0; i < NY; ++i) {
+        ws->innov[i] = MPCG_C(0.0);
+    }
+    ws->partial_mask = 0;
+#else
+    ws->partial_mask = mask;
+#endif
+}
+
+/* MPCController._check_partial: the mask of a measurement with some (not all) outputs NaN and
+ * no infinite entry, else 0 (complete, or invalid as a whole). */
+static int partial_mask_of(const mpcg_real* y)
+{
+    int i, mask = 0, missing = 0;
+    for (i = 0; i < NY; ++i) {
+        if (isnan(y[i])) {
+            missing++;
+        } else if (!isfinite(y[i])) {
+            return 0;
+        } else {
+            mask |= 1 << i;
+        }
+    }
+    return (missing > 0 && missing < NY) ? mask : 0;
+}
+
+/* the innovation gate on the sampled outputs of a partial measurement */
+static int partial_plausible(MPCG(workspace)* ws, const mpcg_real* y, int mask)
+{
+    int i;
+    if (!MPCG_GATE_ENABLED || !ws->initialized) {
+        return 1;
+    }
+    MPCG(gemv)(NY, NX, D.C, ws->x_hat, ws->tmp_y);
+    for (i = 0; i < NY; ++i) {
+        if ((mask >> i) & 1) {
+            mpcg_real d = y[i] - ws->tmp_y[i];
+            d = d < MPCG_C(0.0) ? -d : d;
+            if (!(d <= D.max_innovation[i])) {
+                return 0;
+            }
+        }
+    }
+    return 1;
+}
+#endif
+
 /* AugmentedObserver.predict: x = A x + B du + L innov. */
 static void observer_predict(MPCG(workspace)* ws, const mpcg_real* du)
 {
     int i;
+    const mpcg_real* gain = D.L;
+#if MPCG_PARTIAL
+    if (ws->partial_mask) {
+        gain = &D.Lmask[(long)ws->partial_mask * NX * NY];
+    }
+    ws->partial_mask = 0;
+#endif
     MPCG(gemv)(NX, NX, D.A, ws->x_hat, ws->tmp_x);
     MPCG(gemv)(NX, NU, D.B, du, ws->tmp_x2);
     for (i = 0; i < NX; ++i) {
         ws->tmp_x[i] = ws->tmp_x[i] + ws->tmp_x2[i];
     }
-    MPCG(gemv)(NX, NY, D.L, ws->innov, ws->tmp_x2);
+    MPCG(gemv)(NX, NY, gain, ws->innov, ws->tmp_x2);
     for (i = 0; i < NX; ++i) {
         ws->x_hat[i] = ws->tmp_x[i] + ws->tmp_x2[i];
     }
@@ -271,23 +351,37 @@ static int accepted(MPCG(workspace)* ws, int status)
 
 int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg_real* u_out)
 {
-    int i, y_ok, r_ok, status, source, solved = 0, flags = 0;
+    int i, y_ok, r_ok, status, source, solved = 0, flags = 0, mask = 0;
     const mpcg_real* r_use = 0;
     if (ws == 0 || y == 0 || r == 0 || u_out == 0) {
         return MPCG_ERR_NULL;
     }
     y_ok = MPCG(all_finite)(NY, y);
+#if MPCG_PARTIAL
+    if (!y_ok) {
+        mask = partial_mask_of(y); /* NaN in some outputs: no sample of those this period */
+    }
+#endif
     r_ok = MPCG(all_finite)(NY, r);
-    if (MPCG_ON_INVALID_RAISE && (!y_ok || !r_ok)) {
+    if (MPCG_ON_INVALID_RAISE && ((!y_ok && !mask) || !r_ok)) {
         for (i = 0; i < NU; ++i) {
             u_out[i] = ws->u[i];
         }
         return MPCG_ERR_INVALID_INPUT;
     }
+#if MPCG_PARTIAL
+    if (mask) {
+        if (partial_plausible(ws, y, mask)) {
+            ws->count_partial_measurement++;
+        } else {
+            mask = 0; /* a partial sample outside the gate is skipped (no re-acquisition) */
+        }
+    }
+#endif
     if (y_ok && !plausible(ws, y)) {
         y_ok = 0;
     }
-    if (!y_ok) {
+    if (!y_ok && !mask) {
         ws->count_invalid_measurement++;
         flags |= MPCG_FLAG_INVALID_MEASUREMENT;
     }
@@ -308,7 +402,15 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
     if (r_use == 0 && ws->has_r_last) {
         r_use = ws->r_last;
     }
+#if MPCG_PARTIAL
+    if (mask) {
+        observer_correct_partial(ws, y, mask);
+    } else {
+        observer_correct(ws, y_ok ? y : 0);
+    }
+#else
     observer_correct(ws, y_ok ? y : 0);
+#endif
     for (i = 0; i < NU; ++i) {
         ws->u_prev[i] = ws->u[i];
     }
