@@ -644,9 +644,13 @@ def generate(
         The controller to reproduce. ``variant="hildreth"`` needs the condensed formulation and
         the Hildreth backend (the step is then the same operations in the same order; soft output
         constraints are supported: the QP variables are ``[ΔU; ε]``, with the constant ``q0``
-        and the state-dependent rows ``Gx`` exported);
-        ``variant="osqp"`` accepts any controller and solves its problem in the sparse
-        formulation with OSQP's own embedded code.
+        and the state-dependent rows ``Gx`` exported; a measured disturbance exports ``Fqd``,
+        ``Gd`` and ``B_da`` and adds ``<prefix>_set_disturbance(ws, d)``, called before the
+        step);
+        ``variant="osqp"`` accepts any controller without a measured disturbance and solves its
+        problem in the sparse formulation with OSQP's own embedded code. Both variants
+        generate ``FallbackSettings(partial_measurements=True)`` (one observer gain per output
+        mask, at most :data:`MAX_PARTIAL_OUTPUTS` outputs).
     out_dir
         Bundle directory (created).
     prefix
