@@ -364,12 +364,13 @@ class MPCController:
         if isinstance(r, np.ndarray) and r.ndim == 1:
             return self._check_signal(r, "r", self.ny)
         arr = None if r is None else to_float_array(r, "r")
-        if arr is None or arr.ndim != 2:
+        if arr is None or arr.ndim != 2 or 1 in arr.shape:  # a row or column vector is a vector
             return self._check_signal(r if arr is None else arr.reshape(-1), "r", self.ny)
         shape = (self.settings.Np, self.ny)
         if arr.shape != shape:
             raise DimensionError(
-                f"a reference preview r must have shape (Np, ny) = {shape}, got {arr.shape}"
+                f"r must be a vector of length {self.ny} or a reference preview of shape "
+                f"(Np, ny) = {shape}, got {arr.shape}"
             )
         if np.all(np.isfinite(arr)):
             return arr, True
