@@ -371,7 +371,10 @@ class CondensedFormulation:
         return theta if self.T is None else self.T @ theta
 
     def unconstrained(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """Closed-form unconstrained ΔU (Nc·nu), eq. (11): E⁻¹(R_q r − F_q x) (times T)."""
+        """Closed-form unconstrained ΔU (Nc·nu), eq. (11): E⁻¹(R_q r − F_q x) (times T).
+
+        Without a measured-disturbance move (Δd = 0); add ``−E⁻¹ Fqd Δd`` for one.
+        """
         n = self.n_du
         theta = scipy.linalg.solve(
             self.hard_E, self.Rq[:n] @ r - self.Fq[:n] @ x, assume_a="pos"
