@@ -25,6 +25,8 @@ from .cformat import PRECISIONS, c_array, c_int_array, c_real
 __all__ = ["PRECISIONS", "VARIANTS", "CodegenResult", "generate"]
 
 VARIANTS = ("hildreth", "osqp")
+MAX_PARTIAL_OUTPUTS = 6
+"""Most outputs for which partial measurements are generated (2**ny observer gains)."""
 C_KEYWORDS = frozenset(
     "auto break case char const continue default do double else enum extern float for goto if "
     "inline int long register restrict return short signed sizeof static struct switch typedef "
@@ -77,8 +79,8 @@ class CodegenResult:
     dims
         Fixed sizes: ``nx`` (augmented state), ``ny``, ``nu``, ``ndu`` (Nc·nu), ``ns`` (slacks of
         soft output constraints), ``nqp`` (QP variables, ``ndu + ns``), ``nm`` (constraint rows:
-        input rows, then soft output rows), and for OSQP ``nz`` (variables) and ``nc``
-        (constraint rows).
+        input rows, then soft output rows), ``nd`` (measured disturbances), and for OSQP ``nz``
+        (variables) and ``nc`` (constraint rows).
     model_functions
         Names of the CasADi-generated model functions (empty without ``include_model``).
     settings
@@ -160,18 +162,19 @@ def _validate(
     one_of(precision, "precision", PRECISIONS)
     one_of(variant, "variant", VARIANTS)
     form = controller.formulation
-    if getattr(controller, "measured_disturbance", None) is not None:
+    if variant != "hildreth" and getattr(controller, "measured_disturbance", None) is not None:
         raise CodegenError(
-            "measured disturbances (MPCController(measured_disturbance=...)) are not supported "
-            "by the generated C step, which takes no disturbance argument; generate the "
-            "controller without measured_disturbance"
+            f"measured disturbances (MPCController(measured_disturbance=...)) are not supported "
+            f"by variant {variant!r}; use variant='hildreth' with the condensed formulation"
         )
     if getattr(controller.fallback, "partial_measurements", False):
-        raise CodegenError(
-            "multi-rate outputs (FallbackSettings(partial_measurements=True)) are not supported "
-            "by the generated C step, which treats any NaN output as an invalid measurement; "
-            "generate with partial_measurements=False"
-        )
+        ny = controller.formulation.augmented.ny
+        if ny > MAX_PARTIAL_OUTPUTS:
+            raise CodegenError(
+                f"multi-rate outputs (FallbackSettings(partial_measurements=True)) are generated "
+                f"with one gain per output mask, for at most {MAX_PARTIAL_OUTPUTS} outputs; "
+                f"the model has {ny}"
+            )
     if form.settings.parameterised and variant != "hildreth":
         raise CodegenError(
             f"move blocking and Laguerre parameterisations are not supported by variant "
@@ -227,6 +230,7 @@ def _validate(
         "nm": int(cond.constraints.M.shape[0]),
         "np": form.settings.Np,
         "nc_horizon": form.settings.Nc,
+        "nd": 0 if cond.Bd_aug is None else int(cond.Bd_aug.shape[1]),
     }
     if obs.model.nx != aug.nx:
         raise CodegenError("observer and formulation disagree on the augmented state size")
@@ -276,6 +280,14 @@ def _export_common(spec: _Spec) -> None:
             f"state-dependent constraint rows (Gx) are not supported by variant {spec.variant!r}"
         )
     spec.arrays.append(("max_innovation", gate))
+    partial = bool(getattr(fb, "partial_measurements", False))
+    if partial:  # AugmentedObserver.gain_for, per mask bit pattern (zero columns: not sampled)
+        ny, nx = aug_ny(c), obs.model.nx
+        lmask = np.zeros((2**ny, nx, ny))
+        for bits in range(1, 2**ny - 1):
+            mask = np.array([(bits >> i) & 1 for i in range(ny)], dtype=bool)
+            lmask[bits][:, mask] = obs.gain_for(mask)
+        spec.arrays.append(("Lmask", _finite("observer Lmask", lmask.reshape(2**ny * nx, ny))))
     r_min = np.broadcast_to(np.asarray(fb.setpoint_min, dtype=float), (aug_ny(c),))
     r_max = np.broadcast_to(np.asarray(fb.setpoint_max, dtype=float), (aug_ny(c),))
     clip = bool(np.any(np.isfinite(r_min) | np.isfinite(r_max)))
@@ -298,6 +310,7 @@ def _export_common(spec: _Spec) -> None:
         REACQUIRE_AFTER=int(fb.reacquire_after),
         INIT_SAMPLES=int(fb.init_samples),
         CLIP_SETPOINT=int(clip),
+        PARTIAL=int(partial),
     )
     spec.settings.update(
         accept=tuple(fb.accept),
@@ -397,6 +410,18 @@ def _export_hildreth(spec: _Spec) -> None:
     )
     if cond.T is not None:  # ΔU = T θ (move blocking, Laguerre): the plan is T times the answer
         spec.arrays.append(("T", _finite("T", cond.T)))
+    has_gd = False
+    if cond.Bd_aug is not None:  # measured disturbance: q += Fqd dd, h += Gd dd, x += B_da dd
+        nd = spec.dims["nd"]
+        if cond.Fqd is None or cond.Fqd.shape != (nqp, nd):
+            raise CodegenError(f"Fqd must be {nqp}x{nd}")
+        spec.arrays += [("Fqd", _finite("Fqd", cond.Fqd)), ("Bda", _finite("B_da", cond.Bd_aug))]
+        has_gd = has_gx and cond.Gd is not None
+        if has_gd:
+            if cond.Gd.shape != (nm, nd):
+                raise CodegenError(f"Gd must be {nm}x{nd}")
+            spec.arrays.append(("Gd", _finite("Gd", cond.Gd)))
+    spec.config["HAS_GD"] = int(has_gd)
     spec.settings.update(
         max_iter=int(s.max_iter),
         tol=float(s.tol),
@@ -473,6 +498,8 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         "NTMP": max(d["nm"], d["nqp"], 1),
         "NP": d["np"],
         "NC_HORIZON": d["nc_horizon"],
+        "NDIST": d["nd"],
+        "NDIST_ALLOC": max(d["nd"], 1),
     }
     dim_values.update({k.upper(): v for k, v in extra_dims.items()})
     files: dict[str, str] = {}
@@ -537,8 +564,11 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
         ERR_INVALID_INPUT=f"{P}_ERR_INVALID_INPUT",
         FLAG_INVALID_MEASUREMENT=f"{P}_FLAG_INVALID_MEASUREMENT",
         FLAG_INVALID_SETPOINT=f"{P}_FLAG_INVALID_SETPOINT",
+        FLAG_INVALID_DISTURBANCE=f"{P}_FLAG_INVALID_DISTURBANCE",
+        ERR_NO_DISTURBANCE=f"{P}_ERR_NO_DISTURBANCE",
     )
     cfg.setdefault("HAS_T", 0)
+    cfg.setdefault("HAS_GD", 0)
     cfg.update(spec.config)
     files["mpcg_config.h"] = render_template(
         "config.h.in", **common, config_defines=_defines("MPCG", cfg)
@@ -629,9 +659,13 @@ def generate(
         The controller to reproduce. ``variant="hildreth"`` needs the condensed formulation and
         the Hildreth backend (the step is then the same operations in the same order; soft output
         constraints are supported: the QP variables are ``[ΔU; ε]``, with the constant ``q0``
-        and the state-dependent rows ``Gx`` exported);
-        ``variant="osqp"`` accepts any controller and solves its condensed QP (the one the
-        Hildreth variant solves) with OSQP's own embedded code.
+        and the state-dependent rows ``Gx`` exported; a measured disturbance exports ``Fqd``,
+        ``Gd`` and ``B_da`` and adds ``<prefix>_set_disturbance(ws, d)``, called before the
+        step);
+        ``variant="osqp"`` accepts any controller without a measured disturbance and solves its
+        condensed QP (the one the Hildreth variant solves) with OSQP's own embedded code. Both
+        variants generate ``FallbackSettings(partial_measurements=True)`` (one observer gain per
+        output mask, at most :data:`MAX_PARTIAL_OUTPUTS` outputs).
     out_dir
         Bundle directory (created).
     prefix
