@@ -88,3 +88,16 @@ def test_readme_api_example_runs():
     assert u.shape == (2,)
     assert all(0.7 <= v <= 10.0 for v in u)
     assert namespace["ctrl"].log[-1].source == "qp"
+
+
+def test_every_readme_python_block_runs_in_order():
+    """The README's later examples (nonlinear MPC) build on the first one and run as written."""
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert len(blocks) >= 2
+    namespace: dict = {}
+    for code in blocks:
+        exec(compile(code, "README.md", "exec"), namespace)
+    res = namespace["res"]
+    assert res.limit_violations() == 0
+    assert abs(res.y_true[-1, 0] - 1.0) < 0.05  # the NMPC example reaches the 1 m set-point
