@@ -58,11 +58,13 @@ def main() -> None:
         "processes, local (run_study's LocalCluster), cluster (an existing 2-worker "
         "LocalCluster reached over TCP)",
     )
+    ap.add_argument("--repeats", type=int, default=1, help="rounds of all contenders, interleaved")
     args = ap.parse_args()
     base = replace(Study.from_toml(TOML), samples=args.cases)
     small = replace(base, samples=args.serial_cases)
     rows = []
-    for c in args.contenders.split(","):
+    order = [c for _ in range(args.repeats) for c in args.contenders.split(",")]
+    for c in order:
         if c == "serial_integrator":
             rows.append(
                 _measure(c, replace(small, plant_step="integrator"), args.out, scheduler="serial")
