@@ -254,3 +254,15 @@ def test_example_studies_parse():
     assert files
     for f in files:
         assert Study.from_toml(f).cases()
+
+
+def test_mc_study_runs_a_study_and_the_core_does_not_import_dask(tmp_path):
+    code = "import sys, mpc_casadi; print('distributed' in sys.modules, 'pyarrow' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+    import mpc_casadi as mc
+
+    res = mc.study(Study(scenario={"duration": 5.0}), tmp_path, scheduler="serial",
+                   progress=False)
+    assert res.n_cases == 1 and res.table["error"].iloc[0] == ""
+    assert res.files["parquet"].exists() and res.cores_used > 0
