@@ -24,17 +24,32 @@ ONBOARD_LIMITS = InputConstraints(
 """Thrust limits that flew: 0.7 N ≤ T ≤ 10 N (only pushes down, never stops), |ΔT| ≤ 2 N/step."""
 
 
+DEPTH_RANGE = (-1.0, 10.0)
+"""Plausible depth readings and demands (m, positive down): 1 m above the surface (the paper's
+transducer offset, waves) to 10 m — twice the 5 m test tank and over three times the deepest lake
+mission (3 m) of the vehicle's documented operations."""
+PITCH_MEASUREMENT_RANGE = (-np.pi / 2, np.pi / 2)
+"""Plausible pitch readings (rad): ±90°, the whole range of an Euler pitch angle."""
+PITCH_DEMAND_RANGE = (-np.deg2rad(45.0), np.deg2rad(45.0))
+"""Plausible pitch demands (rad): ±45°, the onboard abort limit (a demand beyond it is garbage)."""
+
 ONBOARD_FALLBACK = FallbackSettings(
     accept=("solved", "solved_inaccurate", "max_iter"),
     max_primal_residual=np.inf,
     max_innovation=[0.5, np.deg2rad(20.0)],
+    output_min=[DEPTH_RANGE[0], PITCH_MEASUREMENT_RANGE[0]],
+    output_max=[DEPTH_RANGE[1], PITCH_MEASUREMENT_RANGE[1]],
+    setpoint_valid_min=[DEPTH_RANGE[0], PITCH_DEMAND_RANGE[0]],
+    setpoint_valid_max=[DEPTH_RANGE[1], PITCH_DEMAND_RANGE[1]],
 )
 """Use whatever Hildreth returns, then clip (as the vehicle did). Reject a depth reading more than
 0.5 m or a pitch reading more than 20° from the prediction (measured in the robustness scenarios:
 a 0.5 s, −2 m depth burst then moves the vehicle 1 cm instead of 0.8 m, with no false rejection in
-the nominal, buoyancy and dropout runs). For a deployment also consider ``init_samples=3`` (a
-power-up glitch cannot become the estimate) and ``setpoint_max=[2.5, ...]`` (the onboard depth
-demand limit); both are generated in C too."""
+the nominal, buoyancy and dropout runs). Readings and demands outside the vehicle's plausible
+ranges (:data:`DEPTH_RANGE`, :data:`PITCH_MEASUREMENT_RANGE`, :data:`PITCH_DEMAND_RANGE`) are
+treated like NaN, so a finite absurd word (1e300) never reaches the QP nor re-acquisition. For a
+deployment also consider ``init_samples=3`` (a power-up glitch cannot become the estimate) and
+``setpoint_max=[2.5, ...]`` (the onboard depth demand limit); both are generated in C too."""
 
 
 @dataclass(frozen=True)

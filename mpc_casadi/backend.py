@@ -32,7 +32,9 @@ class VerifySettings:
 
     ============================  ==================================================
     primal residual               ≤ eps_abs + eps_rel · max(‖Gx‖, ‖h‖, ‖Ax‖, ‖b‖, ‖x‖, ‖lb‖, ‖ub‖)
+                                  (capped at eps_rel·(1 + ‖h, b, lb, ub‖∞), the 0.1 rule)
     dual residual                 ≤ eps_abs + eps_rel · max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖, ‖z_box‖)
+                                  (capped at eps_rel·(1 + ‖q‖∞))
     multiplier signs              same tolerance as the dual residual
     duality gap                   ≤ eps_abs + eps_rel · max |each term of the gap|
     complementarity               same tolerance as the gap
@@ -77,12 +79,29 @@ class VerifySettings:
                     f"{name} must be one of [True, False], got {getattr(self, name)!r}"
                 )
 
-    def failures(self, res: Residuals) -> list[str]:
-        """Names and values of the tests a primal-dual point's residuals fail (empty: solved)."""
+    @property
+    def primal_tol(self) -> float:
+        """The relative tolerance of the primal test (``eps_rel``; name kept from 0.1)."""
+        return self.eps_rel
+
+    @property
+    def dual_tol(self) -> float:
+        """The relative tolerance of the dual test (``eps_rel``; name kept from 0.1)."""
+        return self.eps_rel
+
+    def failures(
+        self, res: Residuals, data_scale: float = np.inf, q_scale: float = np.inf
+    ) -> list[str]:
+        """Names and values of the tests a primal-dual point's residuals fail (empty: solved).
+
+        ``data_scale`` = 1 + ‖h, b, lb, ub‖∞ (finite entries) and ``q_scale`` = 1 + ‖q‖∞ cap the
+        primal and dual scales: the test is never looser than eps_rel·(1 + ‖data‖∞), the rule
+        of mpc_casadi 0.1.
+        """
         a, r = self.eps_abs, self.eps_rel
-        checks = [("primal", res.primal, a + r * res.primal_scale)]
+        checks = [("primal", res.primal, a + r * min(res.primal_scale, data_scale))]
         if self.check_dual:
-            d_tol = a + r * res.dual_scale
+            d_tol = a + r * min(res.dual_scale, q_scale)
             g_tol = a + r * res.gap_scale
             checks += [
                 ("dual", res.dual, d_tol),
@@ -141,7 +160,7 @@ class QPBackend(ABC):
         self.convex = problem.is_convex()
         self.time_limit: float | None = None
         self._warm: dict[str, np.ndarray] | None = None
-        self._used = False
+        self._dirty = False
         t0 = time.perf_counter()
         self._guarded_setup()
         self.setup_time = time.perf_counter() - t0
@@ -252,8 +271,8 @@ class QPBackend(ABC):
         solve: the next solve behaves as a freshly constructed backend.
         """
         self._warm = None
-        if self.rebuild_on_reset and self._used:
-            self._used = False
+        if self.rebuild_on_reset and self._dirty:
+            self._dirty = False
             self._guarded_setup()
 
     def solve(self) -> QPSolution:
@@ -271,7 +290,7 @@ class QPBackend(ABC):
         if n == 0:
             sol = _solve_empty(self.problem)
         else:
-            self._used = True
+            self._dirty = True
             try:
                 sol = self._solve()
             except Exception as exc:  # a backend failure is a status, never a crash of the loop
@@ -306,9 +325,11 @@ class QPBackend(ABC):
         sol.x = x
         if sol.residuals.primal != np.inf:  # finite x: the objective came with the residuals
             sol.objective = sol.residuals.objective
-        sol.info["h_scale"] = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+        h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+        sol.info["h_scale"] = h_scale
         if sol.status is SolverStatus.SOLVED:
-            failed = self.verify.failures(sol.residuals)
+            q_scale = 1.0 + (float(np.abs(p.q).max()) if p.n else 0.0)
+            failed = self.verify.failures(sol.residuals, h_scale, q_scale)
             if failed:
                 sol.status = SolverStatus.SOLVED_INACCURATE
                 sol.info["downgraded"] = (

@@ -17,10 +17,23 @@ from .observer import AugmentedObserver
 from .qp import QPSolution
 from .settings import MPCSettings
 from .status import SolverStatus
-from .validation import one_of, positive_int, to_float_array
+from .validation import one_of, positive_float, positive_int, to_float_array
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
+DEFAULT_PLAUSIBLE_MAGNITUDE = 1e6
+"""Default plausibility range ±1e6 (output units) of measurements and set-points."""
+#: Statuses not retried cold: verified properties of the QP (retrying cannot change them) and
+#: TIME_LIMIT (the step's time is already spent).
+NO_RETRY_STATUSES = frozenset(
+    {
+        SolverStatus.TIME_LIMIT,
+        SolverStatus.PRIMAL_INFEASIBLE,
+        SolverStatus.DUAL_INFEASIBLE,
+        SolverStatus.NONCONVEX,
+        SolverStatus.INVALID_INPUT,
+    }
+)
 DEFAULT_LOG_SIZE = 100_000
 """Records kept by ``record=True`` (about 2.8 hours at 10 Hz)."""
 
@@ -46,6 +59,32 @@ class FallbackSettings:
     ``setpoint_min``, ``setpoint_max``: per-output safety range of the set-point (e.g. the
     vehicle's maximum depth demand); a finite set-point outside it is clipped into it.
 
+    ``output_min``, ``output_max``: plausibility range of each measured output; a finite reading
+    outside it (a corrupted word such as 1e300) is treated exactly like a NaN — it never reaches
+    the observer, the innovation gate or the re-acquisition rule. ``setpoint_valid_min``,
+    ``setpoint_valid_max``: the same for the set-point (an implausible set-point is replaced by
+    the last valid one, before any clipping into ``setpoint_min``/``setpoint_max``). The defaults
+    ±:data:`DEFAULT_PLAUSIBLE_MAGNITUDE` (1e6 output units) only exclude values no physical
+    output reaches while keeping every QP vector below about 1e12·‖Φ‖ — far from the magnitudes
+    (1e300) that stall or break the QP backends; a vehicle preset narrows them to its real
+    ranges (e.g. :data:`mpc_casadi.models.delphin2_mpc.ONBOARD_FALLBACK`).
+
+    ``cold_retry``: when the QP answer is not accepted and is not a verified property of the
+    problem (a certified infeasibility, non-convexity, invalid input) nor a time-out, the
+    backend is reset —
+    :meth:`QPBackend.reset_warm_start`, a fresh workspace where the library needs it — and the
+    same QP is solved once more before falling back (counted in :attr:`StepCounters.cold_retries`
+    and the step record's ``cold_retry``).
+
+    ``solve_time_periods``: every backend with a native time limit
+    (:func:`mpc_casadi.solvers.backend_info`, ``bound == "time"``) gets a per-solve limit of
+    this many control periods ``plant.dt``; ``0`` disables it. The default, 10 periods (1 s at
+    10 Hz), ends the measured stalls (26–163 s on absurd data) without ever cutting a normal
+    solve short on a loaded machine (OSQP on the soft-ceiling loop: up to 153 ms per solve at a
+    load of 10 on 2 cores). A real-time deployment sets 1.0 or less. A time-out is not retried.
+    Backends bounded only by iterations keep their iteration caps; ``bound == "none"`` backends
+    (quadprog) are unbounded.
+
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
     set-point is replaced by the last valid one; both are flagged in the step record) or
@@ -61,6 +100,12 @@ class FallbackSettings:
     init_samples: int = 1
     setpoint_min: Any = -np.inf
     setpoint_max: Any = np.inf
+    output_min: Any = -DEFAULT_PLAUSIBLE_MAGNITUDE
+    output_max: Any = DEFAULT_PLAUSIBLE_MAGNITUDE
+    setpoint_valid_min: Any = -DEFAULT_PLAUSIBLE_MAGNITUDE
+    setpoint_valid_max: Any = DEFAULT_PLAUSIBLE_MAGNITUDE
+    cold_retry: bool = True
+    solve_time_periods: float = 10.0
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
@@ -73,17 +118,17 @@ class FallbackSettings:
             one_of(s, "accepted status", allowed)
         positive_int(self.reacquire_after, "reacquire_after")
         positive_int(self.init_samples, "init_samples")
-        try:
-            lo = np.atleast_1d(np.asarray(self.setpoint_min, dtype=float))
-            hi = np.atleast_1d(np.asarray(self.setpoint_max, dtype=float))
-            ordered = bool(np.all(lo <= hi)) and not np.any(np.isnan(lo) | np.isnan(hi))
-        except (TypeError, ValueError):
-            ordered = False
-        if not ordered:
+        for lo_name, hi_name in (
+            ("setpoint_min", "setpoint_max"),
+            ("output_min", "output_max"),
+            ("setpoint_valid_min", "setpoint_valid_max"),
+        ):
+            _check_range(getattr(self, lo_name), getattr(self, hi_name), lo_name, hi_name)
+        if not isinstance(self.cold_retry, (bool, np.bool_)):
             raise ValidationError(
-                f"setpoint_min must be ≤ setpoint_max (numbers or one per output), got "
-                f"{self.setpoint_min!r} and {self.setpoint_max!r}"
+                f"cold_retry must be one of [True, False], got {self.cold_retry!r}"
             )
+        positive_float(self.solve_time_periods, "solve_time_periods", allow_zero=True)
         try:
             gate = np.atleast_1d(np.asarray(self.max_innovation, dtype=float))
         except (TypeError, ValueError):
@@ -103,6 +148,21 @@ class FallbackSettings:
     def onboard(cls) -> FallbackSettings:
         """What the Delphin2 software did: use whatever Hildreth returns, then clip."""
         return cls(accept=("solved", "solved_inaccurate", "max_iter"), max_primal_residual=np.inf)
+
+
+def _check_range(lo_value: Any, hi_value: Any, lo_name: str, hi_name: str) -> None:
+    """Raise unless ``lo_value ≤ hi_value`` elementwise (numbers or one per output, no NaN)."""
+    try:
+        lo = np.atleast_1d(np.asarray(lo_value, dtype=float))
+        hi = np.atleast_1d(np.asarray(hi_value, dtype=float))
+        ordered = bool(np.all(lo <= hi)) and not np.any(np.isnan(lo) | np.isnan(hi))
+    except (TypeError, ValueError):
+        ordered = False
+    if not ordered:
+        raise ValidationError(
+            f"{lo_name} must be ≤ {hi_name} (numbers or one per output), got "
+            f"{lo_value!r} and {hi_value!r}"
+        )
 
 
 def _per_output(value: Any, name: str, ny: int) -> np.ndarray:
@@ -133,6 +193,7 @@ class StepRecord:
     primal_residual: float
     measurement_ok: bool = True
     setpoint_ok: bool = True
+    cold_retry: bool = False
 
 
 @dataclass
@@ -145,6 +206,7 @@ class StepCounters:
     invalid_measurement: int = 0
     invalid_setpoint: int = 0
     reacquired: int = 0
+    cold_retries: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
 
 
@@ -224,8 +286,18 @@ class MPCController:
         self._r_min = _per_output(fb.setpoint_min, "setpoint_min", plant.ny)
         self._r_max = _per_output(fb.setpoint_max, "setpoint_max", plant.ny)
         self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
+        self._y_range = (
+            _per_output(fb.output_min, "output_min", plant.ny),
+            _per_output(fb.output_max, "output_max", plant.ny),
+        )
+        self._r_range = (
+            _per_output(fb.setpoint_valid_min, "setpoint_valid_min", plant.ny),
+            _per_output(fb.setpoint_valid_max, "setpoint_valid_max", plant.ny),
+        )
         self.backend_name = backend
         self.backend = make_backend(backend, self.formulation.template(), backend_settings)
+        if fb.solve_time_periods > 0:
+            self.backend.set_time_limit(fb.solve_time_periods * float(plant.dt))
         self._u0 = self._initial_input(u0)
         if isinstance(record, bool):
             self._log_size = DEFAULT_LOG_SIZE if record else 0
@@ -291,18 +363,25 @@ class MPCController:
         self.log: list[StepRecord] = []
         self.counters = StepCounters()
 
-    def _check_signal(self, value: Any, name: str, size: int) -> tuple[np.ndarray | None, bool]:
+    def _check_signal(
+        self, value: Any, name: str, size: int, valid: tuple[np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray | None, bool]:
+        """Shape check (raises), then NaN/inf or outside the plausibility range → (None, False)."""
+        lo, hi = valid
         if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (size,):
-            if np.isfinite(value).all():  # the per-step fast path
+            if np.all((value >= lo) & (value <= hi)):  # the per-step fast path (False for NaN)
                 return value, True
         arr = None if value is None else to_float_array(value, name).reshape(-1)
         if arr is None or arr.shape[0] != size:
             got = None if arr is None else arr.shape
             raise DimensionError(f"{name} must be a vector of length {size}, got {got}")
-        if np.all(np.isfinite(arr)):
+        if np.all((arr >= lo) & (arr <= hi)):
             return arr, True
         if self.fallback.on_invalid_input == "raise":
-            raise ValidationError(f"{name} contains NaN or infinite entries: {arr.tolist()}")
+            raise ValidationError(
+                f"{name} contains NaN, infinite or implausible entries (valid range "
+                f"{lo.tolist()} … {hi.tolist()}): {arr.tolist()}"
+            )
         return None, False
 
     def make_step(self, y: Any, r: Any) -> np.ndarray:
@@ -315,8 +394,8 @@ class MPCController:
 
         """
         t0 = time.perf_counter()
-        y_arr, y_ok = self._check_signal(y, "y", self.ny)
-        r_arr, r_ok = self._check_signal(r, "r", self.ny)
+        y_arr, y_ok = self._check_signal(y, "y", self.ny, self._y_range)
+        r_arr, r_ok = self._check_signal(r, "r", self.ny, self._r_range)
         if y_ok and not self._plausible(y_arr):
             y_arr, y_ok = None, False
         if not y_ok:
@@ -331,12 +410,22 @@ class MPCController:
         nu = self.nu
         sol: QPSolution | None = None
         status = SolverStatus.INVALID_INPUT
+        retried = False
         if r_arr is not None and self.observer.initialized:
             # never solve on an estimate that no valid measurement has ever informed
             self._r_last = r_arr.copy()
             try:
                 self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
                 sol = self.backend.solve()
+                if (
+                    self.fallback.cold_retry
+                    and sol.status not in NO_RETRY_STATUSES
+                    and not self._accepted(sol)
+                ):
+                    retried = True
+                    self.counters.cold_retries += 1
+                    self.backend.reset_warm_start()
+                    sol = self.backend.solve()
                 status = sol.status
             except Exception as exc:  # a failing backend must not stop the loop: fall back
                 status = SolverStatus.NUMERICAL_ERROR
@@ -364,6 +453,7 @@ class MPCController:
                     primal_residual=sol.residuals.primal if sol is not None else float("nan"),
                     measurement_ok=y_ok,
                     setpoint_ok=r_ok,
+                    cold_retry=retried,
                 )
             )
             if len(self.log) > 2 * self._log_size:  # amortised trim: keep the newest records
@@ -402,8 +492,11 @@ class MPCController:
     def _accepted(self, sol: QPSolution) -> bool:
         if sol.status.value not in self.fallback.accept or not np.isfinite(sol.x).all():
             return False
+        primal = sol.residuals.primal
+        if primal != primal or primal == np.inf:  # an infinite violation is never acceptable
+            return False
         scale = sol.info.get("h_scale", 1.0)
-        return sol.residuals.primal <= self.fallback.max_primal_residual * scale
+        return primal <= self.fallback.max_primal_residual * scale
 
     def _choose(self, sol: QPSolution | None) -> tuple[np.ndarray, str]:
         """Accepted QP plan, else the previous plan shifted by one move, else hold (Δu = 0)."""

@@ -72,6 +72,26 @@ def available_backends() -> list[str]:
     return list(_registry())
 
 
+def backend_info(name: str | None = None) -> dict[str, dict[str, Any]]:
+    """Properties of each available backend (or of ``name`` only), keyed by registry name.
+
+    Keys of each entry: ``bound`` — how :meth:`QPBackend.set_time_limit` bounds a solve
+    ("time": a native wall-clock limit; "iterations": only the backend's iteration cap, no
+    wall-clock guarantee; "none": cannot be bounded), ``rebuild_on_reset`` — whether
+    :meth:`QPBackend.reset_warm_start` builds a new workspace, and ``install_hint``.
+    """
+    names = available_backends() if name is None else [name]
+    out = {}
+    for n in names:
+        cls = get_backend(n)
+        out[n] = {
+            "bound": cls.bound_kind,
+            "rebuild_on_reset": cls.rebuild_on_reset,
+            "install_hint": cls.install_hint,
+        }
+    return out
+
+
 def get_backend(name: str) -> type[QPBackend]:
     """Return the backend class registered as ``name``.
 
@@ -115,6 +135,7 @@ __all__ = [
     "HildrethBackend",
     "HildrethSettings",
     "available_backends",
+    "backend_info",
     "get_backend",
     "make_backend",
     "solve_qp",

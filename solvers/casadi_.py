@@ -147,6 +147,24 @@ class CasadiConicSettings:
 #: 1000-iteration cap (88 ms per solve); cold, it solves all 200 (6 ms per solve).
 WARM_START_DEFAULT: dict[str, bool] = {"qrqp": False}
 
+#: Plugins with a native wall-clock limit, and how to set it (seconds → conic options).
+TIME_LIMIT_OPTIONS: dict[str, Any] = {
+    "qpoases": lambda t: {"CPUtime": t},
+    "osqp": lambda t: {"osqp": {"time_limit": t}},
+    "highs": lambda t: {"highs": {"time_limit": t}},
+}
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge conic options one level deep (plugin sub-dictionaries are merged, not replaced)."""
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = {**out[k], **v}
+        else:
+            out[k] = v
+    return out
+
 
 class CasadiConicBackend(QPBackend):
     """``ca.conic`` with H = P, a = [G; A], lba = [−inf; b], uba = [h; b], lbx/ubx = lb/ub.
@@ -158,6 +176,14 @@ class CasadiConicBackend(QPBackend):
 
     plugin: ClassVar[str] = ""
     settings_type: ClassVar[type] = CasadiConicSettings
+    # qpOASES keeps its hot-start active set inside the Function: after one QP with absurd data
+    # it fails every later one ("Unable to perform homotopy") until the Function is rebuilt.
+    rebuild_on_reset: ClassVar[bool] = True
+
+    def _apply_time_limit(self, seconds: float) -> None:
+        """Rebuild the conic Function with the plugin's native time limit (if it has one)."""
+        if self.plugin in TIME_LIMIT_OPTIONS:
+            self._setup()
 
     def _setup(self) -> None:
         p = self.problem
@@ -165,7 +191,9 @@ class CasadiConicBackend(QPBackend):
         blocks = [M for M in (p.G, p.A) if M is not None]
         self._a = np.vstack(blocks) if blocks else np.zeros((0, n))
         opts = {**PLUGIN_QUIET_OPTIONS.get(self.plugin, {}), "error_on_fail": False}
-        opts.update(self.settings.options)
+        if self.time_limit is not None and self.plugin in TIME_LIMIT_OPTIONS:
+            opts = _merge(opts, TIME_LIMIT_OPTIONS[self.plugin](self.time_limit))
+        opts = _merge(opts, self.settings.options)
         self._solver = ca.conic(
             "qp", self.plugin,
             {"h": ca.DM(p.P).sparsity(), "a": ca.DM(self._a).sparsity()},
@@ -229,6 +257,7 @@ def make_casadi_backend(plugin: str) -> type[CasadiConicBackend]:
         {
             "name": f"casadi:{plugin}",
             "plugin": plugin,
+            "bound_kind": "time" if plugin in TIME_LIMIT_OPTIONS else "iterations",
             "install_hint": "pip install casadi (a build that ships the plugin)",
             "__doc__": f"CasADi conic plugin ``{plugin}`` (see :class:`CasadiConicBackend`).",
             "__module__": __name__,

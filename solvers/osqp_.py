@@ -128,6 +128,13 @@ class OSQPBackend(QPBackend):
     name: ClassVar[str] = "osqp"
     install_hint: ClassVar[str] = "pip install osqp"
     settings_type: ClassVar[type] = OSQPSettings
+    bound_kind: ClassVar[str] = "time"
+    rebuild_on_reset: ClassVar[bool] = True  # adaptive rho and the factorisation it implies
+
+    def _apply_time_limit(self, seconds: float) -> None:
+        """OSQP's native ``time_limit`` (the settings' own limit wins when it is shorter)."""
+        own = self.settings.time_limit
+        self._solver.update_settings(time_limit=min(seconds, own) if own > 0 else seconds)
 
     def _setup(self) -> None:
         p = self.problem
@@ -167,12 +174,18 @@ class OSQPBackend(QPBackend):
         if not status.has_iterate:
             x = np.full(self.problem.n, np.nan)
         z, y, z_box = self._stacked.split(y_all)
+        certificate: object = None
+        if status is SolverStatus.PRIMAL_INFEASIBLE:
+            certificate = self._stacked.split(np.array(res.prim_inf_cert, dtype=float))
+        elif status is SolverStatus.DUAL_INFEASIBLE:
+            certificate = np.array(res.dual_inf_cert, dtype=float)
         return QPSolution(
             x=x, z=z, y=y, z_box=z_box, status=status, backend=self.name,
             native_status=str(info.status), iterations=int(info.iter),
             info={
                 "native_solve_time": float(info.solve_time + info.polish_time),
                 "status_polish": int(info.status_polish),
+                "certificate": certificate,
                 "prim_inf_cert": np.array(res.prim_inf_cert, dtype=float)
                 if status is SolverStatus.PRIMAL_INFEASIBLE else None,
                 "dual_inf_cert": np.array(res.dual_inf_cert, dtype=float)

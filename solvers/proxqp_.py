@@ -85,6 +85,8 @@ class ProxQPBackend(QPBackend):
     name: ClassVar[str] = "proxqp"
     install_hint: ClassVar[str] = "pip install proxsuite"
     settings_type: ClassVar[type] = ProxQPSettings
+    bound_kind: ClassVar[str] = "iterations"  # proxsuite has no wall-clock limit: max_iter only
+    rebuild_on_reset: ClassVar[bool] = True  # proximal parameters survive NO_INITIAL_GUESS
 
     def _vectors(self) -> dict[str, np.ndarray | None]:
         p = self.problem

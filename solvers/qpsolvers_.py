@@ -81,6 +81,10 @@ class QpsolversSettings:
         check_bool(self.verbose, "verbose")
 
 
+#: Solvers reached through qpsolvers that take a wall-clock limit, and its keyword (seconds).
+TIME_LIMIT_KEYWORDS: dict[str, str] = {"osqp": "time_limit", "clarabel": "time_limit"}
+
+
 def _native_status(solver: str, sol: Any, messages: list[str]) -> tuple[SolverStatus, str]:
     """Map what qpsolvers exposes of a solver's outcome onto SolverStatus.
 
@@ -149,12 +153,15 @@ class QpsolversBackend(QPBackend):
         p = self.problem
         s = self.settings
         initvals = self._warm["x"] if s.warm_start and self._warm is not None else None
+        options = dict(s.options)
+        if self.time_limit is not None and self.solver in TIME_LIMIT_KEYWORDS:
+            options.setdefault(TIME_LIMIT_KEYWORDS[self.solver], self.time_limit)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
                 sol = qpsolvers.solve_problem(
                     p.to_qpsolvers(), solver=self.solver, initvals=initvals,
-                    verbose=s.verbose, **dict(s.options),
+                    verbose=s.verbose, **options,
                 )
             except qpsolvers.ProblemError as exc:
                 return QPSolution(
@@ -186,6 +193,13 @@ class QpsolversBackend(QPBackend):
         )
 
 
+def _bound_kind(solver: str) -> str:
+    """Quadprog (Goldfarb–Idnani) offers neither a time nor an iteration limit."""
+    if solver in TIME_LIMIT_KEYWORDS:
+        return "time"
+    return "none" if solver == "quadprog" else "iterations"
+
+
 def make_qpsolvers_backend(solver: str) -> type[QpsolversBackend]:
     """Create the backend class registered as ``qpsolvers:<solver>``."""
     return type(
@@ -194,6 +208,7 @@ def make_qpsolvers_backend(solver: str) -> type[QpsolversBackend]:
         {
             "name": f"qpsolvers:{solver}",
             "solver": solver,
+            "bound_kind": _bound_kind(solver),
             "install_hint": f"pip install qpsolvers {solver}",
             "__doc__": f"``{solver}`` through qpsolvers (see :class:`QpsolversBackend`).",
             "__module__": __name__,

@@ -10,6 +10,8 @@ input inside the amplitude and rate limits; keep its internal input equal to the
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -36,7 +38,8 @@ REJECTED = {
     "solved_violated": SolverStatus.SOLVED_INACCURATE,  # native "solved", toolkit downgrades
     "raise_value": SolverStatus.NUMERICAL_ERROR,  # ValueError inside the backend
     "raise_arith": SolverStatus.NUMERICAL_ERROR,  # ZeroDivisionError inside the backend
-    "primal_infeasible": SolverStatus.PRIMAL_INFEASIBLE,
+    # a native "infeasible" on this feasible QP has no certificate: the toolkit says unknown
+    "primal_infeasible": SolverStatus.UNKNOWN,
     "unknown": SolverStatus.UNKNOWN,
 }
 
@@ -92,6 +95,9 @@ class ForcedBackend(HildrethBackend):
 
 
 def make_ctrl(fallback: FallbackSettings | None = None, warm: bool = True) -> MPCController:
+    # the ladder itself, without the one cold retry (its neutral setting; tests/test_honesty.py
+    # covers the retry): each scripted failure then reaches the ladder
+    fallback = replace(fallback or FallbackSettings(), cold_retry=False)
     ctrl = MPCController(PLANT, SETTINGS, LIM, u0=[0.7, 0.7], fallback=fallback)
     ctrl.backend = ForcedBackend(ctrl.formulation.template(), HildrethSettings(warm_start=warm))
     return ctrl
