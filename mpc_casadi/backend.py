@@ -17,9 +17,18 @@ from .certificates import (
     find_primal_certificate,
 )
 from .errors import MpcCasadiError, SolverError, ValidationError
-from .qp import QPProblem, QPSolution, Residuals, check_bound_vectors
+from .qp import (
+    MAX_MAGNITUDE,
+    QPProblem,
+    QPSolution,
+    Residuals,
+    check_bound_vectors,
+    check_magnitude,
+)
 from .status import SolverStatus
-from .validation import as_vector, positive_float
+from .validation import as_vector, one_of, positive_float
+
+VERIFY_RULES = ("full", "residuals")
 
 
 @dataclass(frozen=True)
@@ -36,7 +45,7 @@ class VerifySettings:
     dual residual                 ≤ eps_abs + eps_rel · max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖, ‖z_box‖)
                                   (capped at eps_rel·(1 + ‖q‖∞))
     multiplier signs              same tolerance as the dual residual
-    duality gap                   ≤ eps_abs + eps_rel · max |each term of the gap|
+    duality gap                   ≤ eps_abs + eps_gap_rel · max |each term of the gap|
     complementarity               same tolerance as the gap
     ============================  ==================================================
 
@@ -48,7 +57,11 @@ class VerifySettings:
     Attributes
     ----------
     eps_rel
-        Relative tolerance of all five tests.
+        Relative tolerance of the primal, dual and sign tests.
+    eps_gap_rel
+        Relative tolerance of the gap and complementarity tests (default 1e-7: the gap bounds
+        the objective error, and with 1e-6 an unpolished OSQP answer on the Maros–Meszaros
+        HS268 — terms of 2.9e4 cancelling to an optimum of 6e-7 — passed 8 % off in x).
     eps_abs
         Absolute floor (default 1e-12): what an all-zero data set is checked against. It is far
         below the data of a well-scaled problem and makes a problem with data near 1e-6 still
@@ -60,17 +73,26 @@ class VerifySettings:
         Compute a certificate with an LP when the backend's claim comes without a valid one.
     cert_time_limit
         Seconds allowed to that LP.
+    rule
+        ``"full"`` (the five tests above) or ``"residuals"``: the rule of mpc_casadi 0.1 that the
+        generated C code still implements — primal ≤ eps_rel·(1 + ‖h, b, lb, ub‖∞), dual and
+        −min(z) ≤ eps_rel·(1 + ‖q‖∞), no gap, complementarity or box-sign test. It can be
+        fooled (issue 9); use it only to compare with the C port.
 
     """
 
     eps_rel: float = 1e-6
     eps_abs: float = 1e-12
+    eps_gap_rel: float = 1e-7
     check_dual: bool = True
     certify: bool = True
     cert_time_limit: float = 1.0
+    rule: str = "full"
 
     def __post_init__(self) -> None:
+        one_of(self.rule, "rule", VERIFY_RULES)
         positive_float(self.eps_rel, "eps_rel")
+        positive_float(self.eps_gap_rel, "eps_gap_rel")
         positive_float(self.eps_abs, "eps_abs", allow_zero=True)
         positive_float(self.cert_time_limit, "cert_time_limit")
         for name in ("check_dual", "certify"):
@@ -99,10 +121,15 @@ class VerifySettings:
         of mpc_casadi 0.1.
         """
         a, r = self.eps_abs, self.eps_rel
+        if self.rule == "residuals":
+            legacy = [("primal", res.primal, r * data_scale)]
+            if self.check_dual:
+                legacy += [("dual", res.dual, r * q_scale), ("sign", res.z_sign, r * q_scale)]
+            return [f"{n} {v:.3g} > {t:.3g}" for n, v, t in legacy if not v <= t]
         checks = [("primal", res.primal, a + r * min(res.primal_scale, data_scale))]
         if self.check_dual:
             d_tol = a + r * min(res.dual_scale, q_scale)
-            g_tol = a + r * res.gap_scale
+            g_tol = a + self.eps_gap_rel * res.gap_scale
             checks += [
                 ("dual", res.dual, d_tol),
                 ("sign", res.sign, d_tol),
@@ -355,6 +382,7 @@ class QPBackend(ABC):
             for source, (z, y, zb) in candidates:
                 checks.append((source, check_primal_certificate(p, z, y, zb)))
                 if checks[-1][1].valid:
+                    sol.info["certificate"] = (z, y, zb)
                     break
             else:
                 if self.verify.certify:
@@ -409,15 +437,21 @@ _ALLOWED_INF = {"q": 0.0, "b": 0.0, "h": np.inf, "ub": np.inf, "lb": -np.inf}
 
 
 def _fast_vector(val: Any, key: str, size: int) -> np.ndarray:
-    """Per-step check of an updated vector: float, right length, no NaN, no impossible inf."""
+    """Per-step check of an updated vector (float, length, NaN, impossible inf, magnitude)."""
     allowed = _ALLOWED_INF[key]
     if isinstance(val, np.ndarray) and val.dtype == np.float64 and val.shape == (size,):
         total = float(np.add.reduce(val))  # NaN if any NaN or both infinities, else ±inf/finite
-        if total == total and (abs(total) != np.inf or total == allowed):
-            return val
+        if abs(total) <= MAX_MAGNITUDE:  # finite sum: fast unless an entry is huge
+            if not size or float(np.abs(val).max()) <= MAX_MAGNITUDE:
+                return val
+        elif total == allowed:
+            fin = val[np.isfinite(val)]
+            if not fin.size or float(np.abs(fin).max()) <= MAX_MAGNITUDE:
+                return val
     vec = as_vector(val, key, size, allow_inf=allowed != 0.0)
     if allowed != 0.0:
         check_bound_vectors(**{key: vec})
+    check_magnitude(vec, key)
     return vec
 
 

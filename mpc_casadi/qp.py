@@ -16,6 +16,24 @@ CONVEXITY_TOL = 300.0 * float(np.finfo(float).eps)
 """Relative tolerance of the convexity check: λ_min(P) ≥ −CONVEXITY_TOL·‖P‖₂ (about 6.7e-14)."""
 
 
+MAX_MAGNITUDE = 1e150
+"""Largest |finite entry| of any QP array: beyond it, products such as xᵀPx overflow double
+precision (max ≈ 1.8e308), and solvers stall for minutes on such data (ProxQP: 26–78 s)."""
+
+
+def check_magnitude(arr: np.ndarray, name: str) -> None:
+    """Raise ValidationError when a finite entry of ``arr`` exceeds :data:`MAX_MAGNITUDE`."""
+    if arr.size:
+        a = np.abs(arr)
+        big = (a > MAX_MAGNITUDE) & (a != np.inf)
+        if big.any():
+            idx = np.flatnonzero(big.reshape(-1))[:5].tolist()
+            raise ValidationError(
+                f"{name} has finite entries beyond ±{MAX_MAGNITUDE:g} (e.g. flat indices {idx}: "
+                f"{arr.reshape(-1)[idx].tolist()}); scale the problem"
+            )
+
+
 def check_bound_vectors(
     *, h: np.ndarray | None = None, lb: np.ndarray | None = None, ub: np.ndarray | None = None
 ) -> None:
@@ -48,7 +66,8 @@ class QPProblem:
     Every constraint block is optional. Arrays are validated and stored as float arrays; infinite
     entries are allowed in ``h``, ``lb`` and ``ub`` (an inactive bound: +inf in ``h`` and
     ``ub``, −inf in ``lb``); the impossible values (h = −inf, lb = +inf, ub = −inf, lb > ub) raise
-    :class:`~mpc_casadi.errors.ValidationError` (see :func:`check_bound_vectors`). Any number of
+    :class:`~mpc_casadi.errors.ValidationError` (see :func:`check_bound_vectors`), and so does a
+    finite entry beyond ±:data:`MAX_MAGNITUDE` (1e150). Any number of
     variables ``n ≥ 0`` is accepted; an ``n = 0`` problem is solved by the toolkit itself.
     """
 
@@ -82,6 +101,10 @@ class QPProblem:
             if v is not None:
                 object.__setattr__(self, name, as_vector(v, name, n, allow_inf=True))
         check_bound_vectors(h=self.h, lb=self.lb, ub=self.ub)
+        for name in ("P", "q", "G", "h", "A", "b", "lb", "ub"):
+            arr = getattr(self, name)
+            if arr is not None:
+                check_magnitude(arr, name)
 
     @property
     def n(self) -> int:
@@ -193,6 +216,7 @@ class QPProblem:
         g_scale = max(abs(xPx), abs(qx))
         compl = 0.0
         sign = 0.0
+        z_sign = 0.0
         if self.G is not None and self.h.shape[0]:
             Gx = self.G @ x
             slack = self.h - Gx
@@ -206,7 +230,8 @@ class QPProblem:
                 hz = _finite_dot(self.h, z)
                 gap += hz
                 g_scale = max(g_scale, abs(hz))
-                sign = max(sign, float(-z.min()))
+                z_sign = float(-z.min())
+                sign = max(sign, z_sign)
                 fin = np.isfinite(slack)
                 if fin.all():
                     compl = max(compl, _amax(z * slack))
@@ -256,7 +281,7 @@ class QPProblem:
         dual = float(np.abs(grad).max()) if n else 0.0
         return Residuals(
             primal=primal, dual=dual, gap=abs(gap), objective=0.5 * xPx + qx,
-            complementarity=compl, sign=sign,
+            complementarity=compl, sign=sign, z_sign=z_sign,
             primal_scale=p_scale, dual_scale=d_scale, gap_scale=g_scale,
         )
 
@@ -299,6 +324,7 @@ class Residuals:
     objective: float = field(default=float("nan"), compare=False, repr=False)
     complementarity: float = field(default=float("inf"), compare=False, repr=False)
     sign: float = field(default=float("inf"), compare=False, repr=False)
+    z_sign: float = field(default=float("inf"), compare=False, repr=False)
     primal_scale: float = field(default=0.0, compare=False, repr=False)
     dual_scale: float = field(default=0.0, compare=False, repr=False)
     gap_scale: float = field(default=0.0, compare=False, repr=False)

@@ -1,9 +1,10 @@
-"""Loader of the dense MPC QP test set shipped with the package (``data/mpc_qpbenchmark_dense``)."""
+"""Loaders of the QP test sets shipped with the package (dense MPC QPs, Maros–Meszaros subset)."""
 
 from __future__ import annotations
 
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -76,3 +77,119 @@ def load_testset(
     folder = testset_dir() if folder is None else Path(folder)
     names = testset_names(folder) if names is None else names
     return {n: load_problem(n, folder) for n in names}
+
+
+MM_INFINITY = 9e19
+"""|value| above this is an infinite bound in the Maros–Meszaros files (stored as about ±1e20)."""
+
+
+@dataclass(frozen=True)
+class ReferenceQP:
+    """A test QP with its published optimum.
+
+    Attributes
+    ----------
+    problem
+        The QP (constant term excluded).
+    offset
+        Constant term r of the objective: the published value is ``½xᵀPx + qᵀx + offset``.
+    optimum
+        Published optimal objective value (including ``offset``).
+
+    """
+
+    problem: QPProblem
+    offset: float
+    optimum: float
+
+
+def maros_meszaros_optima(folder: Path | None = None) -> dict[str, float]:
+    """Parse the table of reference optima in the subset's README.md (``| NAME | value |``)."""
+    folder = MAROS_MESZAROS_DIR if folder is None else Path(folder)
+    readme = folder / "README.md"
+    if not readme.is_file():
+        raise TestSetNotFoundError(f"no README.md with reference optima in {folder}")
+    out = {}
+    for line in readme.read_text().splitlines():
+        m = re.match(r"^\|\s*([A-Z0-9_]+)\s*\|\s*([-+0-9.eE]+)\s*\|\s*$", line)
+        if m:
+            out[m.group(1)] = float(m.group(2))
+    return out
+
+
+def _mm_problem(path: Path) -> tuple[QPProblem, float]:
+    """One Maros–Meszaros ``.mat`` file as a QPProblem: l ≤ Ax ≤ u split into A/G rows and box.
+
+    Rows with l = u become equalities; rows with one nonzero entry become bounds on that
+    variable (the tightest of several); the other rows become one or two rows of G x ≤ h.
+    """
+    import scipy.io
+
+    d = scipy.io.loadmat(path)
+    P = d["P"].toarray().astype(float)
+    q = np.asarray(d["q"], dtype=float).reshape(-1)
+    offset = float(np.asarray(d["r"], dtype=float).reshape(-1)[0]) if "r" in d else 0.0
+    A = d["A"].toarray().astype(float)
+    lo = np.asarray(d["l"], dtype=float).reshape(-1)
+    up = np.asarray(d["u"], dtype=float).reshape(-1)
+    lo = np.where(lo < -MM_INFINITY, -np.inf, lo)
+    up = np.where(up > MM_INFINITY, np.inf, up)
+    n = P.shape[0]
+    lb, ub = np.full(n, -np.inf), np.full(n, np.inf)
+    G_rows, h_vals, A_rows, b_vals = [], [], [], []
+    for i in range(A.shape[0]):
+        row = A[i]
+        nz = np.flatnonzero(row)
+        if lo[i] == up[i]:
+            A_rows.append(row)
+            b_vals.append(lo[i])
+        elif nz.size == 1:
+            j, a = int(nz[0]), row[nz[0]]
+            bounds = sorted((lo[i] / a, up[i] / a))
+            lb[j] = max(lb[j], bounds[0])
+            ub[j] = min(ub[j], bounds[1])
+        else:
+            if np.isfinite(up[i]):
+                G_rows.append(row)
+                h_vals.append(up[i])
+            if np.isfinite(lo[i]):
+                G_rows.append(-row)
+                h_vals.append(-lo[i])
+    kw: dict[str, np.ndarray] = {}
+    if G_rows:
+        kw["G"], kw["h"] = np.array(G_rows), np.array(h_vals)
+    if A_rows:
+        kw["A"], kw["b"] = np.array(A_rows), np.array(b_vals)
+    if np.isfinite(lb).any():
+        kw["lb"] = lb
+    if np.isfinite(ub).any():
+        kw["ub"] = ub
+    return QPProblem(P, q, **kw), offset
+
+
+def load_maros_meszaros(
+    names: list[str] | None = None, folder: Path | None = None
+) -> dict[str, ReferenceQP]:
+    """Load the shipped Maros–Meszaros subset (n ≤ 300) with the published optima.
+
+    Returns ``{name: ReferenceQP}`` in alphabetical order.
+
+    Raises
+    ------
+    TestSetNotFoundError
+        If the folder or a named problem is missing, or a problem has no reference optimum.
+
+    """
+    folder = MAROS_MESZAROS_DIR if folder is None else Path(folder)
+    optima = maros_meszaros_optima(folder)
+    names = sorted(p.stem for p in folder.glob("*.mat")) if names is None else names
+    out = {}
+    for name in names:
+        path = folder / f"{name}.mat"
+        if not path.is_file() or name not in optima:
+            raise TestSetNotFoundError(
+                f"no Maros–Meszaros problem {name!r} with an optimum in {folder}"
+            )
+        problem, offset = _mm_problem(path)
+        out[name] = ReferenceQP(problem, offset, optima[name])
+    return out

@@ -24,11 +24,12 @@ PLUGIN_QUIET_OPTIONS: dict[str, dict[str, Any]] = {
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True}},
     "proxqp": {"proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0}},
-    "highs": {"highs": {"output_flag": False, "qp_regularization_value": 0.0}},
+    "highs": {"highs": {"output_flag": False, "qp_regularization_value": 1e-11, "time_limit": 5.0}},
     "daqp": {},
 }
-# Accuracy options (not verbosity): proxqp's eps_abs 1e-12 and highs without its default 1e-7
-# QP regularisation, else their answers fail the toolkit's gap/complementarity check (measured on
+# Accuracy options (not verbosity): proxqp's eps_abs 1e-12 and highs with 1e-11 instead of its 1e-7
+# QP regularisation (and a 5 s time limit: HiGHS stalled > 60 s on a cond-1e8 QP), else their
+# answers fail the toolkit's gap/complementarity check (measured on
 # tests/conftest.random_qp and LIPMWALK0: gap 3e-4 and 2e-5).
 # Not probed: "ipqp" (in CasADi 3.8.2 it fails on QPs with equality constraints, "LDL
 # factorization has zeros in D", and floods stderr) and "superscs" (a conic solver that reports
@@ -147,10 +148,10 @@ class CasadiConicSettings:
 #: 1000-iteration cap (88 ms per solve); cold, it solves all 200 (6 ms per solve).
 WARM_START_DEFAULT: dict[str, bool] = {"qrqp": False}
 
-#: Plugins with a native wall-clock limit, and how to set it (seconds → conic options).
+#: Plugins with a native wall-clock limit, and how to set it (seconds → conic options). CasADi
+#: 3.8.2's osqp interface rejects OSQP's ``time_limit`` ("Not recognised"): iterations only.
 TIME_LIMIT_OPTIONS: dict[str, Any] = {
     "qpoases": lambda t: {"CPUtime": t},
-    "osqp": lambda t: {"osqp": {"time_limit": t}},
     "highs": lambda t: {"highs": {"time_limit": t}},
 }
 
