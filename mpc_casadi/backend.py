@@ -440,11 +440,10 @@ def _fast_vector(val: Any, key: str, size: int) -> np.ndarray:
     """Per-step check of an updated vector (float, length, NaN, impossible inf, magnitude)."""
     allowed = _ALLOWED_INF[key]
     if isinstance(val, np.ndarray) and val.dtype == np.float64 and val.shape == (size,):
+        if float(np.add.reduce(np.abs(val))) <= MAX_MAGNITUDE:  # finite, no NaN, no huge entry
+            return val
         total = float(np.add.reduce(val))  # NaN if any NaN or both infinities, else ±inf/finite
-        if abs(total) <= MAX_MAGNITUDE:  # finite sum: fast unless an entry is huge
-            if not size or float(np.abs(val).max()) <= MAX_MAGNITUDE:
-                return val
-        elif total == allowed:
+        if total == allowed:
             fin = val[np.isfinite(val)]
             if not fin.size or float(np.abs(fin).max()) <= MAX_MAGNITUDE:
                 return val

@@ -78,12 +78,12 @@ class FallbackSettings:
 
     ``solve_time_periods``: every backend with a native time limit
     (:func:`mpc_casadi.solvers.backend_info`, ``bound == "time"``) gets a per-solve limit of
-    this many control periods ``plant.dt``; ``0`` disables it. The default, 10 periods (1 s at
-    10 Hz), ends the measured stalls (26–163 s on absurd data) without ever cutting a normal
-    solve short on a loaded machine (OSQP on the soft-ceiling loop: up to 153 ms per solve at a
-    load of 10 on 2 cores). A real-time deployment sets 1.0 or less. A time-out is not retried.
-    Backends bounded only by iterations keep their iteration caps; ``bound == "none"`` backends
-    (quadprog) are unbounded.
+    this many control periods ``plant.dt``; ``0`` disables it. The default, 30 periods (3 s at
+    10 Hz), ends the measured stalls (26–163 s on absurd data) without cutting a normal solve
+    short on a loaded machine (OSQP at its 20 000-iteration cap on the soft-ceiling loop took up
+    to 1.1 s per solve at a load of 10 on 2 cores). A real-time deployment sets 1.0 or less. A
+    time-out is not retried. Backends bounded only by iterations keep their iteration caps;
+    ``bound == "none"`` backends (quadprog) are unbounded.
 
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
@@ -105,7 +105,7 @@ class FallbackSettings:
     setpoint_valid_min: Any = -DEFAULT_PLAUSIBLE_MAGNITUDE
     setpoint_valid_max: Any = DEFAULT_PLAUSIBLE_MAGNITUDE
     cold_retry: bool = True
-    solve_time_periods: float = 10.0
+    solve_time_periods: float = 30.0
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
@@ -378,9 +378,11 @@ class MPCController:
         if np.all((arr >= lo) & (arr <= hi)):
             return arr, True
         if self.fallback.on_invalid_input == "raise":
+            if not np.all(np.isfinite(arr)):
+                raise ValidationError(f"{name} contains NaN or infinite entries: {arr.tolist()}")
             raise ValidationError(
-                f"{name} contains NaN, infinite or implausible entries (valid range "
-                f"{lo.tolist()} … {hi.tolist()}): {arr.tolist()}"
+                f"{name} has implausible entries (outside {lo.tolist()} … {hi.tolist()}): "
+                f"{arr.tolist()}"
             )
         return None, False
 
@@ -411,26 +413,29 @@ class MPCController:
         sol: QPSolution | None = None
         status = SolverStatus.INVALID_INPUT
         retried = False
+        accepted = False
         if r_arr is not None and self.observer.initialized:
             # never solve on an estimate that no valid measurement has ever informed
             self._r_last = r_arr.copy()
             try:
                 self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev))
                 sol = self.backend.solve()
+                accepted = self._accepted(sol)
                 if (
-                    self.fallback.cold_retry
+                    not accepted
+                    and self.fallback.cold_retry
                     and sol.status not in NO_RETRY_STATUSES
-                    and not self._accepted(sol)
                 ):
                     retried = True
                     self.counters.cold_retries += 1
                     self.backend.reset_warm_start()
                     sol = self.backend.solve()
+                    accepted = self._accepted(sol)
                 status = sol.status
             except Exception as exc:  # a failing backend must not stop the loop: fall back
                 status = SolverStatus.NUMERICAL_ERROR
                 self.last_error = f"{type(exc).__name__}: {exc}"
-        du_plan, source = self._choose(sol)
+        du_plan, source = self._choose(sol, accepted)
         u = self.constraints.clamp(u_prev, du_plan[:nu])
         du_applied = u - u_prev
         self.observer.predict(du_applied)
@@ -498,10 +503,10 @@ class MPCController:
         scale = sol.info.get("h_scale", 1.0)
         return primal <= self.fallback.max_primal_residual * scale
 
-    def _choose(self, sol: QPSolution | None) -> tuple[np.ndarray, str]:
+    def _choose(self, sol: QPSolution | None, accepted: bool) -> tuple[np.ndarray, str]:
         """Accepted QP plan, else the previous plan shifted by one move, else hold (Δu = 0)."""
         nu = self.nu
-        if sol is not None and self._accepted(sol):
+        if sol is not None and accepted:
             self._plan = self.formulation.delta_u(sol.x).copy()
             self._plan_moves = self.formulation.settings.Nc
             return self._plan, "qp"

@@ -221,23 +221,25 @@ class QPProblem:
             Gx = self.G @ x
             slack = self.h - Gx
             primal = max(primal, float(-slack.min()))
-            p_scale = max(p_scale, _amax(Gx), _finite_amax(self.h))
+            fin_all = abs(float(np.add.reduce(self.h))) != np.inf  # no inf entry (h has no NaN)
+            p_scale = max(p_scale, _amax(Gx), _amax(self.h) if fin_all else _finite_amax(self.h))
             if z is not None:
                 z = np.asarray(z, dtype=float).reshape(-1)
-                Gtz = self.G.T @ z
-                grad += Gtz
-                d_scale = max(d_scale, _amax(Gtz))
-                hz = _finite_dot(self.h, z)
-                gap += hz
-                g_scale = max(g_scale, abs(hz))
-                z_sign = float(-z.min())
+                z_sign = -float(z.min())
+                if z_sign < 0.0 or z.any():  # all-zero multipliers: nothing more to add
+                    Gtz = self.G.T @ z
+                    grad += Gtz
+                    d_scale = max(d_scale, _amax(Gtz))
+                    hz = float(self.h @ z) if fin_all else _finite_dot(self.h, z)
+                    gap += hz
+                    g_scale = max(g_scale, abs(hz))
+                    if fin_all:
+                        compl = max(compl, _amax(z * slack))
+                    else:
+                        fin = np.isfinite(slack)
+                        compl = max(compl, _amax(z[fin] * slack[fin]))
+                        sign = max(sign, _amax(z[~fin]))
                 sign = max(sign, z_sign)
-                fin = np.isfinite(slack)
-                if fin.all():
-                    compl = max(compl, _amax(z * slack))
-                else:
-                    compl = max(compl, _amax(z[fin] * slack[fin]))
-                    sign = max(sign, _amax(z[~fin]))
         if self.A is not None and self.b.shape[0]:
             Ax = self.A @ x
             primal = max(primal, float(np.abs(Ax - self.b).max()))
@@ -259,7 +261,7 @@ class QPProblem:
         if self.ub is not None:
             primal = max(primal, float((x - self.ub).max()))
             p_scale = max(p_scale, _finite_amax(self.ub))
-        if z_box is not None and has_box:
+        if z_box is not None and has_box and np.asarray(z_box).any():
             z_box = np.asarray(z_box, dtype=float).reshape(-1)
             grad += z_box
             d_scale = max(d_scale, _amax(z_box))
@@ -314,7 +316,7 @@ def _finite_dot(bound: np.ndarray, mult: np.ndarray) -> float:
     return float(np.where(np.isfinite(bound), bound, 0.0) @ np.where(np.isfinite(bound), mult, 0.0))
 
 
-@dataclass(frozen=True)
+@dataclass
 class Residuals:
     """Optimality residuals of a primal-dual point, as computed by the toolkit."""
 

@@ -152,6 +152,8 @@ def random_setpoint(rng: np.random.Generator, r_nominal: np.ndarray) -> np.ndarr
         r[rng.integers(2)] = rng.choice([np.nan, np.inf, -np.inf])
     elif p < 0.05:
         r[rng.integers(2)] = rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(1, 4)
+    elif p < 0.07:  # absurd finite set-points (a ±1e300 demand stalled ProxQP for 26–78 s)
+        r[rng.integers(2)] = rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(4, 308)
     return r
 
 
@@ -184,10 +186,17 @@ def fuzz_backend(args: tuple[str, int, int, int, int]) -> dict:
             r_nom = np.array([rng.uniform(-0.5, 5.0), rng.uniform(-0.2, 0.2)])
             u_prev = ctrl.u
             before = ctrl.counters
+            burst_left, burst_word = 0, 0.0
             for k in range(n):
                 if k % 200 == 199:
                     r_nom = np.array([rng.uniform(-0.5, 5.0), rng.uniform(-0.2, 0.2)])
                 y, wrong_shape = random_measurement(rng, plant.C @ x)
+                if burst_left == 0 and rng.random() < 0.005:  # a burst of identical garbage
+                    burst_left = int(rng.integers(10, 25))
+                    burst_word = rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(1, 308)
+                if burst_left > 0 and not wrong_shape:
+                    burst_left -= 1
+                    y = np.array([burst_word, y[1]])
                 r = random_setpoint(rng, r_nom)
                 ts = time.perf_counter()
                 try:
@@ -228,6 +237,8 @@ def fuzz_backend(args: tuple[str, int, int, int, int]) -> dict:
             statuses.update(c.statuses)
             out["invalid_measurement"] += c.invalid_measurement
             out["invalid_setpoint"] += c.invalid_setpoint
+            out["reacquired"] += c.reacquired
+            out["cold_retries"] += c.cold_retries
             done += n
             bar.update(n)
     bar.close()
