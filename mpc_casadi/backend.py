@@ -17,9 +17,18 @@ from .certificates import (
     find_primal_certificate,
 )
 from .errors import MpcCasadiError, SolverError, ValidationError
-from .qp import QPProblem, QPSolution, Residuals, check_bound_vectors
+from .qp import (
+    MAX_MAGNITUDE,
+    QPProblem,
+    QPSolution,
+    Residuals,
+    check_bound_vectors,
+    check_magnitude,
+)
 from .status import SolverStatus
-from .validation import as_vector, positive_float
+from .validation import as_vector, one_of, positive_float
+
+VERIFY_RULES = ("full", "residuals")
 
 
 @dataclass(frozen=True)
@@ -32,9 +41,11 @@ class VerifySettings:
 
     ============================  ==================================================
     primal residual               ≤ eps_abs + eps_rel · max(‖Gx‖, ‖h‖, ‖Ax‖, ‖b‖, ‖x‖, ‖lb‖, ‖ub‖)
+                                  (capped at eps_rel·(1 + ‖h, b, lb, ub‖∞), the 0.1 rule)
     dual residual                 ≤ eps_abs + eps_rel · max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖, ‖z_box‖)
+                                  (capped at eps_rel·(1 + ‖q‖∞))
     multiplier signs              same tolerance as the dual residual
-    duality gap                   ≤ eps_abs + eps_rel · max |each term of the gap|
+    duality gap                   ≤ eps_abs + eps_gap_rel · max |each term of the gap|
     complementarity               same tolerance as the gap
     ============================  ==================================================
 
@@ -46,7 +57,11 @@ class VerifySettings:
     Attributes
     ----------
     eps_rel
-        Relative tolerance of all five tests.
+        Relative tolerance of the primal, dual and sign tests.
+    eps_gap_rel
+        Relative tolerance of the gap and complementarity tests (default 1e-7: the gap bounds
+        the objective error, and with 1e-6 an unpolished OSQP answer on the Maros–Meszaros
+        HS268 — terms of 2.9e4 cancelling to an optimum of 6e-7 — passed 8 % off in x).
     eps_abs
         Absolute floor (default 1e-12): what an all-zero data set is checked against. It is far
         below the data of a well-scaled problem and makes a problem with data near 1e-6 still
@@ -58,17 +73,26 @@ class VerifySettings:
         Compute a certificate with an LP when the backend's claim comes without a valid one.
     cert_time_limit
         Seconds allowed to that LP.
+    rule
+        ``"full"`` (the five tests above) or ``"residuals"``: the rule of mpc_casadi 0.1 that the
+        generated C code still implements — primal ≤ eps_rel·(1 + ‖h, b, lb, ub‖∞), dual and
+        −min(z) ≤ eps_rel·(1 + ‖q‖∞), no gap, complementarity or box-sign test. It can be
+        fooled (issue 9); use it only to compare with the C port.
 
     """
 
     eps_rel: float = 1e-6
     eps_abs: float = 1e-12
+    eps_gap_rel: float = 1e-7
     check_dual: bool = True
     certify: bool = True
     cert_time_limit: float = 1.0
+    rule: str = "full"
 
     def __post_init__(self) -> None:
+        one_of(self.rule, "rule", VERIFY_RULES)
         positive_float(self.eps_rel, "eps_rel")
+        positive_float(self.eps_gap_rel, "eps_gap_rel")
         positive_float(self.eps_abs, "eps_abs", allow_zero=True)
         positive_float(self.cert_time_limit, "cert_time_limit")
         for name in ("check_dual", "certify"):
@@ -77,13 +101,35 @@ class VerifySettings:
                     f"{name} must be one of [True, False], got {getattr(self, name)!r}"
                 )
 
-    def failures(self, res: Residuals) -> list[str]:
-        """Names and values of the tests a primal-dual point's residuals fail (empty: solved)."""
+    @property
+    def primal_tol(self) -> float:
+        """The relative tolerance of the primal test (``eps_rel``; name kept from 0.1)."""
+        return self.eps_rel
+
+    @property
+    def dual_tol(self) -> float:
+        """The relative tolerance of the dual test (``eps_rel``; name kept from 0.1)."""
+        return self.eps_rel
+
+    def failures(
+        self, res: Residuals, data_scale: float = np.inf, q_scale: float = np.inf
+    ) -> list[str]:
+        """Names and values of the tests a primal-dual point's residuals fail (empty: solved).
+
+        ``data_scale`` = 1 + ‖h, b, lb, ub‖∞ (finite entries) and ``q_scale`` = 1 + ‖q‖∞ cap the
+        primal and dual scales: the test is never looser than eps_rel·(1 + ‖data‖∞), the rule
+        of mpc_casadi 0.1.
+        """
         a, r = self.eps_abs, self.eps_rel
-        checks = [("primal", res.primal, a + r * res.primal_scale)]
+        if self.rule == "residuals":
+            legacy = [("primal", res.primal, r * data_scale)]
+            if self.check_dual:
+                legacy += [("dual", res.dual, r * q_scale), ("sign", res.z_sign, r * q_scale)]
+            return [f"{n} {v:.3g} > {t:.3g}" for n, v, t in legacy if not v <= t]
+        checks = [("primal", res.primal, a + r * min(res.primal_scale, data_scale))]
         if self.check_dual:
-            d_tol = a + r * res.dual_scale
-            g_tol = a + r * res.gap_scale
+            d_tol = a + r * min(res.dual_scale, q_scale)
+            g_tol = a + self.eps_gap_rel * res.gap_scale
             checks += [
                 ("dual", res.dual, d_tol),
                 ("sign", res.sign, d_tol),
@@ -141,7 +187,7 @@ class QPBackend(ABC):
         self.convex = problem.is_convex()
         self.time_limit: float | None = None
         self._warm: dict[str, np.ndarray] | None = None
-        self._used = False
+        self._dirty = False
         t0 = time.perf_counter()
         self._guarded_setup()
         self.setup_time = time.perf_counter() - t0
@@ -252,8 +298,8 @@ class QPBackend(ABC):
         solve: the next solve behaves as a freshly constructed backend.
         """
         self._warm = None
-        if self.rebuild_on_reset and self._used:
-            self._used = False
+        if self.rebuild_on_reset and self._dirty:
+            self._dirty = False
             self._guarded_setup()
 
     def solve(self) -> QPSolution:
@@ -271,7 +317,7 @@ class QPBackend(ABC):
         if n == 0:
             sol = _solve_empty(self.problem)
         else:
-            self._used = True
+            self._dirty = True
             try:
                 sol = self._solve()
             except Exception as exc:  # a backend failure is a status, never a crash of the loop
@@ -307,9 +353,11 @@ class QPBackend(ABC):
         sol.x = x
         if sol.residuals.primal != np.inf:  # finite x: the objective came with the residuals
             sol.objective = sol.residuals.objective
-        sol.info["h_scale"] = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+        h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+        sol.info["h_scale"] = h_scale
         if sol.status is SolverStatus.SOLVED:
-            failed = self.verify.failures(sol.residuals)
+            q_scale = 1.0 + (float(np.abs(p.q).max()) if p.n else 0.0)
+            failed = self.verify.failures(sol.residuals, h_scale, q_scale)
             if failed:
                 sol.status = SolverStatus.SOLVED_INACCURATE
                 sol.info["downgraded"] = (
@@ -335,6 +383,7 @@ class QPBackend(ABC):
             for source, (z, y, zb) in candidates:
                 checks.append((source, check_primal_certificate(p, z, y, zb)))
                 if checks[-1][1].valid:
+                    sol.info["certificate"] = (z, y, zb)
                     break
             else:
                 if self.verify.certify:
@@ -389,15 +438,20 @@ _ALLOWED_INF = {"q": 0.0, "b": 0.0, "h": np.inf, "ub": np.inf, "lb": -np.inf}
 
 
 def _fast_vector(val: Any, key: str, size: int) -> np.ndarray:
-    """Per-step check of an updated vector: float, right length, no NaN, no impossible inf."""
+    """Per-step check of an updated vector (float, length, NaN, impossible inf, magnitude)."""
     allowed = _ALLOWED_INF[key]
     if isinstance(val, np.ndarray) and val.dtype == np.float64 and val.shape == (size,):
-        total = float(np.add.reduce(val))  # NaN if any NaN or both infinities, else ±inf/finite
-        if total == total and (abs(total) != np.inf or total == allowed):
+        if float(np.add.reduce(np.abs(val))) <= MAX_MAGNITUDE:  # finite, no NaN, no huge entry
             return val
+        total = float(np.add.reduce(val))  # NaN if any NaN or both infinities, else ±inf/finite
+        if total == allowed:
+            fin = val[np.isfinite(val)]
+            if not fin.size or float(np.abs(fin).max()) <= MAX_MAGNITUDE:
+                return val
     vec = as_vector(val, key, size, allow_inf=allowed != 0.0)
     if allowed != 0.0:
         check_bound_vectors(**{key: vec})
+    check_magnitude(vec, key)
     return vec
 
 
