@@ -24,7 +24,16 @@ _S = SolverStatus
 PLUGIN_QUIET_OPTIONS: dict[str, dict[str, Any]] = {
     "qpoases": {"printLevel": "none"},
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False}},
+    # no polishing (OSQP prints "Polishing not needed" whatever verbose says): ADMM to 1e-9 instead
+    "osqp": {
+        "osqp": {
+            "verbose": False,
+            "eps_abs": 1e-9,
+            "eps_rel": 1e-9,
+            "polishing": False,
+            "max_iter": 20000,
+        }
+    },
     "proxqp": {"proxqp": {"eps_abs": 1e-12, "eps_rel": 0.0}},
     "highs": {"highs": {"output_flag": False, "qp_regularization_value": 1e-11, "time_limit": 5.0}},
     "daqp": {},
