@@ -21,6 +21,9 @@ DU_TOL: dict[str, float] = {
     "casadi:highs": 1e-4, "casadi:osqp": 1e-6,
 }
 EXACT_TOL = 1e-8
+#: The sparse QP's Hessian is singular (state blocks CᵀQC): DAQP then switches to its proximal
+#: point iterations (eps_prox = 1e-6), which stop at about that accuracy (measured 6.6e-7).
+SPARSE_DU_TOL: dict[str, float] = {"daqp": 2e-6}
 DT = 0.1
 N, NC = 12, 4
 WEIGHTS = {"du": [1.25, 2.0], "y": [200.0, 600.0]}
@@ -135,6 +138,8 @@ def test_every_backend_gives_the_linear_answer(linear_plant, name, formulation):
             estimator="state",
         )
         tol = DU_TOL.get(name, EXACT_TOL)
+        if formulation == "sparse":
+            tol = SPARSE_DU_TOL.get(name, tol)
         for x_prev, x, u_prev, r in _cases(linear_plant, 3, seed=11):
             du_lin, _ = _linear_du(lin, x_prev, x, u_prev, r)
             np.testing.assert_allclose(_nmpc_du(ctrl, x, u_prev, r), du_lin, atol=tol)
