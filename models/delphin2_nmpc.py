@@ -78,9 +78,11 @@ class ControllerSpec:
     thruster_lag
         Linear only: the 6-state model (True) or the 4-state onboard model (False).
     backend
-        QP backend; None: ``"hildreth"`` (the paper's) for the linear MPC, ``"proxqp"`` for the
-        NMPC's RTI/SQP subproblems (its backend is set up once per step, where Hildreth's
-        set-up dominates).
+        QP backend; None: ``"hildreth"`` (the paper's) for the linear MPC, ``"daqp"`` (the
+        native DAQP backend) for the NMPC's RTI/SQP subproblems: their backend is set up in
+        every preparation, where Hildreth's set-up dominates, and DAQP solves the condensed QPs
+        to the toolkit's accuracy check on every step of the tank tests (ProxQP's answers are
+        downgraded to ``solved_inaccurate`` on 9 % of the buoyancy-error steps).
     max_iter
         NMPC only: SQP / IPOPT iteration limit.
     shooting_dt
@@ -130,7 +132,7 @@ class ControllerSpec:
         """The QP backend used: :attr:`backend`, or the default of :attr:`kind`."""
         if self.backend is not None:
             return self.backend
-        return "hildreth" if self.kind == "linear" else "proxqp"
+        return "hildreth" if self.kind == "linear" else "daqp"
 
     @property
     def horizon_s(self) -> float:

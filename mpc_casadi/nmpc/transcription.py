@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
 import numpy as np
 import scipy.linalg
 
 from ..constraints import InputConstraints, SoftOutputConstraints
 from ..errors import DimensionError, ValidationError
-from ..qp import QPProblem
+from ..qp import CONVEXITY_TOL, QPProblem
 from ..validation import as_vector
 from .compile import maybe_compile
 from .dynamics import AugmentedDynamics, with_jacobians
@@ -59,6 +60,47 @@ class Linearization:
     C: np.ndarray  # (N, ny, nz)
 
 
+class PreparedQP(QPProblem):
+    """A :class:`QPProblem` assembled by :class:`MultipleShootingOCP`, not validated again.
+
+    Its arrays are float arrays of the right shapes by construction (the constant structure
+    was validated once, when the OCP was built) and were checked finite by :func:`prepared_qp`;
+    its convexity is known from the structure of the Gauss–Newton Hessian (``convex``; None:
+    :meth:`is_convex` computes it). Copies made by ``with_data`` are validated ``QPProblem``
+    checks as usual.
+    """
+
+    def is_convex(self, tol: float = CONVEXITY_TOL) -> bool:
+        """The structural answer when known (at the default tolerance), else the eigenvalue test."""
+        known = self.__dict__.get("_convex")
+        if known is None or tol != CONVEXITY_TOL:
+            return super().is_convex(tol)
+        return bool(known)
+
+
+_QP_FIELDS = tuple(f.name for f in fields(QPProblem))
+
+
+def _finite(*arrays: np.ndarray | None) -> bool:
+    """True when every array is finite (one sum per array: NaN and ±inf propagate)."""
+    return all(a is None or math.isfinite(float(np.add.reduce(a, axis=None))) for a in arrays)
+
+
+def prepared_qp(convex: bool | None, **arrays: np.ndarray | None) -> QPProblem:
+    """A :class:`PreparedQP` of finite arrays; a validated :class:`QPProblem` otherwise.
+
+    Non-finite data (a diverged linearisation) goes through the validating constructor, which
+    raises a :class:`~mpc_casadi.errors.ValidationError` naming the bad array.
+    """
+    if not _finite(*(arrays.get(k) for k in ("P", "q", "G", "h", "A", "b"))):
+        return QPProblem(**arrays)
+    qp = object.__new__(PreparedQP)
+    for name in _QP_FIELDS:
+        object.__setattr__(qp, name, arrays.get(name))
+    object.__setattr__(qp, "_convex", convex)
+    return qp
+
+
 @dataclass
 class SubQP:
     """One QP subproblem in the step ``w = [δU; (δz_1…δz_N); ε]``, affine in ``δz_0`` and ``r``.
@@ -83,6 +125,7 @@ class SubQP:
     n_du: int
     n_slack: int
     cond: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (Psi, Gam, c), condensed
+    convex: bool | None = None  # known from the Hessian's structure (None: check it)
 
     def vectors(self, dz0: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
         """The QP vectors for an initial-state step ``dz0`` and a set-point ``r``."""
@@ -98,12 +141,8 @@ class SubQP:
 
     def template(self) -> QPProblem:
         """The QP with its matrices and the vectors at ``δz_0 = 0`` and r = 0."""
-        kw = {}
-        if self.G is not None:
-            kw.update(G=self.G, h=self.h0)
-        if self.A is not None:
-            kw.update(A=self.A, b=self.b0)
-        return QPProblem(self.P, self.q0, **kw)
+        return prepared_qp(self.convex, P=self.P, q=self.q0, G=self.G, h=self.h0, A=self.A,
+                           b=self.b0)
 
     def problem(self, dz0: np.ndarray, r: np.ndarray) -> QPProblem:
         """The full QP for ``dz0`` and ``r``."""
@@ -177,13 +216,24 @@ class MultipleShootingOCP:
         self.D = D
         Rbar = np.tile(self.Rd, Nc)
         Wubar = np.kron(counts, self.Wu)
-        self.Hu = D.T @ (Rbar[:, None] * D) + np.diag(Wubar)
+        Hu = D.T @ (Rbar[:, None] * D) + np.diag(Wubar)
+        self.Hu = 0.5 * (Hu + Hu.T)
         self.Rbar, self.Wubar = Rbar, Wubar
         if not np.all(np.linalg.eigvalsh(self.Hu) > 0) and not np.any(qy > 0):
             raise ValidationError("the cost must weigh outputs, inputs or input increments")
         self._build_input_rows()
         self._build_state_rows()
         self._build_soft_rows()
+        # constant blocks of every step's QP, and what the structure says about convexity
+        self._weigh_states = bool(np.any(self.Wx > 0))
+        self._wx_col = np.tile(self.Wx, N).reshape(-1, 1)
+        self._cols = self.cidx * nu
+        self._G_in_cond = np.hstack([self.G_in, np.zeros((self.G_in.shape[0], self.n_slack))])
+        self._Hz_in = np.zeros((self.G_in.shape[0], nz))
+        self._hu_eig = np.linalg.eigvalsh(self.Hu)
+        # H = Φᵀ Q Φ + Gxᵀ W_x Gx + H_u with PSD first terms: H_u ≻ 0 makes every H ≻ 0
+        scale = max(1.0, float(np.abs(self._hu_eig).max(initial=0.0)))
+        self._hu_definite = bool(self._hu_eig.min(initial=0.0) > 1e-9 * scale)
 
     # -- constant row structure -----------------------------------------------------------------
     def _build_input_rows(self) -> None:
@@ -287,38 +337,44 @@ class MultipleShootingOCP:
         return g, h
 
     def condensed(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
-        """The condensed QP in ``[δU; ε]`` (states eliminated along the linearisation)."""
-        N, nz, nu, nx = self.N, self.nz, self.nu, self.nx
+        """The condensed QP in ``[δU; ε]`` (states eliminated along the linearisation).
+
+        One forward pass propagates ``δz_i = Gam_i δU + Psi_i δz_0 + c_i`` as a single block
+        ``[Gam | Psi | c]``; the cost terms are then single BLAS products over all nodes.
+        """
+        N, nz, nu, nx, ny = self.N, self.nz, self.nu, self.nx, self.ny
         nU = self.n_du
         A, B, a = lin.A, lin.B, lin.defects
-        # δz_i = Gam_i δU + Psi_i δz_0 + c_i, propagated as one block [Gam | Psi | c]
         W = np.zeros((N + 1, nz, nU + nz + 1))
         W[0, :, nU : nU + nz] = np.eye(nz)
+        cols = self.cidx * nu
         for i in range(N):
-            np.matmul(A[i], W[i], out=W[i + 1])
-            j = self.cidx[i] * nu
-            W[i + 1, :, j : j + nu] += B[i]
-            W[i + 1, :, -1] += a[i]
+            Wi = W[i + 1]
+            np.matmul(A[i], W[i], out=Wi)
+            Wi[:, cols[i] : cols[i] + nu] += B[i]
+            Wi[:, -1] += a[i]
         W = W[1:]
         Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
-        CW = lin.C @ W  # (N, ny, nU + nz + 1)
-        Phi, Psiy = CW[:, :, :nU], CW[:, :, nU : nU + nz]
+        CW = np.matmul(lin.C, W)  # (N, ny, nU + nz + 1)
+        Phi2 = CW[:, :, :nU].reshape(N * ny, nU)
+        PhiQ2 = Phi2 * self.Qw.reshape(-1, 1)
         e0 = lin.y + CW[:, :, -1]
-        PhiQ = Phi * self.Qw[:, :, None]
-        H = np.einsum("iyu,iyv->uv", PhiQ, Phi) + self.Hu
+        PhiQT = PhiQ2.T
+        H = PhiQT @ Phi2
+        H += self.Hu
         gu, h_in = self._input_terms(lin.U, u_prev)
-        q0 = np.einsum("iyu,iy->u", PhiQ, e0) + gu
-        Qz = np.einsum("iyu,iyz->uz", PhiQ, Psiy)
-        Qr = -PhiQ.sum(axis=0).T
-        if np.any(self.Wx > 0):
-            Gx = Gam[:, :nx] * self.Wx[None, :, None]
-            H += np.einsum("ixu,ixv->uv", Gx, Gam[:, :nx])
+        q0 = PhiQT @ e0.reshape(-1) + gu
+        Qz = PhiQT @ CW[:, :, nU : nU + nz].reshape(N * ny, nz)
+        Qr = -PhiQ2.reshape(N, ny, nU).sum(axis=0).T
+        if self._weigh_states:
+            Gam2 = Gam[:, :nx].reshape(N * nx, nU)
+            GxT = (Gam2 * self._wx_col).T
+            H += GxT @ Gam2
             ex = lin.Z[1:, :nx] + c[:, :nx] - self.x_ref
-            q0 += np.einsum("ixu,ix->u", Gx, ex)
-            Qz += np.einsum("ixu,ixz->uz", Gx, Psi[:, :nx])
+            q0 += GxT @ ex.reshape(-1)
+            Qz += GxT @ Psi[:, :nx].reshape(N * nx, nz)
         ns = self.n_slack
-        G_rows, h_rows, Hz_rows = [np.hstack([self.G_in, np.zeros((self.G_in.shape[0], ns))])], \
-            [h_in], [np.zeros((self.G_in.shape[0], nz))]
+        G_rows, h_rows, Hz_rows = [self._G_in_cond], [h_in], [self._Hz_in]
         xb = lin.Z[1:, :nx] + c[:, :nx]
         sb = self.state_bounds
         for (ii, ss), sign in ((self.sb_up, 1.0), (self.sb_lo, -1.0)):
@@ -327,6 +383,8 @@ class MultipleShootingOCP:
                 G_rows.append(np.hstack([sign * Gam[ii, ss], np.zeros((ii.size, ns))]))
                 h_rows.append(sign * (bound - xb[ii, ss]))
                 Hz_rows.append(-sign * Psi[ii, ss])
+        Phi = CW[:, :, :nU]
+        Psiy = CW[:, :, nU : nU + nz]
         if ns:
             soft = self.soft
             for rows, sign in ((self.soft_up, 1.0), (self.soft_lo, -1.0)):
@@ -345,13 +403,18 @@ class MultipleShootingOCP:
             q0 = np.concatenate([q0, self.soft_pen])
             Qz = np.vstack([Qz, np.zeros((ns, nz))])
             Qr = np.vstack([Qr, np.zeros((ns, self.ny))])
-        G = np.vstack(G_rows)
-        has_g = G.shape[0] > 0
+        has_g = sum(M.shape[0] for M in G_rows) > 0
+        if len(G_rows) == 1:  # input rows only: the constant blocks, not copied
+            G, h, Hz = G_rows[0], h_rows[0], Hz_rows[0]
+        else:
+            G, h, Hz = np.vstack(G_rows), np.concatenate(h_rows), np.vstack(Hz_rows)
+        H = 0.5 * (H + H.T)
+        convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
         return SubQP(
-            "condensed", 0.5 * (H + H.T), q0, Qz, Qr,
-            G if has_g else None, np.concatenate(h_rows) if has_g else None,
-            np.vstack(Hz_rows) if has_g else None, None, None, None, lin, nU, ns,
-            (Psi, Gam, c),
+            "condensed", H, q0, Qz, Qr,
+            G if has_g else None, h if has_g else None,
+            Hz if has_g else None, None, None, None, lin, nU, ns,
+            (Psi, Gam, c), convex=convex,
         )
 
     def sparse(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
@@ -363,8 +426,9 @@ class MultipleShootingOCP:
         P = np.zeros((n, n))
         P[:nU, :nU] = self.Hu
         CQ = lin.C * self.Qw[:, :, None]  # (N, ny, nz)
-        blocks = np.einsum("iyz,iyw->izw", CQ, lin.C)
+        blocks = np.matmul(CQ.transpose(0, 2, 1), lin.C)
         blocks[:, np.arange(nx), np.arange(nx)] += self.Wx
+        blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
         for i in range(N):
             sl = slice(off + i * nz, off + (i + 1) * nz)
             P[sl, sl] = blocks[i]
@@ -416,9 +480,15 @@ class MultipleShootingOCP:
             q0[n - ns :] = self.soft_pen
         G = np.vstack(G_rows)
         has_g = G.shape[0] > 0
+        # P is block diagonal: its eigenvalues are those of H_u, of the node blocks and the
+        # slack weight, so the toolkit's convexity test is done block by block
+        eig = np.concatenate([self._hu_eig, np.linalg.eigvalsh(blocks).reshape(-1),
+                              np.full(ns, self.soft_quad if ns else 0.0)])
+        convex = bool(eig.min() >= -CONVEXITY_TOL * float(np.abs(eig).max()))
         return SubQP(
             "sparse", P, q0, None, Qr, G if has_g else None,
             np.concatenate(h_rows) if has_g else None, None, Aeq, b0, Bz, lin, nU, ns,
+            convex=convex,
         )
 
     def subproblem(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
