@@ -9,6 +9,7 @@ from mpc_casadi import (
     DimensionError,
     FallbackSettings,
     InputConstraints,
+    QPProblem,
     SoftOutputConstraints,
     ValidationError,
     run_closed_loop,
@@ -413,3 +414,37 @@ def test_compile_falls_back_without_a_compiler(plant, monkeypatch):
                               backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
     u = ctrl.make_step([0.0, 0.0], [1.0, 0.0])
     assert np.all(u >= 0.7) and ctrl.log[-1].source == "qp"
+
+
+@pytest.mark.parametrize("form", ["condensed", "sparse"])
+@pytest.mark.parametrize("du_weight", [1.25, 0.0])
+def test_prepared_subproblem_equals_the_validated_one(plant, form, du_weight):
+    """The step QP is built without re-validation; it is the same QP, with the same convexity."""
+    from mpc_casadi.nmpc.transcription import PreparedQP
+
+    ctrl = NMPCController(plant, _settings(N=12, Nc=4, formulation=form, du_weight=du_weight,
+                                           output_weight=[1.0, 2.0]),
+                          ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
+    run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 4)
+    for prob in ctrl.solved_problems():
+        assert isinstance(prob, PreparedQP)
+        checked = QPProblem(prob.P, prob.q, prob.G, prob.h, prob.A, prob.b)
+        np.testing.assert_array_equal(checked.P, prob.P)  # already symmetric
+        assert prob.is_convex() == checked.is_convex() is True
+        # the structural answer is used only where the structure proves it
+        known = prob.__dict__["_convex"]
+        if form == "condensed":
+            assert known is (True if du_weight > 0 else None)
+        else:
+            assert known is True
+
+
+def test_prepared_subproblem_rejects_a_diverged_linearisation():
+    from mpc_casadi.nmpc.transcription import prepared_qp
+
+    P = np.eye(2)
+    assert prepared_qp(True, P=P, q=np.zeros(2)).is_convex()
+    with pytest.raises(ValidationError):
+        prepared_qp(True, P=P, q=np.array([np.nan, 0.0]))
+    # a non-convex P is found by the eigenvalue test when the structure says nothing
+    assert not prepared_qp(None, P=np.diag([1.0, -1.0]), q=np.zeros(2)).is_convex()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import casadi as ca
 import numpy as np
 import scipy.linalg
 
@@ -15,6 +16,32 @@ from ..validation import as_vector
 from .compile import maybe_compile
 from .dynamics import AugmentedDynamics, with_jacobians
 from .settings import NMPCSettings
+
+
+class BufferedCall:
+    """A CasADi function evaluated on numpy buffers (CasADi's ``Function.buffer``).
+
+    The inputs are copied into preallocated C-ordered arrays whose memory CasADi reads as its
+    column-major matrices (a ``(cols, rows)`` array is the ``rows × cols`` input), and the
+    single output is written into a preallocated vector: no DM conversion per call. The
+    returned vector is overwritten by the next call.
+    """
+
+    def __init__(self, fun: ca.Function, shapes: tuple[tuple[int, int], ...]) -> None:
+        self.fun = fun
+        self.args = [np.zeros(shape) for shape in shapes]
+        self.out = np.zeros(fun.nnz_out(0))
+        self._buf, self._eval = fun.buffer()
+        for i, arr in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(arr))
+        self._buf.set_res(0, memoryview(self.out))
+
+    def __call__(self, *arrays: np.ndarray) -> np.ndarray:
+        """Evaluate at ``arrays`` (each of its input's shape) and return the output vector."""
+        for dst, src in zip(self.args, arrays, strict=True):
+            np.copyto(dst, src)
+        self._eval()
+        return self.out
 
 
 @dataclass(frozen=True)
@@ -198,6 +225,17 @@ class MultipleShootingOCP:
         self.jac_map = maybe_compile(jac_map, "nmpc_jac_map", s.compile)
         self.out_map = maybe_compile(out_map, "nmpc_out_map", s.compile)
         self.simulate_fn = maybe_compile(sim, "nmpc_simulate", s.compile)
+        # every interval's step and Jacobians and every node's output Jacobian in one call,
+        # returned as one dense column (one conversion to numpy per linearisation)
+        Zs, Us = ca.MX.sym("Z", nz, N + 1), ca.MX.sym("U", nu, N)
+        zf, A, B = jac_map(Zs[:, :N], Us)
+        y, C = out_map(Zs[:, 1:])
+        packed = ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))
+        lin_fn = ca.Function("nmpc_linearize", [Zs, Us], [packed], ["Z", "U"], ["packed"])
+        self.linearize_fn = maybe_compile(lin_fn, "nmpc_linearize", s.compile)
+        self._linearize_call = BufferedCall(self.linearize_fn, ((N + 1, nz), (N, nu)))
+        sizes = np.array([nz * N, nz * nz * N, nz * nu * N, ny * N, ny * nz * N])
+        self._lin_split = np.cumsum(sizes)[:-1]
         self.cidx = np.minimum(np.arange(N), Nc - 1)  # move used on each interval
         # weights
         qy = s.vector("output_weight", ny, "outputs")
@@ -233,7 +271,7 @@ class MultipleShootingOCP:
         self._hu_eig = np.linalg.eigvalsh(self.Hu)
         # H = Φᵀ Q Φ + Gxᵀ W_x Gx + H_u with PSD first terms: H_u ≻ 0 makes every H ≻ 0
         scale = max(1.0, float(np.abs(self._hu_eig).max(initial=0.0)))
-        self._hu_definite = bool(self._hu_eig.min(initial=0.0) > 1e-9 * scale)
+        self._hu_definite = bool(self._hu_eig.min(initial=np.inf) > 1e-9 * scale)
 
     # -- constant row structure -----------------------------------------------------------------
     def _build_input_rows(self) -> None:
@@ -317,15 +355,15 @@ class MultipleShootingOCP:
         return np.vstack([z0, Zs.T])
 
     def linearize(self, Z: np.ndarray, U: np.ndarray) -> Linearization:
-        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (two CasADi calls)."""
+        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (one CasADi call)."""
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
-        zf, A, B = self.jac_map(Z[:-1].T, U[self.cidx].T)
-        A = np.asarray(A).reshape(nz, N, nz).transpose(1, 0, 2)
-        B = np.asarray(B).reshape(nz, N, nu).transpose(1, 0, 2)
-        defects = np.asarray(zf).T - Z[1:]
-        y, C = self.out_map(Z[1:].T)
-        C = np.asarray(C).reshape(ny, N, nz).transpose(1, 0, 2)
-        return Linearization(Z.copy(), U.copy(), A, B, defects, np.asarray(y).T, C)
+        packed = self._linearize_call(Z, U[self.cidx])
+        zf, A, B, y, C = np.split(packed, self._lin_split)  # column-major blocks
+        A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
+        B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
+        C = np.ascontiguousarray(C.reshape(N, nz, ny).transpose(0, 2, 1))
+        defects = zf.reshape(N, nz) - Z[1:]
+        return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C)
 
     def _input_terms(self, U: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of the input cost at U, and the input-row right-hand sides in δU."""
