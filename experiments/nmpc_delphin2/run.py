@@ -7,8 +7,17 @@
 
 Writes tables (CSV, JSON), figures and ``summary.txt`` into ``--out``.
 """
+# ruff: noqa: E402  (the thread limits below must be set before numpy is imported)
 
 from __future__ import annotations
+
+import os
+
+# One BLAS/OpenMP thread for every contender alike (set before numpy is imported): on the
+# shared 2-core machine a multithreaded OpenBLAS turned one small QP set-up from 0.14 ms into
+# 54 ms. An explicit setting in the environment is kept.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import argparse
 import json
@@ -38,7 +47,7 @@ from mpc_casadi.models.delphin2_nmpc import (
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
-import dompc_peer  # noqa: E402  (the experiment's own helper module)
+import dompc_peer  # the experiment's own helper module
 
 
 # --------------------------------------------------------------------------- experiment 2
