@@ -409,7 +409,7 @@ class NMPCController:
         if self.settings.steps_per_interval != 1:
             return
         Z, U = self._Z, self._U
-        last = np.asarray(self.ocp.step_fn(Z[-1], U[-1])).reshape(-1)
+        last = self.ocp.propagate(Z[-1], U[-1])
         self._Z = np.vstack([Z[1:], last])
         self._U = np.vstack([U[1:], U[-1:]])
 

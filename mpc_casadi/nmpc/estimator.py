@@ -9,6 +9,7 @@ import numpy as np
 from ..errors import DimensionError, ValidationError
 from ..model import Model
 from ..validation import as_matrix, as_vector, check_psd, positive_float, positive_int
+from .buffers import BufferedCall
 from .dynamics import AugmentedDynamics, DiscreteModel, with_jacobians
 
 
@@ -84,6 +85,8 @@ class DisturbanceEKF:
         self._d0 = np.zeros(nd) if d0 is None else as_vector(d0, "d0", nd)
         self._step = with_jacobians(dyn.step_function(self.dt, substeps, integrator))
         self._out = dyn.output_jac
+        self._step_call = BufferedCall(self._step)
+        self._out_call = BufferedCall(self._out)
         self._eye = np.eye(nz)
         self.reset()
 
@@ -136,8 +139,8 @@ class DisturbanceEKF:
     def _output(self) -> tuple[np.ndarray, np.ndarray]:
         """h(ẑ) and its Jacobian, evaluated once per estimate (the preparation phase may)."""
         if self._cache is None:
-            yh, C = self._out(self._z)
-            self._cache = (np.asarray(yh).reshape(-1), np.asarray(C))
+            yh, C = self._out_call(self._z)
+            self._cache = (yh.copy(), C.copy())
         return self._cache
 
     def predicted_output(self) -> np.ndarray:
@@ -160,9 +163,8 @@ class DisturbanceEKF:
 
     def predict(self, u: np.ndarray) -> np.ndarray:
         """Time update over one period with the applied input ``u``; returns ẑ(k+1|k)."""
-        zf, A, _ = self._step(self._z, u)
-        A = np.asarray(A)
-        self._z = np.asarray(zf).reshape(-1)
+        zf, A, _ = self._step_call(self._z, u)
+        self._z = zf.copy()
         self._cache = None
         P = A @ self._P @ A.T + self.Q
         self._P = 0.5 * (P + P.T)

@@ -13,35 +13,10 @@ from ..constraints import InputConstraints, SoftOutputConstraints
 from ..errors import DimensionError, ValidationError
 from ..qp import CONVEXITY_TOL, QPProblem
 from ..validation import as_vector
+from .buffers import BufferedCall
 from .compile import maybe_compile
 from .dynamics import AugmentedDynamics, with_jacobians
 from .settings import NMPCSettings
-
-
-class BufferedCall:
-    """A CasADi function evaluated on numpy buffers (CasADi's ``Function.buffer``).
-
-    The inputs are copied into preallocated C-ordered arrays whose memory CasADi reads as its
-    column-major matrices (a ``(cols, rows)`` array is the ``rows × cols`` input), and the
-    single output is written into a preallocated vector: no DM conversion per call. The
-    returned vector is overwritten by the next call.
-    """
-
-    def __init__(self, fun: ca.Function, shapes: tuple[tuple[int, int], ...]) -> None:
-        self.fun = fun
-        self.args = [np.zeros(shape) for shape in shapes]
-        self.out = np.zeros(fun.nnz_out(0))
-        self._buf, self._eval = fun.buffer()
-        for i, arr in enumerate(self.args):
-            self._buf.set_arg(i, memoryview(arr))
-        self._buf.set_res(0, memoryview(self.out))
-
-    def __call__(self, *arrays: np.ndarray) -> np.ndarray:
-        """Evaluate at ``arrays`` (each of its input's shape) and return the output vector."""
-        for dst, src in zip(self.args, arrays, strict=True):
-            np.copyto(dst, src)
-        self._eval()
-        return self.out
 
 
 @dataclass(frozen=True)
@@ -234,6 +209,7 @@ class MultipleShootingOCP:
         lin_fn = ca.Function("nmpc_linearize", [Zs, Us], [packed], ["Z", "U"], ["packed"])
         self.linearize_fn = maybe_compile(lin_fn, "nmpc_linearize", s.compile)
         self._linearize_call = BufferedCall(self.linearize_fn, ((N + 1, nz), (N, nu)))
+        self._step_call = BufferedCall(self.step_fn)
         sizes = np.array([nz * N, nz * nz * N, nz * nu * N, ny * N, ny * nz * N])
         self._lin_split = np.cumsum(sizes)[:-1]
         self.cidx = np.minimum(np.arange(N), Nc - 1)  # move used on each interval
@@ -354,10 +330,14 @@ class MultipleShootingOCP:
         Zs = np.asarray(self.simulate_fn(z0, U[self.cidx].T))
         return np.vstack([z0, Zs.T])
 
+    def propagate(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One shooting interval ``z⁺ = F(z, u)`` (a new array)."""
+        return self._step_call(z, u)[0].copy()
+
     def linearize(self, Z: np.ndarray, U: np.ndarray) -> Linearization:
         """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (one CasADi call)."""
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
-        packed = self._linearize_call(Z, U[self.cidx])
+        packed = self._linearize_call(Z, U[self.cidx])[0]
         zf, A, B, y, C = np.split(packed, self._lin_split)  # column-major blocks
         A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
         B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
