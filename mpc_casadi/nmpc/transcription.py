@@ -241,7 +241,8 @@ class MultipleShootingOCP:
         # constant blocks of every step's QP, and what the structure says about convexity
         self._weigh_states = bool(np.any(self.Wx > 0))
         self._wx_col = np.tile(self.Wx, N).reshape(-1, 1)
-        self._cols = self.cidx * nu
+        self._e_node = (np.arange(1, N + 1))[:, None]  # (N, 1): node i+1 of interval i
+        self._e_col = self.cidx[:, None] * nu + np.arange(nu)[None, :]  # (N, nu)
         self._G_in_cond = np.hstack([self.G_in, np.zeros((self.G_in.shape[0], self.n_slack))])
         self._Hz_in = np.zeros((self.G_in.shape[0], nz))
         self._hu_eig = np.linalg.eigvalsh(self.Hu)
@@ -360,17 +361,18 @@ class MultipleShootingOCP:
         One forward pass propagates ``δz_i = Gam_i δU + Psi_i δz_0 + c_i`` as a single block
         ``[Gam | Psi | c]``; the cost terms are then single BLAS products over all nodes.
         """
-        N, nz, nu, nx, ny = self.N, self.nz, self.nu, self.nx, self.ny
+        N, nz, nx, ny = self.N, self.nz, self.nx, self.ny
         nU = self.n_du
         A, B, a = lin.A, lin.B, lin.defects
+        # W_{i+1} = A_i W_i + E_i, E_i = [B_i in the columns of move cidx_i | 0 | a_i]
         W = np.zeros((N + 1, nz, nU + nz + 1))
         W[0, :, nU : nU + nz] = np.eye(nz)
-        cols = self.cidx * nu
+        W[self._e_node, :, self._e_col] = B.transpose(0, 2, 1)
+        W[1:, :, -1] = a
+        tmp = np.empty((nz, nU + nz + 1))
         for i in range(N):
-            Wi = W[i + 1]
-            np.matmul(A[i], W[i], out=Wi)
-            Wi[:, cols[i] : cols[i] + nu] += B[i]
-            Wi[:, -1] += a[i]
+            np.matmul(A[i], W[i], out=tmp)
+            W[i + 1] += tmp
         W = W[1:]
         Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
         CW = np.matmul(lin.C, W)  # (N, ny, nU + nz + 1)
