@@ -78,11 +78,11 @@ class ControllerSpec:
     thruster_lag
         Linear only: the 6-state model (True) or the 4-state onboard model (False).
     backend
-        QP backend; None: ``"hildreth"`` (the paper's) for the linear MPC, ``"daqp"`` (the
-        native DAQP backend) for the NMPC's RTI/SQP subproblems: their backend is set up in
-        every preparation, where Hildreth's set-up dominates, and DAQP solves the condensed QPs
-        to the toolkit's accuracy check on every step of the tank tests (ProxQP's answers are
-        downgraded to ``solved_inaccurate`` on 9 % of the buoyancy-error steps).
+        QP backend; None: ``"hildreth"`` (the paper's) for the linear MPC, and for the NMPC's
+        RTI/SQP subproblems :func:`mpc_casadi.nmpc.default_nmpc_backend` (DAQP through
+        qpsolvers when installed: a new QP every step, solved set-up included in 0.9–2.4 ms
+        at N = 50–100, Nc = N; ProxQP's answers were downgraded to ``solved_inaccurate`` on
+        9 % of the buoyancy-error steps).
     max_iter
         NMPC only: SQP / IPOPT iteration limit.
     shooting_dt
@@ -132,7 +132,11 @@ class ControllerSpec:
         """The QP backend used: :attr:`backend`, or the default of :attr:`kind`."""
         if self.backend is not None:
             return self.backend
-        return "hildreth" if self.kind == "linear" else "daqp"
+        if self.kind == "linear":
+            return "hildreth"
+        from mpc_casadi.nmpc import default_nmpc_backend
+
+        return default_nmpc_backend()
 
     @property
     def horizon_s(self) -> float:

@@ -56,7 +56,7 @@ def test_controller_spec_labels_and_linear_tuning():
     coarse = ControllerSpec(shooting_dt=0.2)
     assert coarse.label == "NMPC-RTI Np=50 r=1.25 grid 0.2 s"
     assert coarse.horizon_s == pytest.approx(10.0)
-    assert (lin.qp_backend, coarse.qp_backend) == ("hildreth", "daqp")
+    assert (lin.qp_backend, coarse.qp_backend) == ("hildreth", "qpsolvers:daqp")
     assert ControllerSpec(backend="osqp").qp_backend == "osqp"
     assert ControllerSpec(estimator="output").label.endswith(" output-disturbance EKF")
 
@@ -180,7 +180,7 @@ def test_delphin2_nmpc_builds_the_spec():
     assert (s.N, s.Nc, s.dt, s.shooting_dt, s.solver, s.max_iter) == (30, 5, 0.1, 0.2, "sqp", 7)
     np.testing.assert_allclose(s.vector("du_weight", 2, "inputs"), [2.0, 2.0])
     np.testing.assert_allclose(s.vector("output_weight", 2, "outputs"), [1.0, 1.0])
-    assert ctrl.backend_name == "daqp"
+    assert ctrl.backend_name == "qpsolvers:daqp"
     assert ctrl.estimator.kind == "input"  # a thrust bias: offset-free for buoyancy errors
     assert delphin2_nmpc(ControllerSpec(estimator="output")).estimator.kind == "output"
     np.testing.assert_allclose(ctrl.u, ONBOARD_LIMITS.u_min)

@@ -448,3 +448,21 @@ def test_prepared_subproblem_rejects_a_diverged_linearisation():
         prepared_qp(True, P=P, q=np.array([np.nan, 0.0]))
     # a non-convex P is found by the eigenvalue test when the structure says nothing
     assert not prepared_qp(None, P=np.diag([1.0, -1.0]), q=np.zeros(2)).is_convex()
+
+
+@pytest.mark.parametrize("fallback", [False, True])
+def test_buffered_call_equals_the_casadi_call(plant, fallback):
+    """The numpy-buffer evaluation (and its fallback) gives the CasADi call's numbers."""
+    from mpc_casadi.nmpc.buffers import BufferedCall
+
+    dyn = AugmentedDynamics(plant, "input")
+    fun = with_jacobians(dyn.step_function(0.1, 2))  # sparse Jacobians: densified
+    call = BufferedCall(fun)
+    if fallback:
+        call._eval = call._call
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        z, u = rng.uniform(-1, 1, dyn.nz), rng.uniform(0.7, 10, dyn.nu)
+        for got, ref in zip(call(z, u), fun(z, u), strict=True):
+            ref = np.asarray(ref)
+            np.testing.assert_array_equal(got, ref.reshape(-1) if got.ndim == 1 else ref)

@@ -1,6 +1,6 @@
 """Nonlinear MPC on CasADi models: multiple shooting, RTI/SQP/IPOPT, offset-free EKF."""
 
-from .controller import NMPCController, NMPCStepRecord
+from .controller import NMPC_BACKENDS, NMPCController, NMPCStepRecord, default_nmpc_backend
 from .dynamics import AugmentedDynamics, DiscreteModel
 from .estimator import DisturbanceEKF, StateFeedback
 from .nlp import IpoptOCP, NLPResult
@@ -8,6 +8,7 @@ from .settings import NMPCSettings
 from .transcription import MultipleShootingOCP, StateBounds, SubQP
 
 __all__ = [
+    "NMPC_BACKENDS",
     "AugmentedDynamics",
     "DiscreteModel",
     "DisturbanceEKF",
@@ -20,4 +21,5 @@ __all__ = [
     "StateBounds",
     "StateFeedback",
     "SubQP",
+    "default_nmpc_backend",
 ]

@@ -45,11 +45,20 @@ class BufferedCall:
             flat if fun.size2_out(i) == 1 else flat.reshape(fun.size2_out(i), fun.size1_out(i)).T
             for i, flat in enumerate(self._flat)
         ]
+        if not hasattr(fun, "buffer"):  # CasADi < 3.6: the ordinary call, copied out
+            self._eval = self._call
+            return
         self._buf, self._eval = fun.buffer()
         for i, arr in enumerate(self.args):
             self._buf.set_arg(i, memoryview(arr))
         for i, arr in enumerate(self._flat):
             self._buf.set_res(i, memoryview(arr))
+
+    def _call(self) -> None:
+        ins = [ca.DM(arr.reshape(-1).reshape(self.fun.size2_in(i), self.fun.size1_in(i)).T)
+               for i, arr in enumerate(self.args)]
+        for flat, res in zip(self._flat, self.fun.call(ins), strict=True):
+            flat[:] = np.asarray(res).reshape(-1, order="F")
 
     def __call__(self, *arrays: np.ndarray) -> list[np.ndarray]:
         """Evaluate at ``arrays`` (one per input, of its shape); return the outputs."""

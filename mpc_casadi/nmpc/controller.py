@@ -39,6 +39,20 @@ class NMPCStepRecord(StepRecord):
     step_norm: float = float("nan")
 
 
+#: QP backends for the RTI/SQP subproblems, fastest first: DAQP through qpsolvers solves each
+#: step's new QP in one call (set-up included), where the native ``"daqp"`` backend's set-up
+#: alone took 7–9 ms and Hildreth's 24 ms on the Delphin2 problem (N = 100, Nc = N).
+NMPC_BACKENDS = ("qpsolvers:daqp", "proxqp")
+
+
+def default_nmpc_backend() -> str:
+    """The first of :data:`NMPC_BACKENDS` installed here."""
+    from ..solvers import available_backends
+
+    names = available_backends()
+    return next((b for b in NMPC_BACKENDS if b in names), names[0])
+
+
 def _per_signal(value: Any, name: str, n: int) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(value, dtype=float))
     if arr.shape[0] == 1:
@@ -71,7 +85,8 @@ class NMPCController:
     constraints
         Hard input amplitude and rate limits (default: none).
     backend, backend_settings
-        QP backend name (:func:`mpc_casadi.solvers.available_backends`) and its settings.
+        QP backend name (:func:`mpc_casadi.solvers.available_backends`; None:
+        :func:`default_nmpc_backend`, DAQP through qpsolvers when installed) and its settings.
     x0
         Initial state estimate (and the start of the first trajectory guess).
     u0
@@ -100,7 +115,7 @@ class NMPCController:
         settings: NMPCSettings,
         constraints: InputConstraints | None = None,
         *,
-        backend: str = "hildreth",
+        backend: str | None = None,
         backend_settings: Any = None,
         x0: Any,
         u0: Any = None,
@@ -139,10 +154,10 @@ class NMPCController:
             raise ValidationError(
                 f"fallback must be FallbackSettings, got {type(self.fallback).__name__}"
             )
-        self.backend_name = backend
+        self.backend_name = default_nmpc_backend() if backend is None else backend
         self.backend_settings = backend_settings
         if settings.solver != "ipopt":
-            get_backend(backend)  # unknown names fail here, with install hints
+            get_backend(self.backend_name)  # unknown names fail here, with install hints
         x0 = as_vector(x0, "x0", model.nx)
         self._x0 = x0
         m = settings.steps_per_interval
