@@ -197,8 +197,7 @@ class MultipleShootingOCP:
         jac_map = self.step_jac.map(N, "serial")
         out_map = dynamics.output_jac.map(N, "serial")
         sim = self.step_fn.mapaccum("simulate", N)
-        self.jac_map = maybe_compile(jac_map, "nmpc_jac_map", s.compile)
-        self.out_map = maybe_compile(out_map, "nmpc_out_map", s.compile)
+        self.jac_map, self.out_map = jac_map, out_map  # used through linearize_fn below
         self.simulate_fn = maybe_compile(sim, "nmpc_simulate", s.compile)
         # every interval's step and Jacobians and every node's output Jacobian in one call,
         # returned as one dense column (one conversion to numpy per linearisation)
@@ -424,8 +423,8 @@ class MultipleShootingOCP:
             Qz = np.vstack([Qz, np.zeros((ns, nz))])
             Qr = np.vstack([Qr, np.zeros((ns, self.ny))])
         has_g = sum(M.shape[0] for M in G_rows) > 0
-        if len(G_rows) == 1:  # input rows only: the constant blocks, not copied
-            G, h, Hz = G_rows[0], h_rows[0], Hz_rows[0]
+        if len(G_rows) == 1:  # input rows only: a copy of the constant block (a backend may
+            G, h, Hz = G_rows[0].copy(), h_rows[0], Hz_rows[0]  # scale its G in place)
         else:
             G, h, Hz = np.vstack(G_rows), np.concatenate(h_rows), np.vstack(Hz_rows)
         H = 0.5 * (H + H.T)
