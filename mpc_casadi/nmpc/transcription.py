@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
+import casadi as ca
 import numpy as np
 import scipy.linalg
 
 from ..constraints import InputConstraints, SoftOutputConstraints
 from ..errors import DimensionError, ValidationError
-from ..qp import QPProblem
+from ..qp import CONVEXITY_TOL, QPProblem
 from ..validation import as_vector
+from .buffers import BufferedCall
 from .compile import maybe_compile
 from .dynamics import AugmentedDynamics, with_jacobians
 from .settings import NMPCSettings
@@ -59,6 +62,47 @@ class Linearization:
     C: np.ndarray  # (N, ny, nz)
 
 
+class PreparedQP(QPProblem):
+    """A :class:`QPProblem` assembled by :class:`MultipleShootingOCP`, not validated again.
+
+    Its arrays are float arrays of the right shapes by construction (the constant structure
+    was validated once, when the OCP was built) and were checked finite by :func:`prepared_qp`;
+    its convexity is known from the structure of the Gauss–Newton Hessian (``convex``; None:
+    :meth:`is_convex` computes it). Copies made by ``with_data`` are validated ``QPProblem``
+    checks as usual.
+    """
+
+    def is_convex(self, tol: float = CONVEXITY_TOL) -> bool:
+        """The structural answer when known (at the default tolerance), else the eigenvalue test."""
+        known = self.__dict__.get("_convex")
+        if known is None or tol != CONVEXITY_TOL:
+            return super().is_convex(tol)
+        return bool(known)
+
+
+_QP_FIELDS = tuple(f.name for f in fields(QPProblem))
+
+
+def _finite(*arrays: np.ndarray | None) -> bool:
+    """True when every array is finite (one sum per array: NaN and ±inf propagate)."""
+    return all(a is None or math.isfinite(float(np.add.reduce(a, axis=None))) for a in arrays)
+
+
+def prepared_qp(convex: bool | None, **arrays: np.ndarray | None) -> QPProblem:
+    """A :class:`PreparedQP` of finite arrays; a validated :class:`QPProblem` otherwise.
+
+    Non-finite data (a diverged linearisation) goes through the validating constructor, which
+    raises a :class:`~mpc_casadi.errors.ValidationError` naming the bad array.
+    """
+    if not _finite(*(arrays.get(k) for k in ("P", "q", "G", "h", "A", "b"))):
+        return QPProblem(**arrays)
+    qp = object.__new__(PreparedQP)
+    for name in _QP_FIELDS:
+        object.__setattr__(qp, name, arrays.get(name))
+    object.__setattr__(qp, "_convex", convex)
+    return qp
+
+
 @dataclass
 class SubQP:
     """One QP subproblem in the step ``w = [δU; (δz_1…δz_N); ε]``, affine in ``δz_0`` and ``r``.
@@ -83,6 +127,7 @@ class SubQP:
     n_du: int
     n_slack: int
     cond: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (Psi, Gam, c), condensed
+    convex: bool | None = None  # known from the Hessian's structure (None: check it)
 
     def vectors(self, dz0: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
         """The QP vectors for an initial-state step ``dz0`` and a set-point ``r``."""
@@ -98,12 +143,8 @@ class SubQP:
 
     def template(self) -> QPProblem:
         """The QP with its matrices and the vectors at ``δz_0 = 0`` and r = 0."""
-        kw = {}
-        if self.G is not None:
-            kw.update(G=self.G, h=self.h0)
-        if self.A is not None:
-            kw.update(A=self.A, b=self.b0)
-        return QPProblem(self.P, self.q0, **kw)
+        return prepared_qp(self.convex, P=self.P, q=self.q0, G=self.G, h=self.h0, A=self.A,
+                           b=self.b0)
 
     def problem(self, dz0: np.ndarray, r: np.ndarray) -> QPProblem:
         """The full QP for ``dz0`` and ``r``."""
@@ -156,9 +197,20 @@ class MultipleShootingOCP:
         jac_map = self.step_jac.map(N, "serial")
         out_map = dynamics.output_jac.map(N, "serial")
         sim = self.step_fn.mapaccum("simulate", N)
-        self.jac_map = maybe_compile(jac_map, "nmpc_jac_map", s.compile)
-        self.out_map = maybe_compile(out_map, "nmpc_out_map", s.compile)
+        self.jac_map, self.out_map = jac_map, out_map  # used through linearize_fn below
         self.simulate_fn = maybe_compile(sim, "nmpc_simulate", s.compile)
+        # every interval's step and Jacobians and every node's output Jacobian in one call,
+        # returned as one dense column (one conversion to numpy per linearisation)
+        Zs, Us = ca.MX.sym("Z", nz, N + 1), ca.MX.sym("U", nu, N)
+        zf, A, B = jac_map(Zs[:, :N], Us)
+        y, C = out_map(Zs[:, 1:])
+        packed = ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))
+        lin_fn = ca.Function("nmpc_linearize", [Zs, Us], [packed], ["Z", "U"], ["packed"])
+        self.linearize_fn = maybe_compile(lin_fn, "nmpc_linearize", s.compile)
+        self._linearize_call = BufferedCall(self.linearize_fn, ((N + 1, nz), (N, nu)))
+        self._step_call = BufferedCall(self.step_fn)
+        sizes = np.array([nz * N, nz * nz * N, nz * nu * N, ny * N, ny * nz * N])
+        self._lin_split = np.cumsum(sizes)[:-1]
         self.cidx = np.minimum(np.arange(N), Nc - 1)  # move used on each interval
         # weights
         qy = s.vector("output_weight", ny, "outputs")
@@ -177,13 +229,25 @@ class MultipleShootingOCP:
         self.D = D
         Rbar = np.tile(self.Rd, Nc)
         Wubar = np.kron(counts, self.Wu)
-        self.Hu = D.T @ (Rbar[:, None] * D) + np.diag(Wubar)
+        Hu = D.T @ (Rbar[:, None] * D) + np.diag(Wubar)
+        self.Hu = 0.5 * (Hu + Hu.T)
         self.Rbar, self.Wubar = Rbar, Wubar
         if not np.all(np.linalg.eigvalsh(self.Hu) > 0) and not np.any(qy > 0):
             raise ValidationError("the cost must weigh outputs, inputs or input increments")
         self._build_input_rows()
         self._build_state_rows()
         self._build_soft_rows()
+        # constant blocks of every step's QP, and what the structure says about convexity
+        self._weigh_states = bool(np.any(self.Wx > 0))
+        self._wx_col = np.tile(self.Wx, N).reshape(-1, 1)
+        self._e_node = (np.arange(1, N + 1))[:, None]  # (N, 1): node i+1 of interval i
+        self._e_col = self.cidx[:, None] * nu + np.arange(nu)[None, :]  # (N, nu)
+        self._G_in_cond = np.hstack([self.G_in, np.zeros((self.G_in.shape[0], self.n_slack))])
+        self._Hz_in = np.zeros((self.G_in.shape[0], nz))
+        self._hu_eig = np.linalg.eigvalsh(self.Hu)
+        # H = Φᵀ Q Φ + Gxᵀ W_x Gx + H_u with PSD first terms: H_u ≻ 0 makes every H ≻ 0
+        scale = max(1.0, float(np.abs(self._hu_eig).max(initial=0.0)))
+        self._hu_definite = bool(self._hu_eig.min(initial=np.inf) > 1e-9 * scale)
 
     # -- constant row structure -----------------------------------------------------------------
     def _build_input_rows(self) -> None:
@@ -266,16 +330,20 @@ class MultipleShootingOCP:
         Zs = np.asarray(self.simulate_fn(z0, U[self.cidx].T))
         return np.vstack([z0, Zs.T])
 
+    def propagate(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One shooting interval ``z⁺ = F(z, u)`` (a new array)."""
+        return self._step_call(z, u)[0].copy()
+
     def linearize(self, Z: np.ndarray, U: np.ndarray) -> Linearization:
-        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (two CasADi calls)."""
+        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (one CasADi call)."""
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
-        zf, A, B = self.jac_map(Z[:-1].T, U[self.cidx].T)
-        A = np.asarray(A).reshape(nz, N, nz).transpose(1, 0, 2)
-        B = np.asarray(B).reshape(nz, N, nu).transpose(1, 0, 2)
-        defects = np.asarray(zf).T - Z[1:]
-        y, C = self.out_map(Z[1:].T)
-        C = np.asarray(C).reshape(ny, N, nz).transpose(1, 0, 2)
-        return Linearization(Z.copy(), U.copy(), A, B, defects, np.asarray(y).T, C)
+        packed = self._linearize_call(Z, U[self.cidx])[0]
+        zf, A, B, y, C = np.split(packed, self._lin_split)  # column-major blocks
+        A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
+        B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
+        C = np.ascontiguousarray(C.reshape(N, nz, ny).transpose(0, 2, 1))
+        defects = zf.reshape(N, nz) - Z[1:]
+        return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C)
 
     def _input_terms(self, U: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of the input cost at U, and the input-row right-hand sides in δU."""
@@ -287,38 +355,45 @@ class MultipleShootingOCP:
         return g, h
 
     def condensed(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
-        """The condensed QP in ``[δU; ε]`` (states eliminated along the linearisation)."""
-        N, nz, nu, nx = self.N, self.nz, self.nu, self.nx
+        """The condensed QP in ``[δU; ε]`` (states eliminated along the linearisation).
+
+        One forward pass propagates ``δz_i = Gam_i δU + Psi_i δz_0 + c_i`` as a single block
+        ``[Gam | Psi | c]``; the cost terms are then single BLAS products over all nodes.
+        """
+        N, nz, nx, ny = self.N, self.nz, self.nx, self.ny
         nU = self.n_du
         A, B, a = lin.A, lin.B, lin.defects
-        # δz_i = Gam_i δU + Psi_i δz_0 + c_i, propagated as one block [Gam | Psi | c]
+        # W_{i+1} = A_i W_i + E_i, E_i = [B_i in the columns of move cidx_i | 0 | a_i]
         W = np.zeros((N + 1, nz, nU + nz + 1))
         W[0, :, nU : nU + nz] = np.eye(nz)
+        W[self._e_node, :, self._e_col] = B.transpose(0, 2, 1)
+        W[1:, :, -1] = a
+        tmp = np.empty((nz, nU + nz + 1))
         for i in range(N):
-            np.matmul(A[i], W[i], out=W[i + 1])
-            j = self.cidx[i] * nu
-            W[i + 1, :, j : j + nu] += B[i]
-            W[i + 1, :, -1] += a[i]
+            np.matmul(A[i], W[i], out=tmp)
+            W[i + 1] += tmp
         W = W[1:]
         Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
-        CW = lin.C @ W  # (N, ny, nU + nz + 1)
-        Phi, Psiy = CW[:, :, :nU], CW[:, :, nU : nU + nz]
+        CW = np.matmul(lin.C, W)  # (N, ny, nU + nz + 1)
+        Phi2 = CW[:, :, :nU].reshape(N * ny, nU)
+        PhiQ2 = Phi2 * self.Qw.reshape(-1, 1)
         e0 = lin.y + CW[:, :, -1]
-        PhiQ = Phi * self.Qw[:, :, None]
-        H = np.einsum("iyu,iyv->uv", PhiQ, Phi) + self.Hu
+        PhiQT = PhiQ2.T
+        H = PhiQT @ Phi2
+        H += self.Hu
         gu, h_in = self._input_terms(lin.U, u_prev)
-        q0 = np.einsum("iyu,iy->u", PhiQ, e0) + gu
-        Qz = np.einsum("iyu,iyz->uz", PhiQ, Psiy)
-        Qr = -PhiQ.sum(axis=0).T
-        if np.any(self.Wx > 0):
-            Gx = Gam[:, :nx] * self.Wx[None, :, None]
-            H += np.einsum("ixu,ixv->uv", Gx, Gam[:, :nx])
+        q0 = PhiQT @ e0.reshape(-1) + gu
+        Qz = PhiQT @ CW[:, :, nU : nU + nz].reshape(N * ny, nz)
+        Qr = -PhiQ2.reshape(N, ny, nU).sum(axis=0).T
+        if self._weigh_states:
+            Gam2 = Gam[:, :nx].reshape(N * nx, nU)
+            GxT = (Gam2 * self._wx_col).T
+            H += GxT @ Gam2
             ex = lin.Z[1:, :nx] + c[:, :nx] - self.x_ref
-            q0 += np.einsum("ixu,ix->u", Gx, ex)
-            Qz += np.einsum("ixu,ixz->uz", Gx, Psi[:, :nx])
+            q0 += GxT @ ex.reshape(-1)
+            Qz += GxT @ Psi[:, :nx].reshape(N * nx, nz)
         ns = self.n_slack
-        G_rows, h_rows, Hz_rows = [np.hstack([self.G_in, np.zeros((self.G_in.shape[0], ns))])], \
-            [h_in], [np.zeros((self.G_in.shape[0], nz))]
+        G_rows, h_rows, Hz_rows = [self._G_in_cond], [h_in], [self._Hz_in]
         xb = lin.Z[1:, :nx] + c[:, :nx]
         sb = self.state_bounds
         for (ii, ss), sign in ((self.sb_up, 1.0), (self.sb_lo, -1.0)):
@@ -327,6 +402,8 @@ class MultipleShootingOCP:
                 G_rows.append(np.hstack([sign * Gam[ii, ss], np.zeros((ii.size, ns))]))
                 h_rows.append(sign * (bound - xb[ii, ss]))
                 Hz_rows.append(-sign * Psi[ii, ss])
+        Phi = CW[:, :, :nU]
+        Psiy = CW[:, :, nU : nU + nz]
         if ns:
             soft = self.soft
             for rows, sign in ((self.soft_up, 1.0), (self.soft_lo, -1.0)):
@@ -345,13 +422,18 @@ class MultipleShootingOCP:
             q0 = np.concatenate([q0, self.soft_pen])
             Qz = np.vstack([Qz, np.zeros((ns, nz))])
             Qr = np.vstack([Qr, np.zeros((ns, self.ny))])
-        G = np.vstack(G_rows)
-        has_g = G.shape[0] > 0
+        has_g = sum(M.shape[0] for M in G_rows) > 0
+        if len(G_rows) == 1:  # input rows only: a copy of the constant block (a backend may
+            G, h, Hz = G_rows[0].copy(), h_rows[0], Hz_rows[0]  # scale its G in place)
+        else:
+            G, h, Hz = np.vstack(G_rows), np.concatenate(h_rows), np.vstack(Hz_rows)
+        H = 0.5 * (H + H.T)
+        convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
         return SubQP(
-            "condensed", 0.5 * (H + H.T), q0, Qz, Qr,
-            G if has_g else None, np.concatenate(h_rows) if has_g else None,
-            np.vstack(Hz_rows) if has_g else None, None, None, None, lin, nU, ns,
-            (Psi, Gam, c),
+            "condensed", H, q0, Qz, Qr,
+            G if has_g else None, h if has_g else None,
+            Hz if has_g else None, None, None, None, lin, nU, ns,
+            (Psi, Gam, c), convex=convex,
         )
 
     def sparse(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
@@ -363,8 +445,9 @@ class MultipleShootingOCP:
         P = np.zeros((n, n))
         P[:nU, :nU] = self.Hu
         CQ = lin.C * self.Qw[:, :, None]  # (N, ny, nz)
-        blocks = np.einsum("iyz,iyw->izw", CQ, lin.C)
+        blocks = np.matmul(CQ.transpose(0, 2, 1), lin.C)
         blocks[:, np.arange(nx), np.arange(nx)] += self.Wx
+        blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
         for i in range(N):
             sl = slice(off + i * nz, off + (i + 1) * nz)
             P[sl, sl] = blocks[i]
@@ -416,9 +499,15 @@ class MultipleShootingOCP:
             q0[n - ns :] = self.soft_pen
         G = np.vstack(G_rows)
         has_g = G.shape[0] > 0
+        # P is block diagonal: its eigenvalues are those of H_u, of the node blocks and the
+        # slack weight, so the toolkit's convexity test is done block by block
+        eig = np.concatenate([self._hu_eig, np.linalg.eigvalsh(blocks).reshape(-1),
+                              np.full(ns, self.soft_quad if ns else 0.0)])
+        convex = bool(eig.min() >= -CONVEXITY_TOL * float(np.abs(eig).max()))
         return SubQP(
             "sparse", P, q0, None, Qr, G if has_g else None,
             np.concatenate(h_rows) if has_g else None, None, Aeq, b0, Bz, lin, nU, ns,
+            convex=convex,
         )
 
     def subproblem(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
