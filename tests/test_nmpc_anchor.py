@@ -19,9 +19,6 @@ DU_TOL: dict[str, float] = {
     "osqp": 1e-6, "proxqp": 1e-6, "qpsolvers:clarabel": 1e-4, "qpsolvers:piqp": 1e-5,
     "qpsolvers:proxqp": 1e-5, "qpsolvers:osqp": 1e-4, "casadi:proxqp": 1e-3,
     "casadi:highs": 1e-4, "casadi:osqp": 1e-6,
-    # native DAQP: the sparse P is singular, so DAQP's proximal iterations run (eps_prox);
-    # measured ΔU error 6.6e-7 on the sparse form, 1e-8 holds on the condensed one
-    "daqp": 1e-6,
 }
 EXACT_TOL = 1e-8
 #: The sparse QP's Hessian is singular (state blocks CᵀQC): DAQP then switches to its proximal
