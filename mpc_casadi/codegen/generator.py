@@ -389,8 +389,9 @@ def _export_hildreth(spec: _Spec) -> None:
         ("tol", float(s.tol)),
         ("feas_tol", float(s.feas_tol)),
         ("infeas_tol", float(s.infeas_tol)),
-        ("primal_tol", float(verify.primal_tol)),
-        ("dual_tol", float(verify.dual_tol)),
+        ("eps_rel", float(verify.eps_rel)),
+        ("eps_gap_rel", float(verify.eps_gap_rel)),
+        ("eps_abs", float(verify.eps_abs)),
         ("omega", float(getattr(s, "omega", 1.0))),
         ("finish_tol", float(getattr(s, "finish_tol", 1e-9))),
     ]
@@ -429,8 +430,9 @@ def _export_hildreth(spec: _Spec) -> None:
         feas_tol=float(s.feas_tol),
         infeas_check_every=int(s.infeas_check_every),
         infeas_tol=float(s.infeas_tol),
-        primal_tol=float(verify.primal_tol),
-        dual_tol=float(verify.dual_tol),
+        eps_rel=float(verify.eps_rel),
+        eps_gap_rel=float(verify.eps_gap_rel),
+        eps_abs=float(verify.eps_abs),
         check_dual=bool(verify.check_dual),
         soft_output_constraints=has_q0,
     )
