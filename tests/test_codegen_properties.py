@@ -12,27 +12,13 @@ from hypothesis import strategies as st
 
 from mpc_casadi.codegen import CompiledController, build_shared, generate
 from mpc_casadi.controller import FallbackSettings
-from mpc_casadi.models.delphin2_mpc import (
-    ONBOARD,
-    ONBOARD_FALLBACK,
-    PAPER_FIG2,
-    delphin2_controller,
-)
+from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
 from mpc_casadi.solvers.hildreth import HildrethSettings
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
-GENERIC_RANGES_ONBOARD = dataclasses.replace(
-    ONBOARD_FALLBACK,
-    output_min=FallbackSettings().output_min,
-    output_max=FallbackSettings().output_max,
-    setpoint_valid_min=FallbackSettings().setpoint_valid_min,
-    setpoint_valid_max=FallbackSettings().setpoint_valid_max,
-)
 CASES = {
-    # the C port does not screen the Delphin2 plausibility ranges yet (issue 9, Python only):
-    # compare under the generic ±1e6 ranges, which the test's 1e12/1e300 samples already cross
-    "onboard": lambda: delphin2_controller(ONBOARD, fallback=GENERIC_RANGES_ONBOARD),
+    "onboard": lambda: delphin2_controller(ONBOARD),
     "stress": lambda: delphin2_controller(
         dataclasses.replace(PAPER_FIG2, constrained_moves=None),
         backend_settings=HildrethSettings(max_iter=30, tol=1e-20),

@@ -106,3 +106,26 @@ def test_invalid_input_raise_policy():
     with pytest.raises(ValidationError, match="NaN"):
         rt.make_step([np.nan, 0.0], [1.0, 0.0])
     assert rt.log == [] and rt.counters.qp + rt.counters.hold == 1
+
+
+def test_plausibility_ranges_in_c_equal_python():
+    """A finite reading or set-point outside FallbackSettings' ranges is treated like NaN."""
+    fb = FallbackSettings(output_min=[-1.0, -0.5], output_max=[5.0, 0.5],
+                          setpoint_valid_min=[-0.5, -0.3], setpoint_valid_max=[4.0, 0.3])
+    ctrl = delphin2_controller(PAPER_FIG2, fallback=fb)
+    rt = ctrl.compile()
+    samples = [([0.0, 0.0], [1.0, 0.0]), ([6.0, 0.0], [1.0, 0.0]), ([0.1, -0.6], [1.0, 0.0]),
+               ([0.2, 0.0], [4.5, 0.0]), ([0.2, 0.01], [1.0, -0.31]), ([5.0, 0.5], [4.0, 0.3]),
+               ([-1.0, -0.5], [-0.5, -0.3]), ([-1.01, 0.0], [1.0, 0.0]), ([0.3, 0.0], [2.0, 0.1])]
+    for y, r in samples:
+        np.testing.assert_allclose(rt.make_step(y, r), ctrl.make_step(y, r), atol=1e-12, rtol=0)
+    assert rt.counters == ctrl.counters
+    assert ctrl.counters.invalid_measurement == 3 and ctrl.counters.invalid_setpoint == 2
+    assert [a.measurement_ok for a in rt.log] == [b.measurement_ok for b in ctrl.log]
+    raising = delphin2_controller(PAPER_FIG2, fallback=replace(fb, on_invalid_input="raise"))
+    rt = raising.compile(record=False)
+    rt.make_step([0.0, 0.0], [1.0, 0.0])
+    with pytest.raises(ValidationError, match="plausibility"):
+        rt.make_step([6.0, 0.0], [1.0, 0.0])
+    with pytest.raises(ValidationError, match="plausibility"):
+        rt.make_step([0.0, 0.0], [4.5, 0.0])

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from mpc_casadi.controller import STEP_SOURCES, MPCController
+from mpc_casadi.controller import DEFAULT_PLAUSIBLE_MAGNITUDE, STEP_SOURCES, MPCController
 from mpc_casadi.errors import CodegenError, ValidationError
 from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
 from mpc_casadi.status import SolverStatus
@@ -296,6 +296,13 @@ def _export_common(spec: _Spec) -> None:
         big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
         spec.arrays.append(("setpoint_min", np.where(np.isfinite(r_min), r_min, -big)))
         spec.arrays.append(("setpoint_max", np.where(np.isfinite(r_max), r_max, big)))
+    # FallbackSettings.output_min/max, setpoint_valid_min/max (MPCController._y_range/_r_range)
+    # and the disturbance's ±DEFAULT_PLAUSIBLE_MAGNITUDE: a value outside is treated like NaN
+    big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
+    for name in ("output_min", "output_max", "setpoint_valid_min", "setpoint_valid_max"):
+        lim = np.broadcast_to(np.asarray(getattr(fb, name), dtype=float), (aug_ny(c),))
+        spec.arrays.append((name, np.clip(lim, -big, big)))
+    spec.scalars.append(("plausible_magnitude", min(DEFAULT_PLAUSIBLE_MAGNITUDE, big)))
     spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))
     statuses = list(SolverStatus)
     mask = 0

@@ -195,7 +195,8 @@ class CompiledRuntime:
         if rc < 0:
             if rc == _ERR_INVALID_INPUT:
                 raise ValidationError(
-                    f"y or r contains NaN or infinite entries: y={self._y.tolist()}, "
+                    "y or r contains NaN or infinite entries (or values outside the "
+                    f"plausibility ranges): y={self._y.tolist()}, "
                     f"r={self._r.tolist()}"
                 )
             raise CodegenError(f"{self.result.prefix}_step returned error code {rc}")

@@ -219,6 +219,18 @@ static void observer_predict(MPCG(workspace)* ws, const mpcg_real* du)
 }
 
 /* MPCController._disturbance_move, for the next step */
+/* MPCController._check_signal: 1 when lo[i] <= v[i] <= hi[i] for every i (0 for NaN). */
+static int in_range(int n, const mpcg_real* v, const mpcg_real* lo, const mpcg_real* hi)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        if (!(v[i] >= lo[i] && v[i] <= hi[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
 int MPCG(set_disturbance)(MPCG(workspace)* ws, const mpcg_real* d)
 {
     if (ws == 0 || d == 0) {
@@ -227,7 +239,11 @@ int MPCG(set_disturbance)(MPCG(workspace)* ws, const mpcg_real* d)
 #if MPCG_NDIST > 0
     {
         int i;
-        if (!MPCG(all_finite)(MPCG_NDIST, d)) {
+        int ok = 1;
+        for (i = 0; i < MPCG_NDIST; ++i) { /* +-DEFAULT_PLAUSIBLE_MAGNITUDE, as in Python */
+            ok = ok && d[i] >= -D.plausible_magnitude && d[i] <= D.plausible_magnitude;
+        }
+        if (!ok) {
             if (MPCG_ON_INVALID_RAISE) {
                 return MPCG_ERR_INVALID_INPUT;
             }
@@ -356,13 +372,13 @@ int MPCG(step)(MPCG(workspace)* ws, const mpcg_real* y, const mpcg_real* r, mpcg
     if (ws == 0 || y == 0 || r == 0 || u_out == 0) {
         return MPCG_ERR_NULL;
     }
-    y_ok = MPCG(all_finite)(NY, y);
+    y_ok = in_range(NY, y, D.output_min, D.output_max);
 #if MPCG_PARTIAL
     if (!y_ok) {
         mask = partial_mask_of(y); /* NaN in some outputs: no sample of those this period */
     }
 #endif
-    r_ok = MPCG(all_finite)(NY, r);
+    r_ok = in_range(NY, r, D.setpoint_valid_min, D.setpoint_valid_max);
     if (MPCG_ON_INVALID_RAISE && ((!y_ok && !mask) || !r_ok)) {
         for (i = 0; i < NU; ++i) {
             u_out[i] = ws->u[i];
