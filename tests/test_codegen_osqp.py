@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc_casadi.backend import VerifySettings
 from mpc_casadi.codegen import CompiledController, build_shared, generate
 from mpc_casadi.codegen.build import compile_objects, nm_undefined
 from mpc_casadi.codegen.osqp_variant import embedded_settings
@@ -36,9 +35,6 @@ def case():
         observer=ctrl.observer, u0=ctrl.constraints.u_min, fallback=ctrl.fallback,
     )
     assert py.backend.settings.rho == RHO and not py.backend.settings.adaptive_rho
-    # the C port still checks primal and dual residuals only (the 0.1 rule): compare statuses
-    # under that rule (the full Python check rejects some of these eps-1e-5 answers by their gap)
-    py.backend.verify = VerifySettings(rule="residuals")
     py_out = replay(_PyAdapter(py), tr)
     return ctrl, tr, py_out
 

@@ -40,12 +40,16 @@ FIXED_SOURCES = {
     "hildreth": (
         "linalg.h",
         "linalg.c",
+        "qp_verify.h",
+        "qp_verify.c",
         "hildreth.h",
         "hildreth.c",
         "controller.c",
         "qp_hildreth.c",
     ),
-    "osqp": ("linalg.h", "linalg.c", "controller.c", "qp_osqp.c"),
+    "osqp": (
+        "linalg.h", "linalg.c", "qp_verify.h", "qp_verify.c", "controller.c", "qp_osqp.c",
+    ),
 }
 #: Test/target harness sources (copied on request by the build helpers).
 HARNESS_SOURCES = (
@@ -366,6 +370,11 @@ def _export_hildreth(spec: _Spec) -> None:
     if np.any(np.diag(H)[~zero_row] <= 0):
         raise CodegenError("a non-zero constraint row has H_ii <= 0 (numerically singular)")
     verify = backend.verify
+    if verify.rule != "full":
+        raise CodegenError(
+            "the generated step implements VerifySettings(rule='full') only, got "
+            f"rule={verify.rule!r}"
+        )
     nqp, nm = spec.dims["nqp"], spec.dims["nm"]
     if p.n != nqp or cond.Fq.shape[0] != nqp or cond.Rq.shape[0] != nqp:
         raise CodegenError("the QP size differs from the formulation's decision vector")

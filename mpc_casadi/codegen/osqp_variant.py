@@ -28,11 +28,16 @@ def embedded_settings(settings: Any = None) -> Any:
     in 25–100 iterations per step at eps 1e-6, where the sparse formulation (states as
     variables, Np = 100) ran into the 20000-iteration cap on every step. Returns an
     :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
+
+    Without settings the tolerances are eps_abs = eps_rel = 1e-9 (the rest OSQP's defaults):
+    without polishing, ADMM stopped at 1e-6 fails the toolkit's gap/complementarity check on
+    many steps (measured, tank closed loop, 300 steps: 59 SOLVED_INACCURATE on ONBOARD, 277 on
+    PAPER_FIG2), at 1e-9 none does, for at most 50 / 125 iterations (1e-6: 50 / 75).
     """
     from mpc_casadi.solvers.osqp_ import OSQPSettings
 
     if settings is None:
-        settings = OSQPSettings()
+        settings = OSQPSettings(eps_abs=1e-9, eps_rel=1e-9)
     if not isinstance(settings, OSQPSettings):
         raise ValidationError(
             f"osqp_settings must be OSQPSettings, got {type(settings).__name__}"
@@ -102,6 +107,11 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     for k, v in STATUS_MAP.items():
         smap[k] = statuses.index(v)
     verify = c.backend.verify
+    if verify.rule != "full":
+        raise CodegenError(
+            "the generated step implements VerifySettings(rule='full') only, got "
+            f"rule={verify.rule!r}"
+        )
     spec.arrays += [
         ("Fq", _finite("Fq", cond.Fq)),
         ("Rq", _finite("Rq", cond.Rq)),
@@ -109,7 +119,11 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         ("P", _finite("P", template.P)),
     ]
     spec.int_arrays.append(("status_map", smap, "int"))
-    spec.scalars += [("primal_tol", float(verify.primal_tol)), ("dual_tol", float(verify.dual_tol))]
+    spec.scalars += [
+        ("eps_rel", float(verify.eps_rel)),
+        ("eps_gap_rel", float(verify.eps_gap_rel)),
+        ("eps_abs", float(verify.eps_abs)),
+    ]
     spec.config.update(
         CHECK_DUAL=int(bool(verify.check_dual)), WARM_START=int(bool(settings.warm_start)),
         STATUS_MAP_SIZE=top, OSQP_SOLVER=f"{spec.prefix}_osqp_solver",
@@ -117,8 +131,8 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     )
     spec.settings.update(
         {f"osqp_{k}": v for k, v in dataclasses.asdict(settings).items()},
-        primal_tol=float(verify.primal_tol), dual_tol=float(verify.dual_tol),
-        check_dual=bool(verify.check_dual),
+        eps_rel=float(verify.eps_rel), eps_gap_rel=float(verify.eps_gap_rel),
+        eps_abs=float(verify.eps_abs), check_dual=bool(verify.check_dual),
     )
     spec.osqp = settings
     spec.settings["osqp_rho"] = float(settings.rho)

@@ -4,6 +4,7 @@
 #include "hildreth.h"
 #include <math.h>
 #include "linalg.h"
+#include "qp_verify.h"
 
 #define NQP MPCG_NQP /* QP variables: Delta-U, then the slacks */
 #define NM MPCG_NM
@@ -297,155 +298,34 @@ static int has_iterate(int status)
            || status == MPCG_ST_MAX_ITER;
 }
 
-/* Python's max(a, b): b only when b > a (a NaN b is ignored, as there). */
-static mpcg_real mpcg_max(mpcg_real a, mpcg_real b)
-{
-    return b > a ? b : a;
-}
-
-/* ||v||_inf, NaN propagating as np.abs(v).max() does (0 for n == 0). */
-static mpcg_real amax(int n, const mpcg_real* v)
-{
-    int i;
-    mpcg_real m = MPCG_C(0.0);
-    for (i = 0; i < n; ++i) {
-        mpcg_real a = mpcg_abs(v[i]);
-        if (a != a) {
-            return a;
-        }
-        if (a > m) {
-            m = a;
-        }
-    }
-    return m;
-}
-
-/* VerifySettings.failures (rule "full") on the residuals kept in ws: 1 when every test passes.
- * data_scale = 1 + ||h||_inf (finite entries), q_scale = 1 + ||q||_inf cap the relative scales. */
-static int passes(const MPCG(workspace)* ws)
-{
-    int i;
-    mpcg_real h_max = MPCG_C(0.0), data_scale, q_scale, p_tol;
-    for (i = 0; i < NM; ++i) {
-        if (isfinite(ws->h[i]) && mpcg_abs(ws->h[i]) > h_max) {
-            h_max = mpcg_abs(ws->h[i]);
-        }
-    }
-    data_scale = MPCG_C(1.0) + h_max;
-    q_scale = MPCG_C(1.0) + amax(NQP, ws->q);
-    p_tol = D.eps_abs + D.eps_rel * (ws->primal_scale < data_scale ? ws->primal_scale : data_scale);
-    if (!(ws->primal_residual <= p_tol)) {
-        return 0;
-    }
-    if (MPCG_CHECK_DUAL) {
-        mpcg_real d_tol = D.eps_abs
-                          + D.eps_rel * (ws->dual_scale < q_scale ? ws->dual_scale : q_scale);
-        mpcg_real g_tol = D.eps_abs + D.eps_gap_rel * ws->gap_scale;
-        if (!(ws->dual_residual <= d_tol) || !(ws->sign_violation <= d_tol)
-            || !(ws->duality_gap <= g_tol) || !(ws->complementarity <= g_tol)) {
-            return 0;
-        }
-    }
-    return 1;
-}
-
-/* QPProblem.residuals for G x <= h with z = lam (same quantities, same order), then the SOLVED
- * check of QPBackend._verified. `known` (the 0-sweep answer x_unc, lam = 0): the residuals
- * HildrethBackend._unconstrained passes as known_residuals (primal max(0, -min K), the rest and
- * the scales 0). */
+/* QPProblem.residuals with z = lam, then the SOLVED check of QPBackend._verified
+ * (VerifySettings.failures). `known` (the 0-sweep answer x_unc, lam = 0): the residuals
+ * HildrethBackend._unconstrained passes as known_residuals (primal max(0, -min K), the others
+ * and the scales 0). */
 static int verified_known(MPCG(workspace)* ws, int status, int known)
 {
-    int i;
-    ws->complementarity = (mpcg_real)HUGE_VAL;
-    ws->sign_violation = (mpcg_real)HUGE_VAL;
-    ws->duality_gap = (mpcg_real)HUGE_VAL;
-    ws->primal_scale = MPCG_C(0.0);
-    ws->dual_scale = MPCG_C(0.0);
-    ws->gap_scale = MPCG_C(0.0);
     if (known) {
+        int i;
         mpcg_real kmin = (mpcg_real)HUGE_VAL;
         for (i = 0; i < NM; ++i) {
             if (ws->K[i] < kmin) {
                 kmin = ws->K[i];
             }
         }
-        ws->primal_residual = NM > 0 ? mpcg_max(MPCG_C(0.0), -kmin) : MPCG_C(0.0);
+        ws->primal_residual = (NM > 0 && -kmin > MPCG_C(0.0)) ? -kmin : MPCG_C(0.0);
         ws->dual_residual = MPCG_C(0.0);
         ws->duality_gap = MPCG_C(0.0);
         ws->complementarity = MPCG_C(0.0);
         ws->sign_violation = MPCG_C(0.0);
-    } else if (!MPCG(all_finite)(NQP, ws->sol)) {
-        ws->primal_residual = (mpcg_real)HUGE_VAL;
-        ws->dual_residual = (mpcg_real)HUGE_VAL;
+        ws->primal_scale = MPCG_C(0.0);
+        ws->dual_scale = MPCG_C(0.0);
+        ws->gap_scale = MPCG_C(0.0);
     } else {
-        mpcg_real primal = MPCG_C(0.0), xPx = MPCG_C(0.0), qx = MPCG_C(0.0), gap;
-        mpcg_real d_scale, g_scale, p_scale = MPCG_C(0.0);
-        mpcg_real compl = MPCG_C(0.0), sign = MPCG_C(0.0);
-        MPCG(gemv)(NQP, NQP, D.P, ws->sol, ws->tmp2); /* Px */
-        for (i = 0; i < NQP; ++i) {
-            xPx += ws->sol[i] * ws->tmp2[i];
-            qx += ws->q[i] * ws->sol[i];
-        }
-        gap = xPx + qx;
-        d_scale = mpcg_max(amax(NQP, ws->tmp2), amax(NQP, ws->q));
-        g_scale = mpcg_max(mpcg_abs(xPx), mpcg_abs(qx));
-        for (i = 0; i < NQP; ++i) {
-            ws->tmp2[i] = ws->tmp2[i] + ws->q[i]; /* grad = Px + q */
-        }
-#if MPCG_NM > 0
-        {
-            int any = 0;
-            mpcg_real smin = (mpcg_real)HUGE_VAL, z_sign, zmin = (mpcg_real)HUGE_VAL;
-            mpcg_real h_max = MPCG_C(0.0);
-            MPCG(gemv)(NM, NQP, D.G, ws->sol, ws->tmp); /* Gx; slack = h - Gx */
-            for (i = 0; i < NM; ++i) {
-                mpcg_real s = ws->h[i] - ws->tmp[i];
-                if (s < smin || s != s) {
-                    smin = s;
-                }
-                if (isfinite(ws->h[i]) && mpcg_abs(ws->h[i]) > h_max) {
-                    h_max = mpcg_abs(ws->h[i]);
-                }
-                if (ws->lam[i] < zmin) {
-                    zmin = ws->lam[i];
-                }
-                any |= ws->lam[i] != MPCG_C(0.0);
-            }
-            primal = mpcg_max(primal, -smin);
-            p_scale = mpcg_max(p_scale, mpcg_max(amax(NM, ws->tmp), h_max));
-            z_sign = -zmin;
-            if (z_sign < MPCG_C(0.0) || any) {
-                mpcg_real hz = MPCG_C(0.0);
-                for (i = 0; i < NM; ++i) {
-                    if (isfinite(ws->h[i])) {
-                        mpcg_real c = mpcg_abs(ws->lam[i] * (ws->h[i] - ws->tmp[i]));
-                        hz += ws->h[i] * ws->lam[i];
-                        compl = mpcg_max(compl, c);
-                    } else {
-                        sign = mpcg_max(sign, mpcg_abs(ws->lam[i]));
-                    }
-                }
-                MPCG(gemv_t)(NM, NQP, D.G, ws->lam, ws->tmp); /* G^T z */
-                for (i = 0; i < NQP; ++i) {
-                    ws->tmp2[i] = ws->tmp2[i] + ws->tmp[i];
-                }
-                d_scale = mpcg_max(d_scale, amax(NQP, ws->tmp));
-                gap += hz;
-                g_scale = mpcg_max(g_scale, mpcg_abs(hz));
-            }
-            sign = mpcg_max(sign, z_sign);
-        }
-#endif
-        ws->primal_residual = primal;
-        ws->dual_residual = amax(NQP, ws->tmp2);
-        ws->duality_gap = mpcg_abs(gap);
-        ws->complementarity = compl;
-        ws->sign_violation = sign;
-        ws->primal_scale = p_scale;
-        ws->dual_scale = d_scale;
-        ws->gap_scale = g_scale;
+        MPCG(qp_residuals)(ws, NQP, NM, D.P, D.G, ws->q, ws->sol, ws->lam, ws->tmp2, ws->tmp);
     }
-    if (status == MPCG_ST_SOLVED && !passes(ws)) {
+    if (status == MPCG_ST_SOLVED
+        && !MPCG(qp_passes)(ws, NQP, NM, ws->q, D.eps_abs, D.eps_rel, D.eps_gap_rel,
+                            MPCG_CHECK_DUAL)) {
         status = MPCG_ST_SOLVED_INACCURATE;
     }
     if (!has_iterate(status)) {

@@ -1,9 +1,10 @@
 /* QP glue of the "osqp" variant (fixed source): the condensed formulation's vectors
  * (q = Fq x - Rq r, h = gamma0 + Gamma u_prev; the QP the Hildreth variant solves) into OSQP's
- * generated embedded solver, then the same status mapping, warm start and residual verification
- * as the Python OSQP backend. */
+ * generated embedded solver, then the same status mapping, warm start and verification
+ * (qp_verify.c) as the Python OSQP backend. */
 #include "mpcg_config.h"
 #include "linalg.h"
+#include "qp_verify.h"
 #include "osqp.h"
 #include MPCG_OSQP_WORKSPACE_HEADER
 
@@ -17,83 +18,21 @@ int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real*
 void MPCG(qp_reset_warm)(MPCG(workspace)* ws);
 void MPCG(qp_init)(MPCG(workspace)* ws);
 
-static mpcg_real absr(mpcg_real v)
-{
-    return v < MPCG_C(0.0) ? -v : v;
-}
-
 static int has_iterate(int status)
 {
     return status == MPCG_ST_SOLVED || status == MPCG_ST_SOLVED_INACCURATE
            || status == MPCG_ST_MAX_ITER;
 }
 
-/* QPProblem.residuals (primal, dual) and QPBackend._verified for x, duals z (rows of G). */
+/* QPProblem.residuals and QPBackend._verified (VerifySettings.failures) for x and the duals z
+ * of the G rows (OSQPBackend: z = y of the rows l = -inf <= G x <= h). */
 static int verified(MPCG(workspace)* ws, int status, const mpcg_real* x, const mpcg_real* z)
 {
-    int i, j, ok;
-    mpcg_real primal = MPCG_C(0.0), dual = MPCG_C(0.0), hs = MPCG_C(0.0), qs = MPCG_C(0.0);
-    mpcg_real z_min = MPCG_C(0.0);
-    if (!MPCG(all_finite)(NZ, x)) {
-        ws->primal_residual = (mpcg_real)HUGE_VAL;
-        ws->dual_residual = (mpcg_real)HUGE_VAL;
-    } else {
-        /* max(0, max over finite h of G x - h) */
-        if (NM > 0) {
-            MPCG(gemv)(NM, NZ, D.G, x, ws->tmp);
-            for (i = 0; i < NM; ++i) {
-                if (isfinite(ws->h[i])) {
-                    mpcg_real v = ws->tmp[i] - ws->h[i];
-                    if (v > primal) {
-                        primal = v;
-                    }
-                }
-            }
-        }
-        /* grad = P x + q + G^T z */
-        MPCG(gemv)(NZ, NZ, D.P, x, ws->tmp);
-        for (j = 0; j < NZ; ++j) {
-            ws->tmp[j] = ws->tmp[j] + ws->qz[j];
-        }
-        for (j = 0; j < NZ && NM > 0; ++j) {
-            mpcg_real s = MPCG_C(0.0);
-            for (i = 0; i < NM; ++i) {
-                s += D.G[(long)i * NZ + j] * z[i];
-            }
-            ws->tmp[j] = ws->tmp[j] + s;
-        }
-        for (j = 0; j < NZ; ++j) {
-            mpcg_real a = absr(ws->tmp[j]);
-            if (j == 0 || a > dual || a != a) {
-                dual = a;
-            }
-        }
-        ws->primal_residual = primal;
-        ws->dual_residual = dual;
-    }
-    if (status == MPCG_ST_SOLVED) {
-        for (i = 0; i < NM; ++i) {
-            if (isfinite(ws->h[i]) && absr(ws->h[i]) > hs) {
-                hs = absr(ws->h[i]);
-            }
-            if (i == 0 || z[i] < z_min) {
-                z_min = z[i];
-            }
-        }
-        for (j = 0; j < NZ; ++j) {
-            mpcg_real a = absr(ws->qz[j]);
-            if (j == 0 || a > qs || a != a) {
-                qs = a;
-            }
-        }
-        ok = ws->primal_residual <= D.primal_tol * (MPCG_C(1.0) + hs);
-        if (MPCG_CHECK_DUAL) {
-            ok = ok && ws->dual_residual <= D.dual_tol * (MPCG_C(1.0) + qs);
-            ok = ok && (NM == 0 || z_min >= -D.dual_tol * (MPCG_C(1.0) + qs));
-        }
-        if (!ok) {
-            status = MPCG_ST_SOLVED_INACCURATE;
-        }
+    MPCG(qp_residuals)(ws, NZ, NM, D.P, D.G, ws->qz, x, z, ws->tmp2, ws->tmp);
+    if (status == MPCG_ST_SOLVED
+        && !MPCG(qp_passes)(ws, NZ, NM, ws->qz, D.eps_abs, D.eps_rel, D.eps_gap_rel,
+                            MPCG_CHECK_DUAL)) {
+        status = MPCG_ST_SOLVED_INACCURATE;
     }
     if (!has_iterate(status)) {
         ws->has_warm = 0;
@@ -129,8 +68,7 @@ int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real*
         for (j = 0; j < NZ; ++j) {
             ws->sol[j] = (mpcg_real)NAN;
         }
-        ws->primal_residual = (mpcg_real)HUGE_VAL;
-        ws->dual_residual = (mpcg_real)HUGE_VAL;
+        MPCG(qp_residuals)(ws, NZ, NM, D.P, D.G, ws->qz, ws->sol, ws->sol, ws->tmp2, ws->tmp);
         ws->has_warm = 0;
         return MPCG_ST_NUMERICAL_ERROR;
     }
@@ -162,8 +100,7 @@ int MPCG(qp_solve)(MPCG(workspace)* ws, const mpcg_real* x_hat, const mpcg_real*
         for (j = 0; j < NZ; ++j) {
             ws->sol[j] = (mpcg_real)NAN;
         }
-        ws->primal_residual = (mpcg_real)HUGE_VAL;
-        ws->dual_residual = (mpcg_real)HUGE_VAL;
+        MPCG(qp_residuals)(ws, NZ, NM, D.P, D.G, ws->qz, ws->sol, ws->sol, ws->tmp2, ws->tmp);
         ws->has_warm = 0;
         return status;
     }
