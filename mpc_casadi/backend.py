@@ -74,10 +74,10 @@ class VerifySettings:
     cert_time_limit
         Seconds allowed to that LP.
     rule
-        ``"full"`` (the five tests above) or ``"residuals"``: the rule of mpc_casadi 0.1 that the
-        generated C code still implements — primal ≤ eps_rel·(1 + ‖h, b, lb, ub‖∞), dual and
-        −min(z) ≤ eps_rel·(1 + ‖q‖∞), no gap, complementarity or box-sign test. It can be
-        fooled (issue 9); use it only to compare with the C port.
+        ``"full"`` (the five tests above; the generated C step implements the same) or
+        ``"residuals"``: the rule of mpc_casadi 0.1 — primal ≤ eps_rel·(1 + ‖h, b, lb, ub‖∞),
+        dual and −min(z) ≤ eps_rel·(1 + ‖q‖∞), no gap, complementarity or box-sign test. It
+        can be fooled (issue 9); kept to compare with 0.1 results (code generation refuses it).
 
     """
 

@@ -129,3 +129,12 @@ def test_plausibility_ranges_in_c_equal_python():
         rt.make_step([6.0, 0.0], [1.0, 0.0])
     with pytest.raises(ValidationError, match="plausibility"):
         rt.make_step([0.0, 0.0], [4.5, 0.0])
+
+
+def test_codegen_refuses_the_legacy_verify_rule():
+    from mpc_casadi.backend import VerifySettings
+
+    ctrl = delphin2_controller(PAPER_FIG2)
+    ctrl.backend.verify = VerifySettings(rule="residuals")
+    with pytest.raises(CodegenError, match="rule='residuals'"):
+        ctrl.compile()

@@ -113,8 +113,8 @@ static int verified(MPCG(workspace)* ws, int status)
             q_scale = mpcg_abs(ws->q[i]);
         }
     }
-    if (primal > D.primal_tol * (MPCG_C(1.0) + h_scale)
-        || (MPCG_CHECK_DUAL && dual > D.dual_tol * (MPCG_C(1.0) + q_scale))) {
+    if (primal > D.eps_rel * (MPCG_C(1.0) + h_scale)
+        || (MPCG_CHECK_DUAL && dual > D.eps_rel * (MPCG_C(1.0) + q_scale))) {
         return MPCG_ST_SOLVED_INACCURATE;
     }
     return status;
