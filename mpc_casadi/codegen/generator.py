@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from mpc_casadi.controller import STEP_SOURCES, MPCController
+from mpc_casadi.controller import DEFAULT_PLAUSIBLE_MAGNITUDE, STEP_SOURCES, MPCController
 from mpc_casadi.errors import CodegenError, ValidationError
 from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
 from mpc_casadi.status import SolverStatus
@@ -40,12 +40,16 @@ FIXED_SOURCES = {
     "hildreth": (
         "linalg.h",
         "linalg.c",
+        "qp_verify.h",
+        "qp_verify.c",
         "hildreth.h",
         "hildreth.c",
         "controller.c",
         "qp_hildreth.c",
     ),
-    "osqp": ("linalg.h", "linalg.c", "controller.c", "qp_osqp.c"),
+    "osqp": (
+        "linalg.h", "linalg.c", "qp_verify.h", "qp_verify.c", "controller.c", "qp_osqp.c",
+    ),
 }
 #: Test/target harness sources (copied on request by the build helpers).
 HARNESS_SOURCES = (
@@ -296,6 +300,13 @@ def _export_common(spec: _Spec) -> None:
         big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
         spec.arrays.append(("setpoint_min", np.where(np.isfinite(r_min), r_min, -big)))
         spec.arrays.append(("setpoint_max", np.where(np.isfinite(r_max), r_max, big)))
+    # FallbackSettings.output_min/max, setpoint_valid_min/max (MPCController._y_range/_r_range)
+    # and the disturbance's ±DEFAULT_PLAUSIBLE_MAGNITUDE: a value outside is treated like NaN
+    big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
+    for name in ("output_min", "output_max", "setpoint_valid_min", "setpoint_valid_max"):
+        lim = np.broadcast_to(np.asarray(getattr(fb, name), dtype=float), (aug_ny(c),))
+        spec.arrays.append((name, np.clip(lim, -big, big)))
+    spec.scalars.append(("plausible_magnitude", min(DEFAULT_PLAUSIBLE_MAGNITUDE, big)))
     spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))
     statuses = list(SolverStatus)
     mask = 0
@@ -359,6 +370,11 @@ def _export_hildreth(spec: _Spec) -> None:
     if np.any(np.diag(H)[~zero_row] <= 0):
         raise CodegenError("a non-zero constraint row has H_ii <= 0 (numerically singular)")
     verify = backend.verify
+    if verify.rule != "full":
+        raise CodegenError(
+            "the generated step implements VerifySettings(rule='full') only, got "
+            f"rule={verify.rule!r}"
+        )
     nqp, nm = spec.dims["nqp"], spec.dims["nm"]
     if p.n != nqp or cond.Fq.shape[0] != nqp or cond.Rq.shape[0] != nqp:
         raise CodegenError("the QP size differs from the formulation's decision vector")
@@ -389,8 +405,9 @@ def _export_hildreth(spec: _Spec) -> None:
         ("tol", float(s.tol)),
         ("feas_tol", float(s.feas_tol)),
         ("infeas_tol", float(s.infeas_tol)),
-        ("primal_tol", float(verify.primal_tol)),
-        ("dual_tol", float(verify.dual_tol)),
+        ("eps_rel", float(verify.eps_rel)),
+        ("eps_gap_rel", float(verify.eps_gap_rel)),
+        ("eps_abs", float(verify.eps_abs)),
         ("omega", float(getattr(s, "omega", 1.0))),
         ("finish_tol", float(getattr(s, "finish_tol", 1e-9))),
     ]
@@ -429,8 +446,9 @@ def _export_hildreth(spec: _Spec) -> None:
         feas_tol=float(s.feas_tol),
         infeas_check_every=int(s.infeas_check_every),
         infeas_tol=float(s.infeas_tol),
-        primal_tol=float(verify.primal_tol),
-        dual_tol=float(verify.dual_tol),
+        eps_rel=float(verify.eps_rel),
+        eps_gap_rel=float(verify.eps_gap_rel),
+        eps_abs=float(verify.eps_abs),
         check_dual=bool(verify.check_dual),
         soft_output_constraints=has_q0,
     )

@@ -1,8 +1,10 @@
 /* Hildreth's QP procedure, the same operations in the same order as solvers/hildreth.py
- * (HildrethBackend._solve, _sweeps, _is_certificate) and QPBackend._verified (fixed source). */
+ * (HildrethBackend._solve, _sweeps, _is_certificate), QPProblem.residuals and
+ * QPBackend._verified with VerifySettings.failures (fixed source). */
 #include "hildreth.h"
 #include <math.h>
 #include "linalg.h"
+#include "qp_verify.h"
 
 #define NQP MPCG_NQP /* QP variables: Delta-U, then the slacks */
 #define NM MPCG_NM
@@ -296,89 +298,45 @@ static int has_iterate(int status)
            || status == MPCG_ST_MAX_ITER;
 }
 
-/* QPProblem.residuals (primal and dual) and the SOLVED check of QPBackend._verified. */
-static int verified(MPCG(workspace)* ws, int status)
+/* QPProblem.residuals with z = lam, then the SOLVED check of QPBackend._verified
+ * (VerifySettings.failures). `known` (the 0-sweep answer x_unc, lam = 0): the residuals
+ * HildrethBackend._unconstrained passes as known_residuals (primal max(0, -min K), the others
+ * and the scales 0). */
+static int verified_known(MPCG(workspace)* ws, int status, int known)
 {
-    int i;
-    mpcg_real primal = MPCG_C(0.0), dual = MPCG_C(0.0);
-    if (!MPCG(all_finite)(NQP, ws->sol)) {
-        ws->primal_residual = (mpcg_real)HUGE_VAL;
-        ws->dual_residual = (mpcg_real)HUGE_VAL;
-        if (status == MPCG_ST_SOLVED) {
-            status = MPCG_ST_SOLVED_INACCURATE;
+    if (known) {
+        int i;
+        mpcg_real kmin = (mpcg_real)HUGE_VAL;
+        for (i = 0; i < NM; ++i) {
+            if (ws->K[i] < kmin) {
+                kmin = ws->K[i];
+            }
         }
+        ws->primal_residual = (NM > 0 && -kmin > MPCG_C(0.0)) ? -kmin : MPCG_C(0.0);
+        ws->dual_residual = MPCG_C(0.0);
+        ws->duality_gap = MPCG_C(0.0);
+        ws->complementarity = MPCG_C(0.0);
+        ws->sign_violation = MPCG_C(0.0);
+        ws->primal_scale = MPCG_C(0.0);
+        ws->dual_scale = MPCG_C(0.0);
+        ws->gap_scale = MPCG_C(0.0);
     } else {
-#if MPCG_NM > 0
-        int first = 1;
-        mpcg_real worst = MPCG_C(0.0);
-        MPCG(gemv)(NM, NQP, D.G, ws->sol, ws->tmp);
-        for (i = 0; i < NM; ++i) {
-            if (isfinite(ws->h[i])) {
-                mpcg_real v = ws->tmp[i] - ws->h[i];
-                if (first || v > worst) {
-                    worst = v;
-                }
-                first = 0;
-            }
-        }
-        if (!first && isfinite(worst) && worst > primal) {
-            primal = worst;
-        }
-#endif
-        /* grad = P x + q + G^T z with z = lam */
-        MPCG(gemv)(NQP, NQP, D.P, ws->sol, ws->tmp2);
-        for (i = 0; i < NQP; ++i) {
-            ws->tmp2[i] = ws->tmp2[i] + ws->q[i];
-        }
-#if MPCG_NM > 0
-        MPCG(gemv_t)(NM, NQP, D.G, ws->lam, ws->tmp);
-        for (i = 0; i < NQP; ++i) {
-            ws->tmp2[i] = ws->tmp2[i] + ws->tmp[i];
-        }
-#endif
-        for (i = 0; i < NQP; ++i) {
-            mpcg_real a = mpcg_abs(ws->tmp2[i]);
-            if (i == 0 || a > dual || a != a) {
-                dual = a; /* NaN propagates, as np.max does */
-            }
-            if (dual != dual) {
-                break;
-            }
-        }
-        ws->primal_residual = primal;
-        ws->dual_residual = dual;
+        MPCG(qp_residuals)(ws, NQP, NM, D.P, D.G, ws->q, ws->sol, ws->lam, ws->tmp2, ws->tmp);
     }
-    if (status == MPCG_ST_SOLVED) {
-        mpcg_real h_scale = MPCG_C(0.0), q_scale = MPCG_C(0.0);
-        int ok;
-        for (i = 0; i < NM; ++i) {
-            if (isfinite(ws->h[i]) && mpcg_abs(ws->h[i]) > h_scale) {
-                h_scale = mpcg_abs(ws->h[i]);
-            }
-        }
-        for (i = 0; i < NQP; ++i) {
-            mpcg_real a = mpcg_abs(ws->q[i]);
-            if (i == 0 || a > q_scale || a != a) {
-                q_scale = a;
-            }
-            if (q_scale != q_scale) {
-                break;
-            }
-        }
-        h_scale = MPCG_C(1.0) + h_scale;
-        q_scale = MPCG_C(1.0) + q_scale;
-        ok = ws->primal_residual <= D.primal_tol * h_scale;
-        if (MPCG_CHECK_DUAL) {
-            ok = ok && ws->dual_residual <= D.dual_tol * q_scale;
-        }
-        if (!ok) {
-            status = MPCG_ST_SOLVED_INACCURATE;
-        }
+    if (status == MPCG_ST_SOLVED
+        && !MPCG(qp_passes)(ws, NQP, NM, ws->q, D.eps_abs, D.eps_rel, D.eps_gap_rel,
+                            MPCG_CHECK_DUAL)) {
+        status = MPCG_ST_SOLVED_INACCURATE;
     }
     if (!has_iterate(status)) {
         ws->has_warm = 0;
     }
     return status;
+}
+
+static int verified(MPCG(workspace)* ws, int status)
+{
+    return verified_known(ws, status, 0);
 }
 
 int MPCG(hildreth_solve)(MPCG(workspace)* ws)
@@ -454,5 +412,5 @@ int MPCG(hildreth_solve)(MPCG(workspace)* ws)
     for (i = 0; i < NQP; ++i) {
         ws->sol[i] = ws->x_unc[i];
     }
-    return verified(ws, MPCG_ST_SOLVED);
+    return verified_known(ws, MPCG_ST_SOLVED, 1);
 }
