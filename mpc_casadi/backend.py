@@ -45,7 +45,8 @@ class VerifySettings:
     dual residual                 ≤ eps_abs + eps_rel · max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖, ‖z_box‖)
                                   (capped at eps_rel·(1 + ‖q‖∞))
     multiplier signs              same tolerance as the dual residual
-    duality gap                   ≤ eps_abs + eps_gap_rel · max |each term of the gap|
+    duality gap                   ≤ eps_abs · (1 + dual scale) · (1 + primal scale)
+                                  + eps_gap_rel · max |each term of the gap|
     complementarity               same tolerance as the gap
     ============================  ==================================================
 
@@ -129,7 +130,10 @@ class VerifySettings:
         checks = [("primal", res.primal, a + r * min(res.primal_scale, data_scale))]
         if self.check_dual:
             d_tol = a + r * min(res.dual_scale, q_scale)
-            g_tol = a + self.eps_gap_rel * res.gap_scale
+            # floor a·(1 + ‖dual data‖)(1 + ‖primal data‖): the rounding of x itself (e.g. an
+            # answer x ≈ 0 from cancellation, with large multipliers) must never decide the test
+            g_tol = a * (1.0 + res.dual_scale) * (1.0 + res.primal_scale)
+            g_tol += self.eps_gap_rel * res.gap_scale
             checks += [
                 ("dual", res.dual, d_tol),
                 ("sign", res.sign, d_tol),

@@ -133,7 +133,10 @@ int MPCG(qp_passes)(const MPCG(workspace)* ws, int n, int m, const mpcg_real* q,
     if (check_dual) {
         mpcg_real ds = ws->dual_scale < q_scale ? ws->dual_scale : q_scale;
         mpcg_real d_tol = eps_abs + eps_rel * ds;
-        mpcg_real g_tol = eps_abs + eps_gap_rel * ws->gap_scale;
+        /* VerifySettings.failures: floor eps_abs (1 + dual_scale)(1 + primal_scale) */
+        mpcg_real g_tol = eps_abs * (MPCG_C(1.0) + ws->dual_scale)
+                          * (MPCG_C(1.0) + ws->primal_scale);
+        g_tol += eps_gap_rel * ws->gap_scale;
         if (!(ws->dual_residual <= d_tol) || !(ws->sign_violation <= d_tol)
             || !(ws->duality_gap <= g_tol) || !(ws->complementarity <= g_tol)) {
             return 0;
