@@ -45,8 +45,8 @@ class VerifySettings:
     dual residual                 ≤ eps_abs + eps_rel · max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖, ‖z_box‖)
                                   (capped at eps_rel·(1 + ‖q‖∞))
     multiplier signs              same tolerance as the dual residual
-    duality gap                   ≤ eps_abs · (1 + dual scale) · (1 + primal scale)
-                                  + eps_gap_rel · max |each term of the gap|
+    duality gap                   ≤ eps_abs · (1 + dual scale) · (1 + primal scale) +
+                                  eps_gap_rel · (largest absolute term of the gap)
     complementarity               same tolerance as the gap
     ============================  ==================================================
 
