@@ -163,6 +163,19 @@ class FallbackSettings:
         """What the Delphin2 software did: use whatever Hildreth returns, then clip."""
         return cls(accept=("solved", "solved_inaccurate", "max_iter"), max_primal_residual=np.inf)
 
+    def accepts(self, sol: QPSolution) -> bool:
+        """The acceptance rule shared by every controller (see the class notes).
+
+        A NaN or infinite primal residual is never accepted, not even with
+        ``max_primal_residual=inf`` (an impossible row must not pass as ``inf ≤ inf``).
+        """
+        if sol.status.value not in self.accept or not np.isfinite(sol.x).all():
+            return False
+        primal = sol.residuals.primal
+        if primal != primal or primal == np.inf:
+            return False
+        return primal <= self.max_primal_residual * sol.info.get("h_scale", 1.0)
+
 
 def _split_output_constraints(
     value: Any,
@@ -643,13 +656,7 @@ class MPCController:
         return False
 
     def _accepted(self, sol: QPSolution) -> bool:
-        if sol.status.value not in self.fallback.accept or not np.isfinite(sol.x).all():
-            return False
-        primal = sol.residuals.primal
-        if primal != primal or primal == np.inf:  # an infinite violation is never acceptable
-            return False
-        scale = sol.info.get("h_scale", 1.0)
-        return primal <= self.fallback.max_primal_residual * scale
+        return self.fallback.accepts(sol)
 
     def _choose(self, sol: QPSolution | None, accepted: bool) -> tuple[np.ndarray, str]:
         """Accepted QP plan, else the previous plan shifted by one move, else hold (Δu = 0)."""

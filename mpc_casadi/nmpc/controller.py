@@ -12,7 +12,7 @@ from ..constraints import InputConstraints, SoftOutputConstraints
 from ..controller import DEFAULT_LOG_SIZE, FallbackSettings, StepCounters, StepRecord
 from ..errors import DimensionError, ValidationError
 from ..model import Model
-from ..qp import QPProblem, QPSolution
+from ..qp import QPProblem
 from ..status import SolverStatus
 from ..validation import as_vector, positive_int, to_float_array
 from .dynamics import DiscreteModel
@@ -333,11 +333,6 @@ class NMPCController:
             return False  # already used by the re-initialisation
         return False
 
-    def _accepted(self, sol: QPSolution) -> bool:
-        if sol.status.value not in self.fallback.accept or not np.isfinite(sol.x).all():
-            return False
-        scale = sol.info.get("h_scale", 1.0)
-        return sol.residuals.primal <= self.fallback.max_primal_residual * scale
 
     def feedback(self, y: Any, r: Any) -> np.ndarray:
         """RTI feedback phase: correct the estimate with ``y``, solve, return the input.
@@ -468,7 +463,7 @@ class NMPCController:
             info["solve_time"] += sol.solve_time
             info["residual"] = sol.residuals.primal
             status = sol.status
-            if not self._accepted(sol):
+            if not self.fallback.accepts(sol):
                 break
             dU, dZ, eps = qp.step(sol.x, dz0)
             U = qp.lin.U + dU
