@@ -2,13 +2,9 @@
 
 from typing import Any
 
-from .casadi_export import casadi_step
-from .closed_loop import ClosedLoopResult, run_closed_loop
-from .constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
-from .controller import FallbackSettings, MPCController, StepRecord
-from .delay import with_input_delay
-from .disturbance import split_inputs
-from .errors import (
+from mpc_casadi.codegen.casadi_export import casadi_step
+from mpc_casadi.core.constraints import InputConstraints, OutputConstraints, SoftOutputConstraints
+from mpc_casadi.core.errors import (
     BackendNotAvailableError,
     CodegenError,
     DimensionError,
@@ -16,15 +12,22 @@ from .errors import (
     SolverError,
     ValidationError,
 )
-from .linear import LinearModel, as_linear_model
-from .loop_analysis import LoopMargins, UnconstrainedLoop, unconstrained_loop
-from .metrics import StepMetrics, step_metrics
-from .model import Model
-from .observer import AugmentedObserver
-from .qp import QPProblem, QPSolution, Residuals
-from .settings import MPCSettings
-from .simulator import SensorSettings, Simulator
-from .status import SolverStatus
+from mpc_casadi.core.linear_model import LinearModel, as_linear_model
+from mpc_casadi.core.model import Model
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.version import __version__
+from mpc_casadi.estimation.observer import AugmentedObserver
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.delay import with_input_delay
+from mpc_casadi.linear.disturbance import split_inputs
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.problem import QPProblem, QPSolution, Residuals
+from mpc_casadi.shell.fallback import FallbackSettings
+from mpc_casadi.shell.records import StepRecord
+from mpc_casadi.sim.closed_loop import ClosedLoopResult, run_closed_loop
+from mpc_casadi.sim.loop_analysis import LoopMargins, UnconstrainedLoop, unconstrained_loop
+from mpc_casadi.sim.metrics import StepMetrics, step_metrics
+from mpc_casadi.sim.simulator import SensorSettings, Simulator
 
 __all__ = [
     "AugmentedObserver",
@@ -53,6 +56,7 @@ __all__ = [
     "StepRecord",
     "UnconstrainedLoop",
     "ValidationError",
+    "__version__",
     "as_linear_model",
     "casadi_step",
     "run_closed_loop",
@@ -62,11 +66,10 @@ __all__ = [
     "with_input_delay",
 ]
 
-__version__ = "0.1.0"
 
 
 def study(*args: Any, **kwargs: Any) -> Any:
     """Run a parameter study: :func:`mpc_casadi.studies.run_study` (imported on first use)."""
-    from .studies import run_study
+    from mpc_casadi.studies import run_study
 
     return run_study(*args, **kwargs)

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from .errors import MpcCasadiError, ValidationError
+from mpc_casadi.core.errors import MpcCasadiError, ValidationError
 
 PROG = "mpc-casadi"
 TRACEBACK_HINT = " (MPC_CASADI_TRACEBACK=1 shows the traceback)"
@@ -45,12 +45,7 @@ def _checked_out(path: Path) -> Path:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from mpc_casadi.models.delphin2_study import (
-        StudyConfig,
-        claims_summary,
-        format_table,
-        run_study,
-    )
+    from mpc_casadi.delphin2.paper_study import StudyConfig, claims_summary, format_table, run_study
 
     out = _checked_out(args.out)
     cfg = StudyConfig.quick() if args.quick else StudyConfig()
@@ -70,8 +65,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 def _backend_specs(text: str) -> list[Any]:
     """The ``--backends`` list, every name checked against the installed backends."""
-    from mpc_casadi.crossval import BackendSpec, default_specs
-    from mpc_casadi.solvers import available_backends
+    from mpc_casadi.qp.crossval import BackendSpec, default_specs
+    from mpc_casadi.qp.solvers import available_backends
 
     if not text:
         return default_specs()
@@ -89,8 +84,8 @@ def _backend_specs(text: str) -> list[Any]:
 def _compare(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from mpc_casadi.loop_compare import compare_closed_loop, step_time_vs_horizon, write_outputs
-    from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE, constrained_dive, controller_for
+    from mpc_casadi.delphin2.scenarios import AGGRESSIVE, constrained_dive, controller_for
+    from mpc_casadi.sim.loop_compare import compare_closed_loop, step_time_vs_horizon, write_outputs
 
     specs = _backend_specs(args.backends)
     out = _checked_out(args.out)
@@ -134,7 +129,7 @@ def load_controller(spec: str) -> Any:
         does not return an :class:`~mpc_casadi.MPCController`.
 
     """
-    from mpc_casadi.controller import MPCController
+    from mpc_casadi.linear.controller import MPCController
 
     if not isinstance(spec, str) or not _SPEC.match(spec):
         raise UsageError(
@@ -171,7 +166,7 @@ def _osqp_settings(args: argparse.Namespace, ctrl: Any) -> Any:
     """The controller's (or default) OSQPSettings with the ``--osqp-*`` options (None: none)."""
     from dataclasses import replace
 
-    from mpc_casadi.solvers.osqp_ import OSQPSettings
+    from mpc_casadi.qp.solvers.osqp_ import OSQPSettings
 
     given = {
         k: v
@@ -206,8 +201,8 @@ def _codegen(args: argparse.Namespace) -> int:
         model = None
         label = args.controller
     else:
-        from mpc_casadi.models import delphin2_model
-        from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
+        from mpc_casadi.delphin2 import delphin2_model
+        from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
 
         tuning = args.tuning or "onboard"
         ctrl = delphin2_controller({"onboard": ONBOARD, "paper": PAPER_FIG2}[tuning])
@@ -249,7 +244,7 @@ def _codegen(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from mpc_casadi.errors import MpcCasadiError
+    from mpc_casadi.core.errors import MpcCasadiError
     from mpc_casadi.studies import Study, run_study
 
     try:
@@ -276,7 +271,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _nmpc(args: argparse.Namespace) -> int:
-    from mpc_casadi.models.delphin2_nmpc import (
+    from mpc_casadi.delphin2.nmpc_study import (
         NMPCTankConfig,
         format_rows,
         goal_summary,
@@ -310,7 +305,7 @@ def _add_no_progress(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with all sub-commands."""
-    from mpc_casadi import __version__
+    from mpc_casadi.core.version import __version__
 
     parser = _Parser(
         prog=PROG,

@@ -7,9 +7,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import available_backends
-from mpc_casadi.solvers.qpsolvers_ import QpsolversSettings
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import available_backends
+from mpc_casadi.qp.solvers.qpsolvers_ import QpsolversSettings
 
 #: ‖x − x_ref‖∞/(1 + ‖x_ref‖∞) accepted per backend on well-conditioned random QPs (default 1e-6).
 X_TOL: dict[str, float] = {

@@ -3,15 +3,15 @@ import pytest
 import qpsolvers
 from conftest import RES_TOL, X_TOL, random_qp, settings_for
 
-from mpc_casadi.crossval import run_crossval, write_csv, write_json
-from mpc_casadi.errors import BackendNotAvailableError, ValidationError
-from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import available_backends, get_backend, make_backend, solve_qp
-from mpc_casadi.solvers.hildreth import HildrethSettings
-from mpc_casadi.solvers.osqp_ import OSQPSettings
-from mpc_casadi.solvers.proxqp_ import ProxQPSettings
-from mpc_casadi.status import SolverStatus
-from mpc_casadi.testsets import TestSetNotFoundError, load_testset
+from mpc_casadi.core.errors import BackendNotAvailableError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.qp.crossval import run_crossval, write_csv, write_json
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import available_backends, get_backend, make_backend, solve_qp
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.qp.solvers.osqp_ import OSQPSettings
+from mpc_casadi.qp.solvers.proxqp_ import ProxQPSettings
+from mpc_casadi.qp.testsets import TestSetNotFoundError, load_testset
 
 S = SolverStatus
 

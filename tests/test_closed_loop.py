@@ -3,13 +3,13 @@ import numpy as np
 import pytest
 
 from mpc_casadi import Model
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.controller import MPCController
-from mpc_casadi.metrics import step_metrics
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.simulator import Simulator
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.sim.metrics import step_metrics
+from mpc_casadi.sim.simulator import Simulator
 
 
 @pytest.mark.parametrize("tuning", [PAPER_FIG2, ONBOARD], ids=["paper_fig2", "onboard"])

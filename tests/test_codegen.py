@@ -12,11 +12,11 @@ import pytest
 
 from mpc_casadi.codegen import CompiledController, build_shared, compile_objects, generate
 from mpc_casadi.codegen.build import nm_defined, nm_undefined
-from mpc_casadi.codegen.verify import errors, record, replay
-from mpc_casadi.controller import FallbackSettings
-from mpc_casadi.errors import CodegenError, ValidationError
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.core.errors import CodegenError, ValidationError
+from mpc_casadi.delphin2.c_trace import errors, record, replay
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
 
 PRESETS = {"onboard": ONBOARD, "fig2": PAPER_FIG2}
 
@@ -148,7 +148,7 @@ def test_casadi_model_functions_compiled(tmp_path):
     import casadi as ca
 
     from mpc_casadi.codegen.model_codegen import rk4_step
-    from mpc_casadi.models.delphin2 import delphin2_model
+    from mpc_casadi.delphin2.model import delphin2_model
 
     model = delphin2_model(thruster_lag=True)
     c = delphin2_controller(PAPER_FIG2)

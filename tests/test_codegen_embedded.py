@@ -17,8 +17,8 @@ from mpc_casadi.codegen import (
     run_qemu,
     write_trace_source,
 )
-from mpc_casadi.codegen.verify import errors, record
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.delphin2.c_trace import errors, record
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
 
 pytestmark = pytest.mark.embedded
 

@@ -8,10 +8,10 @@ import pytest
 from mpc_casadi.codegen import CompiledController, build_shared, generate
 from mpc_casadi.codegen.build import compile_objects, nm_undefined
 from mpc_casadi.codegen.osqp_variant import embedded_settings
-from mpc_casadi.codegen.verify import errors, record, replay
-from mpc_casadi.controller import MPCController
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
-from mpc_casadi.solvers.osqp_ import OSQPSettings
+from mpc_casadi.delphin2.c_trace import errors, record, replay
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.qp.solvers.osqp_ import OSQPSettings
 
 STEPS = 150
 RHO = 0.1  # fixed ADMM step (embedded mode 1 has no adaptive rho): OSQP's default
@@ -88,7 +88,7 @@ def test_osqp_variant_against_python_osqp_and_exact(tmp_path, case, precision):
 @pytest.mark.parametrize("tuning", [ONBOARD, PAPER_FIG2], ids=["onboard", "paper"])
 def test_both_variants_agree_in_closed_loop_on_the_presets(tmp_path, tuning):
     """Each compiled variant drives its own tank plant (same noise) with default settings."""
-    from mpc_casadi.models.delphin2_mpc import tank_simulator
+    from mpc_casadi.delphin2.presets import tank_simulator
 
     ctrl = delphin2_controller(tuning)
     runs = {}

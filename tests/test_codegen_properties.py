@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mpc_casadi.codegen import CompiledController, build_shared, generate
-from mpc_casadi.controller import FallbackSettings
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 

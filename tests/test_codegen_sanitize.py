@@ -10,10 +10,10 @@ import pytest
 
 from mpc_casadi.codegen import SANITIZE_FLAGS, build_executable, generate, write_trace_file
 from mpc_casadi.codegen.build import parse_trace_output
-from mpc_casadi.codegen.verify import errors, record
-from mpc_casadi.controller import FallbackSettings
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.delphin2.c_trace import errors, record
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
 
 ENV = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1", "UBSAN_OPTIONS": "print_stacktrace=1"}
 

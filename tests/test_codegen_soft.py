@@ -17,11 +17,12 @@ from mpc_casadi.codegen import (
     write_trace_file,
 )
 from mpc_casadi.codegen.build import parse_trace_output
-from mpc_casadi.codegen.verify import Trace, errors, record, replay
-from mpc_casadi.constraints import SoftOutputConstraints
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.errors import CodegenError
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
+from mpc_casadi.core.constraints import SoftOutputConstraints
+from mpc_casadi.core.errors import CodegenError
+from mpc_casadi.delphin2.c_trace import Trace, errors, record, replay
+from mpc_casadi.delphin2.presets import PAPER_FIG2, delphin2_controller
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.shell.fallback import FallbackSettings
 
 STEPS = 600
 SOFT = SoftOutputConstraints([-np.inf, -np.inf], [1.05, np.inf])  # depth ≤ 1.05 m, ρ = 1e4

@@ -2,13 +2,13 @@ import numpy as np
 import pytest
 
 from mpc_casadi import SolverStatus
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.controller import MPCController
-from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import available_backends, make_backend
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.formulation import CondensedFormulation, SparseFormulation
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.solvers import available_backends, make_backend
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
 
 qpsolvers = pytest.importorskip("qpsolvers")
 
@@ -156,9 +156,9 @@ def test_condensed_and_sparse_first_moves_agree(backend):
 
 
 def test_sparse_controller_matches_condensed_controller_closed_loop():
-    from mpc_casadi.closed_loop import run_closed_loop
-    from mpc_casadi.models.delphin2_mpc import tank_simulator
-    from mpc_casadi.solvers.proxqp_ import ProxQPSettings
+    from mpc_casadi.delphin2.presets import tank_simulator
+    from mpc_casadi.qp.solvers.proxqp_ import ProxQPSettings
+    from mpc_casadi.sim.closed_loop import run_closed_loop
 
     # The sparse problem is ill-conditioned (singular state cost, integrators): at ProxQP's 1e-7
     # a verified "solved" still differs by ~1e-3 N after 140 steps, so it is run tight here.

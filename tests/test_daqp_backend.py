@@ -9,11 +9,11 @@ pytest.importorskip("daqp")
 
 from conftest import random_qp
 
-from mpc_casadi.errors import ValidationError
-from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import available_backends, make_backend
-from mpc_casadi.solvers.daqp_ import EXIT_NAMES, STATUS_MAP, DaqpSettings
-from mpc_casadi.status import SolverStatus as S
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.core.status import SolverStatus as S
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import available_backends, make_backend
+from mpc_casadi.qp.solvers.daqp_ import EXIT_NAMES, STATUS_MAP, DaqpSettings
 
 
 def test_registered():
@@ -102,9 +102,9 @@ def test_bad_settings(kw, bad):
 
 
 def test_closed_loop_matches_qpsolvers_daqp():
-    from mpc_casadi.closed_loop import run_closed_loop
-    from mpc_casadi.models.delphin2_mpc import delphin2_controller, tank_simulator
-    from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE
+    from mpc_casadi.delphin2.presets import delphin2_controller, tank_simulator
+    from mpc_casadi.delphin2.scenarios import AGGRESSIVE
+    from mpc_casadi.sim.closed_loop import run_closed_loop
 
     runs, ctrls = {}, {}
     for name in ("daqp", "qpsolvers:daqp"):

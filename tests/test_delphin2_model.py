@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from mpc_casadi import LinearModel, Model
-from mpc_casadi.errors import DimensionError, ValidationError
-from mpc_casadi.models import (
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.delphin2 import (
     LINEAR_VARIANTS,
     Delphin2Parameters,
     cos_approximation_error,

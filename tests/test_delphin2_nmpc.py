@@ -4,10 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from mpc_casadi.errors import ValidationError
-from mpc_casadi.models import Delphin2Parameters, hover_trim
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS, Delphin2Tuning
-from mpc_casadi.models.delphin2_nmpc import (
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.delphin2 import Delphin2Parameters, hover_trim
+from mpc_casadi.delphin2.nmpc_study import (
     NMPC_FIG2,
     PAPER_TANK_TEST,
     ControllerSpec,
@@ -22,7 +21,8 @@ from mpc_casadi.models.delphin2_nmpc import (
     run_tank_test,
     write_rows,
 )
-from mpc_casadi.models.delphin2_study import StudyConfig, run_case
+from mpc_casadi.delphin2.paper_study import StudyConfig, run_case
+from mpc_casadi.delphin2.presets import ONBOARD_LIMITS, Delphin2Tuning
 
 
 @pytest.mark.parametrize(
@@ -187,7 +187,7 @@ def test_delphin2_nmpc_builds_the_spec():
     np.testing.assert_allclose(ctrl.x_hat, [0, 0, 0, 0, 0.7, 0.7])
     np.testing.assert_allclose(ctrl.constraints.du_max, [2.0, 2.0])
     # The NMPC's model is the nonlinear plant itself (quadratic drag): same RHS at a test point.
-    from mpc_casadi.models import delphin2_model
+    from mpc_casadi.delphin2 import delphin2_model
 
     x, u = np.array([0.5, 0.3, 0.2, -0.1, 3.0, 4.0]), np.array([2.0, 5.0])
     np.testing.assert_allclose(

@@ -1,6 +1,5 @@
 """Cheap invariants of the documentation site (the build itself runs in CI, not here)."""
 
-import importlib
 import re
 from pathlib import Path
 
@@ -74,17 +73,20 @@ def test_every_experiment_folder_has_a_page_that_includes_its_readme():
 
 
 def test_every_package_is_in_the_api_reference():
-    tomllib = pytest.importorskip("tomllib")
-    config = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    packages = config["tool"]["setuptools"]["packages"]
     listed = re.findall(r"^ {3}(mpc_casadi[\w.]*)\s*$", (DOCS / "api" / "index.rst").read_text(),
                         re.M)
-    # regular packages (with an __init__.py); data folders such as codegen/templates are not
-    code_packages = [p for p in packages if importlib.import_module(p).__file__ is not None]
-    assert "mpc_casadi.codegen" in code_packages
-    missing = sorted(set(code_packages) - set(listed))
+    # every layer package (a folder of mpc_casadi/ with an __init__.py; data folders such as
+    # codegen/templates are not, nor the deprecated aliases models/ and solvers/); the recursive
+    # autosummary documents their sub-packages (mpc_casadi.qp.solvers) on the layer's page
+    pkg = ROOT / "mpc_casadi"
+    layers = sorted(
+        f"mpc_casadi.{d.name}" for d in pkg.iterdir()
+        if (d / "__init__.py").is_file() and d.name not in ("models", "solvers")
+    )
+    assert "mpc_casadi.codegen" in layers
+    missing = sorted(set(layers) - set(listed))
     assert not missing, f"add one line per package to docs/api/index.rst: {missing}"
-    assert sorted(listed) == sorted(code_packages)
+    assert sorted(listed) == sorted(["mpc_casadi", *layers])
 
 
 def test_docs_extra_and_execution_settings():

@@ -15,14 +15,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from mpc_casadi.backend import QPBackend
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
-from mpc_casadi.qp import QPProblem, QPSolution
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.backend import QPBackend
+from mpc_casadi.qp.problem import QPProblem, QPSolution
+from mpc_casadi.qp.solvers.hildreth import HildrethBackend, HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
 
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)
 NC = 4

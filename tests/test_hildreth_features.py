@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from mpc_casadi.errors import ValidationError
-from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import _hildreth_kernel, make_backend
-from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
-from mpc_casadi.status import SolverStatus as S
-from mpc_casadi.testsets import load_testset
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.core.status import SolverStatus as S
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import _hildreth_kernel, make_backend
+from mpc_casadi.qp.solvers.hildreth import HildrethBackend, HildrethSettings
+from mpc_casadi.qp.testsets import load_testset
 
 
 @pytest.fixture(scope="module")
@@ -144,10 +144,10 @@ def test_known_residuals_equal_recomputed(testset):
 
 def soft_double_integrator(backend="hildreth", settings=None):
     """A double integrator whose set-point lies above a soft output limit (an ill-posed dual)."""
-    from mpc_casadi.constraints import InputConstraints, SoftOutputConstraints
-    from mpc_casadi.controller import MPCController
-    from mpc_casadi.linear import LinearModel
-    from mpc_casadi.settings import MPCSettings
+    from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
+    from mpc_casadi.core.linear_model import LinearModel
+    from mpc_casadi.linear.controller import MPCController
+    from mpc_casadi.linear.settings import MPCSettings
 
     dt = 0.1
     plant = LinearModel(

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.formulation import CondensedFormulation
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import _hildreth_kernel
-from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
-from mpc_casadi.testsets import load_testset
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.linear.formulation import CondensedFormulation
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.solvers import _hildreth_kernel
+from mpc_casadi.qp.solvers.hildreth import HildrethBackend, HildrethSettings
+from mpc_casadi.qp.testsets import load_testset
 
 pytestmark = pytest.mark.skipif(_hildreth_kernel.load() is None, reason="no C compiler")
 

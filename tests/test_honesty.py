@@ -18,17 +18,18 @@ import qpsolvers
 from conftest import random_qp, settings_for
 from scipy.optimize import linprog
 
-from mpc_casadi.backend import VerifySettings
-from mpc_casadi.certificates import check_primal_certificate
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.errors import MpcCasadiError, ValidationError
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import ONBOARD, ONBOARD_LIMITS, delphin2_controller
-from mpc_casadi.qp import QPProblem, QPSolution
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import available_backends, backend_info, make_backend, solve_qp
-from mpc_casadi.solvers.hildreth import HildrethBackend
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.errors import MpcCasadiError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.delphin2.presets import ONBOARD, ONBOARD_LIMITS, delphin2_controller
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.backend import VerifySettings
+from mpc_casadi.qp.certificates import check_primal_certificate
+from mpc_casadi.qp.problem import QPProblem, QPSolution
+from mpc_casadi.qp.solvers import available_backends, backend_info, make_backend, solve_qp
+from mpc_casadi.qp.solvers.hildreth import HildrethBackend
+from mpc_casadi.shell.fallback import FallbackSettings
 
 S = SolverStatus
 BACKENDS = available_backends()
@@ -434,10 +435,10 @@ def test_random_scaled_qps_solved_means_right_large():
 
 
 def test_false_infeasible_in_the_soft_loop_is_caught_and_retried():
-    from mpc_casadi.closed_loop import run_closed_loop
-    from mpc_casadi.constraints import SoftOutputConstraints
-    from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS as LIMITS
-    from mpc_casadi.models.delphin2_mpc import tank_simulator
+    from mpc_casadi.core.constraints import SoftOutputConstraints
+    from mpc_casadi.delphin2.presets import ONBOARD_LIMITS as LIMITS
+    from mpc_casadi.delphin2.presets import tank_simulator
+    from mpc_casadi.sim.closed_loop import run_closed_loop
 
     plant = delphin2_linear(variant="paper", thruster_lag=True).discretize(0.1)
     ctrl = MPCController(
@@ -459,7 +460,7 @@ def test_false_infeasible_in_the_soft_loop_is_caught_and_retried():
 def test_generated_c_refuses_fast_math(tmp_path, flag):
     from mpc_casadi.codegen import generate
     from mpc_casadi.codegen.build import compile_objects
-    from mpc_casadi.errors import CodegenError
+    from mpc_casadi.core.errors import CodegenError
 
     res = generate(delphin2_controller(ONBOARD), tmp_path / "b", prefix="fm")
     with pytest.raises(CodegenError, match="must not be compiled with -ffast-math"):

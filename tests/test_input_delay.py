@@ -7,9 +7,9 @@ import pytest
 
 import mpc_casadi as mc
 from mpc_casadi.codegen import CompiledController, build_shared, generate
-from mpc_casadi.codegen.verify import errors, record, replay
-from mpc_casadi.errors import DimensionError, ValidationError
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.delphin2.c_trace import errors, record, replay
+from mpc_casadi.delphin2.presets import PAPER_FIG2, delphin2_controller
 
 _A = np.array([[0, 1, 0, 0], [-2.0, -0.2, 1.0, 0], [0, 0, 0, 1], [1.0, 0, -1.5, -0.1]], dtype=float)
 _B = np.array([[0, 0], [1.0, 0], [0, 0], [0, 0.5]])

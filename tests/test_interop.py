@@ -14,13 +14,14 @@ from mpc_casadi import (
     ValidationError,
     as_linear_model,
 )
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.formulation import build_formulation
-from mpc_casadi.loop_analysis import unconstrained_loop
-from mpc_casadi.models.delphin2_mpc import ONBOARD, Delphin2Tuning, delphin2_controller
-from mpc_casadi.models.delphin2_study import DEFAULT_WEIGHTS, StudyConfig, run_case
-from mpc_casadi.observer import AugmentedObserver
-from mpc_casadi.quiet import c_stdout_silenced
+from mpc_casadi.codegen.casadi_export import casadi_step
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.core.quiet import c_stdout_silenced
+from mpc_casadi.delphin2.paper_study import DEFAULT_WEIGHTS, StudyConfig, run_case
+from mpc_casadi.delphin2.presets import ONBOARD, Delphin2Tuning, delphin2_controller
+from mpc_casadi.estimation.observer import AugmentedObserver
+from mpc_casadi.linear.formulation import build_formulation
+from mpc_casadi.sim.loop_analysis import unconstrained_loop
 
 ct = pytest.importorskip("control")
 
@@ -101,7 +102,7 @@ def test_core_works_without_python_control(monkeypatch):
     monkeypatch.setitem(sys.modules, "control", None)  # import control → ImportError
     plant = small_plant().discretize(0.1)
     ctrl = MPCController(plant, MPCSettings(20, 4))
-    loop = ctrl.unconstrained_loop()  # poles and verdict need no python-control
+    loop = unconstrained_loop(ctrl)  # poles and verdict need no python-control
     assert loop.poles.shape == (loop.A.shape[0],)
     with pytest.raises(BackendNotAvailableError, match=r"pip install 'control>=0\.10'"):
         plant.to_control()
@@ -137,7 +138,7 @@ def _simulate_loop(loop, r, steps):
 def test_loop_matrices_reproduce_the_controller(form, mismatch):
     model = small_plant().discretize(0.1)
     settings = MPCSettings(15, 3, input_weight=0.2)
-    from mpc_casadi.augmented import augment
+    from mpc_casadi.core.augmented import augment
 
     obs = AugmentedObserver.dual_lqr(augment(model), R=np.eye(2), form=form)
     ctrl = MPCController(
@@ -167,7 +168,7 @@ def test_nominal_poles_are_state_feedback_and_observer_poles():
     expected = np.concatenate(
         [np.linalg.eigvals(aug.A - aug.B @ K), np.linalg.eigvals(aug.A - ctrl.observer.L @ aug.C)]
     )
-    loop = ctrl.unconstrained_loop()
+    loop = unconstrained_loop(ctrl)
     np.testing.assert_allclose(np.sort(np.abs(loop.poles)), np.sort(np.abs(expected)), atol=1e-6)
 
 
@@ -181,9 +182,9 @@ STUDY_STABLE_UP_TO = {25: 0.0, 50: 2.2003, 75: 21.1227, 100: np.inf}
 @pytest.mark.parametrize("Np", sorted(STUDY_STABLE_UP_TO))
 def test_loop_verdict_matches_the_study(Np):
     for r in DEFAULT_WEIGHTS:
-        loop = delphin2_controller(Delphin2Tuning(Np=Np, r=r)).unconstrained_loop()
+        loop = unconstrained_loop(delphin2_controller(Delphin2Tuning(Np=Np, r=r)))
         assert loop.stable == (r <= STUDY_STABLE_UP_TO[Np]), (Np, r, loop.spectral_radius)
-    assert delphin2_controller(ONBOARD).unconstrained_loop().stable
+    assert unconstrained_loop(delphin2_controller(ONBOARD)).stable
 
 
 @pytest.mark.parametrize(
@@ -194,7 +195,7 @@ def test_loop_verdict_matches_nonlinear_simulation_at_the_boundaries(Np, r):
     cfg = StudyConfig(horizons=(Np,), weights=(r,), include_onboard=False)
     tuning = Delphin2Tuning(Np=Np, r=r)
     row, _ = run_case(tuning, cfg)
-    assert row["stable"] == delphin2_controller(tuning).unconstrained_loop().stable
+    assert row["stable"] == unconstrained_loop(delphin2_controller(tuning)).stable
 
 
 @pytest.mark.parametrize("Np,r,stable", [(25, 1.25, False), (100, 3.873, True)])
@@ -205,7 +206,7 @@ def test_linear_loop_diverges_exactly_when_a_pole_is_outside(Np, r, stable):
         u0=[0.0, 0.0],
         fallback=FallbackSettings(max_innovation=np.inf),
     )
-    loop = ctrl.unconstrained_loop()
+    loop = unconstrained_loop(ctrl)
     assert loop.stable is stable
     target = np.array([1.0, 0.0])
     ys, _ = _simulate_linear(ctrl, ctrl.plant, target, 3000)
@@ -220,7 +221,7 @@ def test_linear_loop_diverges_exactly_when_a_pole_is_outside(Np, r, stable):
 
 
 def test_input_margins_stable_loop():
-    loop = delphin2_controller(Delphin2Tuning(Np=100, r=3.873)).unconstrained_loop()
+    loop = unconstrained_loop(delphin2_controller(Delphin2Tuning(Np=100, r=3.873)))
     margins = loop.input_margins()
     assert [m.channel for m in margins] == list(loop.plant.input_names)
     for m in margins:
@@ -245,8 +246,8 @@ def test_loop_rejects_mismatched_plant():
 def _run_reference(backend="qpsolvers:quadprog", formulation="condensed", steps=160):
     from dataclasses import replace
 
-    from mpc_casadi.closed_loop import run_closed_loop
-    from mpc_casadi.models.delphin2_mpc import tank_simulator
+    from mpc_casadi.delphin2.presets import tank_simulator
+    from mpc_casadi.sim.closed_loop import run_closed_loop
 
     tuning = Delphin2Tuning(Np=50, r=1.25, backend=backend)
     ctrl = delphin2_controller(tuning, backend_settings=None)
@@ -273,8 +274,8 @@ def test_casadi_step_equals_the_controller(plugin, reference_run):
     if not ca.has_conic(plugin):
         pytest.skip(f"CasADi without {plugin}")
     ctrl = reference_run
-    f = ctrl.casadi_step(plugin=plugin)
-    free = ctrl.casadi_step(constrained=False)
+    f = casadi_step(ctrl, plugin=plugin)
+    free = casadi_step(ctrl, constrained=False)
     assert f.name_in() == ["x_hat", "r", "u_prev"] and f.name_out() == ["u", "du"]
     u_prev, r = ctrl.initial_input, np.array([1.0, 0.0])
     active = 0
@@ -292,7 +293,7 @@ def test_casadi_step_equals_the_controller(plugin, reference_run):
 
 def test_casadi_unconstrained_law_is_eq_11():
     ctrl = delphin2_controller(Delphin2Tuning(Np=50, r=1.25))
-    f = ctrl.casadi_step(constrained=False)
+    f = casadi_step(ctrl, constrained=False)
     rng = np.random.default_rng(3)
     form = ctrl.formulation
     for _ in range(20):
@@ -309,7 +310,7 @@ def test_casadi_step_sparse_formulation_and_symbolic_use():
     # the sparse P is only semidefinite (no quadprog): Clarabel, 40 steps
     ctrl = _run_reference("qpsolvers:clarabel", formulation="sparse", steps=40)
     assert ctrl.counters.qp == len(ctrl.log)
-    f = ctrl.casadi_step()
+    f = casadi_step(ctrl)
     u_prev, r = ctrl.initial_input, np.array([1.0, 0.0])
     for rec in ctrl.log:
         np.testing.assert_allclose(np.asarray(f(rec.x_hat, r, u_prev)[0]).ravel(), rec.u, atol=1e-6)
@@ -328,7 +329,7 @@ def test_casadi_step_sparse_formulation_and_symbolic_use():
 def test_casadi_step_unknown_plugin():
     ctrl = delphin2_controller()
     with pytest.raises(BackendNotAvailableError, match="no CasADi conic plugin"):
-        ctrl.casadi_step(plugin="no_such_qp")
+        casadi_step(ctrl, plugin="no_such_qp")
 
 
 # -- qpsolvers export ---------------------------------------------------------------------------

@@ -11,12 +11,12 @@ from conftest import settings_for
 
 import mpc_casadi as mc
 from mpc_casadi.codegen import CompiledController, build_shared, generate
-from mpc_casadi.codegen.verify import errors, record, replay
-from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
-from mpc_casadi.parameterisation import laguerre_functions
-from mpc_casadi.solvers import make_backend
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.delphin2.c_trace import errors, record, replay
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.linear.parameterisation import laguerre_functions
+from mpc_casadi.qp.solvers import make_backend
 
 # a lightly damped two-mass system: 4 states, 2 inputs, 2 outputs, discretised at 0.1 s
 _A = np.array([[0, 1, 0, 0], [-2.0, -0.2, 1.0, 0], [0, 0, 0, 1], [1.0, 0, -1.5, -0.1]], dtype=float)

@@ -3,10 +3,10 @@ import json
 import numpy as np
 
 from mpc_casadi.cli import main
-from mpc_casadi.crossval import BackendSpec
-from mpc_casadi.loop_compare import compare_closed_loop
-from mpc_casadi.models.delphin2_scenarios import constrained_dive
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.delphin2.scenarios import constrained_dive
+from mpc_casadi.qp.crossval import BackendSpec
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.sim.loop_compare import compare_closed_loop
 
 
 def test_closed_loop_comparison_scores_backends_on_identical_qps():

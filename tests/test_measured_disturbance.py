@@ -10,9 +10,9 @@ from conftest import settings_for
 
 import mpc_casadi as mc
 from mpc_casadi.codegen import generate
-from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
-from mpc_casadi.solvers import make_backend
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.qp.solvers import make_backend
 
 # the two-mass system of test_linear_features, with a third input: a load force on mass 1
 _A = np.array([[0, 1, 0, 0], [-2.0, -0.2, 1.0, 0], [0, 0, 0, 1], [1.0, 0, -1.5, -0.1]], dtype=float)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from mpc_casadi import ValidationError
-from mpc_casadi.metrics import step_metrics
+from mpc_casadi.sim.metrics import step_metrics
 
 
 def test_metrics_on_a_hand_made_response():

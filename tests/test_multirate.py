@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import mpc_casadi as mc
-from mpc_casadi.augmented import augment
 from mpc_casadi.codegen import generate
-from mpc_casadi.errors import CodegenError
+from mpc_casadi.core.augmented import augment
+from mpc_casadi.core.errors import CodegenError
 
 _A = np.array([[0, 1, 0, 0], [-2.0, -0.2, 1.0, 0], [0, 0, 0, 1], [1.0, 0, -1.5, -0.1]], dtype=float)
 _B = np.array([[0, 0], [1.0, 0], [0, 0], [0, 0.5]])

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from mpc_casadi import Model
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.controller import MPCController
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.simulator import Simulator
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.sim.simulator import Simulator
 
 
 def pendulum() -> Model:
@@ -73,7 +73,7 @@ TEXT_VALUES = [
 
 @pytest.mark.parametrize("value", TEXT_VALUES, ids=repr)
 def test_text_is_rejected_by_make_step(value):
-    from mpc_casadi.errors import ValidationError
+    from mpc_casadi.core.errors import ValidationError
 
     ctrl = MPCController.from_casadi(pendulum(), [0, 0], [0], 0.05, MPCSettings(Np=10, Nc=2))
     with pytest.raises(ValidationError, match="y must be numeric, got") as err:
@@ -86,9 +86,9 @@ def test_text_is_rejected_by_make_step(value):
 
 @pytest.mark.parametrize("value", TEXT_VALUES, ids=repr)
 def test_text_is_rejected_by_qp_problem_and_linear_model(value):
-    from mpc_casadi.errors import ValidationError
-    from mpc_casadi.linear import LinearModel
-    from mpc_casadi.qp import QPProblem
+    from mpc_casadi.core.errors import ValidationError
+    from mpc_casadi.core.linear_model import LinearModel
+    from mpc_casadi.qp.problem import QPProblem
 
     with pytest.raises(ValidationError, match="q must be numeric"):
         QPProblem(np.eye(np.size(value)), value)
@@ -101,7 +101,7 @@ def test_text_is_rejected_by_qp_problem_and_linear_model(value):
 
 
 def test_numbers_still_convert():
-    from mpc_casadi.validation import to_float_array
+    from mpc_casadi.core.validation import to_float_array
 
     np.testing.assert_array_equal(to_float_array([1, 2.5], "v"), [1.0, 2.5])
     np.testing.assert_array_equal(to_float_array(np.array([1.0], dtype=object), "v"), [1.0])
@@ -125,9 +125,9 @@ def test_numbers_still_convert():
     ids=["inequalities", "equality_and_box"],
 )
 def test_qpsolvers_daqp_reports_primal_infeasible(kw):
-    from mpc_casadi.qp import QPProblem
-    from mpc_casadi.solvers import available_backends, solve_qp
-    from mpc_casadi.status import SolverStatus
+    from mpc_casadi.core.status import SolverStatus
+    from mpc_casadi.qp.problem import QPProblem
+    from mpc_casadi.qp.solvers import available_backends, solve_qp
 
     if "qpsolvers:daqp" not in available_backends():
         pytest.skip("qpsolvers:daqp not installed")
@@ -165,7 +165,7 @@ def test_cli_version_and_usage_errors_are_one_line():
 
 
 def test_cli_unknown_backend_is_an_error_listing_the_available_ones(tmp_path):
-    from mpc_casadi.solvers import available_backends
+    from mpc_casadi.qp.solvers import available_backends
 
     proc = _cli("compare", "--backends", "hildreth,nosuch", "--out", str(tmp_path / "c"))
     assert proc.returncode == 2
@@ -312,7 +312,7 @@ def test_codegen_of_the_users_own_controller(tmp_path, monkeypatch, capsys):
 def test_wrong_controller_spec_is_a_typed_one_line_error(tmp_path, monkeypatch, capsys, spec,
                                                          message):
     from mpc_casadi.cli import UsageError, load_controller, main
-    from mpc_casadi.errors import ValidationError
+    from mpc_casadi.core.errors import ValidationError
 
     pkg = tmp_path / "userpkg"
     pkg.mkdir()
@@ -336,10 +336,10 @@ QUIET_SCRIPT = '''
 import dataclasses
 import sys
 import numpy as np
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller, tank_simulator
-from mpc_casadi.qp import QPProblem
-from mpc_casadi.solvers import make_backend
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.delphin2.presets import PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import make_backend
 
 P = np.array([[4.0, 1.0], [1.0, 2.0]])
 box = dict(G=np.array([[1.0, 1.0]]), h=np.array([1.0]), lb=-np.ones(2), ub=np.ones(2))
@@ -357,7 +357,7 @@ def test_solvers_print_nothing_on_stdout():
     import subprocess
     import sys
 
-    from mpc_casadi.solvers import available_backends
+    from mpc_casadi.qp.solvers import available_backends
 
     names = [b for b in QUIET_BACKENDS if b in available_backends()]
     assert "osqp" in names
@@ -370,8 +370,8 @@ def test_solvers_print_nothing_on_stdout():
 
 
 def test_osqp_still_polishes_when_a_constraint_is_active():
-    from mpc_casadi.qp import QPProblem
-    from mpc_casadi.solvers import solve_qp
+    from mpc_casadi.qp.problem import QPProblem
+    from mpc_casadi.qp.solvers import solve_qp
 
     P = np.array([[4.0, 1.0], [1.0, 2.0]])
     box = dict(G=np.array([[1.0, 1.0]]), h=np.array([1.0]), lb=-np.ones(2), ub=np.ones(2))

@@ -14,11 +14,11 @@ from mpc_casadi import (
     ValidationError,
     run_closed_loop,
 )
-from mpc_casadi.crossval import run_crossval
-from mpc_casadi.models import ONBOARD_LIMITS, Delphin2Parameters, delphin2_model, tank_simulator
+from mpc_casadi.core.dynamics import AugmentedDynamics, with_jacobians
+from mpc_casadi.delphin2 import ONBOARD_LIMITS, Delphin2Parameters, delphin2_model, tank_simulator
 from mpc_casadi.nmpc import DisturbanceEKF, NMPCController, NMPCSettings
-from mpc_casadi.nmpc.dynamics import AugmentedDynamics, with_jacobians
-from mpc_casadi.simulator import Simulator
+from mpc_casadi.qp.crossval import run_crossval
+from mpc_casadi.sim.simulator import Simulator
 
 DT = 0.1
 X_REST = np.array([0.0, 0.0, 0.0, 0.0, 0.7, 0.7])
@@ -274,7 +274,7 @@ def test_coarse_shooting_grid_and_input_limits(plant):
 
 
 def test_loop_compare_runs_nonlinear_controllers(plant):
-    from mpc_casadi.loop_compare import Scenario, compare_closed_loop
+    from mpc_casadi.sim.loop_compare import Scenario, compare_closed_loop
 
     def make(spec):
         return NMPCController(plant, _settings(N=10, Nc=3), ONBOARD_LIMITS, backend=spec.name,
@@ -290,8 +290,8 @@ def test_loop_compare_runs_nonlinear_controllers(plant):
 
 def test_default_disturbance_kind_is_output_when_detectable():
     from mpc_casadi import LinearModel
+    from mpc_casadi.estimation.ekf import offset_free_kinds
     from mpc_casadi.nmpc import DiscreteModel
-    from mpc_casadi.nmpc.estimator import offset_free_kinds
 
     stable = LinearModel(np.array([[0.9, 0.1], [0.0, 0.8]]), np.eye(2), np.eye(2), DT)
     model = DiscreteModel.from_linear(stable)
@@ -315,14 +315,14 @@ def _nonlinear_subproblems(plant):
     return {form: (getattr(ocp, form)(lin, U[0]), dz0, r) for form in ("condensed", "sparse")}
 
 
-@pytest.mark.parametrize("name", __import__("mpc_casadi.solvers", fromlist=["x"])
+@pytest.mark.parametrize("name", __import__("mpc_casadi.qp.solvers", fromlist=["x"])
                          .available_backends())
 def test_nonlinear_subproblem_same_step_in_both_forms_on_every_backend(plant, name):
     from conftest import X_TOL, settings_for
     from test_nmpc_anchor import DU_TOL, _supports_equalities
 
-    from mpc_casadi.quiet import c_stdout_silenced
-    from mpc_casadi.solvers import make_backend
+    from mpc_casadi.core.quiet import c_stdout_silenced
+    from mpc_casadi.qp.solvers import make_backend
 
     if name == "casadi:proxqp":
         pytest.skip("casadi's proxqp plugin stops early on these QPs (see test_nmpc_anchor)")
@@ -453,7 +453,7 @@ def test_prepared_subproblem_rejects_a_diverged_linearisation():
 @pytest.mark.parametrize("fallback", [False, True])
 def test_buffered_call_equals_the_casadi_call(plant, fallback):
     """The numpy-buffer evaluation (and its fallback) gives the CasADi call's numbers."""
-    from mpc_casadi.nmpc.buffers import BufferedCall
+    from mpc_casadi.core.buffers import BufferedCall
 
     dyn = AugmentedDynamics(plant, "input")
     fun = with_jacobians(dyn.step_function(0.1, 2))  # sparse Jacobians: densified

@@ -7,11 +7,11 @@ import pytest
 from conftest import settings_for
 
 from mpc_casadi import InputConstraints, MPCController, MPCSettings
-from mpc_casadi.models import delphin2_linear
+from mpc_casadi.core.quiet import c_stdout_silenced
+from mpc_casadi.delphin2 import delphin2_linear
 from mpc_casadi.nmpc import DiscreteModel, NMPCController, NMPCSettings
-from mpc_casadi.qp import QPProblem
-from mpc_casadi.quiet import c_stdout_silenced
-from mpc_casadi.solvers import available_backends, make_backend
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import available_backends, make_backend
 
 #: Agreement of ΔU with the linear controller per backend (interior-point and ADMM solvers stop
 #: at their own tolerances; active-set solvers are exact).

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from mpc_casadi import ValidationError
-from mpc_casadi.augmented import augment
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.observer import AugmentedObserver
+from mpc_casadi.core.augmented import augment
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.estimation.observer import AugmentedObserver
 
 
 @pytest.fixture

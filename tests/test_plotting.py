@@ -4,8 +4,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from mpc_casadi.closed_loop import ClosedLoopResult
-from mpc_casadi.models.delphin2_study import (
+from mpc_casadi.delphin2.paper_study import (
     StudyConfig,
     StudyResult,
     check_claims,
@@ -13,7 +12,8 @@ from mpc_casadi.models.delphin2_study import (
     reached_target,
     write_outputs,
 )
-from mpc_casadi.plotting import (
+from mpc_casadi.sim.closed_loop import ClosedLoopResult
+from mpc_casadi.sim.plotting import (
     LIMIT_STYLE,
     SETPOINT_STYLE,
     plot_step_response,

@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from mpc_casadi import LinearModel, ValidationError
-from mpc_casadi.augmented import augment
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.formulation import CondensedFormulation
-from mpc_casadi.prediction import prediction_matrices
-from mpc_casadi.settings import MPCSettings
+from mpc_casadi.core.augmented import augment
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.linear.formulation import CondensedFormulation
+from mpc_casadi.linear.prediction import prediction_matrices
+from mpc_casadi.linear.settings import MPCSettings
 
 
 def random_plant(rng, nx=3, nu=2, ny=2, dt=0.1):

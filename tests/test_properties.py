@@ -15,12 +15,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.models import delphin2_linear, hover_trim
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import available_backends
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.delphin2 import delphin2_linear, hover_trim
+from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.solvers import available_backends
+from mpc_casadi.shell.fallback import FallbackSettings
 
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)
 _, U_TRIM = hover_trim(thruster_lag=False)
@@ -174,8 +175,8 @@ def test_limits_hold_no_exception_and_solved_means_small_residuals(backend):
     "|q| = 1e11 one solve takes ~47 s on this machine (no time limit), which stalls a 10 Hz loop",
 )
 def test_proxqp_solves_a_badly_scaled_trivial_box_qp():
-    from mpc_casadi.qp import QPProblem
-    from mpc_casadi.solvers import make_backend
+    from mpc_casadi.qp.problem import QPProblem
+    from mpc_casadi.qp.solvers import make_backend
 
     if "proxqp" not in BACKENDS:
         pytest.skip("proxqp not installed")

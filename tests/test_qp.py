@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from mpc_casadi.errors import DimensionError, ValidationError
-from mpc_casadi.qp import QPProblem, Residuals
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.qp.problem import QPProblem, Residuals
 
 
 @pytest.mark.parametrize(

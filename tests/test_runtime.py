@@ -6,13 +6,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from mpc_casadi.codegen.runtime import CompiledRuntime
-from mpc_casadi.codegen.verify import record
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2, delphin2_controller
-from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.codegen.runtime import CompiledRuntime, compile_controller
+from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.delphin2.c_trace import record
+from mpc_casadi.delphin2.presets import PAPER_FIG2, delphin2_controller
+from mpc_casadi.delphin2.scenarios import AGGRESSIVE
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
@@ -22,7 +23,7 @@ def constrained():
     """The all-move-constrained Delphin2 controller on the stress trace, and its compiled twin."""
     ctrl = delphin2_controller(AGGRESSIVE)
     trace = record(ctrl, 300, "stress")
-    return ctrl, list(ctrl.log), ctrl.counters, trace, ctrl.compile()
+    return ctrl, list(ctrl.log), ctrl.counters, trace, compile_controller(ctrl)
 
 
 def test_closed_loop_equals_python(constrained):
@@ -66,15 +67,15 @@ def test_reset_and_signal_checks(constrained):
 
 def test_unsupported_features_raise_typed_errors():
     with pytest.raises(CodegenError, match="backend='hildreth'"):
-        delphin2_controller(replace(PAPER_FIG2, backend="daqp")).compile()
+        compile_controller(delphin2_controller(replace(PAPER_FIG2, backend="daqp")))
     with pytest.raises(CodegenError, match="time_limit"):
         budgeted = HildrethSettings(time_limit=0.01)
-        delphin2_controller(PAPER_FIG2, backend_settings=budgeted).compile()
+        compile_controller(delphin2_controller(PAPER_FIG2, backend_settings=budgeted))
     ctrl = delphin2_controller(PAPER_FIG2)
     sparse = MPCController(ctrl.plant, replace(ctrl.settings, formulation="sparse"),
                            ctrl.constraints)
     with pytest.raises(CodegenError, match="condensed"):
-        sparse.compile()
+        compile_controller(sparse)
 
 
 @pytest.mark.parametrize(
@@ -85,7 +86,7 @@ def test_finishing_step_in_c_equals_python(settings):
     ctrl = delphin2_controller(AGGRESSIVE, backend_settings=settings, fallback=FallbackSettings())
     trace = record(ctrl, 200, "stress")
     py_log = list(ctrl.log)
-    rt = ctrl.compile(record=True)
+    rt = compile_controller(ctrl, record=True)
     u = np.array([rt.make_step(y, r) for y, r in zip(trace.y, trace.r, strict=True)])
     np.testing.assert_allclose(u, trace.u, atol=1e-12, rtol=0)
     assert [r.status for r in rt.log] == [r.status for r in py_log]
@@ -101,7 +102,7 @@ def test_invalid_input_raise_policy():
     ctrl = delphin2_controller(
         PAPER_FIG2, fallback=FallbackSettings(on_invalid_input="raise")
     )
-    rt = ctrl.compile(record=False)
+    rt = compile_controller(ctrl, record=False)
     rt.make_step([0.0, 0.0], [1.0, 0.0])
     with pytest.raises(ValidationError, match="NaN"):
         rt.make_step([np.nan, 0.0], [1.0, 0.0])
@@ -113,7 +114,7 @@ def test_plausibility_ranges_in_c_equal_python():
     fb = FallbackSettings(output_min=[-1.0, -0.5], output_max=[5.0, 0.5],
                           setpoint_valid_min=[-0.5, -0.3], setpoint_valid_max=[4.0, 0.3])
     ctrl = delphin2_controller(PAPER_FIG2, fallback=fb)
-    rt = ctrl.compile()
+    rt = compile_controller(ctrl)
     samples = [([0.0, 0.0], [1.0, 0.0]), ([6.0, 0.0], [1.0, 0.0]), ([0.1, -0.6], [1.0, 0.0]),
                ([0.2, 0.0], [4.5, 0.0]), ([0.2, 0.01], [1.0, -0.31]), ([5.0, 0.5], [4.0, 0.3]),
                ([-1.0, -0.5], [-0.5, -0.3]), ([-1.01, 0.0], [1.0, 0.0]), ([0.3, 0.0], [2.0, 0.1])]
@@ -123,7 +124,7 @@ def test_plausibility_ranges_in_c_equal_python():
     assert ctrl.counters.invalid_measurement == 3 and ctrl.counters.invalid_setpoint == 2
     assert [a.measurement_ok for a in rt.log] == [b.measurement_ok for b in ctrl.log]
     raising = delphin2_controller(PAPER_FIG2, fallback=replace(fb, on_invalid_input="raise"))
-    rt = raising.compile(record=False)
+    rt = compile_controller(raising, record=False)
     rt.make_step([0.0, 0.0], [1.0, 0.0])
     with pytest.raises(ValidationError, match="plausibility"):
         rt.make_step([6.0, 0.0], [1.0, 0.0])
@@ -132,9 +133,9 @@ def test_plausibility_ranges_in_c_equal_python():
 
 
 def test_codegen_refuses_the_legacy_verify_rule():
-    from mpc_casadi.backend import VerifySettings
+    from mpc_casadi.qp.backend import VerifySettings
 
     ctrl = delphin2_controller(PAPER_FIG2)
     ctrl.backend.verify = VerifySettings(rule="residuals")
     with pytest.raises(CodegenError, match="rule='residuals'"):
-        ctrl.compile()
+        compile_controller(ctrl)

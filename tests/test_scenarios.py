@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.metrics import step_metrics
-from mpc_casadi.models import Delphin2Parameters, delphin2_model, hover_trim
-from mpc_casadi.models.delphin2_mpc import ONBOARD, delphin2_controller, tank_simulator
+from mpc_casadi.delphin2 import Delphin2Parameters, delphin2_model, hover_trim
+from mpc_casadi.delphin2.presets import ONBOARD, delphin2_controller, tank_simulator
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.sim.metrics import step_metrics
 
 P0 = Delphin2Parameters()
 DT = 0.1

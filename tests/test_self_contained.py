@@ -1,8 +1,8 @@
 import re
 from pathlib import Path
 
-from mpc_casadi import testsets
-from mpc_casadi.testsets import DENSE_DIR, MAROS_MESZAROS_DIR
+from mpc_casadi.qp import testsets
+from mpc_casadi.qp.testsets import DENSE_DIR, MAROS_MESZAROS_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTSIDE = re.compile(r"\.\./shared|shared/qp_testsets|parents\[\d+\]\s*/\s*['\"]shared")

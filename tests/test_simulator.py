@@ -3,13 +3,13 @@ import numpy as np
 import pytest
 
 from mpc_casadi import LinearModel, Model
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.controller import MPCController
-from mpc_casadi.errors import ValidationError
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.simulator import SensorSettings, Simulator
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.sim.simulator import SensorSettings, Simulator
 from mpc_casadi.studies.plant import surface_projection_function
 
 
@@ -57,9 +57,9 @@ def test_default_plant_step_is_fused_for_rk_and_integrator_otherwise():
 def test_compiled_step_is_shared_by_plants_that_differ_only_in_numbers(tmp_path, monkeypatch):
     if "c" not in _modes():
         pytest.skip("no C compiler")
-    from mpc_casadi import simulator as simmod
-    from mpc_casadi.models.delphin2 import delphin2_model
-    from mpc_casadi.models.delphin2_parameters import Delphin2Parameters
+    from mpc_casadi.delphin2.model import delphin2_model
+    from mpc_casadi.delphin2.parameters import Delphin2Parameters
+    from mpc_casadi.sim import simulator as simmod
 
     monkeypatch.setenv("MPC_CASADI_CACHE", str(tmp_path))
     monkeypatch.setattr(simmod, "_PERIOD_CACHE", {})
@@ -81,7 +81,7 @@ def test_compiled_step_is_shared_by_plants_that_differ_only_in_numbers(tmp_path,
 
 
 def test_lift_constants_evaluates_exactly_as_the_original():
-    from mpc_casadi.simulator import lift_constants
+    from mpc_casadi.sim.simulator import lift_constants
 
     x = ca.SX.sym("x", 2)
     f = ca.Function("f", [x], [ca.vertcat(3.5 * ca.sin(x[0]) + 0.25, ca.fmax(x[1], -1.5) / 7.0)])
@@ -92,8 +92,8 @@ def test_lift_constants_evaluates_exactly_as_the_original():
 
 
 def test_replace_model_keeps_the_fast_step():
-    from mpc_casadi.models.delphin2 import delphin2_model
-    from mpc_casadi.models.delphin2_parameters import Delphin2Parameters
+    from mpc_casadi.delphin2.model import delphin2_model
+    from mpc_casadi.delphin2.parameters import Delphin2Parameters
 
     a, b = _tank("integrator"), _tank("fused", casadi_projection=True)
     changed = delphin2_model(Delphin2Parameters(B=-7.5))

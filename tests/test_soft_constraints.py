@@ -2,16 +2,16 @@ import numpy as np
 import pytest
 
 from mpc_casadi import SolverStatus, ValidationError
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.constraints import InputConstraints, SoftOutputConstraints
-from mpc_casadi.controller import MPCController
-from mpc_casadi.formulation import CondensedFormulation
-from mpc_casadi.metrics import step_metrics
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import tank_simulator
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import make_backend
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.delphin2.presets import tank_simulator
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.formulation import CondensedFormulation
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.solvers import make_backend
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.sim.metrics import step_metrics
 
 PLANT = delphin2_linear(variant="paper").discretize(0.1)
 LIMITS = InputConstraints([0.7, 0.7], [10.0, 10.0], [-2.0, -2.0], [2.0, 2.0])
@@ -57,7 +57,7 @@ def test_exact_penalty_reproduces_the_hard_solution_and_a_small_one_does_not():
     hard_rows = ~np.array([lab.startswith("eps") for lab in f.constraints.labels])
     M = f.constraints.M[hard_rows][:, : f.n_du]
     h = f.constraints.gamma(u, x)[hard_rows]
-    from mpc_casadi.qp import QPProblem
+    from mpc_casadi.qp.problem import QPProblem
 
     q = (f.Fq @ x - f.Rq @ r)[: f.n_du]
     hard = make_backend("qpsolvers:quadprog", QPProblem(f.hard_E, q, M, h)).solve()

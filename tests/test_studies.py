@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 
 from mpc_casadi.cli import main
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.metrics import step_metrics
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.sim.closed_loop import run_closed_loop
+from mpc_casadi.sim.metrics import step_metrics
 from mpc_casadi.studies import Study, StudySpecError, run_study
 from mpc_casadi.studies.runner import TIMING_COLUMNS, build_controller, run_case
 from mpc_casadi.studies.spec import case_seed

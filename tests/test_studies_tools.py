@@ -2,10 +2,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.errors import DimensionError, ValidationError
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, Delphin2Tuning, delphin2_controller
-from mpc_casadi.simulator import Simulator
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, Delphin2Tuning, delphin2_controller
+from mpc_casadi.sim.simulator import Simulator
 from mpc_casadi.studies import Study, StudySpecError
 from mpc_casadi.studies.maps import pivot, plot_maps
 from mpc_casadi.studies.poles import closed_loop_matrix, spectral_radius, unconstrained_gain
@@ -43,7 +43,7 @@ def test_closed_loop_matrix_checks_the_plant():
     c = delphin2_controller(ONBOARD)
     with pytest.raises(ValidationError, match="discrete"):
         closed_loop_matrix(c, c.plant.__class__(c.plant.A, c.plant.B, c.plant.C))
-    from mpc_casadi.linear import LinearModel
+    from mpc_casadi.core.linear_model import LinearModel
 
     with pytest.raises(DimensionError, match="1 inputs"):
         closed_loop_matrix(c, LinearModel(np.eye(2) * 0.5, np.ones((2, 1)), np.eye(2), 0.1))

@@ -16,24 +16,25 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from mpc_casadi import errors
-from mpc_casadi.constraints import InputConstraints
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.errors import (
+from mpc_casadi.core import errors
+from mpc_casadi.core.constraints import InputConstraints
+from mpc_casadi.core.errors import (
     BackendNotAvailableError,
     DimensionError,
     MpcCasadiError,
     ValidationError,
 )
-from mpc_casadi.linear import LinearModel
-from mpc_casadi.model import Model
-from mpc_casadi.models import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
-from mpc_casadi.observer import AugmentedObserver
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import available_backends
-from mpc_casadi.solvers.hildreth import HildrethBackend, HildrethSettings
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.core.model import Model
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.delphin2 import delphin2_linear
+from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
+from mpc_casadi.estimation.observer import AugmentedObserver
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.solvers import available_backends
+from mpc_casadi.qp.solvers.hildreth import HildrethBackend, HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
 
 #: The onboard Delphin2 controller model: 4 states (Z, Ż, θ, θ̇), 2 thrusts, ZOH at 0.1 s.
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)

@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 
 from mpc_casadi.codegen import SANITIZE_FLAGS, build_executable, generate
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller
 
 PRESETS = {"onboard": ONBOARD, "fig2": PAPER_FIG2}
 ENV = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1", "UBSAN_OPTIONS": "print_stacktrace=1"}

@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.closed_loop import run_closed_loop
 from mpc_casadi.codegen import generate, write_trace_file
-from mpc_casadi.controller import FallbackSettings
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
-from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE, constrained_dive
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.delphin2.scenarios import AGGRESSIVE, constrained_dive
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
 
 HERE = Path(__file__).parent
 DAQP_VERSION = "0.11.0"

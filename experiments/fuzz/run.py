@@ -33,11 +33,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.controller import FallbackSettings, MPCController
-from mpc_casadi.errors import DimensionError
-from mpc_casadi.qp import QPSolution
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.core.errors import DimensionError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.problem import QPSolution
+from mpc_casadi.shell.fallback import FallbackSettings
 
 FAULTS = (
     "nan_x",
@@ -160,8 +161,8 @@ def random_setpoint(rng: np.random.Generator, r_nominal: np.ndarray) -> np.ndarr
 def fuzz_backend(args: tuple[str, int, int, int, int]) -> dict:
     """Run the fuzz loop for one backend; return its counts."""
     backend, steps, episode, seed, position = args
-    from mpc_casadi.models import delphin2_linear, hover_trim
-    from mpc_casadi.models.delphin2_mpc import ONBOARD_LIMITS
+    from mpc_casadi.delphin2 import delphin2_linear, hover_trim
+    from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
 
     plant = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)
     _, u_trim = hover_trim(thruster_lag=False)
@@ -265,7 +266,7 @@ def fuzz_backend(args: tuple[str, int, int, int, int]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Fuzz every backend and print the counts."""
-    from mpc_casadi.solvers import available_backends
+    from mpc_casadi.qp.solvers import available_backends
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100_000, help="controller steps per backend")

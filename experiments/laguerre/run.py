@@ -23,9 +23,9 @@ import numpy as np
 from tqdm import tqdm
 
 from mpc_casadi.codegen import build_executable, generate, write_trace_file
-from mpc_casadi.codegen.verify import record
-from mpc_casadi.models.delphin2_features import feature_controller, tank_test
-from mpc_casadi.models.delphin2_mpc import ONBOARD
+from mpc_casadi.delphin2.c_trace import record
+from mpc_casadi.delphin2.features import feature_controller, tank_test
+from mpc_casadi.delphin2.presets import ONBOARD
 
 
 def c_step_time(ctrl, work: Path, tag: str, repeat: int) -> tuple[float, int]:

@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc_casadi.quiet import c_stdout_silenced
+from mpc_casadi.core.quiet import c_stdout_silenced
 
 INSTALL_HINT = "do-mpc is not installed: pip install 'mpc_casadi[bench]' (or pip install do-mpc)"
 SETTINGS = (
@@ -71,13 +71,13 @@ class DoMPCPeer:
     Parameters
     ----------
     model
-        A :class:`mpc_casadi.model.Model` (its ``x``, ``u``, ``rhs``, ``y``).
+        A :class:`mpc_casadi.core.model.Model` (its ``x``, ``u``, ``rhs``, ``y``).
     dt, N, substeps
         Sampling period, horizon and RK4 steps per period.
     output_weight, du_weight
         q and ρ of the cost (scalars).
     constraints
-        :class:`mpc_casadi.constraints.InputConstraints` (amplitude and rate, every move).
+        :class:`mpc_casadi.core.constraints.InputConstraints` (amplitude and rate, every move).
     disturbance
         ``"input"`` (d added to u in the model) or ``"output"`` (d added to g(x)), as the
         estimator that supplies d.

@@ -30,8 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD, ONBOARD_LIMITS
-from mpc_casadi.models.delphin2_nmpc import (
+from mpc_casadi.delphin2.nmpc_study import (
     PAPER_TANK_TEST,
     ControllerSpec,
     NMPCTankConfig,
@@ -44,6 +43,7 @@ from mpc_casadi.models.delphin2_nmpc import (
     run_tank_test,
     write_rows,
 )
+from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD_LIMITS
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
@@ -116,7 +116,7 @@ class DoMPCLoop:
     """do-mpc's optimizer behind the same estimator as the NMPC (an input-disturbance EKF)."""
 
     def __init__(self, spec: ControllerSpec, x0: np.ndarray, u0: np.ndarray) -> None:
-        from mpc_casadi.models import delphin2_model
+        from mpc_casadi.delphin2 import delphin2_model
         from mpc_casadi.nmpc import DisturbanceEKF
 
         model = delphin2_model(thruster_lag=True)
@@ -139,7 +139,7 @@ class DoMPCLoop:
 
 def _fast_backend() -> str:
     """daqp when installed (fastest dense active-set backend here), else proxqp (core)."""
-    from mpc_casadi.solvers import available_backends
+    from mpc_casadi.qp.solvers import available_backends
 
     return "qpsolvers:daqp" if "qpsolvers:daqp" in available_backends() else "proxqp"
 

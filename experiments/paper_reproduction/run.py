@@ -6,7 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from mpc_casadi.models.delphin2_study import StudyConfig, claims_summary, format_table, run_study
+from mpc_casadi.delphin2.paper_study import StudyConfig, claims_summary, format_table, run_study
 
 
 def main() -> None:

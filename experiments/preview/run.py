@@ -13,14 +13,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mpc_casadi.models.delphin2_features import (
+from mpc_casadi.delphin2.features import (
     constant_of,
     feature_controller,
     preview_of,
     survey_profile,
     tank_test,
 )
-from mpc_casadi.models.delphin2_mpc import ONBOARD, PAPER_FIG2
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2
 
 DURATION = 120.0
 

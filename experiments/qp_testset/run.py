@@ -16,12 +16,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.crossval import default_specs, run_crossval, write_csv, write_json
-from mpc_casadi.errors import MpcCasadiError
-from mpc_casadi.quiet import c_stdout_silenced
-from mpc_casadi.solvers import available_backends, make_backend
-from mpc_casadi.status import SolverStatus
-from mpc_casadi.testsets import load_maros_meszaros, load_testset
+from mpc_casadi.core.errors import MpcCasadiError
+from mpc_casadi.core.quiet import c_stdout_silenced
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.qp.crossval import default_specs, run_crossval, write_csv, write_json
+from mpc_casadi.qp.solvers import available_backends, make_backend
+from mpc_casadi.qp.testsets import load_maros_meszaros, load_testset
 
 
 def plot_times(result, path: Path) -> None:

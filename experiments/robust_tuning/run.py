@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc_casadi.models.delphin2_study import DEFAULT_WEIGHTS
+from mpc_casadi.delphin2.paper_study import DEFAULT_WEIGHTS
 from mpc_casadi.studies import Study, run_study
 from mpc_casadi.studies.maps import plot_maps
 from mpc_casadi.studies.tuning import TuningSpec, assess, pareto_front, plot_pareto, screen_by_poles

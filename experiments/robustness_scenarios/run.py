@@ -29,15 +29,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mpc_casadi.closed_loop import ClosedLoopResult, run_closed_loop
-from mpc_casadi.metrics import step_metrics
-from mpc_casadi.models import Delphin2Parameters, delphin2_model, hover_trim
-from mpc_casadi.models.delphin2_mpc import (
-    ONBOARD,
-    PAPER_FIG2,
-    delphin2_controller,
-    tank_simulator,
-)
+from mpc_casadi.delphin2 import Delphin2Parameters, delphin2_model, hover_trim
+from mpc_casadi.delphin2.presets import ONBOARD, PAPER_FIG2, delphin2_controller, tank_simulator
+from mpc_casadi.sim.closed_loop import ClosedLoopResult, run_closed_loop
+from mpc_casadi.sim.metrics import step_metrics
 
 DT = 0.1
 TARGET = 1.0

@@ -34,8 +34,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.models import delphin2_linear, hover_trim
-from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD, ONBOARD, delphin2_controller
+from mpc_casadi.delphin2 import delphin2_linear, hover_trim
+from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD, delphin2_controller
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
 

@@ -17,16 +17,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.constraints import InputConstraints, SoftOutputConstraints
-from mpc_casadi.controller import MPCController
-from mpc_casadi.crossval import BackendSpec
-from mpc_casadi.linear import LinearModel
-from mpc_casadi.models.delphin2_scenarios import constrained_dive
-from mpc_casadi.settings import MPCSettings
-from mpc_casadi.solvers import make_backend
-from mpc_casadi.solvers.hildreth import HildrethSettings
-from mpc_casadi.testsets import load_testset
+from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
+from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.delphin2.scenarios import constrained_dive
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.qp.crossval import BackendSpec
+from mpc_casadi.qp.solvers import make_backend
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.qp.testsets import load_testset
+from mpc_casadi.sim.closed_loop import run_closed_loop
 
 VARIANTS: dict[str, tuple[str, HildrethSettings | None]] = {
     "paper": ("hildreth", HildrethSettings.paper()),

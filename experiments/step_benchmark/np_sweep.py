@@ -9,9 +9,9 @@ from dataclasses import replace
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.models.delphin2_mpc import ONBOARD, delphin2_controller, tank_simulator
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.delphin2.presets import ONBOARD, delphin2_controller, tank_simulator
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
 
 
 def main() -> None:

@@ -21,13 +21,14 @@ import numpy as np
 import qpsolvers
 from tqdm import tqdm
 
-from mpc_casadi.closed_loop import run_closed_loop
-from mpc_casadi.controller import FallbackSettings
-from mpc_casadi.models.delphin2_mpc import ONBOARD, delphin2_controller, tank_simulator
-from mpc_casadi.models.delphin2_scenarios import AGGRESSIVE, constrained_dive
-from mpc_casadi.quiet import c_stdout_silenced
-from mpc_casadi.solvers.daqp_ import DAQP_INF
-from mpc_casadi.solvers.hildreth import HildrethSettings
+from mpc_casadi.codegen.runtime import compile_controller
+from mpc_casadi.core.quiet import c_stdout_silenced
+from mpc_casadi.delphin2.presets import ONBOARD, delphin2_controller, tank_simulator
+from mpc_casadi.delphin2.scenarios import AGGRESSIVE, constrained_dive
+from mpc_casadi.qp.solvers.daqp_ import DAQP_INF
+from mpc_casadi.qp.solvers.hildreth import HildrethSettings
+from mpc_casadi.shell.fallback import FallbackSettings
+from mpc_casadi.sim.closed_loop import run_closed_loop
 
 HILDRETH_PRESETS = {
     "hildreth[accurate]": HildrethSettings(),
@@ -39,7 +40,7 @@ HILDRETH_PRESETS = {
 def dive_trace(steps: int):
     """Measurements and set-points of the constrained dive (reference: Hildreth, accurate)."""
     sc = constrained_dive(duration=steps * 0.1)
-    from mpc_casadi.crossval import BackendSpec
+    from mpc_casadi.qp.crossval import BackendSpec
 
     ctrl = sc.make_controller(BackendSpec("hildreth", "hildreth", HildrethSettings()))
     run = run_closed_loop(ctrl, sc.make_simulator(), sc.setpoint, sc.steps, events=sc.events)
@@ -163,7 +164,7 @@ def contenders(make, compiled: bool):
     if compiled:
         for label in ("accurate", "fast"):
             steps[f"compiled run time ({label})"] = ControllerStep(
-                make("hildreth", HILDRETH_PRESETS[f"hildreth[{label}]"]).compile()
+                compile_controller(make("hildreth", HILDRETH_PRESETS[f"hildreth[{label}]"]))
             )
     return steps
 

@@ -15,13 +15,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from mpc_casadi.models.delphin2_features import (
+from mpc_casadi.delphin2.features import (
     feature_controller,
     tank_test,
     unconstrained_spectral_radius,
 )
-from mpc_casadi.models.delphin2_mpc import PAPER_FIG2
-from mpc_casadi.models.delphin2_study import DEFAULT_WEIGHTS
+from mpc_casadi.delphin2.paper_study import DEFAULT_WEIGHTS
+from mpc_casadi.delphin2.presets import PAPER_FIG2
 
 CASES = (
     ("Np=25", 25, None),

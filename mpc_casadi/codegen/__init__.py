@@ -1,6 +1,6 @@
 """C code generation for embedded targets: generate, build and load the MPC step in C."""
 
-from .build import (
+from mpc_casadi.codegen.build import (
     CORTEX_M4_FLAGS,
     SANITIZE_FLAGS,
     STRICT_FLAGS,
@@ -16,8 +16,10 @@ from .build import (
     write_trace_file,
     write_trace_source,
 )
-from .compiled import CompiledController
-from .generator import PRECISIONS, VARIANTS, CodegenResult, generate
+from mpc_casadi.codegen.casadi_export import casadi_step
+from mpc_casadi.codegen.compiled import CompiledController
+from mpc_casadi.codegen.generator import PRECISIONS, VARIANTS, CodegenResult, generate
+from mpc_casadi.codegen.runtime import CompiledRuntime, compile_controller
 
 __all__ = [
     "CORTEX_M4_FLAGS",
@@ -27,12 +29,15 @@ __all__ = [
     "VARIANTS",
     "CodegenResult",
     "CompiledController",
+    "CompiledRuntime",
     "arm_size",
     "arm_size_objects",
     "arm_toolchain_available",
     "build_cortex_m4",
     "build_executable",
     "build_shared",
+    "casadi_step",
+    "compile_controller",
     "compile_objects",
     "generate",
     "parse_trace_output",

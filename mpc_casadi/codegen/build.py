@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc_casadi.errors import CodegenError
-
-from .cformat import c_array
-from .generator import CodegenResult, copy_fixed
+from mpc_casadi.codegen.cformat import c_array
+from mpc_casadi.codegen.generator import CodegenResult, copy_fixed
+from mpc_casadi.core.errors import CodegenError
 
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
 """Flags of the library's own sources (the project's C standard)."""

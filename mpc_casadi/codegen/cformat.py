@@ -6,7 +6,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from mpc_casadi.errors import CodegenError
+from mpc_casadi.core.errors import CodegenError
 
 PRECISIONS = ("double", "float")
 
@@ -63,3 +63,11 @@ def c_int_array(name: str, values: Iterable[int], ctype: str = "unsigned char") 
     lines = [", ".join(items[i : i + 16]) for i in range(0, len(items), 16)]
     body = ",\n    ".join(lines)
     return f"static const {ctype} {name}[{len(items)}] = {{\n    {body}\n}};"
+
+
+def finite_array(name: str, arr: np.ndarray) -> np.ndarray:
+    """Return ``arr`` as floats; raise :class:`CodegenError` naming it if an entry is not finite."""
+    arr = np.asarray(arr, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise CodegenError(f"{name} has non-finite entries; cannot export it")
+    return arr

@@ -8,11 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from mpc_casadi.controller import STEP_SOURCES
-from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
-from mpc_casadi.status import SolverStatus
-
-from .generator import CodegenResult
+from mpc_casadi.codegen.generator import CodegenResult
+from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.shell.fallback import STEP_SOURCES
 
 _STATUSES = list(SolverStatus)
 

@@ -14,13 +14,13 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from mpc_casadi.controller import DEFAULT_PLAUSIBLE_MAGNITUDE, STEP_SOURCES, MPCController
-from mpc_casadi.errors import CodegenError, ValidationError
-from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
-from mpc_casadi.status import SolverStatus
-from mpc_casadi.validation import one_of
-
-from .cformat import PRECISIONS, c_array, c_int_array, c_real
+from mpc_casadi.codegen.cformat import PRECISIONS, c_array, c_int_array, c_real, finite_array
+from mpc_casadi.core.errors import CodegenError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.validation import one_of
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.formulation import CondensedFormulation, SparseFormulation
+from mpc_casadi.shell.fallback import DEFAULT_PLAUSIBLE_MAGNITUDE, STEP_SOURCES
 
 __all__ = ["PRECISIONS", "VARIANTS", "CodegenResult", "generate"]
 
@@ -148,13 +148,6 @@ def validate_prefix(prefix: Any) -> str:
     return prefix
 
 
-def _finite(name: str, arr: np.ndarray) -> np.ndarray:
-    arr = np.asarray(arr, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise CodegenError(f"{name} has non-finite entries; cannot export it")
-    return arr
-
-
 def _validate(
     controller: Any, prefix: Any, precision: Any, variant: Any, osqp_settings: Any
 ) -> _Spec:
@@ -190,7 +183,7 @@ def _validate(
             "use variant='hildreth' with the condensed formulation"
         )
     if variant == "hildreth":
-        from mpc_casadi.solvers.hildreth import HildrethBackend
+        from mpc_casadi.qp.solvers.hildreth import HildrethBackend
 
         if not isinstance(form, CondensedFormulation):
             raise CodegenError(
@@ -260,17 +253,17 @@ def _export_common(spec: _Spec) -> None:
     fb = c.fallback
     cond = _condensed(c)
     spec.arrays += [
-        ("A", _finite("observer A", obs.model.A)),
-        ("B", _finite("observer B", obs.model.B)),
-        ("C", _finite("observer C", obs.model.C)),
-        ("L", _finite("observer L", obs.L)),
-        ("u0", _finite("u0", c.initial_input)),
+        ("A", finite_array("observer A", obs.model.A)),
+        ("B", finite_array("observer B", obs.model.B)),
+        ("C", finite_array("observer C", obs.model.C)),
+        ("L", finite_array("observer L", obs.L)),
+        ("u0", finite_array("u0", c.initial_input)),
         ("u_min", cons.u_min),
         ("u_max", cons.u_max),
         ("du_min", cons.du_min),
         ("du_max", cons.du_max),
-        ("gamma0", _finite("gamma0", cond.constraints.gamma0)),
-        ("Gamma", _finite("Gamma", cond.constraints.Gamma)),
+        ("gamma0", finite_array("gamma0", cond.constraints.gamma0)),
+        ("Gamma", finite_array("Gamma", cond.constraints.Gamma)),
     ]
     gate = np.atleast_1d(np.asarray(fb.max_innovation, dtype=float))
     gate = np.full(aug_ny(c), gate[0]) if gate.shape[0] == 1 else gate
@@ -291,7 +284,7 @@ def _export_common(spec: _Spec) -> None:
         for bits in range(1, 2**ny - 1):
             mask = np.array([(bits >> i) & 1 for i in range(ny)], dtype=bool)
             lmask[bits][:, mask] = obs.gain_for(mask)
-        spec.arrays.append(("Lmask", _finite("observer Lmask", lmask.reshape(2**ny * nx, ny))))
+        spec.arrays.append(("Lmask", finite_array("observer Lmask", lmask.reshape(2**ny * nx, ny))))
     r_min = np.broadcast_to(np.asarray(fb.setpoint_min, dtype=float), (aug_ny(c),))
     r_max = np.broadcast_to(np.asarray(fb.setpoint_max, dtype=float), (aug_ny(c),))
     clip = bool(np.any(np.isfinite(r_min) | np.isfinite(r_max)))
@@ -379,13 +372,13 @@ def _export_hildreth(spec: _Spec) -> None:
     if p.n != nqp or cond.Fq.shape[0] != nqp or cond.Rq.shape[0] != nqp:
         raise CodegenError("the QP size differs from the formulation's decision vector")
     spec.arrays += [
-        ("Fq", _finite("Fq", cond.Fq)),
-        ("Rq", _finite("Rq", cond.Rq)),
-        ("G", _finite("G", G)),
-        ("P", _finite("P", p.P)),
-        ("chol", _finite("chol(P)", L)),
-        ("PinvGt", _finite("P^-1 G^T", PinvGt)),
-        ("H", _finite("H", H)),
+        ("Fq", finite_array("Fq", cond.Fq)),
+        ("Rq", finite_array("Rq", cond.Rq)),
+        ("G", finite_array("G", G)),
+        ("P", finite_array("P", p.P)),
+        ("chol", finite_array("chol(P)", L)),
+        ("PinvGt", finite_array("P^-1 G^T", PinvGt)),
+        ("H", finite_array("H", H)),
         ("H_diag", np.diag(H).copy()),
     ]
     # CondensedFormulation.vectors adds q0 only with soft constraints, and
@@ -395,11 +388,11 @@ def _export_hildreth(spec: _Spec) -> None:
     if has_q0:
         if cond.q0 is None or cond.q0.shape != (nqp,):
             raise CodegenError(f"q0 must have {nqp} entries")
-        spec.arrays.append(("q0", _finite("q0", cond.q0)))
+        spec.arrays.append(("q0", finite_array("q0", cond.q0)))
     if has_gx:
         if cond.constraints.Gx.shape != (nm, spec.dims["nx"]):
             raise CodegenError(f"Gx must be {nm}x{spec.dims['nx']}")
-        spec.arrays.append(("Gx", _finite("Gx", cond.constraints.Gx)))
+        spec.arrays.append(("Gx", finite_array("Gx", cond.constraints.Gx)))
     spec.int_arrays.append(("zero_row", zero_row.astype(int)))
     spec.scalars += [
         ("tol", float(s.tol)),
@@ -426,18 +419,21 @@ def _export_hildreth(spec: _Spec) -> None:
         HAS_T=int(cond.T is not None),
     )
     if cond.T is not None:  # ΔU = T θ (move blocking, Laguerre): the plan is T times the answer
-        spec.arrays.append(("T", _finite("T", cond.T)))
+        spec.arrays.append(("T", finite_array("T", cond.T)))
     has_gd = False
     if cond.Bd_aug is not None:  # measured disturbance: q += Fqd dd, h += Gd dd, x += B_da dd
         nd = spec.dims["nd"]
         if cond.Fqd is None or cond.Fqd.shape != (nqp, nd):
             raise CodegenError(f"Fqd must be {nqp}x{nd}")
-        spec.arrays += [("Fqd", _finite("Fqd", cond.Fqd)), ("Bda", _finite("B_da", cond.Bd_aug))]
+        spec.arrays += [
+            ("Fqd", finite_array("Fqd", cond.Fqd)),
+            ("Bda", finite_array("B_da", cond.Bd_aug)),
+        ]
         has_gd = has_gx and cond.Gd is not None
         if has_gd:
             if cond.Gd.shape != (nm, nd):
                 raise CodegenError(f"Gd must be {nm}x{nd}")
-            spec.arrays.append(("Gd", _finite("Gd", cond.Gd)))
+            spec.arrays.append(("Gd", finite_array("Gd", cond.Gd)))
     spec.config["HAS_GD"] = int(has_gd)
     spec.settings.update(
         max_iter=int(s.max_iter),
@@ -489,7 +485,7 @@ def _defines(prefix_upper: str, items: dict[str, Any]) -> str:
 
 
 def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path]:
-    from mpc_casadi import __version__
+    from mpc_casadi.core.version import __version__
 
     p, P = spec.prefix, spec.prefix.upper()
     real = spec.real
@@ -628,7 +624,7 @@ def _shape(arr: np.ndarray) -> str:
 def _write_build_files(
     spec: _Spec, out_dir: Path, own: list[Path], vendor: list[Path], includes: list[Path]
 ) -> list[Path]:
-    from mpc_casadi import __version__
+    from mpc_casadi.core.version import __version__
 
     rel = [s.relative_to(out_dir).as_posix() for s in own]
     vrel = [s.relative_to(out_dir).as_posix() for s in vendor]
@@ -693,12 +689,12 @@ def generate(
     variant
         ``"hildreth"`` or ``"osqp"``.
     include_model
-        A :class:`mpc_casadi.model.Model` whose CasADi functions ``f``, ``g`` and an RK4 step are
+        A :class:`mpc_casadi.Model` whose CasADi functions ``f``, ``g`` and an RK4 step are
         generated into ``<prefix>_model.c/.h`` (for on-board prediction).
     model_substeps
         RK4 substeps of the generated model step over one control period.
     osqp_settings
-        :class:`mpc_casadi.solvers.osqp_.OSQPSettings` for ``variant="osqp"`` (default: the
+        :class:`mpc_casadi.qp.solvers.osqp_.OSQPSettings` for ``variant="osqp"`` (default: the
         controller's if it uses OSQP, else the toolkit's defaults). Polishing is not available
         in OSQP's embedded code and is switched off, and so is adaptive ρ (see
         :func:`~mpc_casadi.codegen.osqp_variant.embedded_settings`).
@@ -735,7 +731,7 @@ def generate(
     if variant == "hildreth":
         _export_hildreth(spec)
     else:
-        from .osqp_variant import export_osqp
+        from mpc_casadi.codegen.osqp_variant import export_osqp
 
         if osqp_rho is not None:
             if not (np.isfinite(osqp_rho) and osqp_rho > 0):
@@ -750,7 +746,7 @@ def generate(
     ]
     model_functions: tuple[str, ...] = ()
     if include_model is not None:
-        from .model_codegen import generate_model
+        from mpc_casadi.codegen.model_codegen import generate_model
 
         mpaths, model_functions = generate_model(
             include_model, out, spec.prefix, spec.precision, controller.plant.dt, model_substeps

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import casadi as ca
 
-from mpc_casadi.errors import CodegenError, ValidationError
-from mpc_casadi.model import Model
-from mpc_casadi.validation import positive_float, positive_int
+from mpc_casadi.core.errors import CodegenError, ValidationError
+from mpc_casadi.core.model import Model
+from mpc_casadi.core.validation import positive_float, positive_int
 
 
 def rk4_step(model: Model, dt: float, substeps: int) -> ca.Function:

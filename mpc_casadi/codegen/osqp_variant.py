@@ -9,9 +9,10 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from mpc_casadi.errors import CodegenError, ValidationError
-from mpc_casadi.formulation import CondensedFormulation, SparseFormulation
-from mpc_casadi.status import SolverStatus
+from mpc_casadi.codegen.cformat import finite_array
+from mpc_casadi.core.errors import CodegenError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.linear.formulation import CondensedFormulation, SparseFormulation
 
 OSQP_DIR = "osqp"
 """Sub-directory of the bundle that holds OSQP's generated sources."""
@@ -27,14 +28,14 @@ def embedded_settings(settings: Any = None) -> Any:
     QP (ΔU only, the one the Hildreth variant solves): on the Delphin2 presets ρ = 0.1 converges
     in 25–100 iterations per step at eps 1e-6, where the sparse formulation (states as
     variables, Np = 100) ran into the 20000-iteration cap on every step. Returns an
-    :class:`~mpc_casadi.solvers.osqp_.OSQPSettings`.
+    :class:`~mpc_casadi.qp.solvers.osqp_.OSQPSettings`.
 
     Without settings the tolerances are eps_abs = eps_rel = 1e-9 (the rest OSQP's defaults):
     without polishing, ADMM stopped at 1e-6 fails the toolkit's gap/complementarity check on
     many steps (measured, tank closed loop, 300 steps: 59 SOLVED_INACCURATE on ONBOARD, 277 on
     PAPER_FIG2), at 1e-9 none does, for at most 50 / 125 iterations (1e-6: 50 / 75).
     """
-    from mpc_casadi.solvers.osqp_ import OSQPSettings
+    from mpc_casadi.qp.solvers.osqp_ import OSQPSettings
 
     if settings is None:
         settings = OSQPSettings(eps_abs=1e-9, eps_rel=1e-9)
@@ -64,9 +65,7 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     """
     import osqp
 
-    from mpc_casadi.solvers._common import stack
-
-    from .generator import _finite
+    from mpc_casadi.qp.solvers._common import stack
 
     c = spec.controller
     settings = embedded_settings(
@@ -99,7 +98,7 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     vendor = sorted((odir / "src").glob("*.c")) + sorted(odir.glob("*workspace.c"))
     includes = [out, odir, odir / "inc" / "public", odir / "inc" / "private"]
     # status map: OSQP status_val -> index in SolverStatus
-    from mpc_casadi.solvers.osqp_ import STATUS_MAP
+    from mpc_casadi.qp.solvers.osqp_ import STATUS_MAP
 
     statuses = list(SolverStatus)
     top = max(STATUS_MAP) + 1
@@ -113,10 +112,10 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
             f"rule={verify.rule!r}"
         )
     spec.arrays += [
-        ("Fq", _finite("Fq", cond.Fq)),
-        ("Rq", _finite("Rq", cond.Rq)),
-        ("G", _finite("G", G)),
-        ("P", _finite("P", template.P)),
+        ("Fq", finite_array("Fq", cond.Fq)),
+        ("Rq", finite_array("Rq", cond.Rq)),
+        ("G", finite_array("G", G)),
+        ("P", finite_array("P", template.P)),
     ]
     spec.int_arrays.append(("status_map", smap, "int"))
     spec.scalars += [

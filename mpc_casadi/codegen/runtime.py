@@ -10,19 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from mpc_casadi.controller import (
-    DEFAULT_LOG_SIZE,
-    STEP_SOURCES,
-    MPCController,
-    StepCounters,
-    StepRecord,
-)
-from mpc_casadi.errors import CodegenError, DimensionError, ValidationError
-from mpc_casadi.status import SolverStatus
-
-from .build import build_shared
-from .compiled import CompiledController
-from .generator import generate
+from mpc_casadi.codegen.build import build_shared
+from mpc_casadi.codegen.compiled import CompiledController
+from mpc_casadi.codegen.generator import generate
+from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.shell.fallback import STEP_SOURCES
+from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
 
 _STATUSES = list(SolverStatus)
 _BUDGET = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
@@ -31,7 +26,7 @@ _FLAG_INVALID_MEASUREMENT, _FLAG_INVALID_SETPOINT, _ERR_INVALID_INPUT = 1, 2, -2
 
 
 class CompiledRuntime:
-    """An :class:`~mpc_casadi.controller.MPCController` whose step runs as generated C code.
+    """An :class:`~mpc_casadi.linear.controller.MPCController` whose step runs as generated C code.
 
     Built by :meth:`MPCController.compile`: the controller is generated (Hildreth variant,
     double precision; with ``HildrethSettings.finish`` the C step finishes on the detected
@@ -92,7 +87,7 @@ class CompiledRuntime:
         elif isinstance(record, bool):
             self._log_size = DEFAULT_LOG_SIZE if record else 0
         else:
-            from mpc_casadi.validation import positive_int
+            from mpc_casadi.core.validation import positive_int
 
             self._log_size = positive_int(record, "record")
         self.record = self._log_size > 0
@@ -239,3 +234,28 @@ class CompiledRuntime:
             if len(self.log) > 2 * self._log_size:
                 del self.log[: -self._log_size]
         return u.copy()
+
+
+def compile_controller(controller: MPCController, **kwargs: Any) -> CompiledRuntime:
+    """Return ``controller`` as generated C behind the same ``make_step``, log and counters.
+
+    Parameters
+    ----------
+    controller
+        A linear :class:`~mpc_casadi.MPCController` (condensed formulation, Hildreth backend with
+        any settings but a ``time_limit``).
+    **kwargs
+        Passed on to :class:`CompiledRuntime` (``record``, ``work_dir``, ``cc``).
+
+    Returns
+    -------
+    CompiledRuntime
+        The compiled controller.
+
+    Raises
+    ------
+    CodegenError
+        When the controller uses a feature the generated step lacks, or the build fails.
+
+    """
+    return CompiledRuntime(controller, **kwargs)

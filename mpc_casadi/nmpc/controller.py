@@ -8,17 +8,18 @@ from typing import Any
 
 import numpy as np
 
-from ..constraints import InputConstraints, SoftOutputConstraints
-from ..controller import DEFAULT_LOG_SIZE, FallbackSettings, StepCounters, StepRecord
-from ..errors import DimensionError, ValidationError
-from ..model import Model
-from ..qp import QPProblem
-from ..status import SolverStatus
-from ..validation import as_vector, positive_int, to_float_array
-from .dynamics import DiscreteModel
-from .estimator import DisturbanceEKF, StateFeedback, make_estimator
-from .settings import NMPCSettings
-from .transcription import MultipleShootingOCP, StateBounds, SubQP
+from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
+from mpc_casadi.core.dynamics import DiscreteModel
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.core.model import Model
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.validation import as_vector, positive_int, to_float_array
+from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
+from mpc_casadi.nmpc.settings import NMPCSettings
+from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.shell.fallback import FallbackSettings
+from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
 
 
 @dataclass
@@ -47,7 +48,7 @@ NMPC_BACKENDS = ("qpsolvers:daqp", "proxqp")
 
 def default_nmpc_backend() -> str:
     """The first of :data:`NMPC_BACKENDS` installed here."""
-    from ..solvers import available_backends
+    from mpc_casadi.qp.solvers import available_backends
 
     names = available_backends()
     return next((b for b in NMPC_BACKENDS if b in names), names[0])
@@ -66,7 +67,7 @@ class NMPCController:
     """Offset-free nonlinear MPC on a CasADi model, solved by RTI, SQP or IPOPT.
 
     Each SQP/RTI subproblem is a :class:`~mpc_casadi.QPProblem` (condensed or sparse) solved by a
-    backend from :func:`mpc_casadi.solvers.make_backend`, accepted only when its status and the
+    backend from :func:`mpc_casadi.qp.solvers.make_backend`, accepted only when its status and the
     toolkit's residual check pass (:class:`~mpc_casadi.FallbackSettings`); otherwise the
     previous plan shifted by one move is applied, else the input is held. The applied input is
     always clamped to the hard limits with :meth:`InputConstraints.clamp`.
@@ -85,7 +86,7 @@ class NMPCController:
     constraints
         Hard input amplitude and rate limits (default: none).
     backend, backend_settings
-        QP backend name (:func:`mpc_casadi.solvers.available_backends`; None:
+        QP backend name (:func:`mpc_casadi.qp.solvers.available_backends`; None:
         :func:`default_nmpc_backend`, DAQP through qpsolvers when installed) and its settings.
     x0
         Initial state estimate (and the start of the first trajectory guess).
@@ -125,7 +126,7 @@ class NMPCController:
         fallback: FallbackSettings | None = None,
         record: bool | int = True,
     ) -> None:
-        from ..solvers import get_backend
+        from mpc_casadi.qp.solvers import get_backend
 
         if not isinstance(model, (Model, DiscreteModel)):
             raise ValidationError(
@@ -173,7 +174,7 @@ class NMPCController:
         )
         self.nlp = None
         if settings.solver == "ipopt":
-            from .nlp import IpoptOCP
+            from mpc_casadi.nmpc.nlp import IpoptOCP
 
             self.nlp = IpoptOCP(self.ocp)
         fb = self.fallback
@@ -261,7 +262,7 @@ class NMPCController:
         self.counters = StepCounters()
 
     def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
-        from ..solvers import make_backend
+        from mpc_casadi.qp.solvers import make_backend
 
         lin = self.ocp.linearize(Z, U)
         qp = self.ocp.subproblem(lin, self._u)

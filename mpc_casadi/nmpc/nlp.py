@@ -9,8 +9,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..status import SolverStatus
-from .transcription import MultipleShootingOCP
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 
 _IPOPT_STATUS = {
     "Solve_Succeeded": SolverStatus.SOLVED,

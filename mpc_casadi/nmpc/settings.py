@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ValidationError
-from ..validation import one_of, positive_float, positive_int, to_float_array
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.core.validation import one_of, positive_float, positive_int, to_float_array
 
 NMPC_SOLVERS = ("rti", "sqp", "ipopt")
 NMPC_FORMULATIONS = ("condensed", "sparse")

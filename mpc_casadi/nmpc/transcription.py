@@ -9,14 +9,14 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ..constraints import InputConstraints, SoftOutputConstraints
-from ..errors import DimensionError, ValidationError
-from ..qp import CONVEXITY_TOL, QPProblem
-from ..validation import as_vector
-from .buffers import BufferedCall
-from .compile import maybe_compile
-from .dynamics import AugmentedDynamics, with_jacobians
-from .settings import NMPCSettings
+from mpc_casadi.core.buffers import BufferedCall
+from mpc_casadi.core.casadi_compile import maybe_compile
+from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
+from mpc_casadi.core.dynamics import AugmentedDynamics, with_jacobians
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.core.validation import as_vector
+from mpc_casadi.nmpc.settings import NMPCSettings
+from mpc_casadi.qp.problem import CONVEXITY_TOL, QPProblem
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ def prepared_qp(convex: bool | None, **arrays: np.ndarray | None) -> QPProblem:
     """A :class:`PreparedQP` of finite arrays; a validated :class:`QPProblem` otherwise.
 
     Non-finite data (a diverged linearisation) goes through the validating constructor, which
-    raises a :class:`~mpc_casadi.errors.ValidationError` naming the bad array.
+    raises a :class:`~mpc_casadi.core.errors.ValidationError` naming the bad array.
     """
     if not _finite(*(arrays.get(k) for k in ("P", "q", "G", "h", "A", "b"))):
         return QPProblem(**arrays)

@@ -5,7 +5,7 @@ Entry points: :class:`Study` (what to sweep, from keyword arguments or a TOML fi
 cluster; rows streamed to Parquet, resumable), and the command ``mpc-casadi sweep STUDY.toml``.
 """
 
-from .spec import Distribution, Scenario, Study, StudySpecError
-from .study_run import StudyResult, run_study
+from mpc_casadi.studies.spec import Distribution, Scenario, Study, StudySpecError
+from mpc_casadi.studies.study_run import StudyResult, run_study
 
 __all__ = ["Distribution", "Scenario", "Study", "StudyResult", "StudySpecError", "run_study"]

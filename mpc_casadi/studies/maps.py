@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_casadi.errors import ValidationError
+from mpc_casadi.core.errors import ValidationError
 
 METRIC_LABELS = {
     "overshoot_pct": "overshoot [% of step]",

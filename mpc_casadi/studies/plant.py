@@ -9,11 +9,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc_casadi.linear import LinearModel
-from mpc_casadi.models.delphin2 import delphin2_linear, delphin2_model
-from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD
-from mpc_casadi.models.delphin2_parameters import Delphin2Parameters
-from mpc_casadi.simulator import SensorSettings, Simulator
+from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.delphin2.model import delphin2_linear, delphin2_model
+from mpc_casadi.delphin2.parameters import Delphin2Parameters
+from mpc_casadi.delphin2.presets import CONTROL_PERIOD
+from mpc_casadi.sim.simulator import SensorSettings, Simulator
 
 PLANT_SCALES = {
     "buoyancy_scale": ("B",),
@@ -29,7 +29,7 @@ PLANT_FIELDS = tuple(f.name for f in dataclasses.fields(Delphin2Parameters))
 
 @lru_cache(maxsize=8)
 def surface_projection_function(nx: int) -> ca.Function:
-    """``casadi.Function`` form of :func:`~mpc_casadi.models.delphin2.surface_projection`.
+    """``casadi.Function`` form of :func:`~mpc_casadi.delphin2.model.surface_projection`.
 
     If Z < 0 then Z = 0 and Ż = max(Ż, 0); the same numbers as the NumPy version, but it can be
     built into a fused or compiled plant step.
@@ -76,7 +76,7 @@ def case_simulator(
     u0: Any,
     plant_step: str = "fused",
 ) -> Simulator:
-    """The tank simulator of :func:`~mpc_casadi.models.delphin2_mpc.tank_simulator`, fused.
+    """The tank simulator of :func:`~mpc_casadi.delphin2.presets.tank_simulator`, fused.
 
     Same model, initial state, sensors and sub-steps; the surface projection is the CasADi one
     so that the whole control period is one function call.

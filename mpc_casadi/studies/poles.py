@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-from mpc_casadi.controller import MPCController
-from mpc_casadi.errors import DimensionError, ValidationError
-from mpc_casadi.linear import LinearModel
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.linear.controller import MPCController
 
 
 def unconstrained_gain(controller: MPCController) -> np.ndarray:

@@ -13,15 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from mpc_casadi.controller import MPCController
-from mpc_casadi.linear import LinearModel
-from mpc_casadi.metrics import step_metrics
-from mpc_casadi.models.delphin2 import delphin2_linear
-from mpc_casadi.models.delphin2_mpc import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOARD_LIMITS
-from mpc_casadi.settings import MPCSettings
-
-from .plant import case_simulator, linearised_plant, plant_parameters
-from .spec import case_id, case_seed
+from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.delphin2.model import delphin2_linear
+from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOARD_LIMITS
+from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.linear.settings import MPCSettings
+from mpc_casadi.sim.metrics import step_metrics
+from mpc_casadi.studies.plant import case_simulator, linearised_plant, plant_parameters
+from mpc_casadi.studies.spec import case_id, case_seed
 
 SEGMENT_METRICS: dict[str, str] = {
     "overshoot_pct": "float64",
@@ -32,7 +31,7 @@ SEGMENT_METRICS: dict[str, str] = {
     "max_pitch_deg": "float64",
     "stable": "bool",
 }
-"""The paper's step metrics (:mod:`mpc_casadi.metrics`), per set-point segment; segment 0 has
+"""The paper's step metrics (:mod:`mpc_casadi.sim.metrics`), per set-point segment; segment 0 has
 these names, later segments the prefix ``seg<k>_``."""
 
 CASE_METRICS: dict[str, str] = {
@@ -120,7 +119,7 @@ def build_controller(p: Mapping[str, Any]) -> MPCController:
     )
     backend_settings = None
     if p["backend"] == "hildreth":
-        from mpc_casadi.solvers.hildreth import HildrethSettings
+        from mpc_casadi.qp.solvers.hildreth import HildrethSettings
 
         backend_settings = HildrethSettings.paper()
     return MPCController(
@@ -241,7 +240,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         "max_step_us": 1e6 * float(np.max(step_t)),
     }
     if s.get("poles"):
-        from .poles import spectral_radius
+        from mpc_casadi.studies.poles import spectral_radius
 
         out["spectral_radius"] = spectral_radius(ctrl, linearised_plant(plant_p))
     return out

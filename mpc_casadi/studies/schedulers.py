@@ -9,10 +9,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-from mpc_casadi.errors import ValidationError
-
-from .runner import run_cases
-from .spec import case_id, case_seed
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.studies.runner import run_cases
+from mpc_casadi.studies.spec import case_id, case_seed
 
 SCHEDULERS = ("serial", "threads", "processes", "local")
 """``serial``: this process; ``threads``/``processes``: Dask's local schedulers (a thread pool,

@@ -14,9 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from mpc_casadi.errors import ValidationError
-
-from .plant import PLANT_FIELDS, PLANT_SCALES
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.studies.plant import PLANT_FIELDS, PLANT_SCALES
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -10,7 +10,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .spec import PARAMETERS
+from mpc_casadi.studies.spec import PARAMETERS
 
 _ARROW = {
     "float64": pa.float64(),

@@ -10,12 +10,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mpc_casadi.validation import positive_int
-
-from .runner import result_columns
-from .schedulers import Execution, batches_runner, resolve_scheduler
-from .spec import Study, case_id
-from .store import ResultStore, result_schema
+from mpc_casadi.core.validation import positive_int
+from mpc_casadi.studies.runner import result_columns
+from mpc_casadi.studies.schedulers import Execution, batches_runner, resolve_scheduler
+from mpc_casadi.studies.spec import Study, case_id
+from mpc_casadi.studies.store import ResultStore, result_schema
 
 
 @dataclass

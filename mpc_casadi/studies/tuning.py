@@ -10,14 +10,13 @@ from typing import Any
 
 import numpy as np
 
-from mpc_casadi.errors import ValidationError
-from mpc_casadi.linear import LinearModel
-from mpc_casadi.validation import positive_float, positive_int
-
-from .plant import linearised_plant, plant_parameters
-from .poles import spectral_radius
-from .runner import TUNING_KEYS, build_controller
-from .spec import DEFAULTS, PRESETS
+from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.core.validation import positive_float, positive_int
+from mpc_casadi.studies.plant import linearised_plant, plant_parameters
+from mpc_casadi.studies.poles import spectral_radius
+from mpc_casadi.studies.runner import TUNING_KEYS, build_controller
+from mpc_casadi.studies.spec import DEFAULTS, PRESETS
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-/* The per-step algorithm of mpc_casadi.controller.MPCController.make_step (fixed source):
+/* The per-step algorithm of mpc_casadi.linear.controller.MPCController.make_step (fixed source):
  * input validation, observer, QP update + solve, accept-or-fallback ladder, clamp, time update. */
 #include "mpcg_config.h"
 #include "linalg.h"

@@ -1,4 +1,4 @@
-/* Hildreth's QP procedure (Wang 2009, sec. 2.4) mirrored from mpc_casadi.solvers.hildreth (fixed source). */
+/* Hildreth's QP procedure (Wang 2009, sec. 2.4) mirrored from mpc_casadi.qp.solvers.hildreth (fixed source). */
 #ifndef MPCG_HILDRETH_H
 #define MPCG_HILDRETH_H
 

@@ -1,0 +1,1 @@
+"""Core layer: errors, statuses, validation, CasADi models, linear models, constraints, dynamics."""

@@ -1,0 +1,291 @@
+"""State estimators of the NMPC: an extended Kalman filter on the disturbance-augmented model."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mpc_casadi.core.buffers import BufferedCall
+from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel, with_jacobians
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.core.model import Model
+from mpc_casadi.core.validation import as_matrix, as_vector, check_psd, positive_float, positive_int
+
+
+def _cov(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
+    if value is None:
+        return np.diag(default)
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim <= 1:
+        arr = np.diag(as_vector(arr, name, n))
+    arr = as_matrix(arr, name, (n, n))
+    check_psd(arr, name)
+    return 0.5 * (arr + arr.T)
+
+
+class DisturbanceEKF:
+    """Extended Kalman filter of ``z = [x; d]`` from the measured outputs only.
+
+    The disturbance ``d`` is constant in the model (``d⁺ = d``) and enters as an output offset
+    (``kind="output"``: ``y = g(x) + d``) or an input offset (``kind="input"``: the plant is
+    driven by ``u + d``); it absorbs a constant model error, which makes the controller
+    offset-free. The Jacobians of the one-period step and of the output come from CasADi AD and
+    are built once here.
+
+    Use: :meth:`correct` with the measurement of step k (returns ẑ(k|k)), then :meth:`predict`
+    with the input applied over the next period (ẑ(k+1|k)).
+
+    Parameters
+    ----------
+    model
+        Continuous :class:`Model` or :class:`DiscreteModel` of the plant.
+    dt
+        Sample period [s] (a discrete model's own ``dt`` must divide it).
+    kind
+        ``"output"`` or ``"input"`` disturbance (``"none"``: a plain EKF of x).
+    Q
+        Process noise covariance of z (nz×nz, or a vector = its diagonal). Default: 1e-6 on the
+        states, 1e-4 on the disturbances.
+    R
+        Measurement noise covariance (ny×ny or diagonal). Default 1e-4·I.
+    P0
+        Initial covariance (default: 1e-2 on the states, 1 on the disturbances).
+    x0, d0
+        Initial estimates (default 0).
+    substeps
+        RK4 steps per period for a continuous model.
+
+    """
+
+    def __init__(
+        self,
+        model: Model | DiscreteModel,
+        dt: float,
+        kind: str = "output",
+        Q: Any = None,
+        R: Any = None,
+        P0: Any = None,
+        x0: Any = None,
+        d0: Any = None,
+        *,
+        substeps: int = 1,
+        integrator: str = "rk4",
+    ) -> None:
+        self.dynamics = AugmentedDynamics(model, kind)
+        self.dt = positive_float(dt, "dt")
+        positive_int(substeps, "substeps")
+        dyn = self.dynamics
+        nx, nd, nz, ny = dyn.nx, dyn.nd, dyn.nz, dyn.ny
+        self.Q = _cov(Q, nz, "Q", np.r_[np.full(nx, 1e-6), np.full(nd, 1e-4)])
+        self.R = _cov(R, ny, "R", np.full(ny, 1e-4))
+        check_psd(self.R, "R", strict=True)
+        self.P0 = _cov(P0, nz, "P0", np.r_[np.full(nx, 1e-2), np.full(nd, 1.0)])
+        self._x0 = np.zeros(nx) if x0 is None else as_vector(x0, "x0", nx)
+        self._d0 = np.zeros(nd) if d0 is None else as_vector(d0, "d0", nd)
+        self._step = with_jacobians(dyn.step_function(self.dt, substeps, integrator))
+        self._out = dyn.output_jac
+        self._step_call = BufferedCall(self._step)
+        self._out_call = BufferedCall(self._out)
+        self._eye = np.eye(nz)
+        self.reset()
+
+    @property
+    def kind(self) -> str:
+        """Disturbance model: ``"output"``, ``"input"`` or ``"none"``."""
+        return self.dynamics.kind
+
+    @property
+    def measurement_size(self) -> int:
+        """Length of the measurement vector (the model's outputs)."""
+        return self.dynamics.ny
+
+    @property
+    def z_hat(self) -> np.ndarray:
+        """Current estimate of the augmented state [x; d]."""
+        return self._z.copy()
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        """Current state estimate."""
+        return self._z[: self.dynamics.nx].copy()
+
+    @property
+    def d_hat(self) -> np.ndarray:
+        """Current disturbance estimate."""
+        return self._z[self.dynamics.nx :].copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        """Current error covariance."""
+        return self._P.copy()
+
+    initialized = True  # started from x0: no measurement is needed before the first solve
+
+    def reset(self, x0: Any = None, d0: Any = None) -> None:
+        """Back to the initial estimate and covariance."""
+        dyn = self.dynamics
+        x = self._x0 if x0 is None else as_vector(x0, "x0", dyn.nx)
+        d = self._d0 if d0 is None else as_vector(d0, "d0", dyn.nd)
+        self._z = np.concatenate([x, d])
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._P = self.P0.copy()
+
+    def reinitialize(self, y: np.ndarray) -> None:
+        """Restart the covariance and take ``y`` as a fresh measurement (after a real jump)."""
+        self._P = self.P0.copy()
+        self.correct(y)
+
+    def _output(self) -> tuple[np.ndarray, np.ndarray]:
+        """h(ẑ) and its Jacobian, evaluated once per estimate (the preparation phase may)."""
+        if self._cache is None:
+            yh, C = self._out_call(self._z)
+            self._cache = (yh.copy(), C.copy())
+        return self._cache
+
+    def predicted_output(self) -> np.ndarray:
+        """The output expected now, h(ẑ)."""
+        return self._output()[0].copy()
+
+    def correct(self, y: np.ndarray | None) -> np.ndarray:
+        """Measurement update with ``y`` (validated, length ny; None: no measurement)."""
+        if y is not None:
+            yh, C = self._output()
+            PCt = self._P @ C.T
+            S = C @ PCt + self.R
+            K = np.linalg.solve(S, PCt.T).T
+            self._z = self._z + K @ (y - yh)
+            self._cache = None
+            IKC = self._eye - K @ C
+            P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
+            self._P = 0.5 * (P + P.T)
+        return self._z.copy()
+
+    def predict(self, u: np.ndarray) -> np.ndarray:
+        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k)."""
+        zf, A, _ = self._step_call(self._z, u)
+        self._z = zf.copy()
+        self._cache = None
+        P = A @ self._P @ A.T + self.Q
+        self._P = 0.5 * (P + P.T)
+        return self._z.copy()
+
+
+class StateFeedback:
+    """Perfect state feedback: the "measurement" passed to the controller is the full state x."""
+
+    initialized = True
+
+    def __init__(
+        self, model: Model | DiscreteModel, dt: float, x0: Any = None, *, substeps: int = 1,
+        integrator: str = "rk4",
+    ) -> None:
+        self.dynamics = AugmentedDynamics(model, "none")
+        self.dt = positive_float(dt, "dt")
+        nx = self.dynamics.nx
+        self._x0 = np.zeros(nx) if x0 is None else as_vector(x0, "x0", nx)
+        self._step = self.dynamics.step_function(self.dt, substeps, integrator)
+        self.reset()
+
+    kind = "none"
+
+    @property
+    def measurement_size(self) -> int:
+        """Length of the measurement vector: the number of states."""
+        return self.dynamics.nx
+
+    @property
+    def z_hat(self) -> np.ndarray:
+        """Current state."""
+        return self._z.copy()
+
+    x_hat = z_hat
+
+    @property
+    def d_hat(self) -> np.ndarray:
+        """No disturbance states (an empty vector)."""
+        return np.zeros(0)
+
+    def reset(self, x0: Any = None, d0: Any = None) -> None:
+        """Back to the initial state."""
+        del d0
+        nx = self.dynamics.nx
+        self._z = self._x0.copy() if x0 is None else as_vector(x0, "x0", nx).copy()
+
+    def reinitialize(self, y: np.ndarray) -> None:
+        """Take ``y`` as the state."""
+        self._z = np.asarray(y, dtype=float).copy()
+
+    def predicted_output(self) -> np.ndarray:
+        """The state expected now."""
+        return self._z.copy()
+
+    def correct(self, y: np.ndarray | None) -> np.ndarray:
+        """The measured state is the estimate (None: keep the prediction)."""
+        if y is not None:
+            if y.shape != self._z.shape:
+                raise DimensionError(f"state measurement must have length {self._z.shape[0]}")
+            self._z = y.copy()
+        return self._z.copy()
+
+    def predict(self, u: np.ndarray) -> np.ndarray:
+        """Open-loop prediction over one period."""
+        self._z = np.asarray(self._step(self._z, u)).reshape(-1)
+        return self._z.copy()
+
+
+def offset_free_kinds(
+    model: Model | DiscreteModel, dt: float, x0: np.ndarray, u0: np.ndarray, *,
+    substeps: int = 1, integrator: str = "rk4",
+) -> list[str]:
+    """Disturbance kinds whose augmented model is detectable at ``(x0, u0)``.
+
+    The constant disturbance mode (eigenvalue 1) must be observable: ``rank [A_z − I; C_z] =
+    nz`` for the one-period Jacobians of the augmented model. An output disturbance fails this
+    on a plant with an integrating output (Delphin2's depth): a force error then makes a ramp,
+    not an offset, and only an input disturbance can explain it.
+    """
+    kinds = []
+    for kind in ("output", "input"):
+        dyn = AugmentedDynamics(model, kind)
+        jac = with_jacobians(dyn.step_function(dt, substeps, integrator))
+        z0 = np.concatenate([x0, np.zeros(dyn.nd)])
+        A = np.asarray(jac(z0, u0)[1])
+        C = np.asarray(dyn.output_jac(z0)[1])
+        M = np.vstack([A - np.eye(dyn.nz), C])
+        if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, float(np.abs(M).max()))) == dyn.nz:
+            kinds.append(kind)
+    return kinds
+
+
+def make_estimator(
+    spec: Any, model: Model | DiscreteModel, dt: float, x0: np.ndarray, substeps: int,
+    integrator: str, u0: np.ndarray | None = None,
+) -> DisturbanceEKF | StateFeedback:
+    """The controller's estimator from a spec, a kind, or an instance.
+
+    None: an output-disturbance EKF, or an input-disturbance one when only that is detectable
+    (:func:`offset_free_kinds`), so that the controller is offset-free.
+    """
+    if spec is None:
+        u = np.zeros(model.nu) if u0 is None else u0
+        kinds = offset_free_kinds(model, dt, x0, u, substeps=substeps, integrator=integrator)
+        spec = kinds[0] if kinds else "output"
+    if spec == "output" or spec == "input":
+        return DisturbanceEKF(model, dt, spec, x0=x0, substeps=substeps, integrator=integrator)
+    if spec == "state":
+        return StateFeedback(model, dt, x0, substeps=substeps, integrator=integrator)
+    if isinstance(spec, (DisturbanceEKF, StateFeedback)):
+        if spec.dynamics.nx != model.nx or spec.dynamics.nu != model.nu:
+            raise DimensionError(
+                f"estimator is for {spec.dynamics.nx} states / {spec.dynamics.nu} inputs, the "
+                f"model has {model.nx} / {model.nu}"
+            )
+        return spec
+    raise ValidationError(
+        f"estimator must be None, 'output', 'input', 'state', a DisturbanceEKF or a "
+        f"StateFeedback, got {spec!r}"
+    )
+
+
+__all__ = ["DisturbanceEKF", "StateFeedback", "make_estimator", "offset_free_kinds"]
