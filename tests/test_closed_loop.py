@@ -56,7 +56,7 @@ def test_generic_casadi_model_to_running_controller():
         [0, 0],
         [0],
         0.05,
-        MPCSettings(Np=40, Nc=4, input_weight=0.1),
+        MPCSettings(Np=40, Nc=4, du_weight=0.1),
         InputConstraints(-1.5, 1.5, -0.2, 0.2),
         backend="osqp",
     )

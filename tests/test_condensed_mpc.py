@@ -68,7 +68,7 @@ KNOWN_UNCONSTRAINED_FAILURES = {
 )
 def test_unconstrained_first_move_equals_closed_form(backend):
     p = plant()
-    s = MPCSettings(Np=50, Nc=8, input_weight=1.25)
+    s = MPCSettings(Np=50, Nc=8, du_weight=1.25)
     ctrl = MPCController(p, s, None, backend=backend, u0=[1.0, 2.0])
     rng = np.random.default_rng(7)
     x_hat = rng.normal(scale=0.1, size=ctrl.formulation.augmented.nx)
@@ -88,7 +88,7 @@ def test_unconstrained_first_move_equals_closed_form(backend):
 
 def active_problem(constrained_moves=None, Np=50):
     p = plant()
-    s = MPCSettings(Np=Np, Nc=8, input_weight=0.2, constrained_moves=constrained_moves)
+    s = MPCSettings(Np=Np, Nc=8, du_weight=0.2, constrained_moves=constrained_moves)
     f = CondensedFormulation.build(p, s, LIMITS)
     x = np.zeros(f.augmented.nx)  # at rest at the surface; a 3 m step from 5 N thrust saturates
     return f, f.problem(x, np.array([3.0, 0.0]), np.array([5.0, 5.0]))
@@ -137,7 +137,7 @@ SPARSE_TOL = {"qpsolvers:osqp": 2e-3, "qpsolvers:proxqp": 1e-3, "casadi:osqp": 5
 def test_condensed_and_sparse_first_moves_agree(backend):
     p = plant(thruster_lag=False)
     for moves in (None, 1):
-        s = MPCSettings(Np=30, Nc=5, input_weight=2.0, constrained_moves=moves)
+        s = MPCSettings(Np=30, Nc=5, du_weight=2.0, constrained_moves=moves)
         cond = CondensedFormulation.build(p, s, LIMITS)
         sparse = SparseFormulation.build(p, s, LIMITS)
         rng = np.random.default_rng(11)
@@ -168,7 +168,7 @@ def test_sparse_controller_matches_condensed_controller_closed_loop():
         ("condensed", "hildreth", HildrethSettings.accurate()),
         ("sparse", "proxqp", tight),
     ):
-        s = MPCSettings(Np=40, Nc=5, input_weight=2.0, constrained_moves=None, formulation=form)
+        s = MPCSettings(Np=40, Nc=5, du_weight=2.0, constrained_moves=None, formulation=form)
         ctrl = MPCController(
             plant(), s, LIMITS, backend=backend, backend_settings=settings, u0=[0.7, 0.7]
         )

@@ -177,7 +177,7 @@ def test_delphin2_nmpc_builds_the_spec():
     spec = ControllerSpec("nmpc", 30, 5, 2.0, solver="sqp", shooting_dt=0.2, max_iter=7)
     ctrl = delphin2_nmpc(spec)
     s = ctrl.settings
-    assert (s.N, s.Nc, s.dt, s.shooting_dt, s.solver, s.max_iter) == (30, 5, 0.1, 0.2, "sqp", 7)
+    assert (s.Np, s.Nc, s.dt, s.shooting_dt, s.solver, s.max_iter) == (30, 5, 0.1, 0.2, "sqp", 7)
     np.testing.assert_allclose(s.vector("du_weight", 2, "inputs"), [2.0, 2.0])
     np.testing.assert_allclose(s.vector("output_weight", 2, "outputs"), [1.0, 1.0])
     assert ctrl.backend_name == "qpsolvers:daqp"

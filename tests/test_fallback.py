@@ -27,7 +27,7 @@ from mpc_casadi.shell.fallback import FallbackSettings
 
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)
 NC = 4
-SETTINGS = MPCSettings(Np=30, Nc=NC, input_weight=12.0, constrained_moves=1)
+SETTINGS = MPCSettings(Np=30, Nc=NC, du_weight=12.0, constrained_moves=1)
 LIM = ONBOARD_LIMITS
 NU = 2
 

@@ -155,7 +155,7 @@ def soft_double_integrator(backend="hildreth", settings=None):
         dt=dt,
     )
     return MPCController(
-        plant, MPCSettings(Np=30, Nc=5, input_weight=0.1),
+        plant, MPCSettings(Np=30, Nc=5, du_weight=0.1),
         InputConstraints([-1.0], [1.0], [-0.5], [0.5]), backend=backend,
         backend_settings=settings, output_constraints=SoftOutputConstraints([-np.inf], [1.0]),
     )

@@ -317,7 +317,7 @@ class FlakyBackend(HildrethBackend):
 
 def test_unverified_claim_is_retried_cold_and_counted():
     plant = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)
-    ctrl = MPCController(plant, MPCSettings(Np=30, Nc=4, input_weight=12.0), ONBOARD_LIMITS,
+    ctrl = MPCController(plant, MPCSettings(Np=30, Nc=4, du_weight=12.0), ONBOARD_LIMITS,
                          u0=[0.7, 0.7])
     ctrl.backend = FlakyBackend(ctrl.formulation.template())
     for k in range(20):
@@ -325,7 +325,7 @@ def test_unverified_claim_is_retried_cold_and_counted():
     assert ctrl.counters.cold_retries > 0
     assert any(r.cold_retry for r in ctrl.log)
     assert ctrl.counters.qp == 20  # every retried step ended with a QP answer
-    off = MPCController(plant, MPCSettings(Np=30, Nc=4, input_weight=12.0), ONBOARD_LIMITS,
+    off = MPCController(plant, MPCSettings(Np=30, Nc=4, du_weight=12.0), ONBOARD_LIMITS,
                         u0=[0.7, 0.7], fallback=replace(FallbackSettings(), cold_retry=False))
     off.backend = FlakyBackend(off.formulation.template())
     for k in range(20):
@@ -442,7 +442,7 @@ def test_false_infeasible_in_the_soft_loop_is_caught_and_retried():
 
     plant = delphin2_linear(variant="paper", thruster_lag=True).discretize(0.1)
     ctrl = MPCController(
-        plant, MPCSettings(Np=50, Nc=8, input_weight=1.25), LIMITS, u0=[0.7, 0.7],
+        plant, MPCSettings(Np=50, Nc=8, du_weight=1.25), LIMITS, u0=[0.7, 0.7],
         output_constraints=SoftOutputConstraints([-np.inf, -np.inf], [1.05, np.inf]),
         backend="proxqp",
     )

@@ -82,7 +82,7 @@ def test_from_control_rejects_feedthrough_and_unknown_dt():
 
 def test_controller_and_formulation_accept_statespace():
     plant = small_plant().discretize(0.1)
-    settings = MPCSettings(20, 4, input_weight=0.5)
+    settings = MPCSettings(20, 4, du_weight=0.5)
     lim = InputConstraints([-1.0, -1.0], [1.0, 1.0], [-0.2, -0.2], [0.2, 0.2])
     a = MPCController(plant, settings, lim)
     b = MPCController(plant.to_control(), settings, lim)
@@ -137,7 +137,7 @@ def _simulate_loop(loop, r, steps):
 @pytest.mark.parametrize("mismatch", [False, True])
 def test_loop_matrices_reproduce_the_controller(form, mismatch):
     model = small_plant().discretize(0.1)
-    settings = MPCSettings(15, 3, input_weight=0.2)
+    settings = MPCSettings(15, 3, du_weight=0.2)
     from mpc_casadi.core.augmented import augment
 
     obs = AugmentedObserver.dual_lqr(augment(model), R=np.eye(2), form=form)

@@ -24,7 +24,7 @@ _B = np.array([[0, 0], [1.0, 0], [0, 0], [0, 0.5]])
 _C = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
 PLANT = mc.LinearModel(_A, _B, _C).discretize(0.1)
 LIMITS = mc.InputConstraints(u_min=[-1.0, -1.0], u_max=[1.0, 1.0], du_min=-0.3, du_max=0.3)
-BASE = mc.MPCSettings(Np=20, Nc=6, input_weight=0.5, output_weight=[1.0, 2.0])
+BASE = mc.MPCSettings(Np=20, Nc=6, du_weight=0.5, output_weight=[1.0, 2.0])
 
 
 def _ctrl(settings=BASE, backend=None, **kw):
@@ -111,7 +111,7 @@ def test_preview_shape_is_checked():
 def test_riccati_terminal_with_full_horizon_is_lqr():
     """With ΔU free over the whole horizon, the Riccati terminal cost makes MPC the LQR."""
     s = mc.MPCSettings(
-        Np=8, Nc=8, input_weight=0.5, output_weight=[1.0, 2.0], terminal_weight="riccati"
+        Np=8, Nc=8, du_weight=0.5, output_weight=[1.0, 2.0], terminal_weight="riccati"
     )
     c = mc.MPCController(PLANT, s)
     aug = c.formulation.augmented

@@ -21,7 +21,7 @@ _C = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
 FULL = mc.LinearModel(_A, _B, _C, input_names=("f1", "f2", "load")).discretize(0.1)
 PLANT, BD = mc.split_inputs(FULL, ["load"])
 LIMITS = mc.InputConstraints(u_min=[-1.0, -1.0], u_max=[1.0, 1.0], du_min=-0.3, du_max=0.3)
-BASE = mc.MPCSettings(Np=20, Nc=6, input_weight=0.5, output_weight=[1.0, 2.0])
+BASE = mc.MPCSettings(Np=20, Nc=6, du_weight=0.5, output_weight=[1.0, 2.0])
 R = np.array([0.2, 0.1])
 
 

@@ -15,7 +15,7 @@ _B = np.array([[0, 0], [1.0, 0], [0, 0], [0, 0.5]])
 _C = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
 PLANT = mc.LinearModel(_A, _B, _C).discretize(0.1)
 LIMITS = mc.InputConstraints(u_min=[-1.0, -1.0], u_max=[1.0, 1.0], du_min=-0.3, du_max=0.3)
-SETTINGS = mc.MPCSettings(Np=20, Nc=6, input_weight=0.5, output_weight=[1.0, 2.0])
+SETTINGS = mc.MPCSettings(Np=20, Nc=6, du_weight=0.5, output_weight=[1.0, 2.0])
 R = np.array([0.2, 0.1])
 PARTIAL = mc.FallbackSettings(partial_measurements=True)
 SCHEDULE = [[True, True]] + [[False, True]] * 4  # depth 1 sample in 5, pitch every period

@@ -34,7 +34,7 @@ def test_pendulum_held_at_trim_stays_there(backend):
     model = pendulum()
     ctrl = MPCController.from_casadi(
         model, x_op, u_op, 0.05,
-        MPCSettings(Np=40, Nc=4, input_weight=0.1),
+        MPCSettings(Np=40, Nc=4, du_weight=0.1),
         InputConstraints(-1.5, 1.5, -0.2, 0.2),
         backend=backend,
     )
@@ -262,7 +262,7 @@ def make_controller():
     model = Model(x, u, rhs, x[0:1], name="pendulum")
     return MPCController.from_casadi(
         model, [0.3, 0.0], [2.0 * 0.29552020666133955], 0.05,
-        MPCSettings(Np=30, Nc=3, input_weight=0.1), InputConstraints(-1.5, 1.5, -0.2, 0.2),
+        MPCSettings(Np=30, Nc=3, du_weight=0.1), InputConstraints(-1.5, 1.5, -0.2, 0.2),
     )
 
 

@@ -31,7 +31,7 @@ def plant():
 
 
 def _settings(**kw) -> NMPCSettings:
-    base = {"N": 20, "dt": DT, "Nc": 5, "output_weight": [20.0, 50.0], "du_weight": 1.0}
+    base = {"Np": 20, "dt": DT, "Nc": 5, "output_weight": [20.0, 50.0], "du_weight": 1.0}
     base.update(kw)
     return NMPCSettings(**base)
 
@@ -54,7 +54,7 @@ def _random_states(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.n
 def test_sqp_converges_to_ipopt(plant):
     """Converged Gauss–Newton SQP and IPOPT solve the same NLP: same decision variables."""
     states = _random_states(50, seed=7)
-    kw = {"N": 10, "Nc": 4, "output_weight": [2000.0, 5000.0], "du_weight": 0.1}
+    kw = {"Np": 10, "Nc": 4, "output_weight": [2000.0, 5000.0], "du_weight": 0.1}
     sqp = NMPCController(plant, _settings(solver="sqp", tol=1e-11, max_iter=60, **kw),
                          ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST,
                          estimator="state", record=False)
@@ -138,7 +138,7 @@ def test_offset_free_under_a_buoyancy_error():
     kind = None
     model = delphin2_model()
     plant = delphin2_model(Delphin2Parameters(B=-4.0))
-    ctrl = NMPCController(model, _settings(N=20, Nc=4, output_weight=[300.0, 300.0]),
+    ctrl = NMPCController(model, _settings(Np=20, Nc=4, output_weight=[300.0, 300.0]),
                           ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST, u0=U_REST,
                           estimator=kind)
     sim = Simulator(plant, DT, X_REST, substeps=2)
@@ -156,7 +156,7 @@ def test_state_feedback_without_disturbance_model_has_an_offset():
     """The anchor of the previous test: without the disturbance state the offset stays."""
     model = delphin2_model()
     plant = delphin2_model(Delphin2Parameters(B=-4.0))
-    ctrl = NMPCController(model, _settings(N=20, Nc=4), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+    ctrl = NMPCController(model, _settings(Np=20, Nc=4), ONBOARD_LIMITS, backend="qpsolvers:daqp",
                           x0=X_REST, u0=U_REST, estimator="state", record=False)
     sim = Simulator(plant, DT, X_REST, substeps=2)
     for _ in range(400):
@@ -166,7 +166,7 @@ def test_state_feedback_without_disturbance_model_has_an_offset():
 
 
 def test_recorded_subproblems_cross_validate(plant):
-    ctrl = NMPCController(plant, _settings(N=15), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+    ctrl = NMPCController(plant, _settings(Np=15), ONBOARD_LIMITS, backend="qpsolvers:daqp",
                           x0=X_REST, u0=U_REST)
     run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 6)
     problems = ctrl.solved_problems()
@@ -217,7 +217,7 @@ def test_soft_output_constraints_and_state_bounds(plant):
     kw = {"x0": X_REST, "u0": U_REST, "output_constraints": soft,
           "state_bounds": ([-np.inf, -0.2, -np.inf, -np.inf, -np.inf, -np.inf],
                            [np.inf, 0.2, np.inf, np.inf, np.inf, np.inf])}
-    ctrl = NMPCController(plant, _settings(N=15), ONBOARD_LIMITS, backend="qpsolvers:daqp", **kw)
+    ctrl = NMPCController(plant, _settings(Np=15), ONBOARD_LIMITS, backend="qpsolvers:daqp", **kw)
     res = run_closed_loop(ctrl, tank_simulator(), [2.0, 0.0], 30)
     assert set(res.sources) == {"qp"} and res.limit_violations() == 0
     x = np.array([0.5, 0.15, 0.12, 0.0, 3.0, 0.7])
@@ -227,7 +227,7 @@ def test_soft_output_constraints_and_state_bounds(plant):
         ("sqp_sparse", "sqp", "sparse", "qpsolvers:piqp"),
         ("ipopt", "ipopt", "condensed", "hildreth"),
     ):
-        c = NMPCController(plant, _settings(N=15, solver=solver, formulation=form, tol=1e-10,
+        c = NMPCController(plant, _settings(Np=15, solver=solver, formulation=form, tol=1e-10,
                                             max_iter=50),
                            ONBOARD_LIMITS, backend=backend, estimator="state", **kw)
         sols[name] = c.solve_ocp(x, [2.0, 0.0], U_REST)
@@ -240,13 +240,13 @@ def test_soft_output_constraints_and_state_bounds(plant):
 
 def test_typed_errors(plant):
     with pytest.raises(ValidationError, match="Nc"):
-        NMPCSettings(N=5, dt=0.1, Nc=6)
+        NMPCSettings(Np=5, dt=0.1, Nc=6)
     with pytest.raises(ValidationError, match="shooting_dt"):
-        NMPCSettings(N=5, dt=0.1, shooting_dt=0.25)
+        NMPCSettings(Np=5, dt=0.1, shooting_dt=0.25)
     with pytest.raises(ValidationError, match="solver"):
-        NMPCSettings(N=5, dt=0.1, solver="newton")
+        NMPCSettings(Np=5, dt=0.1, solver="newton")
     with pytest.raises(ValidationError, match="output_weight"):
-        NMPCSettings(N=5, dt=0.1, output_weight=-1.0)
+        NMPCSettings(Np=5, dt=0.1, output_weight=-1.0)
     with pytest.raises(ValidationError, match="model"):
         NMPCController("not a model", _settings(), x0=X_REST)
     with pytest.raises(DimensionError):
@@ -265,7 +265,7 @@ def test_typed_errors(plant):
 
 
 def test_coarse_shooting_grid_and_input_limits(plant):
-    ctrl = NMPCController(plant, _settings(N=10, shooting_dt=0.3, substeps=2),
+    ctrl = NMPCController(plant, _settings(Np=10, shooting_dt=0.3, substeps=2),
                           InputConstraints(u_min=0.7, u_max=10.0, du_min=-2.0, du_max=2.0),
                           backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
     res = run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 150)
@@ -277,7 +277,7 @@ def test_loop_compare_runs_nonlinear_controllers(plant):
     from mpc_casadi.sim.loop_compare import Scenario, compare_closed_loop
 
     def make(spec):
-        return NMPCController(plant, _settings(N=10, Nc=3), ONBOARD_LIMITS, backend=spec.name,
+        return NMPCController(plant, _settings(Np=10, Nc=3), ONBOARD_LIMITS, backend=spec.name,
                               backend_settings=spec.settings, x0=X_REST, u0=U_REST)
 
     scen = Scenario("nmpc", make, tank_simulator, [1.0, 0.0], 8)
@@ -296,7 +296,7 @@ def test_default_disturbance_kind_is_output_when_detectable():
     stable = LinearModel(np.array([[0.9, 0.1], [0.0, 0.8]]), np.eye(2), np.eye(2), DT)
     model = DiscreteModel.from_linear(stable)
     assert offset_free_kinds(model, DT, np.zeros(2), np.zeros(2)) == ["output", "input"]
-    ctrl = NMPCController(model, _settings(N=5, Nc=2), x0=np.zeros(2))
+    ctrl = NMPCController(model, _settings(Np=5, Nc=2), x0=np.zeros(2))
     assert ctrl.estimator.kind == "output"
 
 
@@ -305,7 +305,7 @@ def _nonlinear_subproblems(plant):
     from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 
     ocp = MultipleShootingOCP(AugmentedDynamics(plant, "input"),
-                              _settings(N=12, Nc=4, output_weight=[500.0, 2000.0]),
+                              _settings(Np=12, Nc=4, output_weight=[500.0, 2000.0]),
                               ONBOARD_LIMITS)
     z0 = np.array([0.3, 0.1, 0.2, 0.05, 3.0, 1.0, 0.1, -0.1])
     U = np.tile([2.0, 3.0], (4, 1))
@@ -346,7 +346,7 @@ def test_nonlinear_subproblem_same_step_in_both_forms_on_every_backend(plant, na
 def test_compiled_functions_give_the_same_run(plant):
     runs = []
     for comp in (False, True):
-        ctrl = NMPCController(plant, _settings(N=10, compile=comp), ONBOARD_LIMITS,
+        ctrl = NMPCController(plant, _settings(Np=10, compile=comp), ONBOARD_LIMITS,
                               backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
         runs.append(run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 10).u)
     np.testing.assert_allclose(runs[1], runs[0], atol=1e-12)
@@ -355,7 +355,7 @@ def test_compiled_functions_give_the_same_run(plant):
 def test_casadi_integrator_matches_rk4(plant):
     outs = []
     for integ, sub in (("rk4", 20), ("cvodes", 1)):
-        ctrl = NMPCController(plant, _settings(N=6, Nc=2, integrator=integ, substeps=sub),
+        ctrl = NMPCController(plant, _settings(Np=6, Nc=2, integrator=integ, substeps=sub),
                               ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST, u0=U_REST,
                               estimator="state")
         outs.append(ctrl.solve_ocp([0.2, 0.05, 0.1, 0.0, 2.0, 2.0], [1.0, 0.0], [2.0, 2.0])[1])
@@ -365,7 +365,7 @@ def test_casadi_integrator_matches_rk4(plant):
 def test_limits_hold_under_random_bad_measurements(plant):
     """Spikes, NaNs and jumping set-points: the applied input always respects the limits."""
     rng = np.random.default_rng(4)
-    ctrl = NMPCController(plant, _settings(N=10, Nc=3, output_weight=[1e3, 1e3]),
+    ctrl = NMPCController(plant, _settings(Np=10, Nc=3, output_weight=[1e3, 1e3]),
                           ONBOARD_LIMITS, backend="hildreth", x0=X_REST, u0=U_REST,
                           fallback=FallbackSettings(max_innovation=[0.5, 0.3]))
     c = ctrl.constraints
@@ -382,7 +382,7 @@ def test_limits_hold_under_random_bad_measurements(plant):
 
 def test_every_cost_term_is_the_same_in_sqp_both_forms_and_ipopt(plant):
     """State, input and terminal weights: condensed SQP = sparse SQP = IPOPT."""
-    kw = {"N": 8, "Nc": 3, "state_weight": [0, 5.0, 0, 2.0, 0, 0], "input_weight": 0.3,
+    kw = {"Np": 8, "Nc": 3, "state_weight": [0, 5.0, 0, 2.0, 0, 0], "input_weight": 0.3,
           "input_ref": [2.4, 2.6], "terminal_weight": [50.0, 10.0], "tol": 1e-11,
           "max_iter": 60}
     ctrls = {
@@ -399,7 +399,7 @@ def test_every_cost_term_is_the_same_in_sqp_both_forms_and_ipopt(plant):
         np.testing.assert_allclose(U["sparse"], U["condensed"], atol=1e-6)
         np.testing.assert_allclose(U["ipopt"], U["condensed"], atol=1e-6)
     # the weights matter: without them the answer differs
-    plain = NMPCController(plant, _settings(solver="sqp", N=8, Nc=3, tol=1e-11, max_iter=60),
+    plain = NMPCController(plant, _settings(solver="sqp", Np=8, Nc=3, tol=1e-11, max_iter=60),
                            ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST,
                            estimator="state")
     assert np.abs(plain.solve_ocp(x, r, u)[1] - U["condensed"]).max() > 1e-3
@@ -410,7 +410,7 @@ def test_compile_falls_back_without_a_compiler(plant, monkeypatch):
 
     monkeypatch.setattr(shutil, "which", lambda _name: None)
     with pytest.warns(RuntimeWarning, match="compiling"):
-        ctrl = NMPCController(plant, _settings(N=5, Nc=2, compile=True), ONBOARD_LIMITS,
+        ctrl = NMPCController(plant, _settings(Np=5, Nc=2, compile=True), ONBOARD_LIMITS,
                               backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
     u = ctrl.make_step([0.0, 0.0], [1.0, 0.0])
     assert np.all(u >= 0.7) and ctrl.log[-1].source == "qp"
@@ -422,7 +422,7 @@ def test_prepared_subproblem_equals_the_validated_one(plant, form, du_weight):
     """The step QP is built without re-validation; it is the same QP, with the same convexity."""
     from mpc_casadi.nmpc.transcription import PreparedQP
 
-    ctrl = NMPCController(plant, _settings(N=12, Nc=4, formulation=form, du_weight=du_weight,
+    ctrl = NMPCController(plant, _settings(Np=12, Nc=4, formulation=form, du_weight=du_weight,
                                            output_weight=[1.0, 2.0]),
                           ONBOARD_LIMITS, backend="qpsolvers:daqp", x0=X_REST, u0=U_REST)
     run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 4)

@@ -75,11 +75,11 @@ def _nmpc_du(ctrl: NMPCController, x, u_prev, r) -> np.ndarray:
 def test_linear_model_equals_linear_mpc(linear_plant, formulation, solver, limits):
     cons = TIGHT if limits == "constrained" else LOOSE
     lin = MPCController(
-        linear_plant, MPCSettings(N, NC, input_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
+        linear_plant, MPCSettings(N, NC, du_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
         cons, backend="qpsolvers:quadprog",
     )
     settings = NMPCSettings(
-        N=N, dt=DT, Nc=NC, du_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"], solver=solver,
+        Np=N, dt=DT, Nc=NC, du_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"], solver=solver,
         formulation=formulation,
     )
     ctrl = NMPCController(
@@ -103,10 +103,10 @@ def test_linear_model_equals_linear_mpc(linear_plant, formulation, solver, limit
 def test_output_disturbance_model_at_zero_is_the_same_ocp(linear_plant):
     """The default (output-disturbance) augmentation with d = 0 changes nothing."""
     lin = MPCController(
-        linear_plant, MPCSettings(N, NC, input_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
+        linear_plant, MPCSettings(N, NC, du_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
         TIGHT, backend="qpsolvers:quadprog",
     )
-    settings = NMPCSettings(N=N, dt=DT, Nc=NC, du_weight=WEIGHTS["du"],
+    settings = NMPCSettings(Np=N, dt=DT, Nc=NC, du_weight=WEIGHTS["du"],
                             output_weight=WEIGHTS["y"])
     ctrl = NMPCController(DiscreteModel.from_linear(linear_plant), settings, TIGHT,
                           backend="qpsolvers:daqp", x0=np.zeros(linear_plant.nx))
@@ -126,10 +126,10 @@ def test_every_backend_gives_the_linear_answer(linear_plant, name, formulation):
     if formulation == "sparse" and not _supports_equalities(name):
         pytest.skip(f"{name} does not solve equality-constrained QPs (the sparse form)")
     lin = MPCController(
-        linear_plant, MPCSettings(8, 3, input_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
+        linear_plant, MPCSettings(8, 3, du_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
         TIGHT, backend="qpsolvers:quadprog",
     )
-    settings = NMPCSettings(N=8, dt=DT, Nc=3, du_weight=WEIGHTS["du"],
+    settings = NMPCSettings(Np=8, dt=DT, Nc=3, du_weight=WEIGHTS["du"],
                             output_weight=WEIGHTS["y"], formulation=formulation)
     with c_stdout_silenced():
         ctrl = NMPCController(

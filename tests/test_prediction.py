@@ -52,7 +52,7 @@ def test_F_and_Phi_equal_direct_rollout(Np, Nc):
 def test_reference_term_is_last_ny_columns_and_E_matches_explicit_weights():
     rng = np.random.default_rng(3)
     plant = random_plant(rng, nx=4, nu=2, ny=3)
-    s = MPCSettings(Np=9, Nc=4, input_weight=[0.5, 2.0], output_weight=[1.0, 3.0, 0.5])
+    s = MPCSettings(Np=9, Nc=4, du_weight=[0.5, 2.0], output_weight=[1.0, 3.0, 0.5])
     f = CondensedFormulation.build(plant, s, InputConstraints.unconstrained(2))
     Rs_bar = np.kron(np.ones((s.Np, 1)), np.eye(plant.ny))
     Qbar = np.kron(np.eye(s.Np), np.diag([1.0, 3.0, 0.5]))
@@ -65,7 +65,7 @@ def test_reference_term_is_last_ny_columns_and_E_matches_explicit_weights():
 def test_paper_eq11_closed_form_identity_Q_equals_I():
     rng = np.random.default_rng(4)
     plant = random_plant(rng)
-    s = MPCSettings(Np=15, Nc=5, input_weight=1.25)
+    s = MPCSettings(Np=15, Nc=5, du_weight=1.25)
     f = CondensedFormulation.build(plant, s, InputConstraints.unconstrained(2))
     x = rng.normal(size=f.augmented.nx)
     r = rng.normal(size=plant.ny)

@@ -103,7 +103,7 @@ def check_case(backend: str, case: dict) -> None:
     s = MPCSettings(
         case["Np"],
         case["Nc"],
-        input_weight=case["r"],
+        du_weight=case["r"],
         constrained_moves=case["constrained_moves"],
         formulation=case["formulation"],
     )

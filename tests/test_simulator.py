@@ -158,7 +158,7 @@ def test_discrete_linear_plant_noise_offset_and_seed():
 
 def test_linear_plant_in_closed_loop_tracks_with_offset_free_mpc():
     d = _mass_spring().discretize(0.05)
-    ctrl = MPCController(d, MPCSettings(Np=40, Nc=4, input_weight=0.1),
+    ctrl = MPCController(d, MPCSettings(Np=40, Nc=4, du_weight=0.1),
                          InputConstraints(-3.0, 3.0, -0.5, 0.5), backend="hildreth")
     sim = Simulator(d, 0.05, [0.0, 0.0], sensors=SensorSettings(offset=0.1))
     res = run_closed_loop(ctrl, sim, [0.5], 300)

@@ -15,7 +15,7 @@ from mpc_casadi.sim.metrics import step_metrics
 
 PLANT = delphin2_linear(variant="paper").discretize(0.1)
 LIMITS = InputConstraints([0.7, 0.7], [10.0, 10.0], [-2.0, -2.0], [2.0, 2.0])
-SETTINGS = MPCSettings(Np=50, Nc=8, input_weight=0.5, constrained_moves=None)
+SETTINGS = MPCSettings(Np=50, Nc=8, du_weight=0.5, constrained_moves=None)
 
 
 def formulation(y_max, penalty=1e4):
@@ -132,7 +132,7 @@ def test_soft_depth_ceiling_cuts_overshoot_in_closed_loop(backend):
     ):
         ctrl = MPCController(
             PLANT,
-            MPCSettings(Np=50, Nc=8, input_weight=1.25),
+            MPCSettings(Np=50, Nc=8, du_weight=1.25),
             LIMITS,
             u0=[0.7, 0.7],
             output_constraints=soft,

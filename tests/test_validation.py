@@ -38,7 +38,7 @@ from mpc_casadi.shell.fallback import FallbackSettings
 
 #: The onboard Delphin2 controller model: 4 states (Z, Ż, θ, θ̇), 2 thrusts, ZOH at 0.1 s.
 PLANT = delphin2_linear(variant="paper", thruster_lag=False).discretize(0.1)
-SMALL = MPCSettings(Np=20, Nc=4, input_weight=12.0, constrained_moves=1)
+SMALL = MPCSettings(Np=20, Nc=4, du_weight=12.0, constrained_moves=1)
 R = np.array([1.0, 0.0])
 
 
@@ -202,9 +202,9 @@ def test_nc_equal_np_is_allowed():
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, np.nan, np.inf, [1.0, 0.0], [1.0, -2.0]])
-def test_input_weight_must_be_positive(bad):
-    with pytest.raises(ValidationError, match="input_weight must be positive"):
-        MPCSettings(Np=10, Nc=2, input_weight=bad)
+def test_du_weight_must_be_positive(bad):
+    with pytest.raises(ValidationError, match="du_weight must be positive"):
+        MPCSettings(Np=10, Nc=2, du_weight=bad)
 
 
 @pytest.mark.parametrize("bad", [0.0, [0.0, 0.0], -1.0, [1.0, -0.5], np.nan, np.inf])
@@ -214,8 +214,8 @@ def test_output_weight_must_be_nonnegative_and_not_all_zero(bad):
 
 
 def test_weight_vector_length_must_match_model():
-    s = MPCSettings(Np=10, Nc=2, input_weight=[1.0, 2.0, 3.0])
-    with pytest.raises(ValidationError, match="input_weight has 3 entries but the model has 2"):
+    s = MPCSettings(Np=10, Nc=2, du_weight=[1.0, 2.0, 3.0])
+    with pytest.raises(ValidationError, match="du_weight has 3 entries but the model has 2"):
         MPCController(PLANT, s, ONBOARD_LIMITS)
     s = MPCSettings(Np=10, Nc=2, output_weight=[1.0, 2.0, 3.0])
     with pytest.raises(ValidationError, match="output_weight has 3 entries but the model has 2"):
@@ -235,8 +235,8 @@ def test_constrained_moves_validated(bad):
 
 @pytest.mark.parametrize("bad", ["abc", {"r": 1}])
 def test_non_numeric_weight_is_a_typed_error(bad):
-    with pytest.raises(MpcCasadiError, match="input_weight"):
-        MPCSettings(Np=10, Nc=2, input_weight=bad)
+    with pytest.raises(MpcCasadiError, match="du_weight"):
+        MPCSettings(Np=10, Nc=2, du_weight=bad)
 
 
 def test_fallback_accept_lists_allowed_statuses():
@@ -572,3 +572,22 @@ def test_per_output_fallback_setting_of_wrong_length_is_a_dimension_error():
     with pytest.raises(DimensionError, match="setpoint_max"):
         MPCController(PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6],
                       fallback=FallbackSettings(setpoint_max=[1.0, 2.0, 3.0]))
+
+
+def test_renamed_settings_warn_and_keep_working():
+    from mpc_casadi.nmpc import NMPCSettings
+
+    with pytest.warns(DeprecationWarning, match="use du_weight"):
+        old = MPCSettings(Np=10, Nc=2, input_weight=3.0)
+    assert old == MPCSettings(Np=10, Nc=2, du_weight=3.0)
+    with pytest.warns(DeprecationWarning, match=r"\.du_weight"):
+        assert old.input_weight == 3.0
+    with pytest.raises(ValidationError, match="not both"):
+        MPCSettings(Np=10, Nc=2, input_weight=3.0, du_weight=2.0)
+    with pytest.warns(DeprecationWarning, match="use Np"):
+        nm = NMPCSettings(N=12, dt=0.1)
+    assert nm == NMPCSettings(Np=12, dt=0.1)
+    with pytest.warns(DeprecationWarning, match=r"\.Np"):
+        assert nm.N == 12
+    with pytest.raises(ValidationError, match="needs the prediction horizon Np"):
+        NMPCSettings(dt=0.1)

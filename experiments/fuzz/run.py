@@ -110,7 +110,7 @@ def random_controller(backend: str, rng: np.random.Generator, plant, limits) -> 
     s = MPCSettings(
         Np,
         Nc,
-        input_weight=float(10.0 ** rng.uniform(-1, 2)),
+        du_weight=float(10.0 ** rng.uniform(-1, 2)),
         constrained_moves=None if rng.random() < 0.5 else 1,
         formulation=formulation,
     )

@@ -46,7 +46,7 @@ def soft_double_integrator(backend: str, settings) -> MPCController:
     plant = LinearModel(np.array([[1.0, dt], [0.0, 1.0]]), np.array([[dt * dt / 2], [dt]]),
                         np.array([[1.0, 0.0]]), dt=dt)
     return MPCController(
-        plant, MPCSettings(Np=30, Nc=5, input_weight=0.1),
+        plant, MPCSettings(Np=30, Nc=5, du_weight=0.1),
         InputConstraints([-1.0], [1.0], [-0.5], [0.5]), backend=backend,
         backend_settings=settings, output_constraints=SoftOutputConstraints([-np.inf], [1.0]),
     )

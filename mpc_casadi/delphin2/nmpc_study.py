@@ -225,7 +225,7 @@ def delphin2_nmpc(
     u0 = np.asarray(constraints.u_min if u0 is None else u0, dtype=float).reshape(-1)
     x0 = np.r_[0.0, 0.0, 0.0, 0.0, u0] if x0 is None else np.asarray(x0, dtype=float)
     settings = NMPCSettings(
-        N=spec.Np,
+        Np=spec.Np,
         dt=CONTROL_PERIOD,
         Nc=spec.Nc,
         output_weight=1.0,

@@ -74,7 +74,7 @@ class Delphin2Tuning:
         return MPCSettings(
             self.Np,
             self.Nc,
-            input_weight=self.r,
+            du_weight=self.r,
             output_weight=self.output_weight,
             constrained_moves=self.constrained_moves,
         )

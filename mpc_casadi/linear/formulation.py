@@ -164,7 +164,7 @@ class CondensedFormulation:
             Fe = np.hstack([F, prediction_matrices(_with_b(aug, Bda, aug.C), Np, 1)[1]])
         nxe = Fe.shape[1]
         qy = settings.output_weights(ny)
-        ru = settings.input_weights(nu)
+        ru = settings.du_weights(nu)
         Qbar = np.tile(qy, Np)
         Rbar = np.tile(ru, Nc)
         T = settings.move_matrix(nu)

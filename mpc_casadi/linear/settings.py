@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from typing import Any
 
 import numpy as np
 
+from mpc_casadi.core.deprecation import add_renamed_property, resolve_renamed
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.validation import check_psd, one_of, positive_int, to_float_array
 from mpc_casadi.linear.parameterisation import check_blocks, check_laguerre
@@ -22,8 +23,11 @@ class MPCSettings:
     ----------
     Np, Nc
         Prediction and control horizons in samples, ``Np ≥ Nc ≥ 1``.
-    input_weight
-        R̄ = blockdiag(diag(r), …): a scalar (the paper's R̄ = r·I) or one weight per input, > 0.
+    du_weight
+        R̄ = blockdiag(diag(r), …) on the input increments Δu: a scalar (the paper's R̄ = r·I) or
+        one weight per input, > 0. (Deprecated name: ``input_weight``; in the toolkit's one
+        vocabulary ``input_weight`` is the weight on ``u − u_ref``, which Wang's augmented
+        formulation does not have.)
     output_weight
         Q̄ = blockdiag(diag(q), …) on the tracking error: a scalar (the paper's Q = I) or one
         weight per output, ≥ 0 and not all zero.
@@ -49,7 +53,7 @@ class MPCSettings:
 
     Np: int
     Nc: int
-    input_weight: Any = 1.0
+    du_weight: Any = 1.0
     output_weight: Any = 1.0
     constrained_moves: int | None = None
     formulation: str = "condensed"
@@ -58,8 +62,13 @@ class MPCSettings:
     laguerre: Any = None
     _r: np.ndarray = field(init=False, repr=False, compare=False)
     _q: np.ndarray = field(init=False, repr=False, compare=False)
+    input_weight: InitVar[Any] = None
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, input_weight: Any) -> None:
+        if input_weight is not None:  # the default du_weight = 1.0 counts as "not given"
+            given = None if np.array_equal(np.asarray(self.du_weight), 1.0) else self.du_weight
+            du = resolve_renamed("MPCSettings", "input_weight", "du_weight", input_weight, given)
+            object.__setattr__(self, "du_weight", du)
         positive_int(self.Np, "Np")
         positive_int(self.Nc, "Nc")
         if self.Nc > self.Np:
@@ -71,11 +80,11 @@ class MPCSettings:
                     f"constrained_moves must be ≤ Nc={self.Nc}, got {self.constrained_moves}"
                 )
         one_of(self.formulation, "formulation", FORMULATIONS)
-        r = np.atleast_1d(to_float_array(self.input_weight, "input_weight"))
+        r = np.atleast_1d(to_float_array(self.du_weight, "du_weight"))
         q = np.atleast_1d(to_float_array(self.output_weight, "output_weight"))
         if r.ndim != 1 or not np.all(np.isfinite(r)) or np.any(r <= 0):
             raise ValidationError(
-                f"input_weight must be positive (R̄ positive definite), got {self.input_weight!r}"
+                f"du_weight must be positive (R̄ positive definite), got {self.du_weight!r}"
             )
         if q.ndim != 1 or not np.all(np.isfinite(q)) or np.any(q < 0) or not np.any(q > 0):
             raise ValidationError(
@@ -126,9 +135,9 @@ class MPCSettings:
             return blocking_matrix(self.move_blocks, nu)
         return None
 
-    def input_weights(self, nu: int) -> np.ndarray:
-        """Per-input weight vector of length ``nu``."""
-        return _broadcast(self._r, nu, "input_weight", "inputs")
+    def du_weights(self, nu: int) -> np.ndarray:
+        """Per-input Δu weight vector of length ``nu``."""
+        return _broadcast(self._r, nu, "du_weight", "inputs")
 
     def output_weights(self, ny: int) -> np.ndarray:
         """Per-output weight vector of length ``ny``."""
@@ -141,3 +150,6 @@ def _broadcast(w: np.ndarray, n: int, name: str, what: str) -> np.ndarray:
     if w.shape[0] != n:
         raise ValidationError(f"{name} has {w.shape[0]} entries but the model has {n} {what}")
     return w
+
+
+add_renamed_property(MPCSettings, "input_weight", "du_weight")

@@ -10,12 +10,12 @@ from mpc_casadi.core.linear_model import LinearModel
 
 
 def riccati_terminal_weight(
-    augmented: LinearModel, output_weights: np.ndarray, input_weights: np.ndarray
+    augmented: LinearModel, output_weights: np.ndarray, du_weights: np.ndarray
 ) -> np.ndarray:
     """Terminal weight from the discrete algebraic Riccati equation of the augmented model.
 
     Solves ``P = AᵀPA − AᵀPB (R + BᵀPB)⁻¹ BᵀPA + CᵀQC`` for the augmented ``(A, B, C)`` with
-    ``Q = diag(output_weights)`` and ``R = diag(input_weights)`` (the weights of the MPC cost)
+    ``Q = diag(output_weights)`` and ``R = diag(du_weights)`` (the weights of the MPC cost)
     and returns ``P − CᵀQC``: the MPC cost already counts y(k+Np), so ``½ eᵀ(P − CᵀQC)e`` is the
     cost of the unconstrained LQR tail after the horizon. With ΔU free over the whole horizon
     (Nc = Np) the unconstrained MPC then equals the infinite-horizon LQR.
@@ -29,7 +29,7 @@ def riccati_terminal_weight(
     """
     A, B, C = augmented.A, augmented.B, augmented.C
     Q = C.T @ np.diag(output_weights) @ C
-    R = np.diag(input_weights)
+    R = np.diag(du_weights)
     try:
         P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -44,13 +44,13 @@ def riccati_terminal_weight(
 
 
 def terminal_weight_matrix(
-    spec: object, augmented: LinearModel, output_weights: np.ndarray, input_weights: np.ndarray
+    spec: object, augmented: LinearModel, output_weights: np.ndarray, du_weights: np.ndarray
 ) -> np.ndarray | None:
     """The terminal weight of ``MPCSettings.terminal_weight`` for this augmented model (or None)."""
     if spec is None:
         return None
     if isinstance(spec, str):
-        return riccati_terminal_weight(augmented, output_weights, input_weights)
+        return riccati_terminal_weight(augmented, output_weights, du_weights)
     P = np.asarray(spec, dtype=float)
     n = augmented.nx
     if P.shape != (n, n):

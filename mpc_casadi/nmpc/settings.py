@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import InitVar, dataclass
 from typing import Any
 
 import numpy as np
 
+from mpc_casadi.core.deprecation import add_renamed_property, resolve_renamed
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.validation import one_of, positive_float, positive_int, to_float_array
 
@@ -26,19 +27,20 @@ class NMPCSettings:
         + \\tfrac12 \\sum_{i=0}^{N-1} ‖u_i − u_{ref}‖^2_{W_u}
         + \\tfrac12 \\sum_{j=0}^{N_c-1} ‖u_j − u_{j-1}‖^2_{\\bar R}
 
-    over ``N`` shooting intervals of ``shooting_dt`` (``y_i = g(x_i) + d`` for an output
+    over ``N = Np`` shooting intervals of ``shooting_dt`` (``y_i = g(x_i) + d`` for an output
     disturbance), ``u_{-1}`` the input applied last, inputs held after ``Nc`` moves, and
     ``Q_N = Q + terminal_weight``. With ``shooting_dt = dt`` and a linear model this is exactly the
-    linear :class:`~mpc_casadi.MPCController`'s problem with ``Np = N``.
+    linear :class:`~mpc_casadi.MPCController`'s problem with the same ``Np``, ``Nc``,
+    ``output_weight`` and ``du_weight`` (one vocabulary for both controllers).
 
     Parameters
     ----------
-    N
-        Number of shooting intervals (the prediction horizon in shooting steps).
+    Np
+        Prediction horizon: the number of shooting intervals (deprecated name: ``N``).
     dt
         Control period [s].
     Nc
-        Number of free input moves (inputs held after them); None: ``N``.
+        Control horizon: the number of free input moves (inputs held after them); None: ``Np``.
     shooting_dt
         Length of one shooting interval [s], an integer multiple of ``dt`` (None: ``dt``).
         With a coarser grid, the rate limit of moves after the first is ``m·du_max``
@@ -51,8 +53,7 @@ class NMPCSettings:
     output_weight
         Q on ``y − r``: scalar or one weight per output, ≥ 0.
     du_weight
-        R̄ on the input increments Δu (the meaning of ``MPCSettings.input_weight``): scalar or
-        per input, ≥ 0.
+        R̄ on the input increments Δu (as ``MPCSettings.du_weight``): scalar or per input, ≥ 0.
     input_weight
         W_u on ``u − input_ref``: scalar or per input, ≥ 0.
     input_ref
@@ -79,8 +80,8 @@ class NMPCSettings:
 
     """
 
-    N: int
-    dt: float
+    Np: Any = None
+    dt: Any = None
     Nc: int | None = None
     shooting_dt: float | None = None
     substeps: int = 1
@@ -99,15 +100,22 @@ class NMPCSettings:
     constrained_moves: int | None = None
     compile: bool = False
     ipopt_options: Any = None
+    N: InitVar[Any] = None
 
-    def __post_init__(self) -> None:
-        positive_int(self.N, "N")
+    def __post_init__(self, N: Any) -> None:
+        if N is not None:
+            object.__setattr__(self, "Np", resolve_renamed("NMPCSettings", "N", "Np", N, self.Np))
+        if self.Np is None:
+            raise ValidationError("NMPCSettings needs the prediction horizon Np")
+        if self.dt is None:
+            raise ValidationError("NMPCSettings needs the control period dt [s]")
+        positive_int(self.Np, "Np")
         object.__setattr__(self, "dt", positive_float(self.dt, "dt"))
         if self.Nc is None:
-            object.__setattr__(self, "Nc", self.N)
+            object.__setattr__(self, "Nc", self.Np)
         positive_int(self.Nc, "Nc")
-        if self.Nc > self.N:
-            raise ValidationError(f"Nc must be ≤ N, got Nc={self.Nc} > N={self.N}")
+        if self.Nc > self.Np:
+            raise ValidationError(f"Nc must be ≤ Np, got Nc={self.Nc} > Np={self.Np}")
         if self.shooting_dt is None:
             object.__setattr__(self, "shooting_dt", self.dt)
         sdt = positive_float(self.shooting_dt, "shooting_dt")
@@ -171,3 +179,6 @@ def _weights(value: Any, name: str) -> np.ndarray:
     if arr.ndim != 1 or not np.all(np.isfinite(arr)) or np.any(arr < 0):
         raise ValidationError(f"{name} must be finite and ≥ 0 (scalar or vector), got {value!r}")
     return arr
+
+
+add_renamed_property(NMPCSettings, "N", "Np")

@@ -188,7 +188,7 @@ class MultipleShootingOCP:
         self.constraints = constraints
         self.state_bounds = state_bounds
         self.soft = soft
-        N, Nc = s.N, s.Nc
+        N, Nc = s.Np, s.Nc
         nz, nu, ny, nx = dynamics.nz, dynamics.nu, dynamics.ny, dynamics.nx
         self.N, self.Nc, self.nz, self.nu, self.ny, self.nx = N, Nc, nz, nu, ny, nx
         self.n_du = Nc * nu

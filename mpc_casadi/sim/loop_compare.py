@@ -346,7 +346,11 @@ def write_outputs(
     plt = _pyplot()
     labels = list(result.replay_times)
     fig, ax = plt.subplots(figsize=(9, 0.35 * len(labels) + 1.5))
-    ax.boxplot([result.replay_times[k] * 1e6 for k in labels], vert=False, showfliers=True)
+    times = [result.replay_times[k] * 1e6 for k in labels]
+    try:  # Matplotlib ≥ 3.10 names the direction; vert= is deprecated there
+        ax.boxplot(times, orientation="horizontal", showfliers=True)
+    except TypeError:
+        ax.boxplot(times, vert=False, showfliers=True)
     ax.set_yticks(range(1, len(labels) + 1), labels)
     ax.set_xscale("log")
     ax.set_xlabel("QP solve time per step [µs] (replay of the reference run)")

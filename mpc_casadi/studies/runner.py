@@ -113,7 +113,7 @@ def build_controller(p: Mapping[str, Any]) -> MPCController:
     settings = MPCSettings(
         int(p["Np"]),
         int(p["Nc"]),
-        input_weight=r,
+        du_weight=r,
         output_weight=[p["q_depth"], p["q_pitch"]],
         constrained_moves=None if cm == 0 else cm,
     )
