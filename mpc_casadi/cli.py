@@ -85,7 +85,12 @@ def _compare(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from mpc_casadi.delphin2.scenarios import AGGRESSIVE, constrained_dive, controller_for
-    from mpc_casadi.sim.loop_compare import compare_closed_loop, step_time_vs_horizon, write_outputs
+    from mpc_casadi.sim.loop_compare import (
+        compare_closed_loop,
+        compare_legend,
+        step_time_vs_horizon,
+        write_outputs,
+    )
 
     specs = _backend_specs(args.backends)
     out = _checked_out(args.out)
@@ -104,6 +109,8 @@ def _compare(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     print(result.table())
+    print("\ncolumns:")
+    print(compare_legend())
     print("\nmedian controller step [µs] against Np (replaying the reference run's measurements):")
     print(f"{'backend':22}" + "".join(f"{n:>9}" for n in horizons))
     for label, by_n in times.items():
@@ -328,7 +335,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_no_progress(p)
     p.set_defaults(func=_reproduce)
-    p = sub.add_parser("compare", help="cross-validate QP backends on the Delphin2 controller")
+    from mpc_casadi.sim.loop_compare import compare_legend
+
+    p = sub.add_parser(
+        "compare",
+        help="cross-validate QP backends on the Delphin2 controller",
+        description="Every QP backend on the same constrained Delphin2 scenario: the reference "
+        "backend's QPs replayed through each backend, then each backend in its own closed loop.",
+        epilog="columns of the table:\n" + compare_legend(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_out(p, "results/compare")
     p.add_argument(
         "--backends",

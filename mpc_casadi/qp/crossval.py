@@ -107,9 +107,46 @@ class BackendSummary:
     statuses: dict[str, int] = field(default_factory=dict)
 
 
+CROSSVAL_COLUMNS: dict[str, str] = {
+    "backend": "backend label (registry name, or the label of a BackendSpec)",
+    "ok@TOL": "problems solved to accuracy TOL: primal residual, dual residual and duality gap "
+    "all ≤ TOL (recomputed by the toolkit), out of the problems",
+    "agree": "problems whose solution agrees with the reference backend's, "
+    "‖x−x_ref‖∞ / (1+‖x_ref‖∞) ≤ agree_tol",
+    "worst viol": "largest constraint violation (primal residual) of any finite answer",
+    "max xerr": "largest scaled solution error ‖x−x_ref‖∞ / (1+‖x_ref‖∞)",
+    "iters": "median solver iterations",
+    "med ms / p95 ms / max ms": "solve time per problem [ms] (median over repeats of cold "
+    "solves, setup not timed): median, 95th percentile and maximum over the problems",
+}
+"""What each column of :meth:`CrossvalResult.table` means."""
+
+
+def column_legend(columns: Mapping[str, str], width: int = 100) -> str:
+    """A table's column legend: each column name and its meaning, wrapped to ``width``."""
+    import textwrap
+
+    name_w = max(len(k) for k in columns)
+    return "\n".join(
+        textwrap.fill(
+            v,
+            width,
+            initial_indent=f"  {k:<{name_w}}  ",
+            subsequent_indent=" " * (name_w + 4),
+            break_on_hyphens=False,
+        )
+        for k, v in columns.items()
+    )
+
+
 @dataclass
 class CrossvalResult:
-    """All rows plus per-backend summaries and the settings of the run."""
+    """All rows plus per-backend summaries and the settings of the run.
+
+    Look at it with ``print(result)`` (a few summary lines), :meth:`table` (the columns are
+    explained by :data:`CROSSVAL_COLUMNS` / :meth:`legend`), :meth:`plot` and :meth:`to_frame`
+    (one row per backend; :meth:`rows_frame` has one row per problem and backend).
+    """
 
     rows: list[CrossvalRow]
     summaries: list[BackendSummary]
@@ -133,6 +170,117 @@ class CrossvalResult:
                 f"{s.p95_time * 1e3:>9.3f}{s.max_time * 1e3:>9.3f}"
             )
         return "\n".join(lines)
+
+    def legend(self) -> str:
+        """What each column of :meth:`table` means (:data:`CROSSVAL_COLUMNS`)."""
+        return column_legend(CROSSVAL_COLUMNS)
+
+    def __repr__(self) -> str:
+        n_problems = len({r.problem for r in self.rows})
+        lines = [
+            f"CrossvalResult: {len(self.summaries)} backends × {n_problems} problems, reference "
+            f"{self.reference}, agree_tol {self.agree_tol:g}"
+        ]
+        for t in self.tolerances:
+            full = [s.backend for s in self.summaries if s.success[t] == s.n_problems]
+            lines.append(f"  solve every problem to {t:g}: {len(full)}/{len(self.summaries)}")
+        if self.reference is not None and self.summaries:
+            agree = [s.backend for s in self.summaries if s.agree == s.n_problems]
+            lines.append(
+                f"  agree with {self.reference} on every problem: "
+                f"{len(agree)}/{len(self.summaries)}"
+            )
+        timed = [s for s in self.summaries if math.isfinite(s.median_time)]
+        if timed:
+            fast = min(timed, key=lambda s: s.median_time)
+            lines.append(f"  fastest median solve: {fast.backend} {fast.median_time * 1e3:.3f} ms")
+        return "\n".join(lines)
+
+    def to_frame(self) -> Any:
+        """One row per backend (its summary over the problems), as a pandas DataFrame.
+
+        Columns: ``backend``; ``n_problems``; ``success_<tol>`` (e.g. ``success_1e-06``): problems
+        whose primal residual, dual residual and duality gap are all ≤ tol; ``agree``: problems
+        with ‖x − x_ref‖∞ / (1 + ‖x_ref‖∞) ≤ ``agree_tol`` against the reference backend;
+        ``worst_violation`` (largest primal residual) and ``max_x_error`` (largest scaled
+        solution error) over the finite answers; ``median_iterations``; ``median_time_s``,
+        ``p95_time_s``, ``max_time_s`` (solve time per problem, seconds); ``statuses`` (status →
+        count). The table header names them ``ok@tol``, ``agree``, ``worst viol``,
+        ``max xerr``, ``iters``, ``med/p95/max ms`` (:data:`CROSSVAL_COLUMNS`).
+        """
+        import pandas as pd
+
+        out = []
+        for s in self.summaries:
+            d = asdict(s)
+            succ = d.pop("success")
+            row = {"backend": d.pop("backend"), "n_problems": d.pop("n_problems")}
+            row.update({f"success_{t:g}": succ[t] for t in self.tolerances})
+            for key in ("median_time", "p95_time", "max_time"):
+                d[f"{key}_s"] = d.pop(key)
+            row.update(d)
+            out.append(row)
+        return pd.DataFrame(out)
+
+    def rows_frame(self) -> Any:
+        """One row per (problem, backend), as a pandas DataFrame.
+
+        The columns are the fields of :class:`CrossvalRow`, with one ``success_<tol>`` column
+        per tolerance.
+        """
+        import pandas as pd
+
+        return pd.DataFrame([r.flat() for r in self.rows])
+
+    def plot(self) -> Any:
+        """Success per accuracy level, agreement and solve time per backend; returns the Figure.
+
+        Left: the fraction of problems solved to each tolerance. Middle: the largest scaled
+        solution error against the reference (log scale, the agreement tolerance drawn and
+        labelled). Right: the median solve time with a bar to the 95th percentile [ms]. Works
+        headless (Agg).
+        """
+        from mpc_casadi.core.figures import LIMIT_STYLE, pyplot
+
+        plt = pyplot()
+        labels = [s.backend for s in self.summaries]
+        pos = np.arange(len(labels))
+        fig, axes = plt.subplots(
+            1, 3, figsize=(12, 1.5 + 0.35 * max(len(labels), 1)), sharey=True
+        )
+        ax = axes[0]
+        height = 0.8 / max(len(self.tolerances), 1)
+        for i, t in enumerate(self.tolerances):
+            frac = [s.success[t] / s.n_problems if s.n_problems else 0.0 for s in self.summaries]
+            ax.barh(pos + (i - (len(self.tolerances) - 1) / 2) * height, frac, height,
+                    label=f"tol {t:g}")
+        ax.set_yticks(pos, labels)
+        ax.invert_yaxis()
+        ax.set_xlim(0, 1.05)
+        ax.set_xlabel("problems solved to tolerance [fraction]")
+        ax.legend(fontsize=7, loc="lower left")
+        ax.grid(alpha=0.3, axis="x")
+        ax = axes[1]
+        err = np.array([s.max_x_error for s in self.summaries], dtype=float)
+        shown = np.where(np.isfinite(err), np.maximum(err, 1e-17), np.nan)
+        ax.barh(pos, shown, color="tab:blue", label="largest scaled x error")
+        ax.axvline(self.agree_tol, label=f"agreement tolerance {self.agree_tol:g}", **LIMIT_STYLE)
+        ax.set_xscale("log")
+        ax.set_xlabel(f"max ‖x−x_ref‖∞ / (1+‖x_ref‖∞) [-]\nreference {self.reference}")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(alpha=0.3, which="both", axis="x")
+        ax = axes[2]
+        med = np.array([s.median_time for s in self.summaries], dtype=float) * 1e3
+        p95 = np.array([s.p95_time for s in self.summaries], dtype=float) * 1e3
+        ax.barh(pos, med, color="tab:green", label="median")
+        ax.errorbar(med, pos, xerr=[np.zeros_like(med), np.maximum(p95 - med, 0.0)], fmt="none",
+                    ecolor="k", capsize=3, label="to 95th percentile")
+        ax.set_xscale("log")
+        ax.set_xlabel("solve time per problem [ms]")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(alpha=0.3, which="both", axis="x")
+        fig.tight_layout()
+        return fig
 
     def to_json(self) -> dict[str, Any]:
         """Return a JSON-serialisable dict (non-finite floats become null)."""

@@ -14,8 +14,9 @@ from typing import Any
 import numpy as np
 
 from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.core.figures import LIMIT_STYLE, SETPOINT_STYLE, axis_label, pyplot
 from mpc_casadi.linear.controller import MPCController
-from mpc_casadi.qp.crossval import BackendSpec, jsonable, pick_reference
+from mpc_casadi.qp.crossval import BackendSpec, column_legend, jsonable, pick_reference
 from mpc_casadi.qp.problem import QPProblem
 from mpc_casadi.sim.closed_loop import ClosedLoopResult, run_closed_loop
 from mpc_casadi.sim.simulator import Simulator
@@ -71,9 +72,42 @@ class LoopCompareRow:
     error: str = ""
 
 
+COMPARE_COLUMNS: dict[str, str] = {
+    "backend": "backend label (registry name; hildreth[paper] is Hildreth with the paper's "
+    "settings)",
+    "agree": "replayed QPs whose solution agrees with the reference backend's, "
+    "‖x−x_ref‖∞ / (1+‖x_ref‖∞) ≤ agree_tol (default 1e-5), out of the QPs replayed",
+    "max xerr": "largest of that scaled solution error over the replay",
+    "worst viol": "largest constraint violation (primal residual, recomputed by the toolkit) "
+    "of any replayed answer",
+    "obj gap": "largest objective gap |f − f_ref| / (1 + |f_ref|) over the replay",
+    "it med": "median solver iterations per replayed QP",
+    "solve med/p95/max us": "wall time of one replayed solve [µs]: median, 95th percentile, "
+    "maximum",
+    "max Δu": "largest |u − u_ref| between this backend's own closed-loop run and the "
+    "reference run (applied inputs)",
+    "max Δy": "largest |y − y_ref| between the two runs (true plant outputs)",
+    "viol": "closed-loop samples whose applied input left its amplitude or rate limits "
+    "(0 expected: inputs are clamped)",
+    "fallbk": "closed-loop steps whose input did not come from an accepted QP answer "
+    "(previous plan shifted, or input held)",
+}
+"""What each column of :meth:`LoopCompareResult.table` (``mpc-casadi compare``) means."""
+
+
+def compare_legend() -> str:
+    """The column legend of the ``compare`` table (:data:`COMPARE_COLUMNS`), wrapped."""
+    return column_legend(COMPARE_COLUMNS)
+
+
 @dataclass
 class LoopCompareResult:
-    """Rows per backend, the reference used, and the closed-loop runs (for plots)."""
+    """Rows per backend, the reference used, and the closed-loop runs (for plots).
+
+    Look at it with ``print(result)`` (reference, agreement and fallbacks in a few lines),
+    :meth:`table` (the ``compare`` table; :data:`COMPARE_COLUMNS` explains each column),
+    :meth:`plot` and :meth:`to_frame` (one row per backend).
+    """
 
     scenario: str
     reference: str
@@ -102,6 +136,110 @@ class LoopCompareResult:
                 f"{r.loop_max_y_diff:>9.1e}{r.loop_limit_violations:>5}{r.loop_fallback_steps:>7}"
             )
         return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        ok = [r for r in self.rows if not r.error]
+        failed = [r.backend for r in self.rows if r.error]
+        lines = [
+            f"LoopCompareResult: scenario {self.scenario!r}, reference {self.reference}, "
+            f"{len(self.rows)} backends (agree_tol {self.agree_tol:g})"
+        ]
+        if ok:
+            agree_all = [r.backend for r in ok if r.replay_agree == r.replay_steps]
+            lines.append(f"  agree on every replayed QP: {len(agree_all)}/{len(ok)}")
+            worst = max(ok, key=lambda r: r.replay_max_x_error)
+            lines.append(f"  largest x error: {worst.backend} {worst.replay_max_x_error:.1e}")
+            fast = min(ok, key=lambda r: r.solve_median_us)
+            lines.append(f"  fastest median solve: {fast.backend} {fast.solve_median_us:.0f} µs")
+            lines.append(
+                "  closed-loop limit violations "
+                f"{sum(r.loop_limit_violations for r in ok)}, fallback steps "
+                f"{sum(r.loop_fallback_steps for r in ok)}"
+            )
+        if failed:
+            lines.append(f"  failed: {', '.join(failed)}")
+        return "\n".join(lines)
+
+    def to_frame(self) -> Any:
+        """One row per backend, as a pandas DataFrame (the fields of :class:`LoopCompareRow`).
+
+        Columns (the ``compare`` table header in brackets, see :data:`COMPARE_COLUMNS`):
+
+        - ``backend`` [backend]; ``error``: the exception of a backend that failed ("" if none);
+        - replay of the reference run's QPs: ``replay_agree`` [agree] of ``replay_steps``,
+          ``replay_max_x_error`` [max xerr] and ``replay_median_x_error`` (scaled solution error
+          ‖x − x_ref‖∞ / (1 + ‖x_ref‖∞)), ``replay_worst_violation`` [worst viol],
+          ``replay_max_objective_gap`` [obj gap], ``replay_statuses`` (status → count),
+          ``median_iterations`` [it med], ``max_iterations``, ``solve_median_us``,
+          ``solve_p95_us``, ``solve_max_us`` [solve med/p95/max us];
+        - the backend's own closed-loop run against the reference run: ``loop_max_du_diff``
+          [max Δu] (largest |u − u_ref|), ``loop_max_y_diff`` [max Δy] (largest |y − y_ref|),
+          ``loop_limit_violations`` [viol], ``loop_fallback_steps`` [fallbk],
+          ``loop_statuses`` (status → count), ``step_median_us``, ``step_p95_us``,
+          ``step_max_us`` (whole controller step).
+        """
+        import pandas as pd
+
+        names = [f.name for f in fields(LoopCompareRow)]
+        return pd.DataFrame([asdict(r) for r in self.rows], columns=names)
+
+    def plot(self) -> Any:
+        """Agreement, solve times and the closed-loop runs of every backend; returns the Figure.
+
+        Panels: the largest scaled solution error of each backend on the replayed QPs (log
+        scale, the agreement tolerance drawn and labelled); the distribution of its solve
+        times [µs]; the first output of every backend's closed-loop run with the set-point.
+        Works headless (Agg).
+        """
+        plt = pyplot()
+        ok = [r for r in self.rows if not r.error]
+        labels = [r.backend for r in ok]
+        fig, axes = plt.subplots(
+            3, 1, figsize=(8, 3.0 + 0.5 * max(len(labels), 1) + 3.0),
+            gridspec_kw={"height_ratios": [1, 1, 1.2]},
+        )
+        ax = axes[0]
+        pos = np.arange(len(labels))
+        err = np.array([max(r.replay_max_x_error, 1e-17) for r in ok])
+        ax.barh(pos, err, color="tab:blue", label="largest scaled x error (replay)")
+        ax.axvline(self.agree_tol, label=f"agreement tolerance {self.agree_tol:g}", **LIMIT_STYLE)
+        ax.set_xscale("log")
+        ax.set_yticks(pos, labels)
+        ax.invert_yaxis()
+        ax.set_xlabel(f"max ‖x−x_ref‖∞ / (1+‖x_ref‖∞) [-]\nreference {self.reference}")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(alpha=0.3, which="both", axis="x")
+        ax = axes[1]
+        times = [self.replay_times.get(k, np.array([np.nan])) * 1e6 for k in labels]
+        if labels:
+            try:  # Matplotlib ≥ 3.10 names the direction; vert= is deprecated there
+                ax.boxplot(times, orientation="horizontal", showfliers=True)
+            except TypeError:
+                ax.boxplot(times, vert=False, showfliers=True)
+            ax.set_yticks(range(1, len(labels) + 1), labels)
+            ax.invert_yaxis()
+        ax.set_xscale("log")
+        ax.set_xlabel("QP solve time per step [µs] (replay of the reference run)")
+        ax.grid(alpha=0.3, which="both", axis="x")
+        ax = axes[2]
+        ref = self.runs.get(self.reference)
+        for label, run in self.runs.items():
+            style = {"lw": 2.2, "color": "0.6"} if label == self.reference else {"lw": 1.0}
+            ref_mark = " (reference)" if label == self.reference else ""
+            ax.plot(run.t, run.y_true[:, 0], label=f"{label}{ref_mark}", **style)
+        if ref is not None:
+            ax.plot(ref.t, ref.r[:, 0], label="set-point", **SETPOINT_STYLE)
+            y_names, _, _ = ref._names()
+            unit = ref._units(ref.output_units, len(y_names))[0]
+            ax.set_ylabel(axis_label(y_names[0], unit))
+        else:
+            ax.set_ylabel("first output")
+        ax.set_xlabel("time [s]")
+        ax.legend(fontsize=6, ncol=3, loc="best")
+        ax.grid(alpha=0.3)
+        fig.suptitle(f"{self.scenario}: backends against {self.reference}", fontsize=10)
+        fig.tight_layout()
+        return fig
 
 
 def recorded_problems(ctrl: MPCController, run: ClosedLoopResult) -> list[QPProblem]:

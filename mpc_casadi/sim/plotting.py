@@ -8,28 +8,14 @@ from typing import Any
 
 import numpy as np
 
+from mpc_casadi.core.figures import SETPOINT_STYLE
+from mpc_casadi.core.figures import draw_limits as _limit_lines
+from mpc_casadi.core.figures import pyplot as _pyplot
 from mpc_casadi.sim.closed_loop import ClosedLoopResult
 
-SETPOINT_STYLE = {"color": "k", "ls": "--", "lw": 1.0}
-"""Set-points: black dashed."""
-LIMIT_STYLE = {"color": "tab:red", "ls": "-.", "lw": 1.2}
-"""Hard limits: red dash-dot (never confused with a set-point)."""
 UNSTABLE_MARKER = {"marker": "x", "ms": 9, "mew": 1.6, "ls": "none"}
 NOT_REACHED_MARKER = {"marker": "o", "ms": 8, "mfc": "none", "mew": 1.6, "ls": "none"}
 SWEEP_MARKERS = ("*", "o", "s", "^", "v", "D")
-
-
-def _pyplot() -> Any:
-    import matplotlib
-
-    if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "png"):
-        try:
-            matplotlib.use("Agg", force=False)
-        except (ImportError, ValueError):  # pragma: no cover - interactive backend already active
-            pass
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _save(fig: Any, path: str | Path) -> Path:
@@ -38,19 +24,6 @@ def _save(fig: Any, path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-def _limit_lines(ax: Any, lo: np.ndarray, hi: np.ndarray, data: np.ndarray, label: str) -> None:
-    """Draw the finite limits (one legend entry) and set y-limits that show them with a margin."""
-    values = np.unique(np.concatenate([lo[np.isfinite(lo)], hi[np.isfinite(hi)]]))
-    for i, v in enumerate(values):
-        ax.axhline(v, label=label if i == 0 else None, **LIMIT_STYLE)
-    finite = data[np.isfinite(data)]
-    pts = np.concatenate([finite.ravel(), values])
-    if pts.size:
-        low, high = float(pts.min()), float(pts.max())
-        pad = 0.08 * (high - low) if high > low else 0.5
-        ax.set_ylim(low - pad, high + pad)
 
 
 def step_response_figure(
