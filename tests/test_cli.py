@@ -8,11 +8,11 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "overshoot_pct" in out
     assert "Np =  25: stable 0/2 (none)" in out
-    assert "Np =  50: stable 1/2 (r ∈ [1.25, 1.25])" in out
+    assert "Np =  50: stable 1/2 (du_weight ∈ [1.25, 1.25])" in out
     data = json.loads((tmp_path / "results.json").read_text())
     rows = data["rows"]
     assert len(rows) == 4
-    by = {(r["Np"], r["r"]): r for r in rows}
+    by = {(r["Np"], r["du_weight"]): r for r in rows}
     assert not by[(25, 1.25)]["stable"]  # the paper: Np = 25 never stable
     assert by[(50, 1.25)]["stable"]
     assert all(r["limit_violations"] == 0 for r in rows)

@@ -46,15 +46,16 @@ def test_controller_spec_rejects_bad_values(kwargs):
 
 def test_controller_spec_labels_and_linear_tuning():
     lin = ControllerSpec("linear", 100, 8, 12.0, constrained_moves=1, thruster_lag=False)
-    assert lin.label == "linear Np=100 r=12 4-state"
+    assert lin.label == "linear Np=100 du_weight=12 4-state"
     assert lin.linear_tuning() == Delphin2Tuning(
         Np=100, Nc=8, r=12.0, thruster_lag=False, constrained_moves=1
     )
-    assert ControllerSpec("linear", 50, 8, 1.25).label == "linear Np=50 r=1.25 all-move limits"
-    assert NMPC_FIG2.label == "NMPC-RTI Np=50 r=1.25"
+    label = ControllerSpec("linear", 50, 8, 1.25).label
+    assert label == "linear Np=50 du_weight=1.25 all-move limits"
+    assert NMPC_FIG2.label == "NMPC-RTI Np=50 du_weight=1.25"
     assert ControllerSpec(solver="ipopt", constrained_moves=1).label.endswith("limits on 1")
     coarse = ControllerSpec(shooting_dt=0.2)
-    assert coarse.label == "NMPC-RTI Np=50 r=1.25 grid 0.2 s"
+    assert coarse.label == "NMPC-RTI Np=50 du_weight=1.25 grid 0.2 s"
     assert coarse.horizon_s == pytest.approx(10.0)
     assert (lin.qp_backend, coarse.qp_backend) == ("hildreth", "qpsolvers:daqp")
     assert ControllerSpec(backend="osqp").qp_backend == "osqp"
@@ -140,7 +141,7 @@ def test_config_specs_and_validation():
 
 
 def _row(kind, label, os_, ts, n=50, r=1.25):
-    return {"Np": n, "r": r, "kind": kind, "controller": label, "overshoot_pct": os_,
+    return {"Np": n, "du_weight": r, "kind": kind, "controller": label, "overshoot_pct": os_,
             "settling_s": ts}
 
 

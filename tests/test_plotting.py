@@ -91,7 +91,7 @@ def row(Np, r, stable, overshoot, settling=None, pitch=0.0, depth=1.0, measured=
     return {
         "preset": "paper",
         "Np": Np,
-        "r": r,
+        "du_weight": r,
         "stable": stable,
         "overshoot_pct": overshoot,
         "overshoot_measured_pct": overshoot if measured is None else measured,
@@ -113,7 +113,7 @@ def sweep_rows():
 def test_not_reached_runs_are_marked_not_plotted_at_zero():
     fig = sweep_figure(
         sweep_rows(),
-        "r",
+        "du_weight",
         "overshoot_pct",
         "Np",
         ylabel="overshoot [%]",
@@ -141,7 +141,7 @@ def test_not_reached_runs_are_marked_not_plotted_at_zero():
 
 def test_without_reached_the_zero_is_drawn():
     """The anchor: without ``reached`` the old behaviour (the value as it is) stays."""
-    fig = sweep_figure(sweep_rows(), "r", "overshoot_pct", "Np", ylabel="overshoot [%]")
+    fig = sweep_figure(sweep_rows(), "du_weight", "overshoot_pct", "Np", ylabel="overshoot [%]")
     try:
         ax = fig.axes[0]
         line25 = next(ln for ln in ax.get_lines() if ln.get_label() == "Np = 25")
@@ -154,7 +154,7 @@ def test_without_reached_the_zero_is_drawn():
 def test_only_stable_has_no_legend_entry_without_data_and_marks_band_jumps():
     fig = sweep_figure(
         sweep_rows(),
-        "r",
+        "du_weight",
         "settling_s",
         "Np",
         ylabel="settling [s]",
@@ -178,8 +178,8 @@ def test_only_stable_has_no_legend_entry_without_data_and_marks_band_jumps():
 
 def test_group_colours_are_the_same_in_every_figure():
     rows = sweep_rows()
-    a = sweep_figure(rows, "r", "overshoot_pct", "Np", ylabel="y")
-    b = sweep_figure(rows, "r", "settling_s", "Np", ylabel="y", only_stable=True)
+    a = sweep_figure(rows, "du_weight", "overshoot_pct", "Np", ylabel="y")
+    b = sweep_figure(rows, "du_weight", "settling_s", "Np", ylabel="y", only_stable=True)
     try:
 
         def colour(fig):
@@ -194,7 +194,9 @@ def test_group_colours_are_the_same_in_every_figure():
 
 
 def test_plot_sweep_and_write_outputs_write_files(tmp_path):
-    path = plot_sweep(sweep_rows(), "r", "overshoot_pct", "Np", tmp_path / "s.png", ylabel="y")
+    path = plot_sweep(
+        sweep_rows(), "du_weight", "overshoot_pct", "Np", tmp_path / "s.png", ylabel="y"
+    )
     assert path.stat().st_size > 5_000
     files = write_outputs(StudyResult(sweep_rows(), None), StudyConfig.quick(), tmp_path / "out")
     for key in ("csv", "json", "fig3", "fig4", "fig5"):
@@ -254,9 +256,9 @@ def test_claims_fail_on_contrary_rows():
 def test_partial_verdicts():
     rows = paper_like_rows()
     for r_ in rows:
-        if r_["Np"] == 100 and r_["r"] >= 2.0:
+        if r_["Np"] == 100 and r_["du_weight"] >= 2.0:
             r_["settling_s"] = 10.0  # faster than Np = 75 at the two larger weights
-        if r_["Np"] == 75 and r_["r"] <= 1.0:
+        if r_["Np"] == 75 and r_["du_weight"] <= 1.0:
             r_["overshoot_pct"] = 20.0
     rows[1]["overshoot_measured_pct"] = 2.5  # inflated, but not "much"
     v = verdicts(rows)
@@ -267,7 +269,7 @@ def test_partial_verdicts():
 
 def test_claims_summary_prints_verdicts_and_numbers():
     text = claims_summary(paper_like_rows(), fig2=(50, 0.5))
-    assert "Np =  50: stable 2/4 (r ∈ [0.5, 1])" in text
+    assert "Np =  50: stable 2/4 (du_weight ∈ [0.5, 1])" in text
     assert "[holds] Np = 25: no R̄ gives a stable controller" in text
     assert "measured: stable 0/4; the others overshoot 130–130 %" in text
     assert "2.0 % on the true depth, 7.6 % on the noisy measurement" in text

@@ -144,15 +144,15 @@ class ControllerSpec:
 
     @property
     def label(self) -> str:
-        """A short name for tables and legends, e.g. ``"NMPC-RTI Np=50 r=1.25"``."""
+        """A short name for tables and legends, e.g. ``"NMPC-RTI Np=50 du_weight=1.25"``."""
         if self.kind == "linear":
             extra = "" if self.thruster_lag else " 4-state"
             moves = "" if self.constrained_moves == 1 else " all-move limits"
-            return f"linear Np={self.Np} r={self.r:g}{extra}{moves}"
+            return f"linear Np={self.Np} du_weight={self.r:g}{extra}{moves}"
         moves = "" if self.constrained_moves is None else f" limits on {self.constrained_moves}"
         grid = "" if self.shooting_dt is None else f" grid {self.shooting_dt:g} s"
         est = "" if self.estimator == "input" else f" {self.estimator}-disturbance EKF"
-        return f"NMPC-{self.solver.upper()} Np={self.Np} r={self.r:g}{grid}{moves}{est}"
+        return f"NMPC-{self.solver.upper()} Np={self.Np} du_weight={self.r:g}{grid}{moves}{est}"
 
     def linear_tuning(self) -> Delphin2Tuning:
         """The :class:`Delphin2Tuning` of a linear spec."""
@@ -418,7 +418,7 @@ def run_tank_test(
         "solver": spec.solver if spec.kind == "nmpc" else "qp",
         "qp_backend": spec.qp_backend if spec.solver != "ipopt" or spec.kind == "linear" else "-",
         "Np": spec.Np,
-        "r": spec.r,
+        "du_weight": spec.r,
         "horizon_s": round(spec.horizon_s, 3),
         "overshoot_pct": round(m.overshoot_pct, 3),
         "settling_s": _round(m.settling_time, 2),
@@ -604,8 +604,8 @@ def goal_summary(rows: Sequence[dict[str, Any]], max_overshoot_pct: float = 5.0)
     same (Np, r).
     """
     lines = [f"goal: NMPC overshoot ≤ {max_overshoot_pct:g} %, settling no slower than linear"]
-    for n, w in sorted({(r["Np"], r["r"]) for r in rows}):
-        sel = [r for r in rows if (r["Np"], r["r"]) == (n, w)]
+    for n, w in sorted({(r["Np"], r["du_weight"]) for r in rows}):
+        sel = [r for r in rows if (r["Np"], r["du_weight"]) == (n, w)]
         lin = next(
             (r for r in sel if r["kind"] == "linear" and "all-move" not in r["controller"]), None
         )

@@ -71,7 +71,7 @@ class StudyConfig:
 
     @classmethod
     def quick(cls) -> StudyConfig:
-        """A small grid for smoke tests: Np ∈ {25, 50}, r ∈ {1.25, 12}, 40 s, no onboard run."""
+        """A small grid for smoke tests: Np ∈ {25, 50}, R̄ ∈ {1.25, 12}, 40 s, no onboard run."""
         return cls(horizons=(25, 50), weights=(1.25, 12.0), duration=40.0, include_onboard=False)
 
     @property
@@ -115,7 +115,7 @@ def run_case(tuning: Delphin2Tuning, cfg: StudyConfig) -> tuple[dict[str, Any], 
         "states": 6 if tuning.thruster_lag else 4,
         "Np": tuning.Np,
         "Nc": tuning.Nc,
-        "r": tuning.r,
+        "du_weight": tuning.r,
         "overshoot_pct": round(m.overshoot_pct, 3),
         "overshoot_measured_pct": round(m_meas.overshoot_pct, 3),
         "settling_s": None if not np.isfinite(m.settling_time) else round(m.settling_time, 2),
@@ -185,7 +185,7 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
     sweep = [row for row in rows if row["preset"] == "paper"]
     files["fig3"] = plot_sweep(
         sweep,
-        "r",
+        "du_weight",
         "overshoot_pct",
         "Np",
         out / "fig3_overshoot.png",
@@ -196,7 +196,7 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
     )
     files["fig4"] = plot_sweep(
         sweep,
-        "r",
+        "du_weight",
         "settling_s",
         "Np",
         out / "fig4_settling.png",
@@ -214,7 +214,7 @@ def write_outputs(result: StudyResult, cfg: StudyConfig, out: Path) -> dict[str,
     )
     files["fig5"] = plot_sweep(
         sweep,
-        "r",
+        "du_weight",
         "final_pitch_deg",
         "Np",
         out / "fig5_final_pitch.png",
@@ -241,7 +241,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         "preset",
         "states",
         "Np",
-        "r",
+        "du_weight",
         "overshoot_pct",
         "settling_s",
         "final_pitch_deg",
@@ -274,7 +274,7 @@ def _fmt_r(values: list[float]) -> str:
 
 def _by_np(paper: list[dict[str, Any]]) -> dict[int, list[dict[str, Any]]]:
     out: dict[int, list[dict[str, Any]]] = {}
-    for row in sorted(paper, key=lambda r: (r["Np"], r["r"])):
+    for row in sorted(paper, key=lambda r: (r["Np"], r["du_weight"])):
         out.setdefault(row["Np"], []).append(row)
     return out
 
@@ -317,7 +317,7 @@ def check_claims(
         longer = [n for n in by_np if n > 50]
         narrower = all(len(st) < len(stable(n)) for n in longer)
         band = 0 < len(st) < len(sel)
-        text = f"stable {len(st)}/{len(sel)}, r ∈ {_fmt_r([r['r'] for r in st])}"
+        text = f"stable {len(st)}/{len(sel)}, du_weight ∈ {_fmt_r([r['du_weight'] for r in st])}"
         if longer:
             text += "; longer Np: " + ", ".join(f"{len(stable(n))}/{len(by_np[n])}" for n in longer)
         verdict = "holds" if band and narrower else "partly" if band else "does not hold"
@@ -328,7 +328,7 @@ def check_claims(
         parts = []
         for n in wide:
             st = stable(n)
-            top = f", r ≤ {max(r['r'] for r in st):.3g}" if st else ""
+            top = f", du_weight ≤ {max(r['du_weight'] for r in st):.3g}" if st else ""
             parts.append(f"Np = {n}: {len(st)}/{len(by_np[n])}{top}")
         verdict = "holds" if all(ok) else "partly" if any(ok) else "does not hold"
         checks.append(
@@ -353,19 +353,19 @@ def check_claims(
         frac = len(below) / len(all_stable)
         verdict = "holds" if frac == 1 else "partly" if frac >= 0.5 else "does not hold"
         checks.append(ClaimCheck("stable runs overshoot ≈ 5 % (below 10 %)", text, verdict))
-    weights = sorted({r["r"] for r in paper})
+    weights = sorted({r["du_weight"] for r in paper})
     good, bad = [], []
     for w in weights:
-        pts = [(r["Np"], r["settling_s"]) for r in paper if r["r"] == w and r["stable"]]
+        pts = [(r["Np"], r["settling_s"]) for r in paper if r["du_weight"] == w and r["stable"]]
         pts = [(n, s_) for n, s_ in sorted(pts) if s_ is not None]
         if len(pts) < 2:
             continue
         times = [s_ for _, s_ in pts]
         (good if all(a <= b for a, b in itertools.pairwise(times)) else bad).append(w)
     if good or bad:
-        text = f"settling grows with Np at r ∈ {_fmt_r(good)}" if good else "at no R̄"
+        text = f"settling grows with Np at du_weight ∈ {_fmt_r(good)}" if good else "at no R̄"
         if bad:
-            text += f"; not at r ∈ {_fmt_r(bad)}"
+            text += f"; not at du_weight ∈ {_fmt_r(bad)}"
         verdict = "holds" if not bad else "partly" if good else "does not hold"
         checks.append(ClaimCheck("shorter Np settles faster", text, verdict))
     if all_stable:
@@ -393,7 +393,7 @@ def check_claims(
                     "holds" if mono else "does not hold",
                 )
             )
-    case = [r for r in paper if r["Np"] == fig2[0] and r["r"] == fig2[1]]
+    case = [r for r in paper if r["Np"] == fig2[0] and r["du_weight"] == fig2[1]]
     if case:
         c = case[0]
         true_os, meas_os = c["overshoot_pct"], c["overshoot_measured_pct"]
@@ -418,7 +418,8 @@ def horizon_summary(rows: list[dict[str, Any]]) -> list[str]:
     lines = []
     for n, sel in _by_np(paper).items():
         stable = [r for r in sel if r["stable"]]
-        band = f"r ∈ [{stable[0]['r']:g}, {stable[-1]['r']:g}]" if stable else "none"
+        lo, hi = (stable[0]["du_weight"], stable[-1]["du_weight"]) if stable else (0, 0)
+        band = f"du_weight ∈ [{lo:g}, {hi:g}]" if stable else "none"
         text = f"  Np = {n:3d}: stable {len(stable)}/{len(sel)} ({band})"
         if stable:
             ov = [r["overshoot_pct"] for r in stable]

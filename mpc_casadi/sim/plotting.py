@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from mpc_casadi.core.figures import LIMIT_STYLE as LIMIT_STYLE  # re-exported for callers
 from mpc_casadi.core.figures import SETPOINT_STYLE
 from mpc_casadi.core.figures import draw_limits as _limit_lines
 from mpc_casadi.core.figures import pyplot as _pyplot
@@ -105,7 +106,7 @@ def sweep_figure(
     group_key: str,
     *,
     ylabel: str,
-    xlabel: str = "R̄ weight r",
+    xlabel: str = "Δu weight R̄ (du_weight)",
     title: str = "",
     only_stable: bool = False,
     logx: bool = True,
