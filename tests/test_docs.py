@@ -31,7 +31,9 @@ def experiment_folders() -> list[Path]:
 
 def test_top_level_toctree_pages_exist():
     entries = toctree_entries(DOCS / "index.md")
-    assert entries == ["getting_started", "tutorials/index", "experiments/index", "api/index"]
+    assert entries == [
+        "getting_started", "tutorials/index", "examples", "experiments/index", "api/index"
+    ]
     for entry in entries:
         assert (DOCS / f"{entry}.md").is_file() or (DOCS / f"{entry}.rst").is_file(), entry
 

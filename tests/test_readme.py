@@ -1,4 +1,5 @@
-"""The README's two quick-start commands are real: the first is executed here, the second by CI."""
+"""The README is real: its quick-start commands run (the first here, the second by CI), and so
+does every Python block, alone and in order."""
 
 import os
 import re
@@ -6,6 +7,8 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,3 +104,28 @@ def test_every_readme_python_block_runs_in_order():
     res = namespace["res"]
     assert res.limit_violations() == 0
     assert abs(res.y_true[-1, 0] - 1.0) < 0.05  # the NMPC example reaches the 1 m set-point
+
+
+def readme_python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+
+
+@pytest.mark.parametrize("index", range(len(readme_python_blocks())))
+def test_each_readme_python_block_runs_alone(index):
+    """Every block has its own imports: it runs in a fresh namespace, without the ones before."""
+    code = readme_python_blocks()[index]
+    namespace: dict = {}
+    exec(compile(code, f"README.md block {index}", "exec"), namespace)
+    if "res" in namespace:  # the NMPC example
+        res = namespace["res"]
+        assert res.limit_violations() == 0
+        assert abs(res.y_true[-1, 0] - 1.0) < 0.05
+    if "ctrl" in namespace:  # the linear API example
+        assert namespace["ctrl"].log[-1].source == "qp"
+
+
+def test_readme_lists_every_example():
+    text = (ROOT / "README.md").read_text()
+    section = re.search(r"## Examples\n(.*?)\n## ", text, re.S).group(1)
+    for path in sorted((ROOT / "examples").glob("*.py")):
+        assert f"`examples/{path.name}`" in section, path.name

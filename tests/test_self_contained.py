@@ -18,7 +18,7 @@ def test_packaged_test_sets_carry_their_licence():
 
 def test_no_code_reads_outside_the_repository():
     offenders = []
-    for sub in ("mpc_casadi", "models", "solvers", "tests", "experiments", ".ci"):
+    for sub in ("mpc_casadi", "models", "solvers", "tests", "experiments", "examples", ".ci"):
         for path in (ROOT / sub).rglob("*"):
             if path.suffix in (".py", ".sh", "") and path.is_file() and path != Path(__file__):
                 text = path.read_text(errors="ignore")

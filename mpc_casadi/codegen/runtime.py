@@ -138,6 +138,11 @@ class CompiledRuntime:
         """The input the controller starts from (and returns to on :meth:`reset`)."""
         return self.controller.initial_input
 
+    @property
+    def constraints(self) -> Any:
+        """The hard input limits the generated step clamps to (the Python controller's)."""
+        return self.controller.constraints
+
     def reset(self, u0: Any = None, x_hat: Any = None) -> None:
         """Restart: input back to the initial one; observer, plan, log and counters cleared.
 

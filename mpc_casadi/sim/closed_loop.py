@@ -98,7 +98,7 @@ class ClosedLoopResult:
             [
                 f"ClosedLoopResult: {steps} steps of {self.dt:g} s "
                 f"({steps * self.dt if steps > 1 else 0:g} s), "
-                f"{len(y_names)} outputs, {len(u_names)} inputs",
+                f"{_count(len(y_names), 'output')}, {_count(len(u_names), 'input')}",
                 f"  final output   {values(self.y_true[-1], y_names, y_units)}",
                 f"  final set-point {values(self.r[-1], y_names, y_units)}",
                 f"  final input    {values(self.u[-1], u_names, u_units)}",
@@ -147,26 +147,40 @@ class ClosedLoopResult:
         cols["solve_time_s"] = self.solve_time
         return pd.DataFrame(cols)
 
-    def plot(self, *, title: str = "", output_scale: Sequence[float] | None = None) -> Any:
+    def plot(
+        self,
+        *,
+        title: str = "",
+        output_scale: Sequence[float] | None = None,
+        output_units: Sequence[str] | None = None,
+    ) -> Any:
         """Outputs, inputs, input changes and solver iterations against time; returns the Figure.
 
         One panel per output (true and measured output, set-point dashed), one for the inputs
         and one for their changes per step with the hard limits (red dash-dot, in the legend),
         one for the iterations. Axis labels carry the model's units when it has them.
-        ``output_scale`` multiplies each output for display (e.g. ``180/π`` for degrees; the
-        label then says ``×scale``). Works headless (Agg).
+        ``output_scale`` multiplies each output for display, ``output_units`` names the displayed
+        units (e.g. ``output_scale=(1, 180/π), output_units=("m", "deg")``; a scaled output
+        without a new unit is labelled ``×scale``). Works headless (Agg).
         """
-        return closed_loop_figure(self, title=title, output_scale=output_scale)
+        return closed_loop_figure(
+            self, title=title, output_scale=output_scale, output_units=output_units
+        )
 
 
 def closed_loop_figure(
-    result: ClosedLoopResult, *, title: str = "", output_scale: Sequence[float] | None = None
+    result: ClosedLoopResult,
+    *,
+    title: str = "",
+    output_scale: Sequence[float] | None = None,
+    output_units: Sequence[str] | None = None,
 ) -> Any:
     """The figure of :meth:`ClosedLoopResult.plot`."""
     plt = pyplot()
     y_names, u_names, _ = result._names()
     ny, nu = len(y_names), len(u_names)
-    y_units = result._units(result.output_units, ny)
+    relabel = output_units is not None
+    y_units = tuple(output_units) if relabel else result._units(result.output_units, ny)
     u_units = result._units(result.input_units, nu)
     scale = list(output_scale) if output_scale is not None else [1.0] * ny
     fig, axes = plt.subplots(ny + 3, 1, figsize=(8, 1.9 * (ny + 3)), sharex=True)
@@ -177,7 +191,7 @@ def closed_loop_figure(
         ax.plot(t, result.y_true[:, i] * s, lw=1.5, label="true")
         ax.plot(t, result.r[:, i] * s, label="set-point", **SETPOINT_STYLE)
         label = axis_label(y_names[i], y_units[i])
-        ax.set_ylabel(label if s == 1.0 else f"{label} ×{s:.4g}")
+        ax.set_ylabel(label if s == 1.0 or relabel else f"{label} ×{s:.4g}")
         ax.legend(loc="best", fontsize=7)
         ax.grid(alpha=0.3)
     one_unit = u_units[0] if len(set(u_units)) == 1 else ""
@@ -301,6 +315,10 @@ def run_closed_loop(
         limits=nu_lim,
         **_signal_names(simulator.model),
     )
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _signal_names(model: Any) -> dict[str, tuple[str, ...]]:
