@@ -94,6 +94,7 @@ class ClosedLoopResult:
         statuses = dict(Counter(self.statuses))
         step = self.step_time[np.isfinite(self.step_time)]
         step_txt = f"{1e6 * float(np.median(step)):.0f} µs" if step.size else "n/a"
+        violations = self.limit_violations() if self.limits else "n/a (no limits recorded)"
         return "\n".join(
             [
                 f"ClosedLoopResult: {steps} steps of {self.dt:g} s "
@@ -102,7 +103,7 @@ class ClosedLoopResult:
                 f"  final output   {values(self.y_true[-1], y_names, y_units)}",
                 f"  final set-point {values(self.r[-1], y_names, y_units)}",
                 f"  final input    {values(self.u[-1], u_names, u_units)}",
-                f"  limit violations {self.limit_violations()}, sources {sources}",
+                f"  limit violations {violations}, sources {sources}",
                 f"  statuses {statuses}, max iterations {int(np.max(self.iterations))}, "
                 f"median step {step_txt}",
             ]
