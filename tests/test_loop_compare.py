@@ -51,6 +51,7 @@ def test_compare_command_quick_writes_outputs(tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert "reference: qpsolvers:quadprog" in text
+    assert "columns:" in text and "closed-loop steps whose input did not come" in text  # legend
     data = json.loads((out / "compare.json").read_text())
     assert [r["backend"] for r in data["rows"]] == ["hildreth", "proxqp"]
     assert set(data["step_time_vs_np_s"]) == {"hildreth", "proxqp"}

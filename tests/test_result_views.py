@@ -180,3 +180,14 @@ def test_crossval_repr_frame_and_plot(tmp_path):
     head = res.table().splitlines()[0]
     for name in ("agree", "worst viol", "max xerr", "iters", "med ms", "p95 ms", "max ms"):
         assert name in head and name.split(" / ")[0] in " ".join(CROSSVAL_COLUMNS)
+
+
+def test_compare_help_explains_every_column(capsys):
+    from mpc_casadi.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["compare", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "columns of the table:" in text
+    for name, meaning in COMPARE_COLUMNS.items():
+        assert name in text and " ".join(meaning.split())[:30] in text, name
