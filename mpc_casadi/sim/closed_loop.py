@@ -214,8 +214,9 @@ def closed_loop_figure(
     ax.legend(loc="best", fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
     ax = axes[ny + 2]
-    ax.step(t, result.iterations, where="post", label="iterations")
+    ax.step(t, result.iterations, where="post", label="iterations per step")
     ax.set_ylabel("solver iterations [-]")
+    ax.legend(loc="best", fontsize=7)
     ax.set_xlabel("time [s]")
     ax.grid(alpha=0.3)
     if title:
