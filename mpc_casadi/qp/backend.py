@@ -357,10 +357,13 @@ class QPBackend(ABC):
         sol.x = x
         if sol.residuals.primal != np.inf:  # finite x: the objective came with the residuals
             sol.objective = sol.residuals.objective
-        h_scale = 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+        res = sol.residuals
+        dn = res.data_norm
+        h_scale = 1.0 + (_inf_norm(p.h, p.b, p.lb, p.ub) if dn != dn else dn)
         sol.info["h_scale"] = h_scale
         if sol.status is SolverStatus.SOLVED:
-            q_scale = 1.0 + (float(np.abs(p.q).max()) if p.n else 0.0)
+            qn = res.q_norm
+            q_scale = 1.0 + ((float(np.abs(p.q).max()) if p.n else 0.0) if qn != qn else qn)
             failed = self.verify.failures(sol.residuals, h_scale, q_scale)
             if failed:
                 sol.status = SolverStatus.SOLVED_INACCURATE

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -15,6 +14,9 @@ from mpc_casadi.core.validation import as_matrix, as_vector
 CONVEXITY_TOL = 300.0 * float(np.finfo(float).eps)
 """Relative tolerance of the convexity check: λ_min(P) ≥ −CONVEXITY_TOL·‖P‖₂ (about 6.7e-14)."""
 
+
+_KERNEL_KEY = "_residual_kernel"
+"""Where a problem keeps its compiled residual kernel (shared by :meth:`QPProblem.with_vectors`)."""
 
 MAX_MAGNITUDE = 1e150
 """Largest |finite entry| of any QP array: beyond it, products such as xᵀPx overflow double
@@ -130,10 +132,33 @@ class QPProblem:
 
         This is the per-step path of :meth:`QPBackend.update`; use :meth:`with_data` otherwise.
         """
-        new = copy.copy(self)
-        for key, val in changed.items():
-            object.__setattr__(new, key, val)
+        new = object.__new__(type(self))
+        d = new.__dict__
+        d.update(self.__dict__)  # the residual kernel (same matrices) comes along
+        d.update(changed)
         return new
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Fields only: the compiled residual kernel is rebuilt where it is needed."""
+        state = dict(self.__dict__)
+        state.pop(_KERNEL_KEY, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+    def _kernel(self) -> Any:
+        """The compiled residual kernel of this structure (False when not available)."""
+        k = self.__dict__.get(_KERNEL_KEY)
+        if k is None:
+            from mpc_casadi.qp import _residual_kernel
+
+            lib = _residual_kernel.load() if self.n else None
+            k = False if lib is None else _residual_kernel.ResidualKernel(
+                lib, self.P, self.G, self.A, self.lb is not None, self.ub is not None
+            )
+            self.__dict__[_KERNEL_KEY] = k
+        return k
 
     def objective(self, x: np.ndarray) -> float:
         """Evaluate ½xᵀPx + qᵀx."""
@@ -197,9 +222,26 @@ class QPProblem:
         ‖x‖, ‖lb‖, ‖ub‖) (finite entries), ``dual_scale`` = max(‖Px‖, ‖q‖, ‖Gᵀz‖, ‖Aᵀy‖,
         ‖z_box‖), ``gap_scale`` = max of the absolute values of the gap's terms.
         """
-        x = np.asarray(x, dtype=float).reshape(-1)
+        if not (type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64):
+            x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape[0] != self.n:
             raise DimensionError(f"x must have length {self.n}, got {x.shape[0]}")
+        kernel = self._kernel()
+        if kernel:
+            flag, o = kernel.run(self, x, z, y, z_box)
+            if flag:
+                return Residuals(np.inf, np.inf, np.inf, data_norm=o[10], q_norm=o[11])
+            return Residuals(
+                primal=o[0], dual=o[1], gap=o[2], objective=o[3], complementarity=o[4],
+                sign=o[5], z_sign=o[6], primal_scale=o[7], dual_scale=o[8], gap_scale=o[9],
+                data_norm=o[10], q_norm=o[11],
+            )
+        return self._residuals_numpy(x, z, y, z_box)
+
+    def _residuals_numpy(
+        self, x: np.ndarray, z: Any, y: Any, z_box: Any
+    ) -> Residuals:
+        """:meth:`residuals` in NumPy (without a C compiler, or ``MPC_CASADI_PURE_PYTHON``)."""
         if not np.isfinite(x).all():
             return Residuals(np.inf, np.inf, np.inf)
         # Infinite bounds need no masking in the violations: x − inf = −inf never wins the max,
@@ -318,7 +360,11 @@ def _finite_dot(bound: np.ndarray, mult: np.ndarray) -> float:
 
 @dataclass
 class Residuals:
-    """Optimality residuals of a primal-dual point, as computed by the toolkit."""
+    """Optimality residuals of a primal-dual point, as computed by the toolkit.
+
+    ``data_norm`` (largest finite |h, b, lb, ub|) and ``q_norm`` (‖q‖∞) come with the compiled
+    computation, so that the verification need not compute them again (NaN: not computed).
+    """
 
     primal: float
     dual: float
@@ -330,6 +376,8 @@ class Residuals:
     primal_scale: float = field(default=0.0, compare=False, repr=False)
     dual_scale: float = field(default=0.0, compare=False, repr=False)
     gap_scale: float = field(default=0.0, compare=False, repr=False)
+    data_norm: float = field(default=float("nan"), compare=False, repr=False)
+    q_norm: float = field(default=float("nan"), compare=False, repr=False)
 
     def within(self, tol: float, *, gap_tol: float | None = None) -> bool:
         """Return True when primal and dual residuals are ≤ tol and the gap ≤ gap_tol (or tol)."""

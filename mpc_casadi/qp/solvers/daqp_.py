@@ -124,6 +124,7 @@ class DaqpBackend(QPBackend):
         sense[self._nbox + self._mG :] = SENSE_EQUALITY
         self._sense0 = sense
         bu, bl = self._bounds()
+        self._bu = bu  # reused by _update when only h changes (G rows only)
         self._model = daqp.Model()
         self._model.settings = self.settings.native()
         flag, _ = self._model.setup(
@@ -157,6 +158,17 @@ class DaqpBackend(QPBackend):
 
     def _update(self, changed: dict[str, np.ndarray]) -> None:
         if self._setup_flag < 0:
+            return
+        if self._only_G:  # the condensed MPC QP: bl stays −DAQP_INF, bu = min(h, DAQP_INF)
+            h = changed.get("h")
+            if h is None:
+                self._model.update(f=self.problem.q)
+                return
+            np.minimum(h, DAQP_INF, out=self._bu)
+            if "q" in changed:
+                self._model.update(f=changed["q"], bupper=self._bu)
+            else:
+                self._model.update(bupper=self._bu)
             return
         kwargs: dict[str, np.ndarray] = {}
         if "q" in changed:
