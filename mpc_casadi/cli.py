@@ -363,10 +363,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--variant",
-        choices=("hildreth", "osqp"),
+        choices=("hildreth", "osqp", "daqp"),
         default="hildreth",
-        help="QP solver in C: hildreth (the paper's procedure; needs backend='hildreth') or osqp "
-        "(OSQP's embedded code on the same condensed QP) (default: %(default)s)",
+        help="QP solver in C: hildreth (the paper's procedure; needs backend='hildreth'), osqp "
+        "(OSQP's embedded code on the same condensed QP) or daqp (DAQP's dual active-set C, "
+        "vendored, static workspaces; double only) (default: %(default)s)",
     )
     p.add_argument("--prefix", default="mpc", help="symbol prefix (default: %(default)s)")
     p.add_argument(

@@ -114,7 +114,9 @@ def test_argument_validation(tmp_path):
     c = delphin2_controller(ONBOARD)
     with pytest.raises(ValidationError, match=r"precision must be one of \['double', 'float'\]"):
         generate(c, tmp_path, precision="half")
-    with pytest.raises(ValidationError, match=r"variant must be one of \['hildreth', 'osqp'\]"):
+    with pytest.raises(
+        ValidationError, match=r"variant must be one of \['hildreth', 'osqp', 'daqp'\]"
+    ):
         generate(c, tmp_path, variant="qpoases")
     with pytest.raises(CodegenError, match="prefix must match"):
         generate(c, tmp_path, prefix="9bad")

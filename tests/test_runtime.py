@@ -67,7 +67,7 @@ def test_reset_and_signal_checks(constrained):
 
 def test_unsupported_features_raise_typed_errors():
     with pytest.raises(CodegenError, match="backend='hildreth'"):
-        compile_controller(delphin2_controller(replace(PAPER_FIG2, backend="daqp")))
+        compile_controller(delphin2_controller(replace(PAPER_FIG2, backend="osqp")))
     with pytest.raises(CodegenError, match="time_limit"):
         budgeted = HildrethSettings(time_limit=0.01)
         compile_controller(delphin2_controller(PAPER_FIG2, backend_settings=budgeted))

@@ -24,7 +24,7 @@ from mpc_casadi.shell.fallback import DEFAULT_PLAUSIBLE_MAGNITUDE, STEP_SOURCES
 
 __all__ = ["PRECISIONS", "VARIANTS", "CodegenResult", "generate"]
 
-VARIANTS = ("hildreth", "osqp")
+VARIANTS = ("hildreth", "osqp", "daqp")
 MAX_PARTIAL_OUTPUTS = 6
 """Most outputs for which partial measurements are generated (2**ny observer gains)."""
 C_KEYWORDS = frozenset(
@@ -49,6 +49,9 @@ FIXED_SOURCES = {
     ),
     "osqp": (
         "linalg.h", "linalg.c", "qp_verify.h", "qp_verify.c", "controller.c", "qp_osqp.c",
+    ),
+    "daqp": (
+        "linalg.h", "linalg.c", "qp_verify.h", "qp_verify.c", "controller.c", "qp_daqp.c",
     ),
 }
 #: Test/target harness sources (copied on request by the build helpers).
@@ -177,7 +180,7 @@ def _validate(
             f"move blocking and Laguerre parameterisations are not supported by variant "
             f"{variant!r}; use variant='hildreth' with the condensed formulation"
         )
-    if variant == "osqp" and getattr(form, "G_out", None) is not None:
+    if variant != "hildreth" and getattr(form, "G_out", None) is not None:
         raise CodegenError(
             "hard output constraints are supported by variant 'hildreth' only; "
             "use variant='hildreth' with the condensed formulation"
@@ -200,10 +203,10 @@ def _validate(
             raise CodegenError("variant 'hildreth' supports G x <= h constraints only")
         if not controller.backend.convex:
             raise CodegenError("the QP is not convex; Hildreth's procedure cannot be generated")
-    if variant == "osqp" and getattr(_condensed_of(form), "soft", None) is not None:
+    if variant != "hildreth" and getattr(_condensed_of(form), "soft", None) is not None:
         raise CodegenError(
             "soft output constraints are supported by variant 'hildreth' only "
-            "(the OSQP variant exports the QP without slacks)"
+            f"(the {variant!r} variant exports the QP without slacks)"
         )
     if not isinstance(form, (CondensedFormulation, SparseFormulation)):
         raise CodegenError(f"unsupported formulation {type(form).__name__}")
@@ -540,6 +543,11 @@ def _render(spec: _Spec, out_dir: Path, extra_dims: dict[str, int]) -> list[Path
                 f"\n    {real} fin_L[{P}_NQP * {P}_NQP];\n    {real} fin_v[{P}_NQP];"
                 f"\n    int fin_act[{P}_NQP];\n    int fin_cand[{P}_NM_ALLOC];"
             )
+    elif spec.variant == "daqp":
+        solver_fields = "\n".join(
+            f"    {real} {name}[{P}_{size}];"
+            for name, size in (("q", "NQP"), ("lam", "NM_ALLOC"), ("tmp", "NTMP"), ("tmp2", "NQP"))
+        )
     else:
         solver_fields = "\n".join(
             f"    {real} {name}[{P}_{size}];"
@@ -663,6 +671,7 @@ def generate(
     model_substeps: int = 10,
     osqp_settings: Any = None,
     osqp_rho: float | None = None,
+    daqp_settings: Any = None,
     overwrite: bool = True,
 ) -> CodegenResult:
     """Generate a self-contained C99 bundle that runs ``controller.make_step`` on a target.
@@ -677,7 +686,9 @@ def generate(
         ``Gd`` and ``B_da`` and adds ``<prefix>_set_disturbance(ws, d)``, called before the
         step);
         ``variant="osqp"`` accepts any controller without a measured disturbance and solves its
-        condensed QP (the one the Hildreth variant solves) with OSQP's own embedded code. Both
+        condensed QP (the one the Hildreth variant solves) with OSQP's own embedded code;
+        ``variant="daqp"`` solves the same QP with DAQP's dual active-set C (vendored, static
+        workspaces sized here; double precision; the same restrictions as "osqp"). All
         variants generate ``FallbackSettings(partial_measurements=True)`` (one observer gain per
         output mask, at most :data:`MAX_PARTIAL_OUTPUTS` outputs).
     out_dir
@@ -687,7 +698,7 @@ def generate(
     precision
         ``"double"`` or ``"float"`` (the ``<prefix>_real`` typedef).
     variant
-        ``"hildreth"`` or ``"osqp"``.
+        ``"hildreth"``, ``"osqp"`` or ``"daqp"``.
     include_model
         A :class:`mpc_casadi.Model` whose CasADi functions ``f``, ``g`` and an RK4 step are
         generated into ``<prefix>_model.c/.h`` (for on-board prediction).
@@ -702,6 +713,9 @@ def generate(
         Fixed ADMM step ρ of the OSQP variant, overriding ``osqp_settings.rho`` (None: the
         settings' ``rho``, OSQP's default 0.1 unless set). On the Delphin2 presets ρ = 0.1
         converges in 25–100 ADMM iterations per step (eps 1e-6).
+    daqp_settings
+        :class:`mpc_casadi.qp.solvers.daqp_.DaqpSettings` for ``variant="daqp"`` (default: the
+        controller's if it uses DAQP, else DAQP's defaults; no ``time_limit``).
     overwrite
         Allow writing into an existing non-empty directory.
 
@@ -730,6 +744,12 @@ def generate(
     includes = [out]
     if variant == "hildreth":
         _export_hildreth(spec)
+    elif variant == "daqp":
+        from mpc_casadi.codegen.daqp_variant import export_daqp
+
+        if daqp_settings is not None:
+            spec.config["_daqp_settings"] = daqp_settings
+        extra_dims, vendor, includes = export_daqp(spec, out)
     else:
         from mpc_casadi.codegen.osqp_variant import export_osqp
 

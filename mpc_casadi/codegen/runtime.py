@@ -28,10 +28,11 @@ _FLAG_INVALID_MEASUREMENT, _FLAG_INVALID_SETPOINT, _ERR_INVALID_INPUT = 1, 2, -2
 class CompiledRuntime:
     """An :class:`~mpc_casadi.linear.controller.MPCController` whose step runs as generated C code.
 
-    Built by :meth:`MPCController.compile`: the controller is generated (Hildreth variant,
-    double precision; with ``HildrethSettings.finish`` the C step finishes on the detected
-    active set as the Python backend does), compiled into a shared library in a temporary
-    folder, and loaded once.
+    Built by :meth:`MPCController.compile`: the controller is generated (double precision; the
+    Hildreth variant for a Hildreth-backed controller — with ``HildrethSettings.finish`` the C
+    step finishes on the detected active set as the Python backend does — and the DAQP variant,
+    DAQP's vendored C with static workspaces, for a controller on the native ``daqp``
+    backend), compiled into a shared library in a temporary folder, and loaded once.
     :meth:`make_step` then copies ``y`` and ``r`` into buffers bound at build time, makes one C
     call, and keeps the same :attr:`log` (:class:`StepRecord`) and :attr:`counters`
     (:class:`StepCounters`) as the Python controller; the numbers agree with the Python step to
@@ -75,7 +76,8 @@ class CompiledRuntime:
             self._tmp = tempfile.TemporaryDirectory(prefix="mpc_casadi_runtime_")
             work_dir = self._tmp.name
         work = Path(work_dir)
-        self.result = generate(controller, work / "bundle", prefix="mpcrt", precision="double")
+        self.result = generate(controller, work / "bundle", prefix="mpcrt", precision="double",
+                               variant=runtime_variant(controller))
         lib = build_shared(self.result, cc=cc)
         self.compiled = CompiledController(self.result, lib)
         self.controller = controller
@@ -236,14 +238,37 @@ class CompiledRuntime:
         return u.copy()
 
 
+def runtime_variant(controller: MPCController) -> str:
+    """The code-generation variant that reproduces ``controller``'s backend: "daqp" or "hildreth".
+
+    Raises
+    ------
+    CodegenError
+        For a DAQP-backed controller on another than the condensed formulation (the variant
+        solves the condensed QP; the Python backend would solve the sparse one).
+
+    """
+    from mpc_casadi.linear.formulation import CondensedFormulation
+    from mpc_casadi.qp.solvers.daqp_ import DaqpBackend
+
+    if not isinstance(controller.backend, DaqpBackend):
+        return "hildreth"
+    if not isinstance(controller.formulation, CondensedFormulation):
+        raise CodegenError(
+            "the compiled DAQP step solves the condensed QP: build the controller with "
+            f"MPCSettings.formulation='condensed' (got {controller.formulation.kind!r})"
+        )
+    return "daqp"
+
+
 def compile_controller(controller: MPCController, **kwargs: Any) -> CompiledRuntime:
     """Return ``controller`` as generated C behind the same ``make_step``, log and counters.
 
     Parameters
     ----------
     controller
-        A linear :class:`~mpc_casadi.MPCController` (condensed formulation, Hildreth backend with
-        any settings but a ``time_limit``).
+        A linear :class:`~mpc_casadi.MPCController` (condensed formulation; the Hildreth backend
+        with any settings but a ``time_limit``, or the native ``daqp`` backend without one).
     **kwargs
         Passed on to :class:`CompiledRuntime` (``record``, ``work_dir``, ``cc``).
 
