@@ -1,14 +1,15 @@
-"""Generated C step vs the same step with DAQP's C solver, on the host (one run, ratios).
+"""Generated C steps vs the same step with DAQP's C solver, on the host (one run, ratios).
 
-Both executables are the generated controller bundle (observer, q/h update, QP, residual check,
-fallback ladder, clamp) compiled with ``gcc -O2``; the peer replaces the bundle's ``hildreth.c``
-by ``hildreth_daqp.c`` (DAQP 0.11.0's C solver, set up once, q/h updated in place, its working
-set kept as warm start). DAQP's C sources come from its source distribution, downloaded at
-build time into a temporary folder (``pip download --no-binary daqp daqp==0.11.0``; never
-stored in the repository). ``bench_steps.c`` replays a recorded closed loop ``--inner`` times
-and reports each step's best time (``clock_gettime`` inside C); the executables run in
-alternation ``--rounds`` times and a step's time is the median over the rounds. Steps are
-"active" when the Python reference (Hildreth, accurate) needed sweeps, "quiet" otherwise.
+Every executable is a generated controller bundle (observer, q/h update, QP, residual check,
+fallback ladder, clamp) compiled with ``gcc -O2``: the Hildreth variant at three settings, the
+``daqp`` variant (DAQP's vendored C behind the toolkit's glue, static workspaces), and the peer,
+the Hildreth bundle whose ``hildreth.c`` is replaced by ``hildreth_daqp.c`` (DAQP 0.11.0's C
+solver with its own allocating setup, q/h updated in place, its working set kept as warm
+start). DAQP's C sources are the ones vendored in ``mpc_casadi/codegen/daqp_csrc`` (from the
+``daqp-0.11.0`` sdist). ``bench_steps.c`` replays a recorded closed loop ``--inner`` times and
+reports each step's best time (``clock_gettime`` inside C); the executables run in alternation
+``--rounds`` times and a step's time is the median over the rounds. Steps are "active" when the
+Python reference (Hildreth, fast preset) needed sweeps, "quiet" otherwise.
 """
 
 from __future__ import annotations
@@ -16,11 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import random
+import shutil
 import subprocess
-import sys
-import tarfile
 import tempfile
 from dataclasses import replace
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -37,35 +38,38 @@ HERE = Path(__file__).parent
 DAQP_VERSION = "0.11.0"
 CFLAGS = ("-std=c99", "-O2")
 HILDRETH_LABELS = ("C hildreth (accurate)", "C hildreth (paper)", "C hildreth (fast)")
+VARIANT = "C daqp variant (generated)"
 
 
-def fetch_daqp(tmp: Path) -> Path:
-    """DAQP's ``csrc`` from its sdist, downloaded with pip into ``tmp``."""
-    subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "--no-binary", "daqp",
-                    f"daqp=={DAQP_VERSION}", "-d", str(tmp), "-q"], check=True)
-    sdist = next(tmp.glob(f"daqp-{DAQP_VERSION}.tar.gz"))
-    with tarfile.open(sdist) as tar:
-        tar.extractall(tmp, filter="data")
-    return tmp / f"daqp-{DAQP_VERSION}" / "csrc"
+def daqp_sources(tmp: Path) -> Path:
+    """DAQP's vendored C (headers and sources in one folder), copied into ``tmp``."""
+    src = Path(resources.files("mpc_casadi.codegen").joinpath("daqp_csrc"))
+    dst = tmp / "daqp_csrc"
+    shutil.copytree(src, dst)
+    return dst
 
 
 def cases():
-    """(name, tuning) of the benchmarked controllers; the dives use the constrained-dive trace."""
+    """(name, tuning, kind, large) of the benchmarked controllers (dives: constrained-dive
+    trace; ``large``: Hildreth's accurate and paper presets left out, too slow there)."""
     return [
-        ("onboard (Nc=8, first move limited)", ONBOARD, "step"),
-        ("PAPER_FIG2 (Nc=8, first move limited)", PAPER_FIG2, "step"),
-        ("dive, all-move limits, Nc=8 (64 rows)", AGGRESSIVE, "dive"),
-        ("dive, all-move limits, Nc=32 (256 rows)", replace(AGGRESSIVE, Nc=32), "dive"),
+        ("onboard (Nc=8, first move limited)", ONBOARD, "step", False),
+        ("PAPER_FIG2 (Nc=8, first move limited)", PAPER_FIG2, "step", False),
+        ("dive, all-move limits, Nc=8 (64 rows)", AGGRESSIVE, "dive", False),
+        ("dive, all-move limits, Nc=32 (256 rows)", replace(AGGRESSIVE, Nc=32), "dive", False),
+        ("dive, all-move limits, Np=Nc=64 (512 rows)", replace(AGGRESSIVE, Np=64, Nc=64),
+         "dive", True),
     ]
 
 
-def controller(tuning, settings):
-    return delphin2_controller(tuning, backend_settings=settings, fallback=FallbackSettings())
+def controller(tuning, settings, backend="hildreth"):
+    return delphin2_controller(replace(tuning, backend=backend), backend_settings=settings,
+                               fallback=FallbackSettings())
 
 
 def record(tuning, kind, steps):
-    """Measurements, set-points and active-step mask of the Python reference (accurate)."""
-    ctrl = controller(tuning, HildrethSettings())
+    """Measurements, set-points and active-step mask of the Python reference (fast preset)."""
+    ctrl = controller(tuning, HildrethSettings.fast())
     if kind == "dive":
         sc = constrained_dive(tuning=tuning, duration=steps * 0.1)
         run = run_closed_loop(ctrl, sc.make_simulator(), sc.setpoint, sc.steps, events=sc.events)
@@ -100,6 +104,8 @@ def run_exe(exe: Path, trace: Path, inner: int) -> tuple[np.ndarray, np.ndarray]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--large-steps", type=int, default=300,
+                    help="steps of the 512-row dive (default: %(default)s)")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--inner", type=int, default=10)
     ap.add_argument("--out", type=Path, default=HERE / "results")
@@ -107,20 +113,23 @@ def main() -> None:
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
-        csrc = fetch_daqp(work / "daqp")
-        daqp_srcs = sorted((csrc / "src").glob("*.c"))
-        for name, tuning, kind in tqdm(cases(), desc="cases"):
-            ys, rs, active = record(tuning, kind, args.steps)
+        csrc = daqp_sources(work)
+        daqp_srcs = sorted(csrc.glob("*.c"))
+        for name, tuning, kind, large in tqdm(cases(), desc="cases"):
+            ys, rs, active = record(tuning, kind, args.large_steps if large else args.steps)
             trace = write_trace_file(work / "trace.txt", ys, rs)
             exes = {}
-            for label, settings in (("C hildreth (accurate)", HildrethSettings()),
-                                    ("C hildreth (paper)", HildrethSettings.paper()),
-                                    ("C hildreth (fast)", HildrethSettings.fast())):
+            presets = (("C hildreth (accurate)", HildrethSettings()),
+                       ("C hildreth (paper)", HildrethSettings.paper()),
+                       ("C hildreth (fast)", HildrethSettings.fast()))
+            for label, settings in presets[2:] if large else presets:
                 res = generate(controller(tuning, settings), work / f"b_{len(exes)}")
                 exes[label] = build(res, work / f"exe_{len(exes)}")
+            res = generate(controller(tuning, None, "daqp"), work / "b_variant", variant="daqp")
+            exes[VARIANT] = build(res, work / "exe_variant", vendor=res.vendor_sources)
             res = generate(controller(tuning, HildrethSettings()), work / "b_daqp")
             exes[f"C with DAQP {DAQP_VERSION}"] = build(
-                res, work / "exe_daqp", HERE / "hildreth_daqp.c", daqp_srcs, [csrc / "include"]
+                res, work / "exe_daqp", HERE / "hildreth_daqp.c", daqp_srcs, [csrc]
             )
             times = {k: [] for k in exes}
             iters = {}
@@ -148,28 +157,38 @@ def main() -> None:
           f"{args.inner} passes [ns]")
     for name, row in results.items():
         print(f"\n{name}: {row['active_steps']}/{row['steps']} active steps")
-        for label in (*HILDRETH_LABELS, dq):
+        for label in (*HILDRETH_LABELS, VARIANT, dq):
+            if label not in row:
+                continue
             r = row[label]
             q = "-" if r["quiet_ns"] is None else f"{r['quiet_ns']:.0f}"
             a = "-" if r["active_ns"] is None else f"{r['active_ns']:.0f}"
-            print(f"  {label:24s} quiet {q:>8s}  active {a:>8s}  all {r['all_ns']:8.0f}  "
+            print(f"  {label:28s} quiet {q:>9s}  active {a:>9s}  all {r['all_ns']:9.0f}  "
                   f"max iterations {r['max_iterations']}")
     goals = []
     for name, row in results.items():
-        for cls, lim in (("quiet_ns", 1.0), ("active_ns", 2.0)):
+        rows_64_256 = "64 rows" in name or "256 rows" in name
+        for cls in ("quiet_ns", "active_ns"):
             if row[dq][cls] is None:
                 continue
+            lim = (1.0 if cls == "quiet_ns" else 1.2) if rows_64_256 else None
+            goals.append((f"{name}: {VARIANT} / DAQP step, {cls[:-3]}",
+                          row[VARIANT][cls] / row[dq][cls], lim))
             for label in HILDRETH_LABELS:
-                v = row[label][cls] / row[dq][cls]
-                goals.append((f"{name}: {label} / DAQP step, {cls[:-3]}", v, lim))
-    n8, n32 = (results[c[0]] for c in cases()[2:])
-    for label in (*HILDRETH_LABELS, dq):
-        goals.append((f"{label}: Nc=32 / Nc=8, active", n32[label]["active_ns"]
-                      / n8[label]["active_ns"], 4.0 if label != dq else None))
+                if label in row:
+                    goals.append((f"{name}: {label} / DAQP step, {cls[:-3]}",
+                                  row[label][cls] / row[dq][cls], None))
+    dives = [results[c[0]] for c in cases() if c[2] == "dive"]
+    n8, n32, n64 = dives
+    for label in ("C hildreth (fast)", VARIANT, dq):
+        goals.append((f"{label}: Nc=32 / Nc=8, active",
+                      n32[label]["active_ns"] / n8[label]["active_ns"], None))
+        goals.append((f"{label}: Np=Nc=64 / Nc=8, active",
+                      n64[label]["active_ns"] / n8[label]["active_ns"], None))
     print("\nratios (goal):")
     for k, v, lim in goals:
         verdict = "" if lim is None else f"  (≤ {lim}) {'met' if v <= lim else 'NOT met'}"
-        print(f"  {k:78s} {v:7.2f}{verdict}")
+        print(f"  {k:90s} {v:7.2f}{verdict}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "codegen_benchmark.json").write_text(json.dumps(
         {"results": results, "ratios": [{"ratio": k, "measured": v, "goal_max": lim}

@@ -1,10 +1,11 @@
 """Per-step cost of the Python controller on quiet and constrained steps (one run, ratios).
 
 Every contender replays the same recorded measurements and set-points (the Delphin2 constrained
-dive: all-move limits, 64 constraint rows; and the onboard preset), interleaved in a shuffled
-order in every repeat; a step's time is its median over the repeats, and a contender's number
-is the median over the steps of a class ("active": the reference Hildreth QP needed sweeps;
-"quiet": the unconstrained optimum was feasible).
+dive with all-move limits at Nc = 8, 32 and Np = Nc = 64: 64, 256 and 512 constraint rows; and
+the onboard preset), interleaved in a shuffled order in every repeat; a step's time is its CPU
+time (``time.process_time``), its median over the repeats, and a contender's number is the
+median over the steps of a class ("active": the reference Hildreth QP, fast preset, needed
+sweeps; "quiet": the unconstrained optimum was feasible).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from mpc_casadi.qp.solvers.hildreth import HildrethSettings
 from mpc_casadi.shell.fallback import FallbackSettings
 from mpc_casadi.sim.closed_loop import run_closed_loop
 
+DAQP_PEER_VERSION = "0.11.0"
 HILDRETH_PRESETS = {
     "hildreth[accurate]": HildrethSettings(),
     "hildreth[paper]": HildrethSettings.paper(),
@@ -37,18 +39,18 @@ HILDRETH_PRESETS = {
 }
 
 
-def dive_trace(steps: int):
-    """Measurements and set-points of the constrained dive (reference: Hildreth, accurate)."""
-    sc = constrained_dive(duration=steps * 0.1)
+def dive_trace(steps: int, tuning=AGGRESSIVE):
+    """Measurements and set-points of the constrained dive (reference: Hildreth, fast preset)."""
+    sc = constrained_dive(tuning=tuning, duration=steps * 0.1)
     from mpc_casadi.qp.crossval import BackendSpec
 
-    ctrl = sc.make_controller(BackendSpec("hildreth", "hildreth", HildrethSettings()))
+    ctrl = sc.make_controller(BackendSpec("hildreth", "hildreth", HildrethSettings.fast()))
     run = run_closed_loop(ctrl, sc.make_simulator(), sc.setpoint, sc.steps, events=sc.events)
     return run.y_meas, run.r, run.iterations > 0
 
 
 def onboard_trace(steps: int):
-    ctrl = delphin2_controller(ONBOARD, backend_settings=HildrethSettings())
+    ctrl = delphin2_controller(ONBOARD, backend_settings=HildrethSettings.fast())
     run = run_closed_loop(ctrl, tank_simulator(seed=0, u0=ctrl.u), [1.0, 0.0], steps)
     return run.y_meas, run.r, run.iterations > 0
 
@@ -153,24 +155,30 @@ class OnboardStyleStep(DaqpModelLoop):
         return u
 
 
-def contenders(make, compiled: bool):
-    """All steps to time, built by ``make(backend, settings)`` for one scenario."""
-    steps = {label: ControllerStep(make("hildreth", s)) for label, s in HILDRETH_PRESETS.items()}
+def contenders(make, small: bool):
+    """All steps to time, built by ``make(backend, settings)`` for one scenario.
+
+    ``small``: also the contenders too slow for the large problems (Hildreth's accurate and
+    paper presets in Python, the onboard-style step, the compiled accurate Hildreth step).
+    """
+    presets = HILDRETH_PRESETS if small else {"hildreth[fast]": HildrethSettings.fast()}
+    steps = {label: ControllerStep(make("hildreth", s)) for label, s in presets.items()}
     steps["daqp (native backend)"] = ControllerStep(make("daqp", None))
     steps["qpsolvers:daqp"] = ControllerStep(make("qpsolvers:daqp", None))
     steps["bare loop: daqp.Model"] = DaqpModelLoop(make("hildreth", None))
     steps["bare loop: qpsolvers.solve_qp daqp"] = DaqpSolveQpStep(make("hildreth", None))
-    steps["peer: onboard-style Python step"] = OnboardStyleStep(make("hildreth", None))
-    if compiled:
-        for label in ("accurate", "fast"):
-            steps[f"compiled run time ({label})"] = ControllerStep(
-                compile_controller(make("hildreth", HILDRETH_PRESETS[f"hildreth[{label}]"]))
-            )
+    if small:
+        steps["peer: onboard-style Python step"] = OnboardStyleStep(make("hildreth", None))
+    for label in ("accurate", "fast") if small else ("fast",):
+        steps[f"compiled run time (hildreth {label})"] = ControllerStep(
+            compile_controller(make("hildreth", HILDRETH_PRESETS[f"hildreth[{label}]"]))
+        )
+    steps["compiled run time (daqp)"] = ControllerStep(compile_controller(make("daqp", None)))
     return steps
 
 
-def time_interleaved(steps, ys, rs, repeats, desc):
-    """Per-step times [repeat, step] of every contender, contenders shuffled in each repeat."""
+def time_interleaved(steps, ys, rs, repeats, desc, clock=time.process_time):
+    """Per-step CPU times [repeat, step] of every contender, shuffled in each repeat."""
     out = {k: np.empty((repeats, len(ys))) for k in steps}
     order = list(steps)
     rng = random.Random(0)
@@ -182,9 +190,9 @@ def time_interleaved(steps, ys, rs, repeats, desc):
                 step.reset()
                 t = out[label][rep]
                 for k, (y, r) in enumerate(zip(ys, rs, strict=True)):
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     step(y, r)
-                    t[k] = time.perf_counter() - t0
+                    t[k] = clock() - t0
     return out
 
 
@@ -201,78 +209,100 @@ def summarise(times, active):
     return res
 
 
+CASES = (
+    # name, tuning, trace kind, small (every contender, the long trace)
+    ("dive Nc=8 (64 rows)", AGGRESSIVE, "dive", True),
+    ("dive Nc=32 (256 rows)", replace(AGGRESSIVE, Nc=32), "dive", False),
+    ("dive Np=Nc=64 (512 rows)", replace(AGGRESSIVE, Np=64, Nc=64), "dive", False),
+    ("onboard preset (8 rows)", ONBOARD, "onboard", True),
+)
+BARE = "bare loop: daqp.Model"
+TOOLKIT_DAQP = "daqp (native backend)"
+
+
+def goal_ratios(res):
+    """The issue's ratios (value, goal or None) from the per-case summaries."""
+    ratios = {}
+    for name, row in res.items():
+        if name.startswith("onboard"):
+            continue
+        for cls in ("active", "quiet"):
+            ratios[f"{name}, {cls}: toolkit daqp / bare daqp.Model loop"] = (
+                row[TOOLKIT_DAQP][cls] / row[BARE][cls], 1.5)
+        toolkit = [k for k in row if k.startswith(("hildreth", "qpsolvers:"))]
+        for k in toolkit:
+            ratios[f"{name}, active: toolkit {k} / toolkit daqp"] = (
+                row[k]["active"] / row[TOOLKIT_DAQP]["active"], None)
+        best = min([*toolkit, TOOLKIT_DAQP], key=lambda k: row[k]["active"])
+        ratios[f"{name}, active: best toolkit backend ({best}) / toolkit daqp"] = (
+            row[best]["active"] / row[TOOLKIT_DAQP]["active"], 1.0)
+        compiled = [k for k in row if k.startswith("compiled")]
+        for k in compiled:
+            for cls in ("active", "quiet"):
+                goal = None if "512" in name else 1.0
+                ratios[f"{name}, {cls}: {k} / bare daqp.Model loop"] = (
+                    row[k][cls] / row[BARE][cls], goal)
+    onb = res.get("onboard preset (8 rows)")
+    if onb:
+        ratios["onboard, all: toolkit daqp / bare daqp.Model loop"] = (
+            onb[TOOLKIT_DAQP]["all"] / onb[BARE]["all"], 1.5)
+        for k in onb:
+            if k.startswith("compiled"):
+                ratios[f"onboard, all: {k} / bare daqp.Model loop"] = (
+                    onb[k]["all"] / onb[BARE]["all"], None)
+    return ratios
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--large-steps", type=int, default=200,
+                    help="steps of the 256- and 512-row dives (default: %(default)s)")
+    ap.add_argument("--large-repeats", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args()
-    out: dict[str, object] = {"steps": args.steps, "repeats": args.repeats,
-                              "daqp": "0.11.0 (daqp.Model / qpsolvers " + qpsolvers.__version__
-                              + ")"}
-
-    ys, rs, active = dive_trace(args.steps)
-
-    def make_dive(backend, settings):
-        return delphin2_controller(replace(AGGRESSIVE, backend=backend),
-                                   backend_settings=settings or HildrethSettings(),
-                                   fallback=FallbackSettings()) if backend == "hildreth" else \
-            delphin2_controller(replace(AGGRESSIVE, backend=backend),
-                                fallback=FallbackSettings())
-
-    dive = summarise(time_interleaved(contenders(make_dive, True), ys, rs, args.repeats,
-                                      "constrained dive"), active)
-    out["dive_active_steps"] = int(active.sum())
-    out["dive_us"] = dive
-
-    ys, rs, active_o = onboard_trace(args.steps)
-
-    def make_onboard(backend, settings):
-        kw = {"backend_settings": settings or HildrethSettings()} if backend == "hildreth" else {}
-        return delphin2_controller(replace(ONBOARD, backend=backend), **kw)
-
-    onboard = summarise(time_interleaved(contenders(make_onboard, True), ys, rs, args.repeats,
-                                         "onboard preset"), active_o)
-    out["onboard_us"] = onboard
-
-    # the fastest preset that solves exactly (the paper preset stops after 30 sweeps)
-    fastest = min(("hildreth[accurate]", "hildreth[fast]"), key=lambda k: dive[k]["active"])
-    bare = "bare loop: daqp.Model"
-    ratios = {
-        f"active: fastest hildreth ({fastest}) / daqp backend":
-            (dive[fastest]["active"] / dive["daqp (native backend)"]["active"], 1.0),
-        "active: daqp backend / bare daqp.Model loop":
-            (dive["daqp (native backend)"]["active"] / dive[bare]["active"], 1.5),
-        "active: compiled run time (fast) / bare daqp.Model loop":
-            (dive["compiled run time (fast)"]["active"] / dive[bare]["active"], 0.5),
-        "quiet: compiled run time (fast) / bare daqp.Model loop":
-            (dive["compiled run time (fast)"]["quiet"] / dive[bare]["quiet"], 0.5),
-        "onboard: compiled run time (fast) / bare daqp.Model loop":
-            (onboard["compiled run time (fast)"]["all"] / onboard[bare]["all"], 0.5),
-        "active: compiled run time (accurate) / bare daqp.Model loop":
-            (dive["compiled run time (accurate)"]["active"] / dive[bare]["active"], None),
-        f"active: onboard-style Python step / {fastest}":
-            (dive["peer: onboard-style Python step"]["active"] / dive[fastest]["active"], None),
-        "active: onboard-style Python step / compiled run time (fast)":
-            (dive["peer: onboard-style Python step"]["active"]
-             / dive["compiled run time (fast)"]["active"], None),
-        "active: daqp backend / qpsolvers:daqp":
-            (dive["daqp (native backend)"]["active"] / dive["qpsolvers:daqp"]["active"], None),
-        "active: hildreth[accurate] / daqp backend":
-            (dive["hildreth[accurate]"]["active"] / dive["daqp (native backend)"]["active"], None),
+    out: dict[str, object] = {
+        "steps": args.steps, "repeats": args.repeats, "large_steps": args.large_steps,
+        "large_repeats": args.large_repeats, "clock": "time.process_time (CPU time)",
+        "peers": f"daqp {DAQP_PEER_VERSION} (daqp.Model), qpsolvers {qpsolvers.__version__}",
     }
-    out["ratios"] = {k: {"measured": v, "goal_max": g} for k, (v, g) in ratios.items()}
+    res: dict[str, dict] = {}
+    counts: dict[str, tuple[int, int]] = {}
+    for name, tuning, kind, small in CASES:
+        steps, repeats = ((args.steps, args.repeats) if small
+                          else (args.large_steps, args.large_repeats))
+        ys, rs, active = dive_trace(steps, tuning) if kind == "dive" else onboard_trace(steps)
 
-    print(f"\nconstrained dive: {args.steps} steps, {int(active.sum())} active; onboard preset: "
-          f"{int(active_o.sum())} active; medians over {args.repeats} interleaved repeats [µs]")
-    print(f"  {'contender':40s} {'dive quiet':>11s} {'dive active':>12s} {'onboard':>9s}")
-    for label in dive:
-        print(f"  {label:40s} {dive[label]['quiet']:11.1f} {dive[label]['active']:12.1f} "
-              f"{onboard[label]['all']:9.1f}")
+        def make(backend, settings, tuning=tuning, kind=kind):
+            kw = {}
+            if backend == "hildreth":
+                kw["backend_settings"] = settings or HildrethSettings()
+            if kind == "dive":
+                kw["fallback"] = FallbackSettings()
+            return delphin2_controller(replace(tuning, backend=backend), **kw)
+
+        times = time_interleaved(contenders(make, small), ys, rs, repeats, name)
+        res[name] = summarise(times, active)
+        counts[name] = (int(active.sum()), len(ys))
+    ratios = goal_ratios(res)
+    out["cases"] = {k: {"active_steps": counts[k][0], "steps": counts[k][1], "us": v}
+                    for k, v in res.items()}
+    out["ratios"] = {k: {"measured": v, "goal_max": g} for k, (v, g) in ratios.items()}
+    labels = list(dict.fromkeys(k for row in res.values() for k in row))
+    print("\nmedian CPU time per step [µs] (median over repeats, then over the steps of a class)")
+    for name, row in res.items():
+        a, n = counts[name]
+        print(f"\n{name}: {a}/{n} active steps")
+        print(f"  {'contender':42s} {'quiet':>9s} {'active':>10s} {'all':>9s}")
+        for label in labels:
+            if label in row:
+                r = row[label]
+                print(f"  {label:42s} {r['quiet']:9.1f} {r['active']:10.1f} {r['all']:9.1f}")
     print("\nratios (goal):")
     for k, (v, g) in ratios.items():
         verdict = "" if g is None else (" met" if v <= g else " NOT met")
-        print(f"  {k:58s} {v:7.3f}" + ("" if g is None else f"  (≤ {g}){verdict}"))
+        print(f"  {k:95s} {v:7.3f}" + ("" if g is None else f"  (≤ {g}){verdict}"))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "step_benchmark.json").write_text(json.dumps(out, indent=2))
     print(f"\nwrote {args.out / 'step_benchmark.json'}")

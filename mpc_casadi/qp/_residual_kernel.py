@@ -19,8 +19,9 @@ import numpy as np
 #: an infinite ``h``/``lb``/``ub`` entry is left out of the scales, the gap and the
 #: complementarity, and a multiplier on it counts as a sign violation). Also returns the two
 #: scales :meth:`QPBackend._verified` caps the tests with: ‖h, b, lb, ub‖∞ over the finite entries
-#: and ‖q‖∞. Compiled with ``-ffp-contract=off``; sums run in index order, so the numbers agree
-#: with NumPy's (BLAS) to rounding.
+#: and ‖q‖∞. Structure used: a row product keeps four partial sums (no latency-bound chain),
+#: Gᵀz and Aᵀy skip zero multipliers (exact zeros: an active-set answer costs only its active
+#: rows). Compiled with ``-ffp-contract=off``; the numbers agree with NumPy's (BLAS) to rounding.
 SOURCE = r"""
 #include <math.h>
 typedef struct {
@@ -90,14 +91,21 @@ static double vmin(int n, const double *v)
     return m;
 }
 
+/* rows times x with four partial sums per row (not one latency-bound chain) */
 static void gemv(int m, int n, const double *M, const double *x, double *out)
 {
     int i, j;
     for (i = 0; i < m; ++i) {
         const double *Mi = M + (long)i * n;
-        double s = 0.0;
-        for (j = 0; j < n; ++j) s += Mi[j] * x[j];
-        out[i] = s;
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+        for (j = 0; j + 3 < n; j += 4) {
+            s0 += Mi[j] * x[j];
+            s1 += Mi[j + 1] * x[j + 1];
+            s2 += Mi[j + 2] * x[j + 2];
+            s3 += Mi[j + 3] * x[j + 3];
+        }
+        for (; j < n; ++j) s0 += Mi[j] * x[j];
+        out[i] = (s0 + s1) + (s2 + s3);
     }
 }
 
@@ -108,6 +116,7 @@ static void gemv_t(int m, int n, const double *M, const double *v, double *out)
     for (i = 0; i < m; ++i) {
         const double *Mi = M + (long)i * n;
         double vi = v[i];
+        if (vi == 0.0) continue; /* exact zeros (M is finite): inactive rows cost nothing */
         for (j = 0; j < n; ++j) out[j] += Mi[j] * vi;
     }
 }

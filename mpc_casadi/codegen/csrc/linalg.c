@@ -23,6 +23,9 @@ void MPCG(gemv_t)(int rows, int cols, const mpcg_real* A, const mpcg_real* x, mp
     for (i = 0; i < rows; ++i) {
         const mpcg_real* a = A + (long)i * cols;
         const mpcg_real xi = x[i];
+        if (xi == MPCG_C(0.0)) {
+            continue; /* adds exact zeros (A is finite): inactive multipliers cost nothing */
+        }
         for (j = 0; j < cols; ++j) {
             y[j] += a[j] * xi;
         }

@@ -44,6 +44,27 @@ static mpcg_real finite_amax(int m, const mpcg_real* h)
     return best;
 }
 
+/* rows times x with four partial sums per row (the check's products are not latency-bound
+ * chains; the result differs from a one-chain sum by rounding only) */
+static void gemv4(int m, int n, const mpcg_real* M, const mpcg_real* x, mpcg_real* out)
+{
+    int i, j;
+    for (i = 0; i < m; ++i) {
+        const mpcg_real* Mi = M + (long)i * n;
+        mpcg_real s0 = MPCG_C(0.0), s1 = MPCG_C(0.0), s2 = MPCG_C(0.0), s3 = MPCG_C(0.0);
+        for (j = 0; j + 3 < n; j += 4) {
+            s0 += Mi[j] * x[j];
+            s1 += Mi[j + 1] * x[j + 1];
+            s2 += Mi[j + 2] * x[j + 2];
+            s3 += Mi[j + 3] * x[j + 3];
+        }
+        for (; j < n; ++j) {
+            s0 += Mi[j] * x[j];
+        }
+        out[i] = (s0 + s1) + (s2 + s3);
+    }
+}
+
 void MPCG(qp_residuals)(MPCG(workspace)* ws, int n, int m, const mpcg_real* P,
                         const mpcg_real* G, const mpcg_real* q, const mpcg_real* x,
                         const mpcg_real* z, mpcg_real* tn, mpcg_real* tnm)
@@ -63,7 +84,7 @@ void MPCG(qp_residuals)(MPCG(workspace)* ws, int n, int m, const mpcg_real* P,
         ws->sign_violation = (mpcg_real)HUGE_VAL;
         return;
     }
-    MPCG(gemv)(n, n, P, x, tn); /* Px */
+    gemv4(n, n, P, x, tn); /* Px */
     for (i = 0; i < n; ++i) {
         xPx += x[i] * tn[i];
         qx += q[i] * x[i];
@@ -77,7 +98,7 @@ void MPCG(qp_residuals)(MPCG(workspace)* ws, int n, int m, const mpcg_real* P,
     if (m > 0) {
         int any = 0;
         mpcg_real smin = (mpcg_real)HUGE_VAL, zmin = (mpcg_real)HUGE_VAL, z_sign;
-        MPCG(gemv)(m, n, G, x, tnm); /* Gx; slack = h - Gx */
+        gemv4(m, n, G, x, tnm); /* Gx; slack = h - Gx */
         for (i = 0; i < m; ++i) {
             mpcg_real s = h[i] - tnm[i];
             if (s < smin) {
