@@ -50,15 +50,18 @@ def daqp_sources(tmp: Path) -> Path:
 
 
 def cases():
-    """(name, tuning, kind, large) of the benchmarked controllers (dives: constrained-dive
-    trace; ``large``: Hildreth's accurate and paper presets left out, too slow there)."""
+    """(name, tuning, kind, Hildreth presets) of the benchmarked controllers (dives: the
+    constrained-dive trace; the accurate preset takes ~10 ms a step at 256 rows, the paper
+    preset ~5 ms at 512: left out there)."""
+    every = ("accurate", "paper", "fast")
     return [
-        ("onboard (Nc=8, first move limited)", ONBOARD, "step", False),
-        ("PAPER_FIG2 (Nc=8, first move limited)", PAPER_FIG2, "step", False),
-        ("dive, all-move limits, Nc=8 (64 rows)", AGGRESSIVE, "dive", False),
-        ("dive, all-move limits, Nc=32 (256 rows)", replace(AGGRESSIVE, Nc=32), "dive", False),
+        ("onboard (Nc=8, first move limited)", ONBOARD, "step", every),
+        ("PAPER_FIG2 (Nc=8, first move limited)", PAPER_FIG2, "step", every),
+        ("dive, all-move limits, Nc=8 (64 rows)", AGGRESSIVE, "dive", every),
+        ("dive, all-move limits, Nc=32 (256 rows)", replace(AGGRESSIVE, Nc=32), "dive",
+         ("paper", "fast")),
         ("dive, all-move limits, Np=Nc=64 (512 rows)", replace(AGGRESSIVE, Np=64, Nc=64),
-         "dive", True),
+         "dive", ("fast",)),
     ]
 
 
@@ -115,14 +118,17 @@ def main() -> None:
         work = Path(d)
         csrc = daqp_sources(work)
         daqp_srcs = sorted(csrc.glob("*.c"))
-        for name, tuning, kind, large in tqdm(cases(), desc="cases"):
+        for name, tuning, kind, keep in tqdm(cases(), desc="cases"):
+            large = "512" in name
             ys, rs, active = record(tuning, kind, args.large_steps if large else args.steps)
             trace = write_trace_file(work / "trace.txt", ys, rs)
             exes = {}
             presets = (("C hildreth (accurate)", HildrethSettings()),
                        ("C hildreth (paper)", HildrethSettings.paper()),
                        ("C hildreth (fast)", HildrethSettings.fast()))
-            for label, settings in presets[2:] if large else presets:
+            for label, settings in presets:
+                if label.split("(")[1][:-1] not in keep:
+                    continue
                 res = generate(controller(tuning, settings), work / f"b_{len(exes)}")
                 exes[label] = build(res, work / f"exe_{len(exes)}")
             res = generate(controller(tuning, None, "daqp"), work / "b_variant", variant="daqp")
