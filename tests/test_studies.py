@@ -106,11 +106,14 @@ def test_interrupted_study_resumes_and_skips_written_cases(serial_run, tmp_path)
         run_study(SMALL, tmp_path, scheduler="serial", batch_size=1, progress=False,
                   on_rows=interrupt)
     assert len(list((tmp_path / "parts").glob("part-*.parquet"))) == 2
-    res = run_study(SMALL, tmp_path, scheduler="serial", progress=False)
+    # the first two cases written are the failing Np = 4 ones: keep them to test the skip
+    res = run_study(SMALL, tmp_path, scheduler="serial", progress=False, retry_failed=False)
     assert res.n_skipped == 2 and res.n_run == 4
     pd.testing.assert_frame_equal(_comparable(res.table), _comparable(serial_run.table))
-    again = run_study(SMALL, tmp_path, scheduler="serial", progress=False)
+    again = run_study(SMALL, tmp_path, scheduler="serial", progress=False, retry_failed=False)
     assert again.n_run == 0 and len(again.table) == 6
+    retried = run_study(SMALL, tmp_path, scheduler="serial", progress=False)
+    assert retried.n_run == 2 and retried.n_failed == 2 and len(retried.table) == 6
 
 
 def test_case_seed_comes_from_parameters_not_the_salted_hash():

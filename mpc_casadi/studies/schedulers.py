@@ -22,6 +22,10 @@ ADDRESS_ENV = "DASK_SCHEDULER_ADDRESS"
 
 Job = tuple[dict[str, Any], dict[str, Any]]
 
+RETRIES = 3
+"""How often a batch runs again after its worker died (Dask ``retries``; process pools: a new
+pool). A batch that still fails becomes error rows, which a resumed study runs again."""
+
 
 def resolve_scheduler(scheduler: str | None) -> str:
     """``scheduler``, or ``$DASK_SCHEDULER_ADDRESS``, or ``"local"``; validated."""
@@ -90,15 +94,30 @@ def batches_runner(
 
         pool_type = ThreadPoolExecutor if scheduler == "threads" else ProcessPoolExecutor
         ex = Execution(scheduler, n)
-        with pool_type(n) as pool:
+        pools = [pool_type(n)]
 
-            def run_local(batches: list[list[Job]]) -> Iterator[list[dict[str, Any]]]:
-                wave = 2 * n
-                for i in range(0, len(batches), wave):
-                    tasks = [dask.delayed(run_cases)(b) for b in batches[i : i + wave]]
-                    yield from dask.compute(*tasks, scheduler=scheduler, pool=pool)
+        def run_local(batches: list[list[Job]]) -> Iterator[list[dict[str, Any]]]:
+            wave = 2 * n
+            for i in range(0, len(batches), wave):
+                chunk = batches[i : i + wave]
+                for attempt in range(RETRIES + 1):
+                    tasks = [dask.delayed(run_cases)(b) for b in chunk]
+                    try:
+                        results = dask.compute(*tasks, scheduler=scheduler, pool=pools[-1])
+                        break
+                    except Exception as exc:  # a dead pool process breaks the whole pool
+                        pools[-1].shutdown(wait=False, cancel_futures=True)
+                        pools.append(pool_type(n))
+                        if attempt == RETRIES:
+                            results = tuple(_error_rows(b, exc) for b in chunk)
+                        else:
+                            ex.notes.append(f"a pool worker failed ({type(exc).__name__}): retried")
+                yield from results
 
+        try:
             yield run_local, ex
+        finally:
+            pools[-1].shutdown(wait=True)
         return
     from distributed import Client, LocalCluster, as_completed
 
@@ -121,7 +140,10 @@ def batches_runner(
         cpu0 = client.run(_process_cpu)
 
         def run_dist(batches: list[list[Job]]) -> Iterator[list[dict[str, Any]]]:
-            futures = {client.submit(run_cases, b, pure=False): b for b in batches}
+            # retries: a batch whose worker died (or raised) runs again on another worker
+            futures = {
+                client.submit(run_cases, b, pure=False, retries=RETRIES): b for b in batches
+            }
             for fut in as_completed(futures):
                 try:
                     rows = fut.result()
@@ -131,7 +153,11 @@ def batches_runner(
                 yield rows
 
         yield run_dist, ex
-        cpu1 = client.run(_process_cpu)
+        try:
+            cpu1 = client.run(_process_cpu)
+        except Exception as exc:  # a worker went away at the end: no CPU figure, no abort
+            ex.notes.append(f"worker CPU time not available: {type(exc).__name__}")
+            return
         ex.worker_cpu_s = float(sum(cpu1[w] - cpu0.get(w, 0.0) for w in cpu1 if w in cpu0))
         if set(cpu1) != set(cpu0):
             ex.notes.append("workers changed during the study: worker CPU time is partial")

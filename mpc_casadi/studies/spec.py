@@ -6,6 +6,7 @@ import hashlib
 import itertools
 import json
 import math
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.delphin2.presets import CONTROL_PERIOD
 from mpc_casadi.studies.plant import PLANT_FIELDS, PLANT_SCALES
 
 if sys.version_info >= (3, 11):
@@ -90,6 +92,13 @@ DEFAULTS: dict[str, Any] = {
 }
 
 DISTRIBUTIONS = ("uniform", "loguniform", "choice", "randint")
+SAMPLINGS = ("random", "lhs")
+"""How ``[random]`` parameters are drawn: independent pseudo-random draws or a Latin hypercube
+(``scipy.stats.qmc.LatinHypercube``: every parameter's range cut into ``samples`` strata, one
+draw in each)."""
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+"""A study name: a plain file name (letters, digits, ``_``, ``.``, ``-``), never a path."""
 PLANT_STEP_CHOICES = ("fused", "c", "integrator")
 
 
@@ -150,6 +159,8 @@ class Distribution:
             if not isinstance(spec.get(bound), (int, float)) or isinstance(spec.get(bound), bool):
                 raise StudySpecError(f"{where}.{bound} must be a number, got {spec.get(bound)!r}")
         low, high = float(spec["low"]), float(spec["high"])
+        if not (math.isfinite(low) and math.isfinite(high)):
+            raise StudySpecError(f"{where}: low and high must be finite, got {low!r}, {high!r}")
         if not low <= high:
             raise StudySpecError(f"{where}: low must be ≤ high, got {low!r} > {high!r}")
         if dist == "loguniform" and low <= 0:
@@ -159,6 +170,17 @@ class Distribution:
         if dist in ("uniform", "loguniform") and PARAMETERS[key] is not float:
             raise StudySpecError(f"{where}: {dist} needs a float parameter, not {key}")
         return cls(key, dist, low, high)
+
+    def from_unit(self, q: float) -> Any:
+        """The value at quantile ``q`` in [0, 1) (for Latin-hypercube samples)."""
+        if self.dist == "choice":
+            return self.values[min(int(q * len(self.values)), len(self.values) - 1)]
+        if self.dist == "randint":
+            n = int(self.high) - int(self.low) + 1
+            return int(self.low) + min(int(q * n), n - 1)
+        if self.dist == "loguniform":
+            return float(np.exp(np.log(self.low) + q * (np.log(self.high) - np.log(self.low))))
+        return float(self.low + q * (self.high - self.low))
 
     def draw(self, rng: np.random.Generator) -> Any:
         """One sample."""
@@ -179,7 +201,15 @@ class Scenario:
     """
 
     duration: float = 60.0
-    setpoints: tuple[tuple[float, float, float], ...] = ()
+    setpoints: tuple[tuple[float, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        d = self.duration
+        if not isinstance(d, (int, float)) or isinstance(d, bool) or not math.isfinite(d) or d <= 0:
+            raise StudySpecError(f"scenario.duration must be a finite number > 0, got {d!r}")
+        for i, sp in enumerate(self.setpoints):
+            if not all(math.isfinite(v) for v in sp):
+                raise StudySpecError(f"scenario.setpoints[{i}] must be finite, got {list(sp)!r}")
 
     @classmethod
     def parse(cls, spec: Mapping[str, Any]) -> Scenario:
@@ -188,8 +218,15 @@ class Scenario:
         if extra:
             raise StudySpecError(f"scenario: unknown key(s) {sorted(extra)}")
         duration = spec.get("duration", 60.0)
-        if not isinstance(duration, (int, float)) or isinstance(duration, bool) or duration <= 0:
-            raise StudySpecError(f"scenario.duration must be a number > 0, got {duration!r}")
+        if (
+            not isinstance(duration, (int, float))
+            or isinstance(duration, bool)
+            or not math.isfinite(duration)
+            or duration <= 0
+        ):
+            raise StudySpecError(
+                f"scenario.duration must be a finite number > 0, got {duration!r}"
+            )
         raw = spec.get("setpoints", [])
         if not isinstance(raw, list):
             raise StudySpecError(
@@ -276,8 +313,13 @@ class Study:
     poles: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise StudySpecError(f"study.name must be a non-empty string, got {self.name!r}")
+        if not isinstance(self.name, str) or not NAME_PATTERN.fullmatch(self.name) or (
+            ".." in self.name
+        ):
+            raise StudySpecError(
+                "study.name must be a plain file name (letters, digits, '_', '.', '-'; no path, "
+                f"at most 100 characters), got {self.name!r}"
+            )
         if self.preset not in PRESETS:
             raise StudySpecError(
                 f"study.preset must be one of {sorted(PRESETS)}, got {self.preset!r}"
@@ -294,6 +336,13 @@ class Study:
             raise StudySpecError(f"study.poles must be true or false, got {self.poles!r}")
         if isinstance(self.scenario, Mapping):
             object.__setattr__(self, "scenario", Scenario.parse(self.scenario))
+        if not isinstance(self.scenario, Scenario):
+            raise StudySpecError(f"study.scenario must be a Scenario, got {self.scenario!r}")
+        if self.scenario.duration < CONTROL_PERIOD:
+            raise StudySpecError(
+                f"scenario.duration must be at least one control period ({CONTROL_PERIOD} s), "
+                f"got {self.scenario.duration!r}"
+            )
         fixed = {k: _coerce(k, v, "fixed") for k, v in dict(self.fixed).items()}
         grid: dict[str, tuple[Any, ...]] = {}
         for k, values in dict(self.grid).items():
@@ -368,7 +417,9 @@ class Study:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise StudySpecError(f"{p.name}: invalid TOML: {exc}") from None
+            raise StudySpecError(f"{p.name}: invalid TOML: {' '.join(str(exc).split())}") from None
+        if not data:
+            raise StudySpecError(f"{p.name}: empty study file (it needs at least a [study] table)")
         return cls.from_dict(data)
 
     # -- cases -----------------------------------------------------------------------------

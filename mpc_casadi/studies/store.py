@@ -36,6 +36,9 @@ class ResultStore:
     Each part is written to a temporary name and renamed, so an interrupted study leaves only
     complete parts; :meth:`done_ids` lists the cases already written, which a resumed study
     skips. :meth:`finalize` merges the parts into ``results.parquet`` and ``summary.csv``.
+    A part that cannot be read with this study's schema (truncated, empty, not Parquet, other
+    columns) is moved to ``quarantine/`` and listed in :attr:`quarantined`; its cases count as
+    not done and run again.
     """
 
     def __init__(self, out_dir: str | Path, schema: pa.Schema) -> None:
@@ -43,13 +46,50 @@ class ResultStore:
         self.parts = self.out / "parts"
         self.parts.mkdir(parents=True, exist_ok=True)
         self.schema = schema
-        self._next = len(list(self.parts.glob("part-*.parquet")))
+        self.quarantined: list[Path] = []
+        self._tables: dict[Path, pa.Table] = {}
+        self._next = 1 + max((_index(p) for p in self._part_files()), default=-1)
 
-    def done_ids(self) -> set[str]:
-        """Case ids present in the parts written so far."""
+    def _part_files(self) -> list[Path]:
+        return sorted(self.parts.glob("part-*.parquet"), key=_index)
+
+    def _quarantine(self, part: Path, exc: BaseException) -> None:
+        folder = self.out / "quarantine"
+        folder.mkdir(exist_ok=True)
+        target = folder / part.name
+        n = 1
+        while target.exists():
+            target = folder / f"{part.stem}.{n}{part.suffix}"
+            n += 1
+        os.replace(part, target)
+        reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+        target.with_name(target.name + ".reason.txt").write_text(
+            f"{type(exc).__name__}: {reason}\n"
+        )
+        self.quarantined.append(target)
+
+    def _tables_read(self) -> list[pa.Table]:
+        """Every readable part as a table of this schema; unreadable parts are quarantined."""
+        out = []
+        for part in self._part_files():
+            table = self._tables.get(part)
+            if table is None:
+                try:
+                    table = pq.read_table(part).select(self.schema.names).cast(self.schema)
+                except (pa.ArrowException, OSError, KeyError, ValueError) as exc:
+                    self._quarantine(part, exc)
+                    continue
+                self._tables[part] = table
+            out.append(table)
+        return out
+
+    def done_ids(self, include_failed: bool = False) -> set[str]:
+        """Case ids whose rows are written (without an error, unless ``include_failed``)."""
         ids: set[str] = set()
-        for part in sorted(self.parts.glob("part-*.parquet")):
-            ids.update(pq.read_table(part, columns=["case_id"]).column(0).to_pylist())
+        for table in self._tables_read():
+            cid = table.column("case_id").to_pylist()
+            err = table.column("error").to_pylist()
+            ids.update(c for c, e in zip(cid, err, strict=True) if include_failed or not e)
         return ids
 
     def write(self, rows: list[dict[str, Any]]) -> Path | None:
@@ -72,12 +112,10 @@ class ResultStore:
 
     def read(self) -> pa.Table:
         """All rows written so far (one row per case: a re-run case keeps its last row)."""
-        parts = sorted(self.parts.glob("part-*.parquet"))
-        if not parts:
+        tables = self._tables_read()
+        if not tables:
             return self.schema.empty_table()
-        table = pa.concat_tables(
-            [pq.read_table(p).cast(self.schema) for p in parts], promote_options="none"
-        )
+        table = pa.concat_tables(tables, promote_options="none")
         df = table.to_pandas()
         df = df.drop_duplicates("case_id", keep="last")
         return pa.Table.from_pandas(df, schema=self.schema, preserve_index=False)
@@ -97,6 +135,14 @@ class ResultStore:
         pq.write_table(table, files["parquet"])
         df.drop(columns=["traceback"]).to_csv(files["csv"], index=False)
         return files
+
+
+def _index(part: Path) -> int:
+    """The number of ``part-NNNNNN.parquet`` (parts sort by it: later parts win)."""
+    try:
+        return int(part.stem.split("-", 1)[1])
+    except (IndexError, ValueError):
+        return -1
 
 
 def _clean(value: Any, kind: pa.DataType) -> Any:

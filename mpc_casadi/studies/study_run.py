@@ -48,13 +48,21 @@ class StudyResult:
             cpu = self.case_cpu_s
         return cpu / self.wall_s if self.wall_s > 0 else float("nan")
 
+    @property
+    def quarantined(self) -> list[str]:
+        """Notes naming the part files that could not be read and were moved aside."""
+        return [n for n in self.notes if "quarantined" in n]
+
     def summary(self) -> str:
-        """One line: cases, failures, wall time, cores used, scheduler."""
-        return (
+        """One line: cases, failures (rows with an error in the table), wall time, cores."""
+        text = (
             f"{self.n_cases} cases ({self.n_run} run, {self.n_skipped} already done, "
             f"{self.n_failed} failed) in {self.wall_s:.1f} s on {self.execution.scheduler} "
             f"({self.execution.workers} workers, cores used {self.cores_used:.2f})"
         )
+        if self.quarantined:
+            text += f"; {len(self.quarantined)} unreadable part file(s) quarantined"
+        return text
 
 
 def _batch_size(n_jobs: int, workers: int) -> int:
@@ -70,6 +78,7 @@ def run_study(
     workers: int | None = None,
     progress: bool = True,
     resume: bool = True,
+    retry_failed: bool = True,
     batch_size: int | None = None,
     on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> StudyResult:
@@ -92,6 +101,9 @@ def run_study(
         Show a tqdm progress bar.
     resume
         Skip cases whose rows are already in ``out``.
+    retry_failed
+        On resume, run again the cases whose rows carry an error (default); ``False`` keeps
+        them (they still count as failed in the summary).
     batch_size
         Cases per task (default: about eight tasks per worker, at most 25 cases each).
     on_rows
@@ -123,10 +135,13 @@ def run_study(
     param_keys = set().union(*(p.keys() for p in cases)) if cases else set()
     n_seg = max(1, len(study.scenario.setpoints))
     store = ResultStore(out_dir, result_schema(param_keys, result_columns(n_seg)))
-    done = store.done_ids() if resume else set()
     if not resume:
         for part in store.parts.glob("part-*.parquet"):
             part.unlink()
+    done = store.done_ids(include_failed=not retry_failed) if resume else set()
+    notes += [
+        f"unreadable part file quarantined, its cases run again: {q}" for q in store.quarantined
+    ]
     seen: set[str] = set()
     todo = []
     for cid, job in zip(ids, jobs, strict=True):
@@ -136,7 +151,6 @@ def run_study(
     n_workers = 1 if sched == "serial" else (workers or os.cpu_count() or 1)
     size = batch_size or _batch_size(len(todo), n_workers)
     batches = [todo[i : i + size] for i in range(0, len(todo), size)]
-    n_failed = 0
     case_cpu = 0.0
     t0 = time.perf_counter()
     with batches_runner(sched, workers) as (run, execution):
@@ -145,7 +159,6 @@ def run_study(
         )
         for rows in run(batches):
             store.write(rows)
-            n_failed += sum(1 for r in rows if r.get("error"))
             case_cpu += sum(float(r.get("cpu_s") or 0.0) for r in rows)
             bar.update(len(rows))
             if on_rows is not None:
@@ -153,9 +166,15 @@ def run_study(
         bar.close()
         wall = time.perf_counter() - t0
     files = store.finalize(order=ids)
+    notes += [
+        f"unreadable part file quarantined: {q}"
+        for q in store.quarantined
+        if not any(str(q) in n for n in notes)
+    ]
     import pandas as pd
 
     table = pd.read_parquet(files["parquet"])
+    n_failed = int((table["error"].fillna("") != "").sum())
     return StudyResult(
         table=table,
         case_cpu_s=case_cpu,
