@@ -19,8 +19,9 @@ from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOAR
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.linear.settings import MPCSettings
 from mpc_casadi.sim.metrics import step_metrics
+from mpc_casadi.studies.factory import controller_for_step, resolve_factory
 from mpc_casadi.studies.plant import case_simulator, linearised_plant, plant_parameters
-from mpc_casadi.studies.spec import case_id, case_seed
+from mpc_casadi.studies.spec import DELPHIN2_CONTROLLER_KEYS, case_id, case_seed
 
 SEGMENT_METRICS: dict[str, str] = {
     "overshoot_pct": "float64",
@@ -51,6 +52,9 @@ CASE_METRICS: dict[str, str] = {
     "median_step_us": "float64",
     "p99_step_us": "float64",
     "max_step_us": "float64",
+    "controller_step": "string",
+    "controller_cpu_s": "float64",
+    "plant_cpu_s": "float64",
     "run_s": "float64",
     "cpu_s": "float64",
     "worker": "string",
@@ -58,7 +62,10 @@ CASE_METRICS: dict[str, str] = {
 """Limit activity, solver statistics, the unconstrained closed-loop spectral radius (NaN unless
 the study asks for poles) and timing of one case."""
 
-TIMING_COLUMNS = ("median_step_us", "p99_step_us", "max_step_us", "run_s", "cpu_s", "worker")
+TIMING_COLUMNS = (
+    "median_step_us", "p99_step_us", "max_step_us", "controller_cpu_s", "plant_cpu_s", "run_s",
+    "cpu_s", "worker",
+)
 """Columns that depend on where and when a case ran (everything else is reproducible)."""
 
 RATE_CHATTER = "rate_reversals"
@@ -74,10 +81,7 @@ def _controller_model(linearisation: str, thruster_lag: bool) -> LinearModel:
     ).discretize(CONTROL_PERIOD)
 
 
-TUNING_KEYS = (
-    "Np", "Nc", "r", "r_T0", "r_T1", "q_depth", "q_pitch", "constrained_moves", "backend",
-    "thruster_lag", "linearisation",
-)
+TUNING_KEYS = DELPHIN2_CONTROLLER_KEYS
 
 
 def _tuning_key(p: Mapping[str, Any]) -> tuple[Any, ...]:
@@ -147,7 +151,12 @@ def run_case(params: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[str
     t_start = time.perf_counter()
     cpu_start = time.thread_time()
     try:
-        row |= _simulate(params, settings, row["case_seed"])
+        if settings.get("factory") is None:
+            row |= _simulate(params, settings, row["case_seed"])
+        else:
+            factory = resolve_factory(settings["factory"])
+            p = params | {"case_seed": row["case_seed"]}
+            row |= factory.run(p, settings, row["case_seed"])
     except Exception as exc:  # a failing case is a row, never a crashed study
         row["error"] = f"{type(exc).__name__}: {exc}"
         row["traceback"] = traceback.format_exc(limit=3)
@@ -163,7 +172,10 @@ def run_cases(jobs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[dict[st
 
 
 def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    ctrl = case_controller(p)
+    py_ctrl = case_controller(p)
+    ctrl, step_kind = controller_for_step(
+        py_ctrl, s.get("controller_step", "python"), _tuning_key(p), s.get("compile_keys", ())
+    )
     plant_p = plant_parameters(p)
     sim = case_simulator(
         plant_p,
@@ -178,7 +190,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     times = np.array([v[0] for v in seq])
     refs = np.array([[v[1], np.deg2rad(v[2])] for v in seq])
     steps = round(float(s["duration"]) / CONTROL_PERIOD)
-    nu = ctrl.nu
+    nu = py_ctrl.nu
     y_true = np.empty((steps, 2))
     y_meas = np.empty((steps, 2))
     u_log = np.empty((steps, nu))
@@ -189,10 +201,14 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     t_grid = np.arange(steps) * CONTROL_PERIOD
     idx = _setpoint_index(times, t_grid)
     y = sim.measure()
+    ctrl_cpu = plant_cpu = 0.0
+    clock = time.thread_time
     for k in range(steps):
         r = refs[idx[k]]
         u_prev = ctrl.u
+        c0 = clock()
         u = ctrl.make_step(y, r)
+        c1 = clock()
         rec = ctrl.log[-1]
         y_true[k] = sim.output()
         y_meas[k] = y
@@ -202,7 +218,10 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         step_t[k] = rec.step_time
         n_qp += rec.source == "qp"
         n_bad += rec.status.value != "solved"
+        c2 = clock()
         y = sim.make_step(u)
+        plant_cpu += clock() - c2
+        ctrl_cpu += c1 - c0
     out: dict[str, Any] = {}
     start_depth = 0.0
     for i in range(len(seq)):
@@ -214,7 +233,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
             start_depth, target, prefix,
         )
         start_depth = target
-    c = ctrl.constraints
+    c = py_ctrl.constraints
     tol = 1e-9
     at_amp = (u_log <= c.u_min + tol) | (u_log >= c.u_max - tol)
     at_hi, at_lo = du_log >= c.du_max - tol, du_log <= c.du_min + tol
@@ -238,11 +257,14 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         "median_step_us": 1e6 * float(np.median(step_t)),
         "p99_step_us": 1e6 * float(np.percentile(step_t, 99)),
         "max_step_us": 1e6 * float(np.max(step_t)),
+        "controller_step": step_kind,
+        "controller_cpu_s": ctrl_cpu,
+        "plant_cpu_s": plant_cpu,
     }
     if s.get("poles"):
         from mpc_casadi.studies.poles import spectral_radius
 
-        out["spectral_radius"] = spectral_radius(ctrl, linearised_plant(plant_p))
+        out["spectral_radius"] = spectral_radius(py_ctrl, linearised_plant(plant_p))
     return out
 
 

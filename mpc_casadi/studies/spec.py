@@ -17,6 +17,12 @@ import numpy as np
 
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.delphin2.presets import CONTROL_PERIOD
+from mpc_casadi.studies.factory import (
+    COMPILE_MIN_CASES,
+    CONTROLLER_STEPS,
+    FactorySpecError,
+    resolve_factory,
+)
 from mpc_casadi.studies.plant import PLANT_FIELDS, PLANT_SCALES
 
 if sys.version_info >= (3, 11):
@@ -67,6 +73,9 @@ PARAMETERS: dict[str, type] = (
     TUNING_PARAMETERS | PLANT_PARAMETERS | SENSOR_PARAMETERS | SCENARIO_PARAMETERS
 )
 
+DELPHIN2_CONTROLLER_KEYS = tuple(TUNING_PARAMETERS)
+"""The parameters that change the Delphin2 controller (cases sharing them share it)."""
+
 PRESETS: dict[str, dict[str, Any]] = {
     "onboard": {"Np": 100, "Nc": 8, "r": 12.0, "thruster_lag": False},
     "paper": {"Np": 50, "Nc": 8, "r": 1.25, "thruster_lag": True},
@@ -102,11 +111,30 @@ NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 PLANT_STEP_CHOICES = ("fused", "c", "integrator")
 
 
-def _coerce(key: str, value: Any, where: str) -> Any:
+def _kind(key: str, where: str, factory: Any = None) -> type | None:
+    """Declared type of parameter ``key`` (``None``: any scalar); StudySpecError if unknown."""
+    if factory is None:
+        kind = PARAMETERS.get(key)
+        if kind is None:
+            raise StudySpecError(
+                f"{where}: unknown parameter {key!r} (known: {sorted(PARAMETERS)})"
+            )
+        return kind
+    try:
+        return factory.kind(key) if hasattr(factory, "kind") else None
+    except FactorySpecError as exc:
+        raise StudySpecError(f"{where}: {exc}") from None
+
+
+def _coerce(key: str, value: Any, where: str, factory: Any = None) -> Any:
     """``value`` as the type of parameter ``key``; StudySpecError naming ``where`` otherwise."""
-    kind = PARAMETERS.get(key)
-    if kind is None:
-        raise StudySpecError(f"{where}: unknown parameter {key!r} (known: {sorted(PARAMETERS)})")
+    kind = _kind(key, where, factory)
+    if kind is None:  # a factory without declared types: any finite scalar
+        if not isinstance(value, (bool, int, float, str)):
+            raise StudySpecError(f"{where}: {key} must be a number, bool or string, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise StudySpecError(f"{where}: {key} must be finite, got {value!r}")
+        return value
     ok = (
         (kind is bool and isinstance(value, bool))
         or (kind is int and isinstance(value, int) and not isinstance(value, bool))
@@ -137,11 +165,10 @@ class Distribution:
     values: tuple[Any, ...] = ()
 
     @classmethod
-    def parse(cls, key: str, spec: Any) -> Distribution:
+    def parse(cls, key: str, spec: Any, factory: Any = None) -> Distribution:
         """Build from a TOML table such as ``{dist = "loguniform", low = 1, high = 40}``."""
         where = f"random.{key}"
-        if key not in PARAMETERS:
-            raise StudySpecError(f"{where}: unknown parameter {key!r}")
+        kind = _kind(key, where, factory)
         if not isinstance(spec, Mapping):
             raise StudySpecError(f"{where} must be a table with 'dist', got {spec!r}")
         extra = set(spec) - {"dist", "low", "high", "values"}
@@ -154,7 +181,7 @@ class Distribution:
             values = spec.get("values")
             if not isinstance(values, list) or not values:
                 raise StudySpecError(f"{where}.values must be a non-empty list, got {values!r}")
-            return cls(key, dist, values=tuple(_coerce(key, v, where) for v in values))
+            return cls(key, dist, values=tuple(_coerce(key, v, where, factory) for v in values))
         for bound in ("low", "high"):
             if not isinstance(spec.get(bound), (int, float)) or isinstance(spec.get(bound), bool):
                 raise StudySpecError(f"{where}.{bound} must be a number, got {spec.get(bound)!r}")
@@ -165,9 +192,9 @@ class Distribution:
             raise StudySpecError(f"{where}: low must be ≤ high, got {low!r} > {high!r}")
         if dist == "loguniform" and low <= 0:
             raise StudySpecError(f"{where}.low must be > 0 for loguniform, got {low!r}")
-        if dist == "randint" and PARAMETERS[key] is not int:
+        if dist == "randint" and kind not in (int, None):
             raise StudySpecError(f"{where}: randint needs an integer parameter, not {key}")
-        if dist in ("uniform", "loguniform") and PARAMETERS[key] is not float:
+        if dist in ("uniform", "loguniform") and kind not in (float, None):
             raise StudySpecError(f"{where}: {dist} needs a float parameter, not {key}")
         return cls(key, dist, low, high)
 
@@ -236,13 +263,15 @@ class Scenario:
         for i, sp in enumerate(raw):
             if (
                 not isinstance(sp, list)
-                or len(sp) != 3
+                or len(sp) < 2
+                or (pts and len(sp) != len(pts[0]))
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in sp)
             ):
                 raise StudySpecError(
-                    f"scenario.setpoints[{i}] must be [t_s, depth_m, pitch_deg], got {sp!r}"
+                    f"scenario.setpoints[{i}] must be [t_s, r_1, ...] numbers (Delphin2: "
+                    f"[t_s, depth_m, pitch_deg]), all rows of one length, got {sp!r}"
                 )
-            pts.append((float(sp[0]), float(sp[1]), float(sp[2])))
+            pts.append(tuple(float(v) for v in sp))
         times = [p[0] for p in pts]
         if pts and (times[0] != 0.0 or times != sorted(set(times)) or times[-1] >= duration):
             raise StudySpecError(
@@ -251,14 +280,30 @@ class Scenario:
             )
         return cls(float(duration), tuple(pts))
 
-    def sequence(self, target_depth: float) -> tuple[tuple[float, float, float], ...]:
+    def sequence(self, target_depth: float) -> tuple[tuple[float, ...], ...]:
         """The set-point sequence of a case."""
         return self.setpoints or ((0.0, target_depth, 0.0),)
 
 
+ID_EXCLUDED_SETTINGS = ("controller_step", "compile_keys", "factory")
+"""Settings that do not change a case's identity: how the controller steps (the compiled step
+gives the same numbers to rounding) and the factory object (its name is part of the id)."""
+
+
+def id_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a study's run settings that identifies a case."""
+    return {k: v for k, v in settings.items() if k not in ID_EXCLUDED_SETTINGS}
+
+
 def case_id(params: Mapping[str, Any]) -> str:
-    """Stable identifier of a case: SHA-256 of its parameters as canonical JSON (16 hex)."""
-    text = json.dumps(dict(params), sort_keys=True, separators=(",", ":"))
+    """Stable identifier of a case: SHA-256 of its parameters as canonical JSON (16 hex).
+
+    A ``"_settings"`` entry is reduced to :func:`id_settings`.
+    """
+    params = dict(params)
+    if isinstance(params.get("_settings"), Mapping):
+        params["_settings"] = id_settings(params["_settings"])
+    text = json.dumps(params, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -270,38 +315,49 @@ def case_seed(params: Mapping[str, Any]) -> int:
 
 @dataclass(frozen=True)
 class Study:
-    """A parameter study of the Delphin2 tank test.
+    """A parameter study: cases built by a factory, swept over grids and samples.
 
     Parameters
     ----------
     name
-        Study name (used in file names).
+        Study name (used in file names; a plain file name, never a path).
+    factory
+        What builds each case's controller and plant: ``None`` or ``"delphin2"`` for the
+        Delphin2 tank test (with ``preset``), a ``"module:function"`` reference, or a
+        :class:`~mpc_casadi.studies.factory.CaseFactory` / function object (see
+        :mod:`mpc_casadi.studies.factory`).
     preset
-        Base tuning: ``"onboard"`` or ``"paper"`` (see :data:`PRESETS`).
+        Delphin2 only: base tuning ``"onboard"`` (default) or ``"paper"`` (see :data:`PRESETS`).
     fixed
-        Parameters held at one value (override the preset and :data:`DEFAULTS`).
+        Parameters held at one value (override the factory's defaults / the preset).
     points
         Explicit parameter sets (TOML ``[[points]]``), each combined with every grid point
         (e.g. candidate tunings that passed a screen).
     grid
         Parameters and their lists of values; every combination is a case.
     random
-        Randomly drawn parameters (:class:`Distribution` or TOML-style tables).
+        Sampled parameters (:class:`Distribution` or TOML-style tables).
     samples
-        Random draws per grid point (0: no random part).
+        Samples per grid point (0: no sampled part).
     seed
-        Seed of the random draws (the noise seed of each case comes from its parameters).
+        Seed of the samples (the noise seed of each case comes from its parameters).
+    sampling
+        ``"random"`` (independent draws) or ``"lhs"`` (a Latin hypercube of ``samples``
+        points per grid point, :class:`scipy.stats.qmc.LatinHypercube`).
     scenario
-        Duration and set-point sequence.
+        Duration and set-point sequence (factories: rows ``[t, r_1, ..., r_ny]``).
     plant_step
-        How the plant is stepped on the workers (:data:`PLANT_STEP_CHOICES`).
+        Delphin2 only: how the plant is stepped on the workers (:data:`PLANT_STEP_CHOICES`).
     poles
-        Also record the unconstrained closed-loop spectral radius of each case.
+        Delphin2 only: also record the unconstrained closed-loop spectral radius of each case.
+    controller_step
+        :data:`~mpc_casadi.studies.factory.CONTROLLER_STEPS`: ``"auto"`` (default) uses the
+        compiled C step for controllers that support it and that enough cases share.
 
     """
 
     name: str = "study"
-    preset: str = "onboard"
+    preset: str | None = None
     fixed: Mapping[str, Any] = field(default_factory=dict)
     points: Sequence[Mapping[str, Any]] = ()
     grid: Mapping[str, Sequence[Any]] = field(default_factory=dict)
@@ -311,6 +367,9 @@ class Study:
     scenario: Scenario = field(default_factory=Scenario)
     plant_step: str = "fused"
     poles: bool = False
+    factory: Any = None
+    sampling: str = "random"
+    controller_step: str = "auto"
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not NAME_PATTERN.fullmatch(self.name) or (
@@ -320,13 +379,39 @@ class Study:
                 "study.name must be a plain file name (letters, digits, '_', '.', '-'; no path, "
                 f"at most 100 characters), got {self.name!r}"
             )
-        if self.preset not in PRESETS:
-            raise StudySpecError(
-                f"study.preset must be one of {sorted(PRESETS)}, got {self.preset!r}"
-            )
+        fac = None if self.factory in (None, "delphin2") else self.factory
+        if fac is None:
+            if self.preset is None:
+                object.__setattr__(self, "preset", "onboard")
+            if self.preset not in PRESETS:
+                raise StudySpecError(
+                    f"study.preset must be one of {sorted(PRESETS)}, got {self.preset!r}"
+                )
+            resolved, dt = None, CONTROL_PERIOD
+        else:
+            if self.preset is not None:
+                raise StudySpecError(
+                    f"study.preset is for the Delphin2 factory only, got {self.preset!r} with "
+                    f"factory {fac!r}"
+                )
+            try:
+                resolved = resolve_factory(fac)
+            except FactorySpecError as exc:
+                raise StudySpecError(str(exc)) from None
+            dt = float(resolved.dt)
+        object.__setattr__(self, "_factory", resolved)
         if self.plant_step not in PLANT_STEP_CHOICES:
             raise StudySpecError(
                 f"study.plant_step must be one of {PLANT_STEP_CHOICES}, got {self.plant_step!r}"
+            )
+        if self.sampling not in SAMPLINGS:
+            raise StudySpecError(
+                f"study.sampling must be one of {SAMPLINGS}, got {self.sampling!r}"
+            )
+        if self.controller_step not in CONTROLLER_STEPS:
+            raise StudySpecError(
+                f"study.controller_step must be one of {CONTROLLER_STEPS}, "
+                f"got {self.controller_step!r}"
             )
         for key, where in (("samples", "study.samples"), ("seed", "study.seed")):
             v = getattr(self, key)
@@ -338,30 +423,39 @@ class Study:
             object.__setattr__(self, "scenario", Scenario.parse(self.scenario))
         if not isinstance(self.scenario, Scenario):
             raise StudySpecError(f"study.scenario must be a Scenario, got {self.scenario!r}")
-        if self.scenario.duration < CONTROL_PERIOD:
+        if self.scenario.duration < dt:
             raise StudySpecError(
-                f"scenario.duration must be at least one control period ({CONTROL_PERIOD} s), "
+                f"scenario.duration must be at least one control period ({dt:g} s), "
                 f"got {self.scenario.duration!r}"
             )
-        fixed = {k: _coerce(k, v, "fixed") for k, v in dict(self.fixed).items()}
+        for i, sp in enumerate(self.scenario.setpoints):
+            if fac is None and len(sp) != 3:
+                raise StudySpecError(
+                    f"scenario.setpoints[{i}] must be [t_s, depth_m, pitch_deg], got {list(sp)}"
+                )
+        if fac is not None and not self.scenario.setpoints:
+            raise StudySpecError(
+                "scenario.setpoints: a factory study needs set-points [[t_s, r_1, ...], ...]"
+            )
+        fixed = {k: _coerce(k, v, "fixed", resolved) for k, v in dict(self.fixed).items()}
         grid: dict[str, tuple[Any, ...]] = {}
         for k, values in dict(self.grid).items():
             if not isinstance(values, (list, tuple)) or not values:
                 raise StudySpecError(f"grid.{k} must be a non-empty list, got {values!r}")
-            grid[k] = tuple(_coerce(k, v, f"grid.{k}") for v in values)
+            grid[k] = tuple(_coerce(k, v, f"grid.{k}", resolved) for v in values)
         if not isinstance(self.points, (list, tuple)):
             raise StudySpecError(f"points must be a list of tables, got {self.points!r}")
         pts = []
         for i, pt in enumerate(self.points):
             if not isinstance(pt, Mapping) or not pt:
                 raise StudySpecError(f"points[{i}] must be a non-empty table, got {pt!r}")
-            pts.append({k: _coerce(k, v, f"points[{i}]") for k, v in pt.items()})
+            pts.append({k: _coerce(k, v, f"points[{i}]", resolved) for k, v in pt.items()})
             clash = sorted((set(pt) & set(fixed)) | (set(pt) & set(grid)))
             if clash:
                 raise StudySpecError(f"points[{i}] and fixed/grid both set {clash[0]!r}")
         object.__setattr__(self, "points", tuple(pts))
         rand = {
-            k: v if isinstance(v, Distribution) else Distribution.parse(k, v)
+            k: v if isinstance(v, Distribution) else Distribution.parse(k, v, resolved)
             for k, v in dict(self.random).items()
         }
         for a, b, na, nb in ((fixed, grid, "fixed", "grid"), (fixed, rand, "fixed", "random"),
@@ -383,7 +477,10 @@ class Study:
         if extra:
             raise StudySpecError(f"unknown table(s) {sorted(extra)}")
         head = dict(data.get("study", {}))
-        allowed = {"name", "preset", "samples", "seed", "plant_step", "poles"}
+        allowed = {
+            "name", "preset", "samples", "seed", "plant_step", "poles", "factory", "sampling",
+            "controller_step",
+        }
         bad = set(head) - allowed
         if bad:
             raise StudySpecError(f"study: unknown key(s) {sorted(bad)} (known: {sorted(allowed)})")
@@ -423,9 +520,35 @@ class Study:
         return cls.from_dict(data)
 
     # -- cases -----------------------------------------------------------------------------
+    @property
+    def case_factory(self) -> Any:
+        """The resolved factory (``None`` for the Delphin2 tank test)."""
+        return self._factory  # type: ignore[attr-defined]
+
+    @property
+    def dt(self) -> float:
+        """Control period of the cases (s)."""
+        return CONTROL_PERIOD if self.case_factory is None else float(self.case_factory.dt)
+
     def base(self) -> dict[str, Any]:
-        """Default parameters, then the preset, then ``fixed``."""
-        return DEFAULTS | PRESETS[self.preset] | {"seed": self.seed} | dict(self.fixed)
+        """Default parameters (Delphin2: defaults, then the preset), then ``fixed``."""
+        if self.case_factory is None:
+            return DEFAULTS | PRESETS[self.preset] | {"seed": self.seed} | dict(self.fixed)
+        return dict(getattr(self.case_factory, "defaults", {})) | dict(self.fixed)
+
+    def _draws(self, rng: np.random.Generator) -> list[dict[str, Any]]:
+        if not self.random:
+            return [{}]
+        if self.sampling == "lhs":
+            from scipy.stats import qmc
+
+            unit = qmc.LatinHypercube(d=len(self.random), seed=rng).random(self.samples)
+            return [
+                {k: d.from_unit(float(q)) for (k, d), q in zip(self.random.items(), row,
+                                                               strict=True)}
+                for row in unit
+            ]
+        return [{k: d.draw(rng) for k, d in self.random.items()} for _ in range(self.samples)]
 
     def cases(self) -> list[dict[str, Any]]:
         """Every case as a parameter dictionary (points × grid × random draws), stable order."""
@@ -437,10 +560,7 @@ class Study:
         out = []
         for explicit in self.points or ({},):
             for point in grid_points:
-                draws = [{}] if not self.random else [
-                    {k: d.draw(rng) for k, d in self.random.items()} for _ in range(self.samples)
-                ]
-                for draw in draws:
+                for draw in self._draws(rng):
                     out.append(base | explicit | point | draw)
         return out
 
@@ -449,11 +569,35 @@ class Study:
         keys = {k for p in self.points for k in p}
         return sorted(keys) + list(self.grid) + list(self.random)
 
+    def controller_key(self, params: Mapping[str, Any]) -> tuple[Any, ...] | None:
+        """The parameters of a case that change its controller (``None``: not known)."""
+        fac = self.case_factory
+        if fac is None:
+            return tuple(params.get(k) for k in DELPHIN2_CONTROLLER_KEYS)
+        return fac.controller_key(params) if hasattr(fac, "controller_key") else None
+
+    def compile_keys(self, cases: Sequence[Mapping[str, Any]] | None = None) -> tuple[Any, ...]:
+        """Controller keys shared by at least ``COMPILE_MIN_CASES`` cases (auto compiles them)."""
+        counts: dict[Any, int] = {}
+        for p in self.cases() if cases is None else cases:
+            key = self.controller_key(p)
+            if key is not None:
+                counts[key] = counts.get(key, 0) + 1
+        return tuple(k for k, n in counts.items() if n >= COMPILE_MIN_CASES)
+
     def settings(self) -> dict[str, Any]:
         """Case-independent run settings passed to the workers with every case."""
-        return {
+        out: dict[str, Any] = {
             "duration": self.scenario.duration,
             "setpoints": [list(p) for p in self.scenario.setpoints],
             "plant_step": self.plant_step,
             "poles": self.poles,
+            "controller_step": self.controller_step,
         }
+        if self.case_factory is not None:
+            ref = self.factory
+            out["factory"] = ref
+            out["factory_name"] = ref if isinstance(ref, str) else getattr(
+                self.case_factory, "name", type(ref).__name__
+            )
+        return out

@@ -10,8 +10,6 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mpc_casadi.studies.spec import PARAMETERS
-
 _ARROW = {
     "float64": pa.float64(),
     "int64": pa.int64(),
@@ -21,10 +19,27 @@ _ARROW = {
 _PY = {float: pa.float64(), int: pa.int64(), bool: pa.bool_(), str: pa.string()}
 
 
-def result_schema(param_keys: Iterable[str], metric_columns: Mapping[str, str]) -> pa.Schema:
+def parameter_types(cases: Iterable[Mapping[str, Any]]) -> dict[str, type]:
+    """Python type of every parameter over the cases (int and float mixed: float; else str)."""
+    seen: dict[str, set[type]] = {}
+    for case in cases:
+        for k, v in case.items():
+            seen.setdefault(k, set()).add(type(v))
+    out: dict[str, type] = {}
+    for k, kinds in seen.items():
+        if len(kinds) == 1 and next(iter(kinds)) in _PY:
+            out[k] = next(iter(kinds))
+        elif kinds <= {int, float}:
+            out[k] = float
+        else:
+            out[k] = str
+    return out
+
+
+def result_schema(param_types: Mapping[str, type], metric_columns: Mapping[str, str]) -> pa.Schema:
     """Arrow schema of a study's rows: ids, parameters, error, metrics."""
     fields = [pa.field("case_id", pa.string()), pa.field("case_seed", pa.int64())]
-    fields += [pa.field(k, _PY[PARAMETERS[k]]) for k in sorted(param_keys)]
+    fields += [pa.field(k, _PY[param_types[k]]) for k in sorted(param_types)]
     fields += [pa.field("error", pa.string()), pa.field("traceback", pa.string())]
     fields += [pa.field(k, _ARROW[v]) for k, v in metric_columns.items()]
     return pa.schema(fields)
@@ -153,4 +168,6 @@ def _clean(value: Any, kind: pa.DataType) -> Any:
         value = value.item()
     if kind == pa.string() and not isinstance(value, str):
         return str(value)
+    if kind == pa.float64() and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
     return value

@@ -14,7 +14,7 @@ from mpc_casadi.core.validation import positive_int
 from mpc_casadi.studies.runner import result_columns
 from mpc_casadi.studies.schedulers import Execution, batches_runner, resolve_scheduler
 from mpc_casadi.studies.spec import Study, case_id
-from mpc_casadi.studies.store import ResultStore, result_schema
+from mpc_casadi.studies.store import ResultStore, parameter_types, result_schema
 
 
 @dataclass
@@ -125,6 +125,8 @@ def run_study(
     out_dir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="mpc_study_"))
     settings = study.settings()
     cases = study.cases()
+    if study.controller_step == "auto":
+        settings["compile_keys"] = study.compile_keys(cases)
     jobs = [(p, settings) for p in cases]
     ids = [case_id(p | {"_settings": settings}) for p in cases]
     if len(set(ids)) != len(ids):
@@ -132,9 +134,10 @@ def run_study(
         notes = [f"{raise_dup} duplicate case(s) in the study: each runs once"]
     else:
         notes = []
-    param_keys = set().union(*(p.keys() for p in cases)) if cases else set()
     n_seg = max(1, len(study.scenario.setpoints))
-    store = ResultStore(out_dir, result_schema(param_keys, result_columns(n_seg)))
+    factory = study.case_factory
+    metrics = result_columns(n_seg) if factory is None else factory.metric_columns(n_seg)
+    store = ResultStore(out_dir, result_schema(parameter_types(cases), metrics))
     if not resume:
         for part in store.parts.glob("part-*.parquet"):
             part.unlink()

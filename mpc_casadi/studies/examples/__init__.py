@@ -1,0 +1,1 @@
+"""Example studies: TOML specs and the case factories they name."""
