@@ -265,8 +265,39 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"mpc-casadi sweep: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
     print(result.summary())
+    for note in result.notes:
+        print(f"note: {note}")
+    table = result.summary_table()
+    if not table.empty:
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    if "controller_step" in result.table.columns:
+        counts = result.table["controller_step"].fillna("-").value_counts()
+        print("controller step: " + ", ".join(f"{k} ({v} cases)" for k, v in counts.items()))
     for name, path in result.files.items():
         print(f"wrote {name:7s} {path}")
+    if not args.no_maps:
+        for path in result.write_maps():
+            print(f"wrote map     {path}")
+    return 0
+
+
+def _tune(args: argparse.Namespace) -> int:
+    from mpc_casadi.core.errors import MpcCasadiError
+    from mpc_casadi.studies.autotune import TuneSpec, run_tuning
+
+    try:
+        spec = TuneSpec.from_toml(args.spec)
+        out = args.out if args.out is not None else Path("results") / "tuning" / spec.name
+        result = run_tuning(
+            spec, out, trials=args.trials, workers=args.workers, scheduler=args.scheduler,
+            progress=not args.no_progress,
+        )
+    except MpcCasadiError as exc:
+        print(f"mpc-casadi tune: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    print(result)
+    for name, path in result.files.items():
+        print(f"wrote {name:9s} {path}")
     return 0
 
 
@@ -410,7 +441,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="local workers (default: cores)")
     p.add_argument("--no-resume", action="store_true", help="discard rows already written")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-maps", action="store_true", help="do not draw the maps")
     p.set_defaults(func=_sweep)
+    p = sub.add_parser(
+        "tune", help="automatic tuning (TUNE.toml) with optuna: Pareto figure, best tunings"
+    )
+    p.add_argument("spec", type=Path, help="tuning file (TOML)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: results/tuning/NAME)"
+    )
+    p.add_argument("--trials", type=int, default=None, help="total trials (default: the spec's)")
+    p.add_argument(
+        "--workers", type=int, default=1,
+        help="parallel trials as Dask tasks on a shared optuna journal (default: 1, in-process)",
+    )
+    p.add_argument(
+        "--scheduler", default=None, help="for --workers > 1: local (default) or tcp://HOST:PORT"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_tune)
     p = sub.add_parser(
         "nmpc", help="Delphin2 tank test: nonlinear MPC (RTI) against the linear MPC of the study"
     )

@@ -115,3 +115,35 @@ def test_delphin2_presets_are_one_factory_among_others(tmp_path):
 def test_factory_spec_errors_are_typed(kw, match):
     with pytest.raises(StudySpecError, match=match):
         Study(**kw)
+
+
+def test_study_result_repr_plot_frame_and_maps(cart_run, tmp_path):
+    text = repr(cart_run)
+    assert text.startswith("StudyResult('cart': 6 cases") and "overshoot [%]" in text
+    assert "controller step: python 6" in text
+    frame = cart_run.to_frame()
+    frame["overshoot_pct"] = -1.0
+    assert (cart_run.table["overshoot_pct"] >= 0).all()  # a copy
+    ax = cart_run.plot()
+    assert "overshoot" in ax.get_ylabel() and "[s]" in ax.get_xlabel()
+    assert ax.get_legend() is not None and ax.get_title()
+    (path,) = cart_run.write_maps(tmp_path)
+    assert path.name == "map_du_weight_mass_scale.png" and path.stat().st_size > 0
+
+
+def test_cli_sweep_prints_a_summary_table_and_writes_maps(tmp_path, capsys):
+    from mpc_casadi.cli import main
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        '[study]\nname = "m"\nfactory = "mpc_casadi.studies.examples.cart:CART"\n'
+        '[scenario]\nduration = 1.0\nsetpoints = [[0.0, 0.2]]\n'
+        '[grid]\ndu_weight = [0.5, 2.0]\nmass_scale = [0.9, 1.1]\n'
+    )
+    out = tmp_path / "o"
+    assert main(["sweep", str(spec), "--out", str(out), "--scheduler", "serial",
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "4 cases (4 run" in printed and "settling [s]" in printed and "median" in printed
+    assert "controller step: python (4 cases)" in printed
+    assert (out / "map_du_weight_mass_scale.png").exists()

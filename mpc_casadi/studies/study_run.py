@@ -35,6 +35,8 @@ class StudyResult:
     wall_s: float
     execution: Execution
     notes: list[str] = field(default_factory=list)
+    swept: list[str] = field(default_factory=list)
+    name: str = "study"
 
     @property
     def cores_used(self) -> float:
@@ -47,6 +49,100 @@ class StudyResult:
         if not cpu == cpu:  # NaN: not reported
             cpu = self.case_cpu_s
         return cpu / self.wall_s if self.wall_s > 0 else float("nan")
+
+    def to_frame(self) -> Any:
+        """The rows as a pandas DataFrame (a copy)."""
+        return self.table.copy()
+
+    def summary_table(self) -> Any:
+        """Median, min and max of the main metrics over the successful cases (a DataFrame)."""
+        import pandas as pd
+
+        t = self.table
+        ok = t[t["error"].fillna("") == ""] if "error" in t.columns else t
+        rows = []
+        for col, label in SUMMARY_METRICS.items():
+            if col in ok.columns and len(ok):
+                v = pd.to_numeric(ok[col], errors="coerce")
+                rows.append({"metric": label, "median": v.median(), "min": v.min(),
+                             "max": v.max(), "n/a": int(v.isna().sum())})
+        return pd.DataFrame(rows, columns=["metric", "median", "min", "max", "n/a"])
+
+    def __repr__(self) -> str:
+        steps = ""
+        if "controller_step" in self.table.columns:
+            counts = self.table["controller_step"].fillna("-").value_counts()
+            steps = "; controller step: " + ", ".join(f"{k} {v}" for k, v in counts.items())
+        head = f"StudyResult({self.name!r}: {self.summary()}{steps})"
+        table = self.summary_table()
+        if table.empty:
+            return head
+        body = table.to_string(index=False, float_format=lambda v: f"{v:.4g}")
+        return head + "\n" + body
+
+    def plot(self, x: str | None = None, y: str | None = None, metric: str = "overshoot_pct",
+             ax: Any = None) -> Any:
+        """Overshoot against settling of every case, coloured by the first swept parameter.
+
+        With ``x`` (and optionally ``y``) the ``metric`` is drawn against those parameters
+        instead (a scatter, coloured by ``y``). Returns the axes.
+        """
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(6.4, 4.4))
+        t = self.table
+        ok = t[t["error"].fillna("") == ""] if "error" in t.columns else t
+        colour = y if x is not None else (self.swept[0] if self.swept else None)
+        if x is None:
+            xs, ys = ok.get("settling_s"), ok.get(metric)
+            ax.set_xlabel(METRIC_UNITS["settling_s"])
+        else:
+            xs, ys = ok[x], ok[metric]
+            ax.set_xlabel(x)
+        c = None
+        if colour is not None and colour in ok.columns and _numeric(ok[colour]):
+            c = ok[colour].astype(float)
+        kw = {"c": c, "cmap": "viridis"} if c is not None else {}
+        sc = ax.scatter(xs, ys, s=16, label=f"{len(ok)} cases", **kw)
+        if c is not None:
+            ax.figure.colorbar(sc, ax=ax, label=colour)
+        failed = len(t) - len(ok)
+        if failed:
+            ax.plot([], [], "x", c="r", label=f"{failed} failed (not drawn)")
+        ax.set_ylabel(METRIC_UNITS.get(metric, metric))
+        ax.set_title(f"{self.name}: {len(t)} cases")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        return ax
+
+    def write_maps(self, folder: str | Path | None = None) -> list[Path]:
+        """Heat maps over the first two swept numeric parameters (one file), else a scatter.
+
+        Written to ``folder`` (default: the study folder) as ``map_<x>_<y>.png`` or
+        ``cases.png``.
+        """
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        from mpc_casadi.studies.maps import plot_maps
+
+        out = Path(folder) if folder is not None else self.files["parquet"].parent
+        numeric = [k for k in self.swept if k in self.table.columns
+                   and _numeric(self.table[k]) and self.table[k].nunique() > 1]
+        metrics = [m for m in ("overshoot_pct", "settling_s") if m in self.table.columns]
+        if len(numeric) >= 2 and metrics:
+            x, y = numeric[:2]
+            return [plot_maps(self.table, x, y, out / f"map_{x}_{y}.png", metrics=metrics,
+                              title=self.name)]
+        ax = self.plot()
+        ax.figure.tight_layout()
+        path = out / "cases.png"
+        ax.figure.savefig(path, dpi=120)
+        plt.close(ax.figure)
+        return [path]
 
     @property
     def quarantined(self) -> list[str]:
@@ -63,6 +159,29 @@ class StudyResult:
         if self.quarantined:
             text += f"; {len(self.quarantined)} unreadable part file(s) quarantined"
         return text
+
+
+SUMMARY_METRICS = {
+    "overshoot_pct": "overshoot [%]",
+    "settling_s": "settling [s]",
+    "at_limit_pct": "at a limit [% of samples]",
+    "median_step_us": "controller step, median [µs]",
+    "controller_cpu_s": "controller CPU per case [s]",
+    "plant_cpu_s": "plant CPU per case [s]",
+    "cpu_s": "CPU per case [s]",
+}
+METRIC_UNITS = {
+    "overshoot_pct": "overshoot [% of step]",
+    "settling_s": "settling time to ±10 % [s]",
+    "at_limit_pct": "samples at a limit [%]",
+    "iae": "integral of |error| [unit·s]",
+}
+
+
+def _numeric(col: Any) -> bool:
+    import pandas as pd
+
+    return bool(pd.api.types.is_numeric_dtype(col)) and not pd.api.types.is_bool_dtype(col)
 
 
 def _batch_size(n_jobs: int, workers: int) -> int:
@@ -189,4 +308,6 @@ def run_study(
         wall_s=wall,
         execution=execution,
         notes=notes + execution.notes,
+        swept=study.swept(),
+        name=study.name,
     )
