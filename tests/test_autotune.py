@@ -13,7 +13,7 @@ from mpc_casadi.cli import main
 from mpc_casadi.studies import StudySpecError
 from mpc_casadi.studies.autotune import TuneSpec, _pareto_mask, run_tuning
 
-EXAMPLE = Path(st.__file__).parent / "examples" / "cart_tune.toml"
+EXAMPLE = Path(st.__file__).parent / "examples" / "tunings" / "cart.toml"
 
 
 def _tiny(**kw):

@@ -254,7 +254,13 @@ class Simulator:
 
     def advance(self, u: Any) -> np.ndarray:
         """Apply ``u`` for one period without measuring; return the new state."""
-        u = as_vector(u, "u", self.model.nu)
+        if not (
+            type(u) is np.ndarray
+            and u.dtype == np.float64
+            and u.shape == self._u_in.shape
+            and np.isfinite(u).all()
+        ):  # the general (validating) path; a finite float vector of the right size is as is
+            u = as_vector(u, "u", self.model.nu)
         mode = self._mode
         if mode == "integrator":
             x = self.x

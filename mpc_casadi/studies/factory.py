@@ -24,6 +24,22 @@ rows say why); ``python``: the controller's own ``make_step``; ``auto``: compile
 controller supports it and the study reuses each controller for enough cases to repay the
 build (:data:`COMPILE_MIN_CASES`)."""
 
+CPU_SAMPLE = 8
+"""Controller and plant CPU are read on every 8th step and scaled (the thread clock costs µs)."""
+
+
+
+def clock_cost() -> float:
+    """What an empty interval of ``time.thread_time`` reads (subtracted from each sample)."""
+    global _CLOCK_COST
+    if _CLOCK_COST is None:
+        clock = time.thread_time
+        _CLOCK_COST = min(abs(clock() - clock()) for _ in range(200))
+    return _CLOCK_COST
+
+
+_CLOCK_COST: float | None = None
+
 COMPILE_MIN_CASES = 8
 """Under ``controller_step = "auto"`` a controller is compiled (≈ 1 s of build) only if at
 least this many cases of the study share it (same controller parameters)."""
@@ -244,20 +260,28 @@ def closed_loop_metrics(
     ctrl_cpu = plant_cpu = 0.0
     n_bad = 0
     log = getattr(ctrl, "log", None)
+    clock = time.thread_time  # a system call: read on every CPU_SAMPLE-th step only
     for k in range(steps):
         r = refs[idx[k]]
-        c0 = time.thread_time()
+        sample = k % CPU_SAMPLE == 0
         t0 = time.perf_counter()
+        c0 = clock() if sample else 0.0
         u = np.asarray(ctrl.make_step(y, r), dtype=float).reshape(-1)
+        if sample:
+            ctrl_cpu += clock() - c0
         step_t[k] = time.perf_counter() - t0
-        c1 = time.thread_time()
-        ctrl_cpu += c1 - c0
         if log:
             n_bad += getattr(log[-1].status, "value", "solved") != "solved"
         y_true[k] = sim.output() if has_output else y
         u_log.append(u)
+        c0 = clock() if sample else 0.0
         y = np.asarray(sim.make_step(u), dtype=float)
-        plant_cpu += time.thread_time() - c1
+        if sample:
+            plant_cpu += clock() - c0
+    n_samples = len(range(0, steps, CPU_SAMPLE))
+    scale = steps / n_samples
+    ctrl_cpu = max(0.0, ctrl_cpu - n_samples * clock_cost()) * scale
+    plant_cpu = max(0.0, plant_cpu - n_samples * clock_cost()) * scale
     U = np.array(u_log)
     out: dict[str, Any] = {}
     start = float(y_true[0, track])

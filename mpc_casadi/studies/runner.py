@@ -14,12 +14,13 @@ from typing import Any
 import numpy as np
 
 from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.delphin2.model import delphin2_linear
 from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOARD_LIMITS
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.linear.settings import MPCSettings
 from mpc_casadi.sim.metrics import step_metrics
-from mpc_casadi.studies.factory import controller_for_step, resolve_factory
+from mpc_casadi.studies.factory import clock_cost, controller_for_step, resolve_factory
 from mpc_casadi.studies.plant import case_simulator, linearised_plant, plant_parameters
 from mpc_casadi.studies.spec import DELPHIN2_CONTROLLER_KEYS, case_id, case_seed
 
@@ -87,6 +88,12 @@ TUNING_KEYS = DELPHIN2_CONTROLLER_KEYS
 def _tuning_key(p: Mapping[str, Any]) -> tuple[Any, ...]:
     return tuple(p.get(k) for k in TUNING_KEYS)
 
+
+SOLVED = SolverStatus.SOLVED
+
+CPU_SAMPLE = 8
+"""``controller_cpu_s`` and ``plant_cpu_s`` are the thread CPU time of every 8th controller
+step and plant period, times 8 (reading the thread clock costs ~1–3 µs, too much per step)."""
 
 _LOCAL = threading.local()  # one controller cache per worker thread (threads scheduler)
 
@@ -202,13 +209,17 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     idx = _setpoint_index(times, t_grid)
     y = sim.measure()
     ctrl_cpu = plant_cpu = 0.0
-    clock = time.thread_time
+    clock = time.thread_time  # a system call (µs): read on every CPU_SAMPLE-th step only
     for k in range(steps):
         r = refs[idx[k]]
         u_prev = ctrl.u
-        c0 = clock()
-        u = ctrl.make_step(y, r)
-        c1 = clock()
+        sample = k % CPU_SAMPLE == 0
+        if sample:
+            c0 = clock()
+            u = ctrl.make_step(y, r)
+            ctrl_cpu += clock() - c0
+        else:
+            u = ctrl.make_step(y, r)
         rec = ctrl.log[-1]
         y_true[k] = sim.output()
         y_meas[k] = y
@@ -217,11 +228,17 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         iters[k] = rec.iterations
         step_t[k] = rec.step_time
         n_qp += rec.source == "qp"
-        n_bad += rec.status.value != "solved"
-        c2 = clock()
-        y = sim.make_step(u)
-        plant_cpu += clock() - c2
-        ctrl_cpu += c1 - c0
+        n_bad += rec.status is not SOLVED
+        if sample:
+            c0 = clock()
+            y = sim.make_step(u)
+            plant_cpu += clock() - c0
+        else:
+            y = sim.make_step(u)
+    n_samples = len(range(0, steps, CPU_SAMPLE))
+    scale = steps / n_samples  # the clock's own reading of an empty interval subtracted
+    ctrl_cpu = max(0.0, ctrl_cpu - n_samples * clock_cost()) * scale
+    plant_cpu = max(0.0, plant_cpu - n_samples * clock_cost()) * scale
     out: dict[str, Any] = {}
     start_depth = 0.0
     for i in range(len(seq)):
