@@ -147,3 +147,23 @@ def test_cli_sweep_prints_a_summary_table_and_writes_maps(tmp_path, capsys):
     assert "4 cases (4 run" in printed and "settling [s]" in printed and "median" in printed
     assert "controller step: python (4 cases)" in printed
     assert (out / "map_du_weight_mass_scale.png").exists()
+
+
+def test_the_nmpc_factory_with_default_ekf_settings_equals_the_controllers_own_ekf():
+    from mpc_casadi.delphin2.model import delphin2_model
+    from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
+    from mpc_casadi.nmpc import NMPCController
+    from mpc_casadi.studies.delphin2_factory import NMPC_DEFAULTS, delphin2_nmpc_case
+
+    setup = delphin2_nmpc_case.build(dict(NMPC_DEFAULTS) | {"Np": 20, "Nc": 4})
+    ours = setup.controller
+    u0 = np.asarray(ONBOARD_LIMITS.u_min, dtype=float)
+    ref = NMPCController(delphin2_model(None, thruster_lag=True), ours.settings,
+                         constraints=ONBOARD_LIMITS, x0=np.r_[0.0, 0.0, 0.0, 0.0, u0], u0=u0,
+                         estimator="input")
+    sim = setup.simulator
+    y = sim.measure()
+    for _ in range(15):
+        u = ours.make_step(y, [1.0, 0.0])
+        np.testing.assert_allclose(u, ref.make_step(y, [1.0, 0.0]), atol=1e-10)
+        y = sim.make_step(u)

@@ -40,6 +40,7 @@ def check(spec: TuneSpec, params: dict, out: Path, duration: float) -> pd.DataFr
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="6 trials each, short check")
+    ap.add_argument("--workers", type=int, default=1, help="parallel trials (Dask tasks)")
     ap.add_argument("--only", default="nmpc,linear")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--trials", type=int, default=None, help="override the trials of each spec")
@@ -50,18 +51,18 @@ def main() -> None:
         trials = 6 if args.quick else (args.trials or spec.trials)
         out = args.out / spec.name
         t0, c0 = time.perf_counter(), time.process_time()
-        res = run_tuning(spec, out, trials=trials)
+        res = run_tuning(spec, out, trials=trials, workers=args.workers)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         print(res)
         best = res.best(1).iloc[0]
         params = {k: (v.item() if hasattr(v, "item") else v)
                   for k, v in best[list(spec.search)].items()}
         rows = {}
-        for duration in ((30.0,) if args.quick else (30.0, 60.0)):
+        for duration in ((25.0,) if args.quick else (25.0, 60.0)):
             t = check(spec, params, out / f"check_{int(duration)}s", duration)
             print(f"\n{spec.name}: best tuning {params} on the plant set, {duration:g} s test")
             print(t.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-            nominal = t[(t["buoyancy_scale"] == 1.0) & t.get("mass_scale", 1.0).fillna(1.0).eq(1.0)]
+            nominal = t[(t["buoyancy_scale"] == 1.0) & t["mass_scale"].fillna(1.0).eq(1.0)]
             rows[f"{int(duration)}s"] = {
                 "nominal_overshoot_pct": float(nominal["overshoot_pct"].iloc[0]),
                 "nominal_settling_s": float(nominal["settling_s"].iloc[0]),

@@ -287,7 +287,9 @@ def _objective(spec: TuneSpec, out: Path) -> Any:
         from mpc_casadi.studies.runner import result_columns
 
         metrics = result_columns(n_seg) if fac is None else fac.metric_columns(n_seg)
-        types = parameter_types([{k: r[k] for k in study.cases()[0]} for r in rows])
+        cases = study.cases()
+        keys = set().union(*(c.keys() for c in cases))
+        types = parameter_types([{k: r[k] for k in keys if k in r} for r in rows])
         schema = result_schema(types | {"trial": int}, metrics)
         ResultStore(out / f"trial_rows_{_schema_tag(schema)}", schema).write(rows)
         return tuple(values[o] for o in spec.objectives)

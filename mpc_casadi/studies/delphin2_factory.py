@@ -94,6 +94,7 @@ NMPC_PARAMETERS: dict[str, type] = {
     "r": float,
     "input_weight": float,
     "estimator": str,
+    "ekf_qd": float,
     "solver": str,
     "constrained_moves": int,
     "depth_noise": float,
@@ -103,7 +104,8 @@ NMPC_PARAMETERS: dict[str, type] = {
 } | PLANT_PARAMETERS
 """Parameters of :func:`delphin2_nmpc_case`: horizons, output weights on depth and pitch,
 move weight ``r`` (R̄ = r·I), ``input_weight`` on u − u_hover, the EKF's disturbance model
-(``"input"``/``"output"``), the solver (``"rti"``/``"sqp"``), limits on the first
+(``"input"``/``"output"``) and its disturbance process noise ``ekf_qd`` (variance per
+period; larger learns a model error faster), the solver (``"rti"``/``"sqp"``), limits on the first
 ``constrained_moves`` moves (0: all), sensors and the plant variations of the linear study."""
 
 NMPC_DEFAULTS: dict[str, Any] = {
@@ -114,6 +116,7 @@ NMPC_DEFAULTS: dict[str, Any] = {
     "r": 1.25,
     "input_weight": 0.0,
     "estimator": "input",
+    "ekf_qd": 1e-4,
     "solver": "rti",
     "constrained_moves": 0,
     "depth_noise": 0.01,
@@ -147,9 +150,16 @@ def _build_nmpc(p: dict[str, Any]) -> CaseSetup:
         solver=str(p["solver"]),
         constrained_moves=None if cm == 0 else cm,
     )
-    ctrl = NMPCController(
-        model, settings, constraints=ONBOARD_LIMITS, x0=x0, u0=u0, estimator=str(p["estimator"])
+    from mpc_casadi.estimation.ekf import DisturbanceEKF
+
+    kind = str(p["estimator"])
+    nd = 2  # a force on each thruster (input) or an offset on each output: 2 either way
+    ekf = DisturbanceEKF(
+        model, CONTROL_PERIOD, kind, Q=np.r_[np.full(model.nx, 1e-6), np.full(nd, p["ekf_qd"])],
+        x0=x0, substeps=settings.substeps, integrator=settings.integrator,
     )
+    ctrl = NMPCController(model, settings, constraints=ONBOARD_LIMITS, x0=x0, u0=u0,
+                          estimator=ekf)
     return CaseSetup(ctrl, _simulator(p, u0), _reference)
 
 
