@@ -8,7 +8,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,8 @@ OBJECTIVES: dict[str, str] = {
     "iae": "worst integral of |error| [m·s]",
 }
 """What a tuning can minimise (each the worst case over the plant set, except the step time,
-the median over the set); a run that never settles scores twice the scenario's duration."""
+the median over the set); a run that never settles scores the scenario's duration plus the
+duration times its final error in band widths (at most 5)."""
 
 SAMPLERS = ("tpe", "nsga2", "random")
 
@@ -202,9 +203,18 @@ def _score(rows: list[dict[str, Any]], spec: TuneSpec) -> tuple[dict[str, float]
         return np.where(np.isfinite(v), v, nan_as)
 
     step_col = "median_step_us"
+    # a run that never settles scores the duration plus the duration times its final error in
+    # band widths (at most 5): the search still sees which unsettled runs are closer
+    target = spec.scenario.setpoints[0][1] if spec.scenario.setpoints else 1.0
+    step = abs(target) or 1.0
+    final_col = "final_depth_m" if "final_depth_m" in rows[0] else "final_y"
+    final = col(final_col, math.inf)
+    unsettled = duration * (1.0 + np.minimum(5.0, np.abs(final - target) / (0.1 * step)))
+    settling = np.array([float(r.get("settling_s", math.nan)) for r in rows])
+    settling = np.where(np.isfinite(settling), settling, unsettled)
     values = {
         "overshoot_pct": float(np.max(col("overshoot_pct", 1e3))),
-        "settling_s": float(np.max(col("settling_s", 2 * duration))),
+        "settling_s": float(np.max(settling)),
         "at_limit_pct": float(np.max(col("at_limit_pct", 0.0))),
         "step_us": float(np.median(col(step_col, 0.0))),
         "iae": float(np.max(col("iae", math.inf))) if "iae" in rows[0] else math.nan,
@@ -427,13 +437,18 @@ def _trials_table(spec: TuneSpec, study: Any) -> Any:
     return t
 
 
-def _optimize_chunk(spec: TuneSpec, out: str, n: int) -> int:
-    """Run ``n`` trials of the tuning in this process (a Dask task), on the shared journal."""
+def _optimize_chunk(spec: TuneSpec, out: str, n: int, index: int = 0) -> int:
+    """Run ``n`` trials of the tuning in this process (a Dask task), on the shared journal.
+
+    Task ``index`` seeds its sampler with ``spec.seed + index`` (the same seed in every task
+    would draw the same start-up trials).
+    """
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = _sampler(replace(spec, seed=spec.seed + index)) if index else _sampler(spec)
     study = optuna.load_study(study_name=spec.name, storage=storage_for(Path(out)),
-                              sampler=_sampler(spec))
+                              sampler=sampler)
     study.optimize(_objective(spec, Path(out)), n_trials=n)
     return n
 
@@ -501,8 +516,8 @@ def run_tuning(
                                    dashboard_address=":0", host="127.0.0.1")
         client = Client(cluster if cluster is not None else sched)
         try:
-            futs = [client.submit(_optimize_chunk, spec, str(out_dir), n, pure=False)
-                    for n in chunks if n]
+            futs = [client.submit(_optimize_chunk, spec, str(out_dir), n, i, pure=False)
+                    for i, n in enumerate(chunks) if n]
             client.gather(futs)
         finally:
             client.close()
