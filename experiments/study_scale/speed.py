@@ -46,11 +46,11 @@ def _run(label: str, study: Study, out: Path, **kw) -> dict:
         "controller_share_pct": round(
             100 * float(t["controller_cpu_s"].sum() / t["cpu_s"].sum()), 1),
         "plant_share_pct": round(100 * float(t["plant_cpu_s"].sum() / t["cpu_s"].sum()), 1),
-        "controller_step": dict(t["controller_step"].value_counts()),
+        "controller_step": {k: int(v) for k, v in t["controller_step"].value_counts().items()},
         "cores_used": round(res.cores_used, 3), "load_before": load0,
         "load_after": os.getloadavg()[0],
     }
-    print(json.dumps(row))
+    print(json.dumps(row, default=str), flush=True)
     return row
 
 

@@ -23,7 +23,12 @@ from mpc_casadi.studies import run_study
 from mpc_casadi.studies.autotune import TuneSpec, run_tuning
 
 HERE = Path(__file__).parent
-SPECS = {"nmpc": HERE / "nmpc_np50.toml", "linear": HERE / "linear_onboard.toml"}
+SPECS = {
+    "nmpc": HERE / "nmpc_np50.toml",
+    "nmpc_nominal": HERE / "nmpc_np50_nominal.toml",
+    "linear": HERE / "linear_onboard.toml",
+}
+CHECK_SET = HERE / "nmpc_np50.toml"  # the plant set every best tuning is checked on
 
 
 def check(spec: TuneSpec, params: dict, out: Path, duration: float) -> pd.DataFrame:
@@ -41,7 +46,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="6 trials each, short check")
     ap.add_argument("--workers", type=int, default=1, help="parallel trials (Dask tasks)")
-    ap.add_argument("--only", default="nmpc,linear")
+    ap.add_argument("--only", default="nmpc,nmpc_nominal,linear")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--trials", type=int, default=None, help="override the trials of each spec")
     args = ap.parse_args()
@@ -57,9 +62,11 @@ def main() -> None:
         best = res.best(1).iloc[0]
         params = {k: (v.item() if hasattr(v, "item") else v)
                   for k, v in best[list(spec.search)].items()}
+        robust = TuneSpec.from_toml(CHECK_SET)
+        on_set = replace(spec, plants=robust.plants, plant_grid=robust.plant_grid)
         rows = {}
         for duration in ((25.0,) if args.quick else (25.0, 60.0)):
-            t = check(spec, params, out / f"check_{int(duration)}s", duration)
+            t = check(on_set, params, out / f"check_{int(duration)}s", duration)
             print(f"\n{spec.name}: best tuning {params} on the plant set, {duration:g} s test")
             print(t.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
             nominal = t[(t["buoyancy_scale"] == 1.0) & t["mass_scale"].fillna(1.0).eq(1.0)]
@@ -82,8 +89,8 @@ def main() -> None:
         print(json.dumps(summary[spec.name], indent=2))
     summary["load_after"] = os.getloadavg()[0]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / ("summary_quick.json" if args.quick else "summary.json")).write_text(
-        json.dumps(summary, indent=2) + "\n")
+    name = "summary_quick" if args.quick else "summary_" + args.only.replace(",", "_")
+    (args.out / f"{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 if __name__ == "__main__":

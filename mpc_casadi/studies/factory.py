@@ -24,21 +24,21 @@ rows say why); ``python``: the controller's own ``make_step``; ``auto``: compile
 controller supports it and the study reuses each controller for enough cases to repay the
 build (:data:`COMPILE_MIN_CASES`)."""
 
-CPU_SAMPLE = 8
-"""Controller and plant CPU are read on every 8th step and scaled (the thread clock costs µs)."""
+CPU_SPLIT_NOTE = """``controller_cpu_s`` and ``plant_cpu_s`` are the case's thread CPU time
+(``cpu_s``) split in proportion to the ``time.perf_counter`` time spent in the controller step
+and in the plant period (read around every step; the thread clock itself is a system call that
+perturbs µs intervals: timed around single steps it read 1.3–1.8× the average step)."""
 
 
+def cpu_split(row: dict[str, Any]) -> None:
+    """Turn the row's in-loop wall seconds into the CPU split (see :data:`CPU_SPLIT_NOTE`)."""
+    wall = float(row.get("run_s") or 0.0)
+    cpu = float(row.get("cpu_s") or 0.0)
+    for key in ("controller", "plant"):
+        w = row.pop(f"_{key}_wall_s", None)
+        if w is not None:
+            row[f"{key}_cpu_s"] = cpu * min(1.0, w / wall) if wall > 0 else float("nan")
 
-def clock_cost() -> float:
-    """What an empty interval of ``time.thread_time`` reads (subtracted from each sample)."""
-    global _CLOCK_COST
-    if _CLOCK_COST is None:
-        clock = time.thread_time
-        _CLOCK_COST = min(abs(clock() - clock()) for _ in range(200))
-    return _CLOCK_COST
-
-
-_CLOCK_COST: float | None = None
 
 COMPILE_MIN_CASES = 8
 """Under ``controller_step = "auto"`` a controller is compiled (≈ 1 s of build) only if at
@@ -257,31 +257,24 @@ def closed_loop_metrics(
     u_first = np.asarray(getattr(ctrl, "u", None) if hasattr(ctrl, "u") else [], dtype=float)
     u_log: list[np.ndarray] = []
     step_t = np.empty(steps)
-    ctrl_cpu = plant_cpu = 0.0
     n_bad = 0
+    ctrl_wall = plant_wall = 0.0
     log = getattr(ctrl, "log", None)
-    clock = time.thread_time  # a system call: read on every CPU_SAMPLE-th step only
+    clock = time.perf_counter
     for k in range(steps):
         r = refs[idx[k]]
-        sample = k % CPU_SAMPLE == 0
-        t0 = time.perf_counter()
-        c0 = clock() if sample else 0.0
+        t0 = clock()
         u = np.asarray(ctrl.make_step(y, r), dtype=float).reshape(-1)
-        if sample:
-            ctrl_cpu += clock() - c0
-        step_t[k] = time.perf_counter() - t0
+        t1 = clock()
+        step_t[k] = t1 - t0
+        ctrl_wall += t1 - t0
         if log:
             n_bad += getattr(log[-1].status, "value", "solved") != "solved"
         y_true[k] = sim.output() if has_output else y
         u_log.append(u)
-        c0 = clock() if sample else 0.0
+        t2 = clock()
         y = np.asarray(sim.make_step(u), dtype=float)
-        if sample:
-            plant_cpu += clock() - c0
-    n_samples = len(range(0, steps, CPU_SAMPLE))
-    scale = steps / n_samples
-    ctrl_cpu = max(0.0, ctrl_cpu - n_samples * clock_cost()) * scale
-    plant_cpu = max(0.0, plant_cpu - n_samples * clock_cost()) * scale
+        plant_wall += clock() - t2
     U = np.array(u_log)
     out: dict[str, Any] = {}
     start = float(y_true[0, track])
@@ -321,8 +314,8 @@ def closed_loop_metrics(
         "limit_violations": viol,
         "non_solved_steps": n_bad,
         "max_abs_y": float(np.max(np.abs(y_true[:, track]))),
-        "controller_cpu_s": ctrl_cpu,
-        "plant_cpu_s": plant_cpu,
+        "_controller_wall_s": ctrl_wall,
+        "_plant_wall_s": plant_wall,
         "median_step_us": 1e6 * float(np.median(step_t)),
         "p99_step_us": 1e6 * float(np.percentile(step_t, 99)),
         "max_step_us": 1e6 * float(np.max(step_t)),

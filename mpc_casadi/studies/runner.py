@@ -20,7 +20,7 @@ from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOAR
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.linear.settings import MPCSettings
 from mpc_casadi.sim.metrics import step_metrics
-from mpc_casadi.studies.factory import clock_cost, controller_for_step, resolve_factory
+from mpc_casadi.studies.factory import controller_for_step, cpu_split, resolve_factory
 from mpc_casadi.studies.plant import case_simulator, linearised_plant, plant_parameters
 from mpc_casadi.studies.spec import DELPHIN2_CONTROLLER_KEYS, case_id, case_seed
 
@@ -91,9 +91,6 @@ def _tuning_key(p: Mapping[str, Any]) -> tuple[Any, ...]:
 
 SOLVED = SolverStatus.SOLVED
 
-CPU_SAMPLE = 8
-"""``controller_cpu_s`` and ``plant_cpu_s`` are the thread CPU time of every 8th controller
-step and plant period, times 8 (reading the thread clock costs ~1–3 µs, too much per step)."""
 
 _LOCAL = threading.local()  # one controller cache per worker thread (threads scheduler)
 
@@ -170,6 +167,7 @@ def run_case(params: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[str
     row["run_s"] = time.perf_counter() - t_start
     row["cpu_s"] = time.thread_time() - cpu_start
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    cpu_split(row)
     return row
 
 
@@ -208,18 +206,14 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     t_grid = np.arange(steps) * CONTROL_PERIOD
     idx = _setpoint_index(times, t_grid)
     y = sim.measure()
-    ctrl_cpu = plant_cpu = 0.0
-    clock = time.thread_time  # a system call (µs): read on every CPU_SAMPLE-th step only
+    clock = time.perf_counter  # vDSO, ~0.1 µs: read around every step (see CPU_SPLIT_NOTE)
+    ctrl_wall = plant_wall = 0.0
     for k in range(steps):
         r = refs[idx[k]]
         u_prev = ctrl.u
-        sample = k % CPU_SAMPLE == 0
-        if sample:
-            c0 = clock()
-            u = ctrl.make_step(y, r)
-            ctrl_cpu += clock() - c0
-        else:
-            u = ctrl.make_step(y, r)
+        c0 = clock()
+        u = ctrl.make_step(y, r)
+        c1 = clock()
         rec = ctrl.log[-1]
         y_true[k] = sim.output()
         y_meas[k] = y
@@ -229,16 +223,10 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         step_t[k] = rec.step_time
         n_qp += rec.source == "qp"
         n_bad += rec.status is not SOLVED
-        if sample:
-            c0 = clock()
-            y = sim.make_step(u)
-            plant_cpu += clock() - c0
-        else:
-            y = sim.make_step(u)
-    n_samples = len(range(0, steps, CPU_SAMPLE))
-    scale = steps / n_samples  # the clock's own reading of an empty interval subtracted
-    ctrl_cpu = max(0.0, ctrl_cpu - n_samples * clock_cost()) * scale
-    plant_cpu = max(0.0, plant_cpu - n_samples * clock_cost()) * scale
+        c2 = clock()
+        y = sim.make_step(u)
+        plant_wall += clock() - c2
+        ctrl_wall += c1 - c0
     out: dict[str, Any] = {}
     start_depth = 0.0
     for i in range(len(seq)):
@@ -275,8 +263,8 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         "p99_step_us": 1e6 * float(np.percentile(step_t, 99)),
         "max_step_us": 1e6 * float(np.max(step_t)),
         "controller_step": step_kind,
-        "controller_cpu_s": ctrl_cpu,
-        "plant_cpu_s": plant_cpu,
+        "_controller_wall_s": ctrl_wall,
+        "_plant_wall_s": plant_wall,
     }
     if s.get("poles"):
         from mpc_casadi.studies.poles import spectral_radius
