@@ -14,13 +14,15 @@ from typing import Any
 import numpy as np
 
 from mpc_casadi.core.linear_model import LinearModel
+from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.delphin2.model import delphin2_linear
 from mpc_casadi.delphin2.presets import CONTROL_PERIOD, ONBOARD_FALLBACK, ONBOARD_LIMITS
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.linear.settings import MPCSettings
 from mpc_casadi.sim.metrics import step_metrics
+from mpc_casadi.studies.factory import controller_for_step, cpu_split, resolve_factory
 from mpc_casadi.studies.plant import case_simulator, linearised_plant, plant_parameters
-from mpc_casadi.studies.spec import case_id, case_seed
+from mpc_casadi.studies.spec import DELPHIN2_CONTROLLER_KEYS, case_id, case_seed
 
 SEGMENT_METRICS: dict[str, str] = {
     "overshoot_pct": "float64",
@@ -51,6 +53,9 @@ CASE_METRICS: dict[str, str] = {
     "median_step_us": "float64",
     "p99_step_us": "float64",
     "max_step_us": "float64",
+    "controller_step": "string",
+    "controller_cpu_s": "float64",
+    "plant_cpu_s": "float64",
     "run_s": "float64",
     "cpu_s": "float64",
     "worker": "string",
@@ -58,7 +63,10 @@ CASE_METRICS: dict[str, str] = {
 """Limit activity, solver statistics, the unconstrained closed-loop spectral radius (NaN unless
 the study asks for poles) and timing of one case."""
 
-TIMING_COLUMNS = ("median_step_us", "p99_step_us", "max_step_us", "run_s", "cpu_s", "worker")
+TIMING_COLUMNS = (
+    "median_step_us", "p99_step_us", "max_step_us", "controller_cpu_s", "plant_cpu_s", "run_s",
+    "cpu_s", "worker",
+)
 """Columns that depend on where and when a case ran (everything else is reproducible)."""
 
 RATE_CHATTER = "rate_reversals"
@@ -74,14 +82,14 @@ def _controller_model(linearisation: str, thruster_lag: bool) -> LinearModel:
     ).discretize(CONTROL_PERIOD)
 
 
-TUNING_KEYS = (
-    "Np", "Nc", "r", "r_T0", "r_T1", "q_depth", "q_pitch", "constrained_moves", "backend",
-    "thruster_lag", "linearisation",
-)
+TUNING_KEYS = DELPHIN2_CONTROLLER_KEYS
 
 
 def _tuning_key(p: Mapping[str, Any]) -> tuple[Any, ...]:
     return tuple(p.get(k) for k in TUNING_KEYS)
+
+
+SOLVED = SolverStatus.SOLVED
 
 
 _LOCAL = threading.local()  # one controller cache per worker thread (threads scheduler)
@@ -147,13 +155,19 @@ def run_case(params: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[str
     t_start = time.perf_counter()
     cpu_start = time.thread_time()
     try:
-        row |= _simulate(params, settings, row["case_seed"])
+        if settings.get("factory") is None:
+            row |= _simulate(params, settings, row["case_seed"])
+        else:
+            factory = resolve_factory(settings["factory"])
+            p = params | {"case_seed": row["case_seed"]}
+            row |= factory.run(p, settings, row["case_seed"])
     except Exception as exc:  # a failing case is a row, never a crashed study
         row["error"] = f"{type(exc).__name__}: {exc}"
         row["traceback"] = traceback.format_exc(limit=3)
     row["run_s"] = time.perf_counter() - t_start
     row["cpu_s"] = time.thread_time() - cpu_start
     row["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    cpu_split(row)
     return row
 
 
@@ -163,7 +177,10 @@ def run_cases(jobs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[dict[st
 
 
 def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    ctrl = case_controller(p)
+    py_ctrl = case_controller(p)
+    ctrl, step_kind = controller_for_step(
+        py_ctrl, s.get("controller_step", "python"), _tuning_key(p), s.get("compile_keys", ())
+    )
     plant_p = plant_parameters(p)
     sim = case_simulator(
         plant_p,
@@ -178,7 +195,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     times = np.array([v[0] for v in seq])
     refs = np.array([[v[1], np.deg2rad(v[2])] for v in seq])
     steps = round(float(s["duration"]) / CONTROL_PERIOD)
-    nu = ctrl.nu
+    nu = py_ctrl.nu
     y_true = np.empty((steps, 2))
     y_meas = np.empty((steps, 2))
     u_log = np.empty((steps, nu))
@@ -189,10 +206,14 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
     t_grid = np.arange(steps) * CONTROL_PERIOD
     idx = _setpoint_index(times, t_grid)
     y = sim.measure()
+    clock = time.perf_counter  # vDSO, ~0.1 µs: read around every step (see CPU_SPLIT_NOTE)
+    ctrl_wall = plant_wall = 0.0
     for k in range(steps):
         r = refs[idx[k]]
         u_prev = ctrl.u
+        c0 = clock()
         u = ctrl.make_step(y, r)
+        c1 = clock()
         rec = ctrl.log[-1]
         y_true[k] = sim.output()
         y_meas[k] = y
@@ -201,8 +222,11 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         iters[k] = rec.iterations
         step_t[k] = rec.step_time
         n_qp += rec.source == "qp"
-        n_bad += rec.status.value != "solved"
+        n_bad += rec.status is not SOLVED
+        c2 = clock()
         y = sim.make_step(u)
+        plant_wall += clock() - c2
+        ctrl_wall += c1 - c0
     out: dict[str, Any] = {}
     start_depth = 0.0
     for i in range(len(seq)):
@@ -214,7 +238,7 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
             start_depth, target, prefix,
         )
         start_depth = target
-    c = ctrl.constraints
+    c = py_ctrl.constraints
     tol = 1e-9
     at_amp = (u_log <= c.u_min + tol) | (u_log >= c.u_max - tol)
     at_hi, at_lo = du_log >= c.du_max - tol, du_log <= c.du_min + tol
@@ -238,11 +262,14 @@ def _simulate(p: dict[str, Any], s: Mapping[str, Any], seed: int) -> dict[str, A
         "median_step_us": 1e6 * float(np.median(step_t)),
         "p99_step_us": 1e6 * float(np.percentile(step_t, 99)),
         "max_step_us": 1e6 * float(np.max(step_t)),
+        "controller_step": step_kind,
+        "_controller_wall_s": ctrl_wall,
+        "_plant_wall_s": plant_wall,
     }
     if s.get("poles"):
         from mpc_casadi.studies.poles import spectral_radius
 
-        out["spectral_radius"] = spectral_radius(ctrl, linearised_plant(plant_p))
+        out["spectral_radius"] = spectral_radius(py_ctrl, linearised_plant(plant_p))
     return out
 
 
