@@ -7,6 +7,7 @@ from mpc_casadi.core.constraints import InputConstraints, OutputConstraints, Sof
 from mpc_casadi.core.errors import (
     BackendNotAvailableError,
     CodegenError,
+    ConcurrentUseError,
     DimensionError,
     MpcCasadiError,
     SolverError,
@@ -34,6 +35,7 @@ __all__ = [
     "BackendNotAvailableError",
     "ClosedLoopResult",
     "CodegenError",
+    "ConcurrentUseError",
     "DimensionError",
     "FallbackSettings",
     "InputConstraints",

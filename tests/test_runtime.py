@@ -111,8 +111,11 @@ def test_invalid_input_raise_policy():
 
 def test_plausibility_ranges_in_c_equal_python():
     """A finite reading or set-point outside FallbackSettings' ranges is treated like NaN."""
+    # the gate of earlier releases (1e3) set explicitly: the derived default gate would also
+    # reject the jumps to the range ends (this test is about the ranges)
     fb = FallbackSettings(output_min=[-1.0, -0.5], output_max=[5.0, 0.5],
-                          setpoint_valid_min=[-0.5, -0.3], setpoint_valid_max=[4.0, 0.3])
+                          setpoint_valid_min=[-0.5, -0.3], setpoint_valid_max=[4.0, 0.3],
+                          max_innovation=1e3)
     ctrl = delphin2_controller(PAPER_FIG2, fallback=fb)
     rt = compile_controller(ctrl)
     samples = [([0.0, 0.0], [1.0, 0.0]), ([6.0, 0.0], [1.0, 0.0]), ([0.1, -0.6], [1.0, 0.0]),

@@ -490,10 +490,10 @@ def test_innovation_gate_must_be_positive(bad):
         FallbackSettings(max_innovation=bad)
 
 
-def gated_ctrl(gate: float, init_samples: int = 1) -> MPCController:
+def gated_ctrl(gate: float, init_samples: int = 1, **fallback: float) -> MPCController:
     ctrl = MPCController(
         PLANT, SMALL, ONBOARD_LIMITS, u0=[2.4, 2.6],
-        fallback=FallbackSettings(max_innovation=gate, init_samples=init_samples),
+        fallback=FallbackSettings(max_innovation=gate, init_samples=init_samples, **fallback),
     )
     ctrl.backend = SpyBackend(ctrl.formulation.template(), HildrethSettings())
     return ctrl
@@ -515,10 +515,19 @@ def test_gated_measurement_is_treated_like_a_dropout():
 
 
 def test_gate_disabled_with_inf():
-    ctrl = gated_ctrl(np.inf)
+    # the plausibility range of earlier releases (±1e6) set explicitly: the derived default
+    # range rejects 1e6 (test_derived_range_rejects_an_absurd_reading)
+    ctrl = gated_ctrl(np.inf, output_min=-1e6, output_max=1e6)
     warm_up(ctrl)
     ctrl.make_step([1e6, 0.0], R)
     assert ctrl.log[-1].measurement_ok is True
+
+
+def test_derived_range_rejects_an_absurd_reading():
+    ctrl = gated_ctrl(np.inf)
+    warm_up(ctrl)
+    ctrl.make_step([1e6, 0.0], R)
+    assert ctrl.log[-1].measurement_ok is False
 
 
 def at_rest(ctrl: MPCController, n: int = 30) -> None:

@@ -251,6 +251,11 @@ def _export_common(spec: _Spec) -> None:
     obs = c.observer
     cons = c.constraints
     fb = c.fallback
+    if fb.on_stuck_sensor != "flag":
+        raise CodegenError(
+            "on_stuck_sensor='skip' is not generated in C yet (the C step neither detects nor "
+            "skips a stuck sensor); use on_stuck_sensor='flag' for a compiled controller"
+        )
     cond = _condensed(c)
     spec.arrays += [
         ("A", finite_array("observer A", obs.model.A)),
@@ -265,8 +270,8 @@ def _export_common(spec: _Spec) -> None:
         ("gamma0", finite_array("gamma0", cond.constraints.gamma0)),
         ("Gamma", finite_array("Gamma", cond.constraints.Gamma)),
     ]
-    gate = np.atleast_1d(np.asarray(fb.max_innovation, dtype=float))
-    gate = np.full(aug_ny(c), gate[0]) if gate.shape[0] == 1 else gate
+    scr = c.screening  # the controller's resolved gate and ranges (derived where None)
+    gate = np.full(aug_ny(c), np.inf) if scr.gate is None else np.asarray(scr.gate, dtype=float)
     if gate.shape[0] != aug_ny(c):
         raise CodegenError(
             f"max_innovation has {gate.shape[0]} entries, the model has {aug_ny(c)} outputs"
@@ -285,8 +290,8 @@ def _export_common(spec: _Spec) -> None:
             mask = np.array([(bits >> i) & 1 for i in range(ny)], dtype=bool)
             lmask[bits][:, mask] = obs.gain_for(mask)
         spec.arrays.append(("Lmask", finite_array("observer Lmask", lmask.reshape(2**ny * nx, ny))))
-    r_min = np.broadcast_to(np.asarray(fb.setpoint_min, dtype=float), (aug_ny(c),))
-    r_max = np.broadcast_to(np.asarray(fb.setpoint_max, dtype=float), (aug_ny(c),))
+    r_min = np.broadcast_to(np.asarray(scr.setpoint_min, dtype=float), (aug_ny(c),))
+    r_max = np.broadcast_to(np.asarray(scr.setpoint_max, dtype=float), (aug_ny(c),))
     clip = bool(np.any(np.isfinite(r_min) | np.isfinite(r_max)))
     if clip:
         # infinite ends become the largest finite value of the precision (same comparisons)
@@ -297,7 +302,7 @@ def _export_common(spec: _Spec) -> None:
     # and the disturbance's ±DEFAULT_PLAUSIBLE_MAGNITUDE: a value outside is treated like NaN
     big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
     for name in ("output_min", "output_max", "setpoint_valid_min", "setpoint_valid_max"):
-        lim = np.broadcast_to(np.asarray(getattr(fb, name), dtype=float), (aug_ny(c),))
+        lim = np.broadcast_to(np.asarray(getattr(scr, name), dtype=float), (aug_ny(c),))
         spec.arrays.append((name, np.clip(lim, -big, big)))
     spec.scalars.append(("plausible_magnitude", min(DEFAULT_PLAUSIBLE_MAGNITUDE, big)))
     spec.scalars.append(("max_primal_residual", float(fb.max_primal_residual)))

@@ -25,3 +25,8 @@ class SolverError(MpcCasadiError):
 
 class CodegenError(MpcCasadiError):
     """C code generation, compilation or execution failed."""
+
+
+class ConcurrentUseError(MpcCasadiError, RuntimeError):
+    """A controller was called from a second thread while it was stepping (one object, one
+    thread at a time; give each thread its own controller)."""

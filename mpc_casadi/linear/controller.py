@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
@@ -14,22 +13,21 @@ from mpc_casadi.core.model import Model
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import (
     as_vector,
-    positive_int,
-    to_float_array,
 )
 from mpc_casadi.estimation.observer import AugmentedObserver
 from mpc_casadi.linear.disturbance import augment_disturbance, disturbance_matrix
 from mpc_casadi.linear.formulation import Formulation, build_formulation
 from mpc_casadi.linear.settings import MPCSettings
 from mpc_casadi.qp.problem import QPSolution
+from mpc_casadi.shell.controller import ControllerShell, preview_or_vector, resolve_screening
+from mpc_casadi.shell.defaults import ScreeningLimits, output_scale
 from mpc_casadi.shell.fallback import (
     _BUDGET_STATUSES,
     DEFAULT_PLAUSIBLE_MAGNITUDE,
     NO_RETRY_STATUSES,
     FallbackSettings,
-    _per_output,
 )
-from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
+from mpc_casadi.shell.screening import SignalScreen
 
 
 def _split_output_constraints(
@@ -53,7 +51,7 @@ def _split_output_constraints(
     return soft, hard
 
 
-class MPCController:
+class MPCController(ControllerShell):
     """Offset-free linear MPC on Wang's augmented model, for any discrete (A, B, C).
 
     Parameters
@@ -139,31 +137,28 @@ class MPCController:
                 f"the augmented model has {aug.nx} / {aug.ny}"
             )
         self.observer = observer
-        fb = self.fallback
-        gate = _per_output(fb.max_innovation, "max_innovation", plant.ny)
-        self._gate = None if np.all(np.isinf(gate)) else gate
-        self._r_min = _per_output(fb.setpoint_min, "setpoint_min", plant.ny)
-        self._r_max = _per_output(fb.setpoint_max, "setpoint_max", plant.ny)
-        self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
-        self._y_range = (
-            _per_output(fb.output_min, "output_min", plant.ny),
-            _per_output(fb.output_max, "output_max", plant.ny),
+        self._init_shell(
+            self.fallback, self._screening_limits(), plant.ny, plant.ny, record
         )
-        self._r_range = (
-            _per_output(fb.setpoint_valid_min, "setpoint_valid_min", plant.ny),
-            _per_output(fb.setpoint_valid_max, "setpoint_valid_max", plant.ny),
-        )
+        if self._Bda is not None:
+            big = np.full(self._Bda.shape[1], DEFAULT_PLAUSIBLE_MAGNITUDE)
+            self._d_screen = SignalScreen(
+                "d", big.shape[0], -big, big, self.fallback.on_invalid_input == "raise"
+            )
         self.backend_name = backend
         self.backend = make_backend(backend, self.formulation.template(), backend_settings)
+        fb = self.fallback
         if fb.solve_time_periods > 0:
             self.backend.set_time_limit(fb.solve_time_periods * float(plant.dt))
         self._u0 = self._initial_input(u0)
-        if isinstance(record, bool):
-            self._log_size = DEFAULT_LOG_SIZE if record else 0
-        else:
-            self._log_size = positive_int(record, "record")
-        self.record = self._log_size > 0
         self.reset()
+
+    def _screening_limits(self) -> ScreeningLimits:
+        """Gate and plausibility ranges: the fallback settings, derived where None."""
+        p, c = self.plant, self.constraints
+        scale = output_scale(p.A, p.B, p.C, c.u_min, c.u_max, self.settings.Np)
+        zero = np.zeros(p.ny)
+        return resolve_screening(self.fallback, p.ny, p.ny, scale, scale, zero, zero)
 
     # -- construction helpers -------------------------------------------------------------------
     @classmethod
@@ -225,62 +220,45 @@ class MPCController:
     def reset(self, u0: Any = None, x_hat: Any = None) -> None:
         """Restart: input back to ``u0``; observer, plan, log and counters cleared."""
         self._u = self._u0.copy() if u0 is None else self.constraints.check_input(u0, "u0").copy()
-        self.observer.reset(x_hat)
-        self.backend.reset_warm_start()
-        self._plan: np.ndarray | None = None
-        self._plan_moves = 0
-        self._gated: list[np.ndarray] = []
-        self._init_candidates: list[np.ndarray] = []
-        self.last_error = ""
-        self._r_last: np.ndarray | None = None
-        self._d_last: np.ndarray | None = None
-        self.log: list[StepRecord] = []
-        self.counters = StepCounters()
+        self._enter()
+        try:
+            self.observer.reset(x_hat)
+            self.backend.reset_warm_start()
+            self._d_last: np.ndarray | None = None
+            self._reset_shell()
+        finally:
+            self._exit()
 
-    def _check_signal(
-        self, value: Any, name: str, size: int, valid: tuple[np.ndarray, np.ndarray]
-    ) -> tuple[np.ndarray | None, bool]:
-        """Shape check (raises), then NaN/inf or outside the plausibility range → (None, False)."""
-        lo, hi = valid
-        if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (size,):
-            if np.all((value >= lo) & (value <= hi)):  # the per-step fast path (False for NaN)
-                return value, True
-        arr = None if value is None else to_float_array(value, name).reshape(-1)
-        if arr is None or arr.shape[0] != size:
-            got = None if arr is None else arr.shape
-            raise DimensionError(f"{name} must be a vector of length {size}, got {got}")
-        if np.all((arr >= lo) & (arr <= hi)):
-            return arr, True
-        if self.fallback.on_invalid_input == "raise":
-            if not np.all(np.isfinite(arr)):
-                raise ValidationError(f"{name} contains NaN or infinite entries: {arr.tolist()}")
-            raise ValidationError(
-                f"{name} has implausible entries (outside {lo.tolist()} … {hi.tolist()}): "
-                f"{arr.tolist()}"
-            )
-        return None, False
+    def make_step(self, y: Any, r: Any, d: Any = None) -> np.ndarray:
+        """One control step: measured outputs ``y`` and set-point ``r`` in, applied input out.
 
-    def _check_setpoint(self, r: Any) -> tuple[np.ndarray | None, bool]:
+        ``r`` is a constant set-point (length ny) or a preview of the reference over the
+        prediction horizon, shape (Np, ny): row i is the set-point for y(k+i+1).
+        ``d`` is the measured disturbance d(k) (length nd; only with ``measured_disturbance``):
+        its move since the last step is fed forward; None, or a NaN with the ``"hold"`` policy,
+        means no move. With ``FallbackSettings(partial_measurements=True)`` a NaN in some
+        outputs of ``y`` means that those outputs have no sample this period. The screening,
+        gate, fallback ladder and records are the shell's
+        (:class:`~mpc_casadi.shell.controller.ControllerShell`).
+
+        Returns
+        -------
+        ndarray
+            The input to apply now, inside the amplitude and rate limits.
+
+        """
+        return ControllerShell.make_step(self, y, r, d)
+
+    @property
+    def _plan(self) -> np.ndarray | None:
+        """The current plan ΔU (Nc·nu, flat), None when holding."""
+        plan = self._ladder.plan
+        return None if plan is None else plan.reshape(-1)
+
+    # -- the shell's hooks ----------------------------------------------------------------------
+    def _screen_setpoint(self, r: Any) -> tuple[np.ndarray | None, bool]:
         """A constant set-point (ny,) or a preview (Np, ny); see :meth:`make_step`."""
-        if isinstance(r, np.ndarray) and r.ndim == 1:
-            return self._check_signal(r, "r", self.ny, self._r_range)
-        arr = None if r is None else to_float_array(r, "r")
-        if arr is None or arr.ndim != 2 or 1 in arr.shape:  # a row or column vector is a vector
-            return self._check_signal(
-                r if arr is None else arr.reshape(-1), "r", self.ny, self._r_range
-            )
-        shape = (self.settings.Np, self.ny)
-        if arr.shape != shape:
-            raise DimensionError(
-                f"r must be a vector of length {self.ny} or a reference preview of shape "
-                f"(Np, ny) = {shape}, got {arr.shape}"
-            )
-        lo, hi = self._r_range
-        if np.all((arr >= lo) & (arr <= hi)):  # per output, on every preview row (False for NaN)
-            return arr, True
-        if self.fallback.on_invalid_input == "raise":
-            raise ValidationError("r contains NaN, infinite or implausible entries")
-        return None, False
+        return preview_or_vector(self._r_screen, r, self.settings.Np)
 
     def _disturbance_move(self, d: Any) -> np.ndarray | None:
         """Δd(k) of the measured disturbance (None: no move, or no disturbance configured)."""
@@ -293,173 +271,71 @@ class MPCController:
             return None
         if d is None:
             return None
-        nd = self._Bda.shape[1]
-        big = np.full(nd, DEFAULT_PLAUSIBLE_MAGNITUDE)
-        d_arr, ok = self._check_signal(d, "d", nd, (-big, big))
+        d_arr, ok = self._d_screen.check(d)
         if not ok:  # "hold": keep the last valid value (no move)
             self.counters.invalid_disturbance += 1
             return None
         last, self._d_last = self._d_last, d_arr.copy()
         return None if last is None else d_arr - last
 
-    def _check_partial(self, y: Any) -> tuple[np.ndarray | None, bool, np.ndarray | None]:
-        """A measurement in which NaN marks outputs without a sample (``partial_measurements``)."""
-        arr = None if y is None else to_float_array(y, "y").reshape(-1)
-        if arr is None or arr.shape[0] != self.ny:
-            got = None if arr is None else arr.shape
-            raise DimensionError(f"y must be a vector of length {self.ny}, got {got}")
-        missing = np.isnan(arr)
-        if not missing.any() or missing.all() or np.any(np.isinf(arr)):
-            return (*self._check_signal(arr, "y", self.ny, self._y_range), None)
-        mask = ~missing
-        gate = self._gate
-        if self.observer.initialized and gate is not None:
-            innov = arr[mask] - self.observer.predicted_output()[mask]
-            if not np.all(np.abs(innov) <= gate[mask]):
-                return None, False, None
-        self.counters.partial_measurement += 1
-        return arr, True, mask
+    def _estimator_initialized(self) -> bool:
+        return self.observer.initialized
 
-    def make_step(self, y: Any, r: Any, d: Any = None) -> np.ndarray:
-        """One control step: measured outputs ``y`` and set-point ``r`` in, applied input out.
+    def _predicted_output(self) -> np.ndarray:
+        return self.observer.predicted_output()
 
-        ``r`` is a constant set-point (length ny) or a preview of the reference over the
-        prediction horizon, shape (Np, ny): row i is the set-point for y(k+i+1).
-        ``d`` is the measured disturbance d(k) (length nd; only with ``measured_disturbance``):
-        its move since the last step is fed forward; None, or a NaN with the ``"hold"`` policy,
-        means no move. With ``FallbackSettings(partial_measurements=True)`` a NaN in some
-        outputs of ``y`` means that those outputs have no sample this period.
+    def _reacquire(self, y: np.ndarray) -> None:
+        self.observer.reinitialize(y)
+        self.backend.reset_warm_start()
 
-        Returns
-        -------
-        ndarray
-            The input to apply now, inside the amplitude and rate limits.
+    def _estimate(
+        self, y: np.ndarray | None, mask: np.ndarray | None, reacquired: bool
+    ) -> np.ndarray:
+        del reacquired
+        obs = self.observer
+        return obs.make_step(y) if mask is None else obs.make_step(y, mask)
 
-        """
-        t0 = time.perf_counter()
-        mask = None
-        if self.fallback.partial_measurements:
-            y_arr, y_ok, mask = self._check_partial(y)
-        else:
-            y_arr, y_ok = self._check_signal(y, "y", self.ny, self._y_range)
-        r_arr, r_ok = self._check_setpoint(r)
-        dd = self._disturbance_move(d)
-        if y_ok and mask is None and not self._plausible(y_arr):
-            y_arr, y_ok = None, False
-        if not y_ok:
-            self.counters.invalid_measurement += 1
-        if not r_ok:
-            self.counters.invalid_setpoint += 1
-            r_arr = self._r_last
-        elif self._clip_setpoint:
-            r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
-        x_hat = self.observer.make_step(y_arr) if mask is None else (
-            self.observer.make_step(y_arr, mask)
-        )
-        u_prev = self._u
-        nu = self.nu
-        sol: QPSolution | None = None
-        status = SolverStatus.INVALID_INPUT
+    def _solve(
+        self, x_hat: np.ndarray, r: np.ndarray, u_prev: np.ndarray, dd: Any
+    ) -> tuple[np.ndarray | None, SolverStatus, dict[str, Any]]:
+        backend = self.backend
         retried = False
-        accepted = False
-        if r_arr is not None and self.observer.initialized:
-            # never solve on an estimate that no valid measurement has ever informed
-            self._r_last = r_arr.copy()
-            try:
-                self.backend.update(**self.formulation.vectors(x_hat, r_arr, u_prev, dd))
-                sol = self.backend.solve()
-                accepted = self._accepted(sol)
-                if (
-                    not accepted
-                    and self.fallback.cold_retry
-                    and sol.status not in NO_RETRY_STATUSES
-                ):
-                    retried = True
-                    self.counters.cold_retries += 1
-                    self.backend.reset_warm_start()
-                    sol = self.backend.solve()
-                    accepted = self._accepted(sol)
-                status = sol.status
-            except Exception as exc:  # a failing backend must not stop the loop: fall back
-                status = SolverStatus.NUMERICAL_ERROR
+        info: dict[str, Any] = {}
+        try:
+            backend.update(**self.formulation.vectors(x_hat, r, u_prev, dd))
+            sol = backend.solve()
+            accepted = self.fallback.accepts(sol)
+            if not accepted and self.fallback.cold_retry and sol.status not in NO_RETRY_STATUSES:
+                retried = True
+                self.counters.cold_retries += 1
+                backend.reset_warm_start()
+                sol = backend.solve()
+                accepted = self.fallback.accepts(sol)
+        except Exception as exc:  # recorded with the retry flag, then the ladder falls back
+            if retried:
                 self.last_error = f"{type(exc).__name__}: {exc}"
-        du_plan, source = self._choose(sol, accepted)
-        u = self.constraints.clamp(u_prev, du_plan[:nu])
-        du_applied = u - u_prev
+                return None, SolverStatus.NUMERICAL_ERROR, {"cold_retry": True}
+            raise
+        info = {
+            "iterations": sol.iterations,
+            "solve_time": sol.solve_time,
+            "primal_residual": sol.residuals.primal,
+            "budget_overrun": sol.status in _BUDGET_STATUSES,
+            "cold_retry": retried,
+        }
+        if not accepted:
+            return None, sol.status, info
+        return self.formulation.delta_u(sol.x).reshape(-1, self.nu).copy(), sol.status, info
+
+    def _on_fallback(self) -> None:
+        self.backend.reset_warm_start()
+
+    def _advance(self, u: np.ndarray, du_applied: np.ndarray, dd: Any) -> None:
+        del u
         if dd is None:
             self.observer.predict(du_applied)
         else:
             self.observer.predict(du_applied, self._Bda @ dd)
-        self._u = u
-        c = self.counters
-        setattr(c, source, getattr(c, source) + 1)
-        c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
-        if self.record:
-            self.log.append(
-                StepRecord(
-                    u=u.copy(),
-                    du_applied=du_applied,
-                    du_solver=du_plan[:nu].copy(),
-                    x_hat=x_hat.copy(),
-                    status=status,
-                    iterations=sol.iterations if sol is not None else 0,
-                    source=source,
-                    solve_time=sol.solve_time if sol is not None else 0.0,
-                    step_time=time.perf_counter() - t0,
-                    primal_residual=sol.residuals.primal if sol is not None else float("nan"),
-                    measurement_ok=y_ok,
-                    setpoint_ok=r_ok,
-                    budget_overrun=sol is not None and sol.status in _BUDGET_STATUSES,
-                    cold_retry=retried,
-                )
-            )
-            if len(self.log) > 2 * self._log_size:  # amortised trim: keep the newest records
-                del self.log[: -self._log_size]
-        return u.copy()
-
-    def _plausible(self, y: np.ndarray) -> bool:
-        """Innovation gate with re-acquisition (see :class:`FallbackSettings`)."""
-        gate = self._gate
-        if gate is None:
-            return True
-        if not self.observer.initialized:
-            cands = self._init_candidates
-            if cands and not np.all(np.abs(y - cands[-1]) <= gate):
-                cands.clear()
-            cands.append(y)
-            if len(cands) >= self.fallback.init_samples:
-                cands.clear()
-                return True
-            return False
-        if np.all(np.abs(y - self.observer.predicted_output()) <= gate):
-            self._gated = []
-            return True
-        if self._gated and not np.all(np.abs(y - self._gated[-1]) <= gate):
-            self._gated = []
-        self._gated.append(y)
-        if len(self._gated) >= self.fallback.reacquire_after:
-            self._gated = []
-            self.observer.reinitialize(y)
-            self._plan, self._plan_moves = None, 0
-            self.backend.reset_warm_start()
-            self.counters.reacquired += 1
-            return True
-        return False
 
     def _accepted(self, sol: QPSolution) -> bool:
         return self.fallback.accepts(sol)
-
-    def _choose(self, sol: QPSolution | None, accepted: bool) -> tuple[np.ndarray, str]:
-        """Accepted QP plan, else the previous plan shifted by one move, else hold (Δu = 0)."""
-        nu = self.nu
-        if sol is not None and accepted:
-            self._plan = self.formulation.delta_u(sol.x).copy()
-            self._plan_moves = self.formulation.settings.Nc
-            return self._plan, "qp"
-        self.backend.reset_warm_start()
-        if self._plan is not None and self._plan_moves > 1:
-            self._plan = np.concatenate([self._plan[nu:], np.zeros(nu)])
-            self._plan_moves -= 1
-            return self._plan, "shifted_plan"
-        self._plan, self._plan_moves = None, 0
-        return np.zeros(self.formulation.settings.Nc * nu), "hold"

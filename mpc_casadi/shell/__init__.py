@@ -1,4 +1,4 @@
-"""Controller shell: what every controller shares (acceptance, fallback ladder, step records)."""
+"""Controller shell: what every controller shares (screening, gate, fallback ladder, records)."""
 
 from mpc_casadi.shell.fallback import FallbackSettings
 from mpc_casadi.shell.records import StepCounters, StepRecord

@@ -13,6 +13,7 @@ from mpc_casadi.core.validation import one_of, positive_float, positive_int
 from mpc_casadi.qp.problem import QPSolution
 
 INVALID_INPUT_POLICIES = ("hold", "raise")
+STUCK_POLICIES = ("flag", "skip")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
 _BUDGET_STATUSES = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
 DEFAULT_PLAUSIBLE_MAGNITUDE = 1e6
@@ -39,6 +40,20 @@ class FallbackSettings:
     plan shifted by one move, and when there is none left it holds the last input. Whatever the
     source, the applied input is finally clamped to the hard amplitude and rate limits.
 
+    Derived defaults: ``max_innovation``, ``output_min``/``output_max`` and
+    ``setpoint_valid_min``/``setpoint_valid_max`` left at None are derived from the model's
+    scale and the input limits by the rule of :mod:`mpc_casadi.shell.defaults` (gate = the
+    output change the full input span makes over the horizon; ranges = the operating point
+    ± 20 times that), falling back to the earlier constants (1e3, ±1e6) where it cannot be
+    derived. A controller's resolved values are in its ``screening`` attribute.
+
+    ``stuck_after``, ``on_stuck_sensor``: a stuck-sensor detector
+    (:class:`~mpc_casadi.shell.stuck.StuckSensorDetector`): an output whose reading is
+    bit-for-bit identical ``stuck_after`` steps in a row while the inputs move is flagged in the
+    step record (``stuck_sensor``) and counted (:attr:`StepCounters.stuck_sensor`);
+    ``on_stuck_sensor="skip"`` also treats such a reading as invalid (the estimator predicts
+    open-loop), ``"flag"`` (the default) only flags it. ``stuck_after=0`` disables the detector.
+
     ``max_innovation``: a plausibility gate (in output units) — a measurement whose distance from
     the observer's prediction exceeds it on any output (a corrupted sensor word, a spike) is
     treated like a NaN measurement. ``inf`` disables the gate. The observer is initialised once
@@ -56,9 +71,10 @@ class FallbackSettings:
     the observer, the innovation gate or the re-acquisition rule. ``setpoint_valid_min``,
     ``setpoint_valid_max``: the same for the set-point (an implausible set-point is replaced by
     the last valid one, before any clipping into ``setpoint_min``/``setpoint_max``). The defaults
-    ±:data:`DEFAULT_PLAUSIBLE_MAGNITUDE` (1e6 output units) only exclude values no physical
-    output reaches while keeping every QP vector below about 1e12·‖Φ‖ — far from the magnitudes
-    (1e300) that stall or break the QP backends; a vehicle preset narrows them to its real
+    (None) are derived from the model (see above); where that is impossible they are
+    ±:data:`DEFAULT_PLAUSIBLE_MAGNITUDE` (1e6 output units), which only excludes values no
+    physical output reaches while keeping every QP vector below about 1e12·‖Φ‖ — far from the
+    magnitudes (1e300) that stall or break the QP backends; a vehicle preset sets its real
     ranges (e.g. :data:`mpc_casadi.delphin2.presets.ONBOARD_FALLBACK`).
 
     ``cold_retry``: when the QP answer is not accepted and is not a verified property of the
@@ -94,18 +110,20 @@ class FallbackSettings:
     accept: tuple[str, ...] = ("solved", "solved_inaccurate", "max_iter")
     max_primal_residual: float = 1e-2
     on_invalid_input: str = "hold"
-    max_innovation: Any = 1e3
+    max_innovation: Any = None
     reacquire_after: int = 10
     init_samples: int = 1
     setpoint_min: Any = -np.inf
     setpoint_max: Any = np.inf
     partial_measurements: bool = False
-    output_min: Any = -DEFAULT_PLAUSIBLE_MAGNITUDE
-    output_max: Any = DEFAULT_PLAUSIBLE_MAGNITUDE
-    setpoint_valid_min: Any = -DEFAULT_PLAUSIBLE_MAGNITUDE
-    setpoint_valid_max: Any = DEFAULT_PLAUSIBLE_MAGNITUDE
+    output_min: Any = None
+    output_max: Any = None
+    setpoint_valid_min: Any = None
+    setpoint_valid_max: Any = None
     cold_retry: bool = True
     solve_time_periods: float = 30.0
+    stuck_after: int = 5
+    on_stuck_sensor: str = "flag"
 
     def __post_init__(self) -> None:
         allowed = [s.value for s in SolverStatus]
@@ -123,14 +141,28 @@ class FallbackSettings:
             ("output_min", "output_max"),
             ("setpoint_valid_min", "setpoint_valid_max"),
         ):
-            _check_range(getattr(self, lo_name), getattr(self, hi_name), lo_name, hi_name)
+            lo_value, hi_value = getattr(self, lo_name), getattr(self, hi_name)
+            if lo_value is None and hi_value is None:
+                continue
+            if lo_value is None or hi_value is None:
+                raise ValidationError(
+                    f"{lo_name} and {hi_name} must both be given or both be None (derived), "
+                    f"got {lo_value!r} and {hi_value!r}"
+                )
+            _check_range(lo_value, hi_value, lo_name, hi_name)
+        positive_int(self.stuck_after, "stuck_after", minimum=0)
+        if self.stuck_after == 1:
+            raise ValidationError("stuck_after must be 0 (off) or ≥ 2 identical readings, got 1")
+        one_of(self.on_stuck_sensor, "on_stuck_sensor", STUCK_POLICIES)
         if not isinstance(self.cold_retry, (bool, np.bool_)):
             raise ValidationError(
                 f"cold_retry must be one of [True, False], got {self.cold_retry!r}"
             )
         positive_float(self.solve_time_periods, "solve_time_periods", allow_zero=True)
         try:
-            gate = np.atleast_1d(np.asarray(self.max_innovation, dtype=float))
+            gate = np.atleast_1d(np.asarray(
+                1.0 if self.max_innovation is None else self.max_innovation, dtype=float
+            ))
         except (TypeError, ValueError):
             gate = np.array([np.nan])
         if gate.ndim != 1 or not np.all(gate > 0):

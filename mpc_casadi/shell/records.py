@@ -31,6 +31,8 @@ class StepRecord:
     budget_overrun: bool = False
     """The QP solve used up its iteration or time budget (status MAX_ITER or TIME_LIMIT)."""
     cold_retry: bool = False
+    stuck_sensor: bool = False
+    """An output repeated its reading while the inputs moved (``FallbackSettings.stuck_after``)."""
 
 
 @dataclass
@@ -46,4 +48,5 @@ class StepCounters:
     partial_measurement: int = 0
     reacquired: int = 0
     cold_retries: int = 0
+    stuck_sensor: int = 0
     statuses: dict[str, int] = field(default_factory=dict)

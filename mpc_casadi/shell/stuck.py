@@ -1,0 +1,65 @@
+"""Stuck-sensor detection: an output that repeats the same reading while the inputs move."""
+
+from __future__ import annotations
+
+import numpy as np
+
+MOVE_TOL = 1e-6
+"""An input "moves" in a step when some ``|Δu_i| > MOVE_TOL·(1 + |u_i|)``."""
+
+
+class StuckSensorDetector:
+    """Flags outputs that repeat one reading while the inputs move.
+
+    An output is stuck when its reading has been bit-for-bit identical for ``after`` steps in a
+    row while the applied input moved in at least half of those steps. A live sensor with noise
+    never repeats a float exactly; a frozen one (a hung driver, a stale bus word) does.
+    ``after = 0`` disables the detector.
+    """
+
+    __slots__ = ("_any", "_last", "_move", "_moved", "_same", "after")
+
+    def __init__(self, ny: int, after: int) -> None:
+        self.after = int(after)
+        self._last = np.full(ny, np.nan)
+        self._same = np.zeros(ny, dtype=int)
+        self._moved = np.zeros(ny, dtype=int)
+        self._move = False
+        self._any = False
+
+    @property
+    def enabled(self) -> bool:
+        """True when the detector runs."""
+        return self.after > 0
+
+    def reset(self) -> None:
+        """Forget the reading history."""
+        self._last[:] = np.nan
+        self._same[:] = 0
+        self._moved[:] = 0
+        self._move = False
+        self._any = False
+
+    def input_moved(self, du: np.ndarray, u: np.ndarray) -> None:
+        """Tell the detector the move applied in the step that just ended."""
+        self._move = bool(np.any(np.abs(du) > MOVE_TOL * (1.0 + np.abs(u))))
+
+    def update(self, y: np.ndarray | None) -> bool:
+        """Feed the step's reading (None: no valid reading); True when an output is stuck."""
+        if y is None:
+            return False
+        same = y == self._last
+        self._last[:] = y
+        if not same.any():  # the usual case: a live sensor
+            if self._any:
+                self._same[:] = 0
+                self._moved[:] = 0
+                self._any = False
+            return False
+        self._any = True
+        self._same = np.where(same, self._same + 1, 0)
+        self._moved = np.where(same, self._moved + self._move, 0)
+        return bool(np.any((self._same >= self.after - 1) & (2 * self._moved >= self.after - 1)))
+
+
+__all__ = ["MOVE_TOL", "StuckSensorDetector"]
