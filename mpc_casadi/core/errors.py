@@ -28,5 +28,7 @@ class CodegenError(MpcCasadiError):
 
 
 class ConcurrentUseError(MpcCasadiError, RuntimeError):
-    """A controller was called from a second thread while it was stepping (one object, one
-    thread at a time; give each thread its own controller)."""
+    """A controller was called from a second thread while it was stepping.
+
+    One controller object serves one thread at a time; give each thread its own controller.
+    """

@@ -124,7 +124,7 @@ def run_episode(
     """Run one episode on the tank simulator and measure it (see the module constants)."""
     sim = tank_simulator(seed=seed)
     dt = sim.dt
-    steps = int(round(duration / dt))
+    steps = round(duration / dt)
     lim = ONBOARD_LIMITS
     u = np.asarray(controller.u, dtype=float)
     nominal = np.array([fault.setpoint, 0.0])
@@ -199,8 +199,7 @@ def run_battery(
     duration: float = 35.0,
     progress: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
-    """Every fault × controller × settings episode (one controller built per pair, reset between).
-    """
+    """Every fault × controller × settings episode (one controller per pair, reset between)."""
     results = []
     for kind in controllers:
         for setting in settings:
@@ -217,7 +216,8 @@ def run_battery(
 def format_table(results: Sequence[EpisodeResult]) -> str:
     """A Markdown table of the battery."""
     head = ("fault", "controller", "settings", "recovered", "max |e| last 50 [m]",
-            "solver steps last 50", "faulty used / offered", "limit viol.", "untyped", "stuck flags")
+            "solver steps last 50", "faulty used / offered", "limit viol.", "untyped",
+            "stuck flags")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         lines.append(

@@ -20,7 +20,7 @@ from mpc_casadi.linear.formulation import Formulation, build_formulation
 from mpc_casadi.linear.settings import MPCSettings
 from mpc_casadi.qp.problem import QPSolution
 from mpc_casadi.shell.controller import ControllerShell, preview_or_vector, resolve_screening
-from mpc_casadi.shell.defaults import ScreeningLimits, output_scale
+from mpc_casadi.shell.defaults import ScreeningLimits, output_reach
 from mpc_casadi.shell.fallback import (
     _BUDGET_STATUSES,
     DEFAULT_PLAUSIBLE_MAGNITUDE,
@@ -156,7 +156,7 @@ class MPCController(ControllerShell):
     def _screening_limits(self) -> ScreeningLimits:
         """Gate and plausibility ranges: the fallback settings, derived where None."""
         p, c = self.plant, self.constraints
-        scale = output_scale(p.A, p.B, p.C, c.u_min, c.u_max, self.settings.Np)
+        scale = output_reach(p.A, p.B, p.C, c.u_min, c.u_max)
         zero = np.zeros(p.ny)
         return resolve_screening(self.fallback, p.ny, p.ny, scale, scale, zero, zero)
 

@@ -10,16 +10,18 @@ import numpy as np
 
 from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
 from mpc_casadi.core.dynamics import DiscreteModel
-from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.model import Model
 from mpc_casadi.core.status import SolverStatus
-from mpc_casadi.core.validation import as_vector, positive_int, to_float_array
+from mpc_casadi.core.validation import as_vector
 from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
 from mpc_casadi.nmpc.settings import NMPCSettings
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP
 from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.shell.controller import ControllerShell, resolve_screening
+from mpc_casadi.shell.defaults import ScreeningLimits, output_reach
 from mpc_casadi.shell.fallback import FallbackSettings
-from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
+from mpc_casadi.shell.records import StepRecord
 
 
 @dataclass
@@ -54,16 +56,7 @@ def default_nmpc_backend() -> str:
     return next((b for b in NMPC_BACKENDS if b in names), names[0])
 
 
-def _per_signal(value: Any, name: str, n: int) -> np.ndarray:
-    arr = np.atleast_1d(np.asarray(value, dtype=float))
-    if arr.shape[0] == 1:
-        return np.full(n, arr[0])
-    if arr.shape != (n,):
-        raise DimensionError(f"{name} must be a scalar or have {n} entries, got {arr.shape[0]}")
-    return arr.copy()
-
-
-class NMPCController:
+class NMPCController(ControllerShell):
     """Offset-free nonlinear MPC on a CasADi model, solved by RTI, SQP or IPOPT.
 
     Each SQP/RTI subproblem is a :class:`~mpc_casadi.QPProblem` (condensed or sparse) solved by a
@@ -109,6 +102,8 @@ class NMPCController:
         with records the solved QPs are kept too (:meth:`solved_problems`).
 
     """
+
+    _absolute_plan = True
 
     def __init__(
         self,
@@ -177,19 +172,51 @@ class NMPCController:
             from mpc_casadi.nmpc.nlp import IpoptOCP
 
             self.nlp = IpoptOCP(self.ocp)
-        fb = self.fallback
-        n_meas = self.estimator.measurement_size
-        gate = _per_signal(fb.max_innovation, "max_innovation", n_meas)
-        self._gate = None if np.all(np.isinf(gate)) else gate
-        self._r_min = _per_signal(fb.setpoint_min, "setpoint_min", model.ny)
-        self._r_max = _per_signal(fb.setpoint_max, "setpoint_max", model.ny)
-        self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
-        if isinstance(record, bool):
-            self._log_size = DEFAULT_LOG_SIZE if record else 0
-        else:
-            self._log_size = positive_int(record, "record")
-        self.record = self._log_size > 0
+        if self.fallback.partial_measurements:
+            raise ValidationError(
+                "partial_measurements is not supported by the NMPC yet (its EKF corrects with "
+                "complete measurements only)"
+            )
+        self._init_shell(
+            self.fallback, self._screening_limits(est_sub), self.estimator.measurement_size,
+            model.ny, record,
+        )
+        guard = getattr(self.estimator, "set_plausible_output", None)
+        if guard is not None:
+            guard(self.screening.output_min, self.screening.output_max)
         self.reset()
+
+    def _screening_limits(self, est_sub: int) -> ScreeningLimits:
+        """Gate and plausibility ranges: the fallback settings, derived where None.
+
+        The model is linearised at ``(x0, u0)`` over one control period (the estimator's
+        integrator) for the rule of :mod:`mpc_casadi.shell.defaults`.
+        """
+        from mpc_casadi.core.dynamics import AugmentedDynamics, with_jacobians
+
+        s, c, nx = self.settings, self.constraints, self._nx
+        dyn = AugmentedDynamics(self.model, "none")
+        with np.errstate(all="ignore"):
+            try:
+                jac = with_jacobians(dyn.step_function(s.dt, est_sub, s.integrator))
+                _, A, B = (np.asarray(v, dtype=float) for v in jac(self._x0, self._u0))
+                y_op, C = (np.asarray(v, dtype=float) for v in dyn.output_jac(self._x0))
+                y_op = y_op.reshape(-1)
+            except Exception:  # e.g. outside the model's domain: no derived values
+                A = np.full((nx, nx), np.nan)
+                B = np.full((nx, self._nu), np.nan)
+                C = np.full((self._ny, nx), np.nan)
+                y_op = np.full(self._ny, np.nan)
+        ref_scale = output_reach(A, B, C, c.u_min, c.u_max)
+        if self.estimator.kind == "none" and isinstance(self.estimator, StateFeedback):
+            meas_scale = output_reach(A, B, np.eye(nx), c.u_min, c.u_max)
+            meas_op = self._x0
+        else:
+            meas_scale, meas_op = ref_scale, y_op
+        return resolve_screening(
+            self.fallback, self.estimator.measurement_size, self._ny, meas_scale, ref_scale,
+            meas_op, y_op,
+        )
 
     # -- properties -----------------------------------------------------------------------------
     @property
@@ -244,96 +271,116 @@ class NMPCController:
     # -- life cycle -----------------------------------------------------------------------------
     def reset(self, u0: Any = None, x0: Any = None) -> None:
         """Restart: input, estimator, trajectory guess, plan, log and counters."""
-        self._u = self._u0.copy() if u0 is None else self.constraints.check_input(u0).copy()
-        x0 = self._x0 if x0 is None else as_vector(x0, "x0", self.model.nx)
-        self.estimator.reset(x0)
-        self._U = np.tile(self._u, (self.settings.Nc, 1))
-        self._Z = self.ocp.simulate(self.estimator.z_hat, self._U)
-        self._eps = np.zeros(self.ocp.n_slack)
-        self._plan: np.ndarray | None = None
-        self._prepared: tuple[SubQP, Any, float] | None = None
-        self._last_problem: QPProblem | None = None
-        self._problems: list[QPProblem] = []
-        self._gated: list[np.ndarray] = []
-        self._r_last: np.ndarray | None = None
-        self._pending: np.ndarray | None = None
-        self.last_error = ""
-        self.log: list[NMPCStepRecord] = []
-        self.counters = StepCounters()
+        self._enter()
+        try:
+            self._u = self._u0.copy() if u0 is None else self.constraints.check_input(u0).copy()
+            x0 = self._x0 if x0 is None else as_vector(x0, "x0", self.model.nx)
+            self.estimator.reset(x0)
+            self._U = np.tile(self._u, (self.settings.Nc, 1))
+            self._Z = self.ocp.simulate(self.estimator.z_hat, self._U)
+            self._eps = np.zeros(self.ocp.n_slack)
+            self._prepared: tuple[SubQP, Any, float] | None = None
+            self._last_problem: QPProblem | None = None
+            self._problems: list[QPProblem] = []
+            self._pending: np.ndarray | None = None
+            self._reseed = False
+            self.reseeds = 0
+            # started from x0; with init_samples > 1 (and a gate) it waits for agreeing samples
+            self._initialized = self.fallback.init_samples == 1 or self._gate.limit is None
+            self._t_feedback = 0.0
+            self._built: Any = None
+            self._prep_time = 0.0
+            self._reset_shell()
+        finally:
+            self._exit()
 
     def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
         from mpc_casadi.qp.solvers import make_backend
 
         lin = self.ocp.linearize(Z, U)
+        if not (
+            np.isfinite(lin.A).all() and np.isfinite(lin.B).all()
+            and np.isfinite(lin.defects).all() and np.isfinite(lin.y).all()
+            and np.isfinite(lin.C).all()
+        ):
+            raise ValidationError("non-finite linearisation along the trajectory guess")
         qp = self.ocp.subproblem(lin, self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
         return qp, backend
+
+    def _reseed_guess(self, z: np.ndarray) -> None:
+        """A new trajectory guess: the estimate under a held input (constant if that fails)."""
+        self.reseeds += 1
+        self._U = np.tile(self._u, (self.settings.Nc, 1))
+        with np.errstate(all="ignore"):
+            try:
+                Z = self.ocp.simulate(z, self._U)
+            except Exception:  # a model evaluation error: the constant guess below
+                Z = np.full((self.ocp.N + 1, z.shape[0]), np.nan)
+        if not np.isfinite(Z).all():
+            Z = np.tile(z, (self.ocp.N + 1, 1))
+        self._Z = Z
+        self._eps = np.zeros(self.ocp.n_slack)
+        self._reseed = False
 
     def prepare(self) -> None:
         """RTI preparation: linearise along the shifted guess from the predicted state.
 
         Builds the QP (affine in the coming state correction and set-point) and sets up its
-        backend, so that :meth:`feedback` only evaluates vectors and solves.
+        backend, so that :meth:`feedback` only evaluates vectors and solves. A guess that is
+        not finite or whose linearisation is not finite (e.g. outside the model's domain) is
+        replaced by the estimate under a held input (:attr:`reseeds` counts it).
         """
+        self._enter()
+        try:
+            self._prepare()
+        finally:
+            self._exit()
+
+    def _prepare(self) -> None:
         t0 = time.perf_counter()
         if self._pending is not None:  # the time update of the last step, then the shift
             self.estimator.predict(self._pending)
             self._pending = None
             self._shift_guess()
-        self._Z[0] = self.estimator.z_hat
-        if self._gate is not None:
+        z = self.estimator.z_hat
+        if self._reseed or not (np.isfinite(self._Z).all() and np.isfinite(self._U).all()):
+            self._reseed_guess(z)
+        self._Z[0] = z
+        if self._gate.limit is not None:
             self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         built: Any = None
         if self.settings.solver != "ipopt":
-            try:
-                built = self._build(self._Z, self._U)
-            except Exception as exc:  # the step then falls back; the loop never stops
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                built = None
+            for attempt in range(2):
+                try:
+                    built = self._build(self._Z, self._U)
+                    break
+                except Exception as exc:  # re-seed once; else the step falls back
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                    built = None
+                    if attempt == 0:
+                        self._reseed_guess(z)
         self._prepared = (built, time.perf_counter() - t0)  # type: ignore[assignment]
 
-    def make_step(self, y: Any, r: Any) -> np.ndarray:
-        """One control step: measurement ``y`` and set-point ``r`` in, applied input out."""
-        t0 = time.perf_counter()
+    def make_step(self, y: Any, r: Any, d: Any = None) -> np.ndarray:
+        """One control step: measurement ``y`` and set-point ``r`` in, applied input out.
+
+        The screening, gate, fallback ladder and records are the shell's
+        (:class:`~mpc_casadi.shell.controller.ControllerShell`); ``d`` must be None (no
+        measured disturbance).
+        """
+        return ControllerShell.make_step(self, y, r, d)
+
+    def _before_step(self) -> None:
+        self._take_prepared()
+        self._t_feedback = time.perf_counter()
+
+    def _take_prepared(self) -> None:
+        """Use the prepared QP for this step (preparing now if :meth:`prepare` did not run)."""
         if self._prepared is None:
-            self.prepare()
-        u = self.feedback(y, r)
-        if self.record:
-            self.log[-1].step_time = time.perf_counter() - t0
-        return u
-
-    # -- feedback -------------------------------------------------------------------------------
-    def _check_signal(self, value: Any, name: str, size: int) -> tuple[np.ndarray | None, bool]:
-        if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (size,):
-            if np.isfinite(value).all():
-                return value, True
-        arr = None if value is None else to_float_array(value, name).reshape(-1)
-        if arr is None or arr.shape[0] != size:
-            got = None if arr is None else arr.shape
-            raise DimensionError(f"{name} must be a vector of length {size}, got {got}")
-        if np.all(np.isfinite(arr)):
-            return arr, True
-        if self.fallback.on_invalid_input == "raise":
-            raise ValidationError(f"{name} contains NaN or infinite entries: {arr.tolist()}")
-        return None, False
-
-    def _plausible(self, y: np.ndarray) -> bool:
-        gate = self._gate
-        if gate is None:
-            return True
-        if np.all(np.abs(y - self.estimator.predicted_output()) <= gate):
-            self._gated = []
-            return True
-        if self._gated and not np.all(np.abs(y - self._gated[-1]) <= gate):
-            self._gated = []
-        self._gated.append(y)
-        if len(self._gated) >= self.fallback.reacquire_after:
-            self._gated = []
-            self.estimator.reinitialize(y)
-            self.counters.reacquired += 1
-            return False  # already used by the re-initialisation
-        return False
-
+            self._prepare()
+        self._built, self._prep_time = self._prepared  # type: ignore[misc]
+        self._prepared = None
 
     def feedback(self, y: Any, r: Any) -> np.ndarray:
         """RTI feedback phase: correct the estimate with ``y``, solve, return the input.
@@ -344,76 +391,86 @@ class NMPCController:
             The input to apply now, inside the amplitude and rate limits.
 
         """
-        t0 = time.perf_counter()
-        if self._prepared is None:
-            self.prepare()
-        built, prep_time = self._prepared  # type: ignore[misc]
-        self._prepared = None
-        y_arr, y_ok = self._check_signal(y, "y", self.estimator.measurement_size)
-        r_arr, r_ok = self._check_signal(r, "r", self.ny)
-        if y_ok and not self._plausible(y_arr):
-            y_arr, y_ok = None, False
-        if not y_ok:
-            self.counters.invalid_measurement += 1
-        if not r_ok:
-            self.counters.invalid_setpoint += 1
-            r_arr = self._r_last
-        elif self._clip_setpoint:
-            r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
-        z = self.estimator.correct(y_arr)
-        u_prev = self._u
-        status = SolverStatus.INVALID_INPUT
-        result = None
+        self._enter()
+        try:
+            t0 = time.perf_counter()
+            self._take_prepared()
+            self._t_feedback = t0
+            return self._run_step(y, r, None, t0)
+        finally:
+            self._exit()
+
+    # -- the shell's hooks ----------------------------------------------------------------------
+    @property
+    def _plan(self) -> np.ndarray | None:
+        return self._ladder.plan
+
+    def _estimator_initialized(self) -> bool:
+        return self._initialized
+
+    def _predicted_output(self) -> np.ndarray:
+        return self.estimator.predicted_output()
+
+    def _reacquire(self, y: np.ndarray) -> None:
+        self.estimator.reinitialize(y)
+        self._reseed = True
+
+    def _estimate(self, y: np.ndarray | None, mask: Any, reacquired: bool) -> np.ndarray:
+        del mask
+        est = self.estimator
+        if reacquired:  # reinitialize has used y already
+            return est.z_hat
+        if not self._initialized:
+            if y is None:
+                return est.z_hat
+            est.reinitialize(y)
+            self._initialized = True
+            self._reseed = True
+            return est.z_hat
+        return est.correct(y)
+
+    def _solve(
+        self, z: np.ndarray, r: np.ndarray, u_prev: np.ndarray, dd: Any
+    ) -> tuple[np.ndarray | None, SolverStatus, dict[str, Any]]:
+        del u_prev, dd
+        built = self._built
         info = {"iterations": 0, "qps": 0, "solve_time": 0.0, "residual": float("nan"),
                 "converged": False, "step_norm": float("nan")}
-        if r_arr is not None:
-            self._r_last = r_arr.copy()
-            try:
-                if self.settings.solver == "ipopt":
-                    result, status = self._solve_ipopt(z, r_arr, info)
-                else:
-                    result, status = self._solve_sqp(built, z, r_arr, info)
-            except Exception as exc:  # a failure is a fallback, never a crash of the loop
-                status = SolverStatus.NUMERICAL_ERROR
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                result = None
-        nu = self.nu
-        if result is not None:
-            Z, U, eps = result
-            self._plan = U.copy()
-            source = "qp"
-            self._Z, self._U, self._eps = Z, U, eps
-        elif self._plan is not None and self._plan.shape[0] > 1:
-            self._plan = self._plan[1:]
-            source = "shifted_plan"
+        if self.settings.solver == "ipopt":
+            result, status = self._solve_ipopt(z, r, info)
         else:
-            self._plan = None
-            source = "hold"
-        target = self._plan[0] if self._plan is not None else u_prev
-        du_plan = target - u_prev
-        u = self.constraints.clamp(u_prev, du_plan)
-        self._u = u
+            result, status = self._solve_sqp(built, z, r, info)
+        if result is None:
+            return None, status, info
+        Z, U, eps = result
+        self._Z, self._U, self._eps = Z, U, eps
+        return U.copy(), status, info
+
+    def _on_fallback(self) -> None:
+        self._reseed = True  # the next preparation starts from the estimate under a hold
+
+    def _advance(self, u: np.ndarray, du_applied: np.ndarray, dd: Any) -> None:
+        del du_applied, dd
         self._pending = u  # predict and shift in the next preparation phase
-        c = self.counters
-        setattr(c, source, getattr(c, source) + 1)
-        c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
-        fb_time = time.perf_counter() - t0
-        if self.record:
-            self.log.append(
-                NMPCStepRecord(
-                    u=u.copy(), du_applied=u - u_prev, du_solver=du_plan[:nu].copy(),
-                    x_hat=z[: self._nx].copy(), status=status,
-                    iterations=int(info["iterations"]), source=source,
-                    solve_time=float(info["solve_time"]), step_time=fb_time,
-                    primal_residual=float(info["residual"]), measurement_ok=y_ok,
-                    setpoint_ok=r_ok, prep_time=float(prep_time), feedback_time=fb_time,
-                    sqp_iterations=int(info["qps"]), d_hat=z[self._nx :].copy(),
-                    converged=bool(info["converged"]), step_norm=float(info["step_norm"]),
-                )
-            )
-            if len(self.log) > 2 * self._log_size:
-                del self.log[: -self._log_size]
-        return u.copy()
+
+    def _make_record(
+        self, u: np.ndarray, du_applied: np.ndarray, du_plan: np.ndarray, x_hat: np.ndarray,
+        status: SolverStatus, source: str, info: dict[str, Any], y_ok: bool, r_ok: bool,
+        stuck: bool, t0: float,
+    ) -> StepRecord:
+        now = time.perf_counter()
+        prep_time = self._prep_time
+        nx = self._nx
+        return NMPCStepRecord(
+            u=u.copy(), du_applied=du_applied, du_solver=du_plan, x_hat=x_hat[:nx].copy(),
+            status=status, iterations=int(info.get("iterations", 0)), source=source,
+            solve_time=float(info.get("solve_time", 0.0)), step_time=now - t0,
+            primal_residual=float(info.get("residual", float("nan"))), measurement_ok=y_ok,
+            setpoint_ok=r_ok, stuck_sensor=stuck, prep_time=float(prep_time),
+            feedback_time=now - self._t_feedback, sqp_iterations=int(info.get("qps", 0)),
+            d_hat=x_hat[nx:].copy(), converged=bool(info.get("converged", False)),
+            step_norm=float(info.get("step_norm", float("nan"))),
+        )
 
     def _shift_guess(self) -> None:
         """Shift the trajectory guess by one control period (kept as is on a coarser grid)."""

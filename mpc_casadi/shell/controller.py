@@ -27,15 +27,16 @@ def resolve_screening(
     fallback: FallbackSettings,
     n_meas: int,
     n_ref: int,
-    meas_scale: np.ndarray,
-    ref_scale: np.ndarray,
+    meas_scale: tuple[np.ndarray, np.ndarray],
+    ref_scale: tuple[np.ndarray, np.ndarray],
     meas_op: np.ndarray,
     ref_op: np.ndarray,
 ) -> ScreeningLimits:
     """The per-output gate and ranges of ``fallback``, derived (:mod:`.defaults`) where None.
 
-    ``meas_scale``/``ref_scale`` are the output scales of the measured outputs and of the
-    set-point's outputs, ``meas_op``/``ref_op`` their operating points.
+    ``meas_scale``/``ref_scale`` are the reaches (:func:`.defaults.output_reach`) of the
+    measured outputs and of the set-point's outputs, ``meas_op``/``ref_op`` their operating
+    points.
     """
     fb = fallback
     gate_d, y_lo_d, y_hi_d = derived_gate_and_range(meas_scale, meas_op)

@@ -43,9 +43,9 @@ class FallbackSettings:
     Derived defaults: ``max_innovation``, ``output_min``/``output_max`` and
     ``setpoint_valid_min``/``setpoint_valid_max`` left at None are derived from the model's
     scale and the input limits by the rule of :mod:`mpc_casadi.shell.defaults` (gate = the
-    output change the full input span makes over the horizon; ranges = the operating point
-    ± 20 times that), falling back to the earlier constants (1e3, ±1e6) where it cannot be
-    derived. A controller's resolved values are in its ``screening`` attribute.
+    output change the full input span makes in 50 periods; ranges = the operating point ± the
+    change it makes in 1000 periods), falling back to the earlier constants (1e3, ±1e6) where
+    it cannot be derived. A controller's resolved values are in its ``screening`` attribute.
 
     ``stuck_after``, ``on_stuck_sensor``: a stuck-sensor detector
     (:class:`~mpc_casadi.shell.stuck.StuckSensorDetector`): an output whose reading is
