@@ -130,10 +130,47 @@ class DisturbanceEKF:
         self._z = np.concatenate([x, d])
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
         self._P = self.P0.copy()
+        self._bad = False
+        self._u_last: np.ndarray | None = None
+        self.rejected_updates = 0
+
+    def set_plausible_output(self, y_min: Any, y_max: Any) -> None:
+        """Never adopt an estimate whose output h(ẑ) lies outside ``[y_min, y_max]``."""
+        ny = self.dynamics.ny
+        self._y_range = (as_vector(y_min, "y_min", ny), as_vector(y_max, "y_max", ny))
+
+    _y_range: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def recovering(self) -> bool:
+        """True after a rejected update, until a measurement re-initialises the filter."""
+        return self._bad
+
+    def _adopt(self, z: np.ndarray, P: np.ndarray) -> bool:
+        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate."""
+        ok = bool(np.isfinite(z).all() and np.isfinite(P).all())
+        cache = None
+        if ok and self._y_range is not None:
+            yh, C = self._out_call(z)
+            lo, hi = self._y_range
+            ok = bool(np.all((yh >= lo) & (yh <= hi)) and np.isfinite(C).all())
+            cache = (yh.copy(), C.copy())
+        if ok and self._u_last is not None:  # the model must be defined at the estimate
+            zf, A, _ = self._step_call(z, self._u_last)
+            ok = bool(np.isfinite(zf).all() and np.isfinite(A).all())
+        if not ok:
+            self.rejected_updates += 1
+            self._bad = True
+            return False
+        self._z = z
+        self._P = 0.5 * (P + P.T)
+        self._cache = cache
+        return True
 
     def reinitialize(self, y: np.ndarray) -> None:
         """Restart the covariance and take ``y`` as a fresh measurement (after a real jump)."""
         self._P = self.P0.copy()
+        self._bad = False
         self.correct(y)
 
     def _output(self) -> tuple[np.ndarray, np.ndarray]:
@@ -148,26 +185,43 @@ class DisturbanceEKF:
         return self._output()[0].copy()
 
     def correct(self, y: np.ndarray | None) -> np.ndarray:
-        """Measurement update with ``y`` (validated, length ny; None: no measurement)."""
+        """Measurement update with ``y`` (validated, length ny; None: no measurement).
+
+        An update giving a non-finite or implausible estimate is not adopted (the last good
+        estimate stays; :attr:`rejected_updates` counts it); the first measurement after such
+        an episode re-initialises the filter from the last good estimate (covariance ``P0``).
+        """
         if y is not None:
-            yh, C = self._output()
-            PCt = self._P @ C.T
-            S = C @ PCt + self.R
-            K = np.linalg.solve(S, PCt.T).T
-            self._z = self._z + K @ (y - yh)
-            self._cache = None
-            IKC = self._eye - K @ C
-            P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
-            self._P = 0.5 * (P + P.T)
+            if self._bad:
+                self._P = self.P0.copy()
+                self._cache = None
+                self._bad = False
+            with np.errstate(all="ignore"):
+                try:
+                    yh, C = self._output()
+                    PCt = self._P @ C.T
+                    S = C @ PCt + self.R
+                    K = np.linalg.solve(S, PCt.T).T
+                    z = self._z + K @ (y - yh)
+                    IKC = self._eye - K @ C
+                    P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
+                except (np.linalg.LinAlgError, ValueError):
+                    z = P = np.full(1, np.nan)
+            self._adopt(z, P)
         return self._z.copy()
 
     def predict(self, u: np.ndarray) -> np.ndarray:
-        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k)."""
-        zf, A, _ = self._step_call(self._z, u)
-        self._z = zf.copy()
-        self._cache = None
-        P = A @ self._P @ A.T + self.Q
-        self._P = 0.5 * (P + P.T)
+        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k).
+
+        A non-finite or implausible prediction (e.g. outside the model's domain) is not
+        adopted: the last good estimate stays (see :meth:`correct`).
+        """
+        self._u_last = np.array(u, dtype=float)
+        with np.errstate(all="ignore"):
+            zf, A, _ = self._step_call(self._z, u)
+            zf = zf.copy()
+            P = A @ self._P @ A.T + self.Q
+        self._adopt(zf, P)
         return self._z.copy()
 
 

@@ -200,8 +200,9 @@ class NMPCController(ControllerShell):
             try:
                 jac = with_jacobians(dyn.step_function(s.dt, est_sub, s.integrator))
                 _, A, B = (np.asarray(v, dtype=float) for v in jac(self._x0, self._u0))
+                A, B = A[:nx, :nx], B[:nx, : self._nu]
                 y_op, C = (np.asarray(v, dtype=float) for v in dyn.output_jac(self._x0))
-                y_op = y_op.reshape(-1)
+                y_op, C = y_op.reshape(-1)[: self._ny], C[: self._ny, :nx]
             except Exception:  # e.g. outside the model's domain: no derived values
                 A = np.full((nx, nx), np.nan)
                 B = np.full((nx, self._nu), np.nan)
@@ -537,7 +538,23 @@ class NMPCController(ControllerShell):
                 break
         if best is not None and s.solver == "sqp" and not info["converged"]:
             status = SolverStatus.MAX_ITER if status.has_iterate else status
+            # an unconverged SQP iterate is applied only when it satisfies the dynamics
+            defect = self._defect(best[0], best[1])
+            info["residual"] = defect
+            if not defect <= float(self.fallback.max_primal_residual):
+                return None, status
         return best, status
+
+    def _defect(self, Z: np.ndarray, U: np.ndarray) -> float:
+        """Largest shooting defect ‖F(z_i, u_i) − z_{i+1}‖∞ over ``1 + ‖Z‖∞`` (NaN → inf)."""
+        ocp = self.ocp
+        with np.errstate(all="ignore"):
+            worst = 0.0
+            for i in range(ocp.N):
+                zn = ocp.propagate(Z[i], U[int(ocp.cidx[i])])
+                worst = max(worst, float(np.max(np.abs(zn - Z[i + 1]))))
+            value = worst / (1.0 + float(np.max(np.abs(Z))))
+        return value if np.isfinite(value) else float("inf")
 
     def _solve_ipopt(
         self, z: np.ndarray, r: np.ndarray, info: dict
@@ -548,9 +565,13 @@ class NMPCController(ControllerShell):
         info["qps"] = res.iterations
         info["iterations"] = res.iterations
         info["solve_time"] = res.solve_time
-        info["residual"] = res.constraint_violation
+        info["residual"] = res.primal_residual
         info["converged"] = res.status is SolverStatus.SOLVED
-        ok = res.status.value in self.fallback.accept and np.isfinite(res.U).all()
+        ok = (
+            res.status.value in self.fallback.accept
+            and np.isfinite(res.U).all()
+            and res.residuals_ok(float(self.fallback.max_primal_residual))
+        )
         if not ok:
             return None, res.status
         return (res.Z, res.U, res.eps), res.status

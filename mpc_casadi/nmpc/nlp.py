@@ -36,6 +36,23 @@ class NLPResult:
     solve_time: float
     constraint_violation: float
     objective: float
+    primal_residual: float = float("nan")
+    """Largest violation of the constraints and variable bounds over ``1 + ‖(z0, bounds)‖∞``."""
+    dual_residual: float = float("nan")
+    """‖∇ₓL‖∞ (the KKT stationarity of IPOPT's multipliers) over ``1 + ‖∇f‖∞``."""
+
+    def residuals_ok(self, tol: float) -> bool:
+        """The residual check of an NLP answer (never passes on a NaN or infinite residual).
+
+        The scaled primal residual must be at most ``tol``; an answer that did not converge
+        (any status but SOLVED) must also pass the scaled stationarity check.
+        """
+        p, d = self.primal_residual, self.dual_residual
+        if not (np.isfinite(p) and p <= tol):
+            return False
+        if self.status is SolverStatus.SOLVED:
+            return True
+        return bool(np.isfinite(d) and d <= tol)
 
 
 class IpoptOCP:
@@ -115,6 +132,15 @@ class IpoptOCP:
         opts.update(s.ipopt_options or {})
         opts.update(options or {})
         self.solver = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
+        w = nlp["x"]
+        lam_g = sym.sym("lam_g", nlp["g"].shape[0])
+        lam_x = sym.sym("lam_x", w.shape[0])
+        grad_f = ca.gradient(J, w)
+        grad_L = grad_f + ca.mtimes(ca.jacobian(nlp["g"], w).T, lam_g) + lam_x
+        self._kkt = ca.Function("nmpc_kkt", [w, nlp["p"], lam_g, lam_x], [grad_L, grad_f])
+        finite = np.concatenate([self.lbg, self.ubg, lbx, ubx])
+        finite = finite[np.isfinite(finite)]
+        self._bound_scale = float(np.max(np.abs(finite), initial=0.0))
 
     def solve(
         self, z0: np.ndarray, r: np.ndarray, u_prev: np.ndarray, Z: np.ndarray, U: np.ndarray,
@@ -138,5 +164,17 @@ class IpoptOCP:
                                                                        initial=0.0)))
         native = str(stats.get("return_status", ""))
         status = _IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
+        p = np.concatenate([z0, r, u_prev])
+        with np.errstate(all="ignore"):
+            bviol = float(max(np.max(w - self.ubx, initial=0.0), np.max(self.lbx - w,
+                                                                          initial=0.0)))
+            scale = 1.0 + max(self._bound_scale, float(np.max(np.abs(z0), initial=0.0)))
+            primal = max(viol, bviol) / scale
+            grad_L, grad_f = self._kkt(w, p, sol["lam_g"], sol["lam_x"])
+            dual = float(np.max(np.abs(np.asarray(grad_L)), initial=0.0)) / (
+                1.0 + float(np.max(np.abs(np.asarray(grad_f)), initial=0.0))
+            )
+        if not np.isfinite(w).all():
+            primal = dual = float("inf")
         return NLPResult(Zn, Un, epsn, status, native, int(stats.get("iter_count", 0)),
-                         elapsed, viol, float(sol["f"]))
+                         elapsed, viol, float(sol["f"]), primal, dual)
