@@ -18,6 +18,7 @@ from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.shell.fallback import STEP_SOURCES
 from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
+from mpc_casadi.shell.stuck import StuckSensorDetector
 
 _STATUSES = list(SolverStatus)
 _BUDGET = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
@@ -81,6 +82,11 @@ class CompiledRuntime:
         self.controller = controller
         self.nu, self.ny, self.nx = controller.nu, controller.ny, self.compiled.nx
         self._raise = controller.fallback.on_invalid_input == "raise"
+        scr = controller.screening
+        self._y_lo, self._y_hi = scr.output_min, scr.output_max
+        self._stuck = StuckSensorDetector(
+            controller.ny, controller.fallback.stuck_after, controller.constraints.u_max
+        )
         self._bind()
         if record is None:
             self._log_size = controller._log_size
@@ -157,6 +163,7 @@ class CompiledRuntime:
         self.log: list[StepRecord] = []
         self.counters = StepCounters()
         self.last_error = ""
+        self._stuck.reset()
 
     def _load(self, value: Any, name: str, buf: np.ndarray) -> None:
         if type(value) is np.ndarray and value.shape == buf.shape:
@@ -198,6 +205,13 @@ class CompiledRuntime:
         u_prev = self._u
         u = self._u_out.copy()  # never modified in place: shared by the record and self._u
         self._u = u
+        stuck = False
+        if self._stuck.after:  # the shell's detector (flag only: the C step does not skip)
+            y = self._y
+            valid = bool(np.all((y >= self._y_lo) & (y <= self._y_hi)))
+            stuck = self._stuck.update(y if valid else None)
+            self._stuck.input_moved(u - u_prev, u)
+            self.counters.stuck_sensor += stuck
         st_code, iters, src_code = self._info.tolist()
         status = _STATUSES[st_code]
         source = STEP_SOURCES[src_code]
@@ -229,6 +243,7 @@ class CompiledRuntime:
                     measurement_ok=y_ok,
                     setpoint_ok=r_ok,
                     budget_overrun=status in _BUDGET,
+                    stuck_sensor=stuck,
                 )
             )
             if len(self.log) > 2 * self._log_size:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -22,6 +22,9 @@ FAULTY_READING = (0.15, 0.2)
 """A reading counts as faulty (implausible) when it is NaN or off the truth by more than this
 (depth m, pitch rad); a faulty set-point is one that differs from the nominal demand."""
 CONTROLLER_KINDS = ("linear", "nmpc")
+ONBOARD_SKIP_STUCK = replace(ONBOARD_FALLBACK, on_stuck_sensor="skip")
+"""The battery's onboard settings: :data:`~mpc_casadi.delphin2.presets.ONBOARD_FALLBACK` with a
+stuck sensor's readings skipped (not generated in C yet, so not in the preset itself)."""
 SETTINGS_KINDS = ("default", "onboard")
 
 
@@ -93,31 +96,31 @@ class EpisodeResult:
         return dict(self.__dict__)
 
 
-def build_controller(kind: str, settings: str, *, fast: bool = False) -> Any:
-    """A Delphin2 controller (``"linear"`` or ``"nmpc"``) with default or onboard fallback.
+def build_controller(kind: str, settings: str) -> Any:
+    """A Delphin2 controller (``"linear"`` or ``"nmpc"``), default or onboard fallback.
 
-    ``fast`` shortens the NMPC horizon (Np = 30) for the short battery of the tests.
+    ``settings="onboard"`` uses :data:`ONBOARD_SKIP_STUCK`; the NMPC is
+    :data:`~mpc_casadi.delphin2.nmpc_study.NMPC_FIG2` (RTI, Np = 50).
     """
     one_of(kind, "controller", CONTROLLER_KINDS)
     one_of(settings, "settings", SETTINGS_KINDS)
     from mpc_casadi.shell.fallback import FallbackSettings
 
-    fb = ONBOARD_FALLBACK if settings == "onboard" else FallbackSettings()
+    fb = ONBOARD_SKIP_STUCK if settings == "onboard" else FallbackSettings()
     if kind == "linear":
         from mpc_casadi.delphin2.presets import delphin2_controller
 
         return delphin2_controller(fallback=fb)
-    from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, ControllerSpec, delphin2_nmpc
+    from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, delphin2_nmpc
 
-    spec = ControllerSpec(kind="nmpc", Np=30, Nc=8, r=1.25) if fast else NMPC_FIG2
-    return delphin2_nmpc(spec, fallback=fb)
+    return delphin2_nmpc(NMPC_FIG2, fallback=fb)
 
 
 def run_episode(
     fault: Fault,
     controller: Any,
     *,
-    duration: float = 35.0,
+    duration: float = 45.0,
     seed: int = 0,
     labels: tuple[str, str] = ("", ""),
 ) -> EpisodeResult:
@@ -195,15 +198,14 @@ def run_battery(
     controllers: Sequence[str] = CONTROLLER_KINDS,
     settings: Sequence[str] = SETTINGS_KINDS,
     *,
-    fast: bool = False,
-    duration: float = 35.0,
+    duration: float = 45.0,
     progress: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
     """Every fault × controller × settings episode (one controller per pair, reset between)."""
     results = []
     for kind in controllers:
         for setting in settings:
-            ctrl = build_controller(kind, setting, fast=fast)
+            ctrl = build_controller(kind, setting)
             for fault in faults:
                 ctrl.reset()
                 res = run_episode(fault, ctrl, duration=duration, labels=(kind, setting))

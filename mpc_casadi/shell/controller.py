@@ -110,7 +110,7 @@ class ControllerShell:
         self._gate = InnovationGate(limits.gate, fb.reacquire_after, fb.init_samples)
         self._r_min, self._r_max = limits.setpoint_min, limits.setpoint_max
         self._clip_setpoint = bool(np.any(np.isfinite(self._r_min) | np.isfinite(self._r_max)))
-        self._stuck = StuckSensorDetector(n_meas, fb.stuck_after)
+        self._stuck = StuckSensorDetector(n_meas, fb.stuck_after, self.constraints.u_max)
         self._skip_stuck = fb.on_stuck_sensor == "skip"
         self._ladder = FallbackLadder(self.constraints.nu, self._absolute_plan)
         if isinstance(record, bool):

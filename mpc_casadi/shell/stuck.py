@@ -6,21 +6,27 @@ import numpy as np
 
 MOVE_TOL = 1e-6
 """An input "moves" in a step when some ``|Δu_i| > MOVE_TOL·(1 + |u_i|)``."""
+SATURATION_TOL = 1e-9
+"""An input "pushes" when it sits within this of its upper amplitude limit."""
 
 
 class StuckSensorDetector:
     """Flags outputs that repeat one reading while the inputs move.
 
     An output is stuck when its reading has been bit-for-bit identical for ``after`` steps in a
-    row while the applied input moved in at least half of those steps. A live sensor with noise
+    row while the applied input moved — or pushed at an upper amplitude limit, where the
+    controller demands more motion than the actuator gives (a vehicle diving at full thrust) —
+    in at least half of those steps. A live sensor with noise
     never repeats a float exactly; a frozen one (a hung driver, a stale bus word) does.
     ``after = 0`` disables the detector.
     """
 
-    __slots__ = ("_any", "_last", "_move", "_moved", "_same", "after")
+    __slots__ = ("_any", "_last", "_move", "_moved", "_same", "_u_max", "after")
 
-    def __init__(self, ny: int, after: int) -> None:
+    def __init__(self, ny: int, after: int, u_max: np.ndarray | None = None) -> None:
         self.after = int(after)
+        u_max = None if u_max is None else np.asarray(u_max, dtype=float)
+        self._u_max = None if u_max is None or not np.isfinite(u_max).any() else u_max
         self._last = np.full(ny, np.nan)
         self._same = np.zeros(ny, dtype=int)
         self._moved = np.zeros(ny, dtype=int)
@@ -42,7 +48,10 @@ class StuckSensorDetector:
 
     def input_moved(self, du: np.ndarray, u: np.ndarray) -> None:
         """Tell the detector the move applied in the step that just ended."""
-        self._move = bool(np.any(np.abs(du) > MOVE_TOL * (1.0 + np.abs(u))))
+        move = bool(np.any(np.abs(du) > MOVE_TOL * (1.0 + np.abs(u))))
+        if not move and self._u_max is not None:
+            move = bool(np.any(u >= self._u_max - SATURATION_TOL))
+        self._move = move
 
     def update(self, y: np.ndarray | None) -> bool:
         """Feed the step's reading (None: no valid reading); True when an output is stuck."""
