@@ -298,7 +298,7 @@ def _export_common(spec: _Spec) -> None:
         big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
         spec.arrays.append(("setpoint_min", np.where(np.isfinite(r_min), r_min, -big)))
         spec.arrays.append(("setpoint_max", np.where(np.isfinite(r_max), r_max, big)))
-    # FallbackSettings.output_min/max, setpoint_valid_min/max (MPCController._y_range/_r_range)
+    # the controller's resolved plausibility ranges (MPCController.screening, derived where None)
     # and the disturbance's ±DEFAULT_PLAUSIBLE_MAGNITUDE: a value outside is treated like NaN
     big = float(np.finfo(np.float32 if spec.precision == "float" else np.float64).max)
     for name in ("output_min", "output_max", "setpoint_valid_min", "setpoint_valid_max"):
