@@ -146,8 +146,13 @@ class DisturbanceEKF:
         """True after a rejected update, until a measurement re-initialises the filter."""
         return self._bad
 
-    def _adopt(self, z: np.ndarray, P: np.ndarray) -> bool:
-        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate."""
+    def _adopt(self, z: np.ndarray, P: np.ndarray, domain: bool = True) -> bool:
+        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate.
+
+        ``domain``: also require the model's step to be defined at ``z`` under the last input
+        (a measurement update may leave the model's domain; a prediction is checked by the
+        next prediction).
+        """
         ok = bool(np.isfinite(z).all() and np.isfinite(P).all())
         cache = None
         if ok and self._y_range is not None:
@@ -155,7 +160,7 @@ class DisturbanceEKF:
             lo, hi = self._y_range
             ok = bool(np.all((yh >= lo) & (yh <= hi)) and np.isfinite(C).all())
             cache = (yh.copy(), C.copy())
-        if ok and self._u_last is not None:  # the model must be defined at the estimate
+        if ok and domain and self._u_last is not None:  # the model is defined at the estimate
             zf, A, _ = self._step_call(z, self._u_last)
             ok = bool(np.isfinite(zf).all() and np.isfinite(A).all())
         if not ok:
@@ -221,7 +226,7 @@ class DisturbanceEKF:
             zf, A, _ = self._step_call(self._z, u)
             zf = zf.copy()
             P = A @ self._P @ A.T + self.Q
-        self._adopt(zf, P)
+        self._adopt(zf, P, domain=False)
         return self._z.copy()
 
 
