@@ -246,3 +246,16 @@ def test_ipopt_max_iter_answers_are_checked():
     bad = replace(res, primal_residual=1.0)
     assert not bad.residuals_ok(1e-2)
     assert not replace(res, status=mc.SolverStatus.MAX_ITER, dual_residual=np.nan).residuals_ok(1)
+
+
+def test_compiled_runtime_refuses_a_second_thread():
+    from mpc_casadi.codegen.runtime import compile_controller
+    from mpc_casadi.delphin2.presets import delphin2_controller
+
+    rt = compile_controller(delphin2_controller())
+    rt.make_step([0.0, 0.0], [1.0, 0.0])
+    with rt._lock:
+        with pytest.raises(mc.ConcurrentUseError):
+            rt.make_step([0.0, 0.0], [1.0, 0.0])
+    rt.make_step([0.0, 0.0], [1.0, 0.0])
+    assert rt.counters.qp == 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,12 @@ import numpy as np
 from mpc_casadi.codegen.build import build_shared
 from mpc_casadi.codegen.compiled import CompiledController
 from mpc_casadi.codegen.generator import generate
-from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.core.errors import (
+    CodegenError,
+    ConcurrentUseError,
+    DimensionError,
+    ValidationError,
+)
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.shell.fallback import STEP_SOURCES
@@ -88,6 +94,7 @@ class CompiledRuntime:
             controller.ny, controller.fallback.stuck_after, controller.constraints.u_max
         )
         self._bind()
+        self._lock = threading.Lock()
         if record is None:
             self._log_size = controller._log_size
         elif isinstance(record, bool):
@@ -180,6 +187,9 @@ class CompiledRuntime:
     def make_step(self, y: Any, r: Any) -> np.ndarray:
         """One control step in C: measured outputs ``y`` and set-point ``r`` in, input out.
 
+        One thread at a time, as the Python controller: a call while another thread steps
+        raises :class:`~mpc_casadi.ConcurrentUseError`.
+
         Raises
         ------
         DimensionError
@@ -188,6 +198,16 @@ class CompiledRuntime:
             For NaN/inf input with ``on_invalid_input="raise"`` (nothing changes).
 
         """
+        if not self._lock.acquire(blocking=False):
+            raise ConcurrentUseError(
+                "this CompiledRuntime is stepping in another thread; build one per thread"
+            )
+        try:
+            return self._step_locked(y, r)
+        finally:
+            self._lock.release()
+
+    def _step_locked(self, y: Any, r: Any) -> np.ndarray:
         t0 = time.perf_counter()
         self._load(y, "y", self._y)
         self._load(r, "r", self._r)
