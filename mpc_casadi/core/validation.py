@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Any
 
@@ -154,3 +155,16 @@ def to_float_array(value: Any, name: str) -> np.ndarray:
 
 def _fmt_shape(shape: tuple[int | None, int | None]) -> str:
     return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+
+
+def all_finite(*arrays: np.ndarray) -> bool:
+    """True when every entry of every array is finite.
+
+    One reduction per array: a NaN or an infinity anywhere makes the sum non-finite (so does a
+    sum beyond 1e308, which no usable linearisation or estimate reaches).
+    """
+    with np.errstate(all="ignore"):
+        total = 0.0
+        for a in arrays:
+            total += float(np.add.reduce(a, axis=None))
+    return math.isfinite(total)

@@ -10,7 +10,14 @@ from mpc_casadi.core.buffers import BufferedCall
 from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel, with_jacobians
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
-from mpc_casadi.core.validation import as_matrix, as_vector, check_psd, positive_float, positive_int
+from mpc_casadi.core.validation import (
+    all_finite,
+    as_matrix,
+    as_vector,
+    check_psd,
+    positive_float,
+    positive_int,
+)
 
 
 def _cov(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
@@ -131,7 +138,7 @@ class DisturbanceEKF:
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
         self._P = self.P0.copy()
         self._bad = False
-        self._u_last: np.ndarray | None = None
+        self._prior: tuple[np.ndarray, np.ndarray] | None = None
         self.rejected_updates = 0
 
     def set_plausible_output(self, y_min: Any, y_max: Any) -> None:
@@ -146,23 +153,15 @@ class DisturbanceEKF:
         """True after a rejected update, until a measurement re-initialises the filter."""
         return self._bad
 
-    def _adopt(self, z: np.ndarray, P: np.ndarray, domain: bool = True) -> bool:
-        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate.
-
-        ``domain``: also require the model's step to be defined at ``z`` under the last input
-        (a measurement update may leave the model's domain; a prediction is checked by the
-        next prediction).
-        """
-        ok = bool(np.isfinite(z).all() and np.isfinite(P).all())
+    def _adopt(self, z: np.ndarray, P: np.ndarray) -> bool:
+        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate."""
+        ok = all_finite(z, P)
         cache = None
         if ok and self._y_range is not None:
             yh, C = self._out_call(z)
             lo, hi = self._y_range
-            ok = bool(np.all((yh >= lo) & (yh <= hi)) and np.isfinite(C).all())
+            ok = bool(((yh >= lo) & (yh <= hi)).all()) and all_finite(C)
             cache = (yh.copy(), C.copy())
-        if ok and domain and self._u_last is not None:  # the model is defined at the estimate
-            zf, A, _ = self._step_call(z, self._u_last)
-            ok = bool(np.isfinite(zf).all() and np.isfinite(A).all())
         if not ok:
             self.rejected_updates += 1
             self._bad = True
@@ -201,32 +200,34 @@ class DisturbanceEKF:
                 self._P = self.P0.copy()
                 self._cache = None
                 self._bad = False
-            with np.errstate(all="ignore"):
-                try:
-                    yh, C = self._output()
-                    PCt = self._P @ C.T
-                    S = C @ PCt + self.R
-                    K = np.linalg.solve(S, PCt.T).T
-                    z = self._z + K @ (y - yh)
-                    IKC = self._eye - K @ C
-                    P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
-                except (np.linalg.LinAlgError, ValueError):
-                    z = P = np.full(1, np.nan)
-            self._adopt(z, P)
+            prior = (self._z, self._P)
+            try:
+                yh, C = self._output()
+                PCt = self._P @ C.T
+                S = C @ PCt + self.R
+                K = np.linalg.solve(S, PCt.T).T
+                z = self._z + K @ (y - yh)
+                IKC = self._eye - K @ C
+                P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
+            except (np.linalg.LinAlgError, ValueError):
+                z = P = np.full(1, np.nan)
+            if self._adopt(z, P):
+                self._prior = prior
         return self._z.copy()
 
     def predict(self, u: np.ndarray) -> np.ndarray:
         """Time update over one period with the applied input ``u``; returns ẑ(k+1|k).
 
         A non-finite or implausible prediction (e.g. outside the model's domain) is not
-        adopted: the last good estimate stays (see :meth:`correct`).
+        adopted: the estimate goes back to the one before this step's measurement update (the
+        update may have left the model's domain), see :meth:`correct`.
         """
-        self._u_last = np.array(u, dtype=float)
-        with np.errstate(all="ignore"):
-            zf, A, _ = self._step_call(self._z, u)
-            zf = zf.copy()
-            P = A @ self._P @ A.T + self.Q
-        self._adopt(zf, P, domain=False)
+        zf, A, _ = self._step_call(self._z, u)
+        if not self._adopt(zf.copy(), A @ self._P @ A.T + self.Q) and self._prior is not None:
+            # the model is not defined at the corrected estimate: back to the one before
+            self._z, self._P = self._prior
+            self._cache = None
+        self._prior = None
         return self._z.copy()
 
 

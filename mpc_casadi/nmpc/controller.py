@@ -13,7 +13,7 @@ from mpc_casadi.core.dynamics import DiscreteModel
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.model import Model
 from mpc_casadi.core.status import SolverStatus
-from mpc_casadi.core.validation import as_vector
+from mpc_casadi.core.validation import all_finite, as_vector
 from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
 from mpc_casadi.nmpc.settings import NMPCSettings
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP
@@ -299,11 +299,7 @@ class NMPCController(ControllerShell):
         from mpc_casadi.qp.solvers import make_backend
 
         lin = self.ocp.linearize(Z, U)
-        if not (
-            np.isfinite(lin.A).all() and np.isfinite(lin.B).all()
-            and np.isfinite(lin.defects).all() and np.isfinite(lin.y).all()
-            and np.isfinite(lin.C).all()
-        ):
+        if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
             raise ValidationError("non-finite linearisation along the trajectory guess")
         qp = self.ocp.subproblem(lin, self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
@@ -345,7 +341,7 @@ class NMPCController(ControllerShell):
             self._pending = None
             self._shift_guess()
         z = self.estimator.z_hat
-        if self._reseed or not (np.isfinite(self._Z).all() and np.isfinite(self._U).all()):
+        if self._reseed or not all_finite(self._Z, self._U):
             self._reseed_guess(z)
         self._Z[0] = z
         if self._gate.limit is not None:

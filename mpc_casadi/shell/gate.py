@@ -56,7 +56,7 @@ class InnovationGate:
     def check(self, y: np.ndarray, predicted: Callable[[], np.ndarray]) -> int:
         """``GATE_PASS``, ``GATE_REJECT`` or ``GATE_REACQUIRE`` for the measurement ``y``."""
         limit = self.limit
-        if limit is None or np.all(np.abs(y - predicted()) <= limit):
+        if limit is None or (np.abs(y - predicted()) <= limit).all():
             if self._gated:
                 self._gated = []
             return GATE_PASS

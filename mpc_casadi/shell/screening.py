@@ -33,7 +33,7 @@ class SignalScreen:
 
     def inside(self, arr: np.ndarray) -> bool:
         """True when every entry is inside the range (False for NaN), rows of a preview too."""
-        return bool(np.all((arr >= self.lo) & (arr <= self.hi)))
+        return bool(((arr >= self.lo) & (arr <= self.hi)).all())
 
     def as_vector(self, value: Any) -> np.ndarray:
         """``value`` as a float vector of length :attr:`size` (raises a typed error)."""
@@ -49,7 +49,7 @@ class SignalScreen:
             type(value) is np.ndarray
             and value.dtype == np.float64
             and value.shape == (self.size,)
-            and np.all((value >= self.lo) & (value <= self.hi))  # the per-step fast path
+            and ((value >= self.lo) & (value <= self.hi)).all()  # the per-step fast path
         ):
             return value, True
         arr = self.as_vector(value)

@@ -30,7 +30,7 @@ class StuckSensorDetector:
         self._last = np.full(ny, np.nan)
         self._same = np.zeros(ny, dtype=int)
         self._moved = np.zeros(ny, dtype=int)
-        self._move = False
+        self._move: tuple[np.ndarray, np.ndarray] | None = None
         self._any = False
 
     @property
@@ -43,15 +43,24 @@ class StuckSensorDetector:
         self._last[:] = np.nan
         self._same[:] = 0
         self._moved[:] = 0
-        self._move = False
+        self._move = None
         self._any = False
 
     def input_moved(self, du: np.ndarray, u: np.ndarray) -> None:
-        """Tell the detector the move applied in the step that just ended."""
+        """Tell the detector the move applied in the step that just ended (not modified later).
+
+        Only stored: :meth:`update` evaluates it when a reading repeats.
+        """
+        self._move = (du, u)
+
+    def _moving(self) -> bool:
+        if self._move is None:
+            return False
+        du, u = self._move
         move = bool(np.any(np.abs(du) > MOVE_TOL * (1.0 + np.abs(u))))
         if not move and self._u_max is not None:
             move = bool(np.any(u >= self._u_max - SATURATION_TOL))
-        self._move = move
+        return move
 
     def update(self, y: np.ndarray | None) -> bool:
         """Feed the step's reading (None: no valid reading); True when an output is stuck."""
@@ -67,7 +76,7 @@ class StuckSensorDetector:
             return False
         self._any = True
         self._same = np.where(same, self._same + 1, 0)
-        self._moved = np.where(same, self._moved + self._move, 0)
+        self._moved = np.where(same, self._moved + self._moving(), 0)
         return bool(np.any((self._same >= self.after - 1) & (2 * self._moved >= self.after - 1)))
 
 
