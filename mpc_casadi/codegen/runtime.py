@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -13,11 +14,17 @@ import numpy as np
 from mpc_casadi.codegen.build import build_shared
 from mpc_casadi.codegen.compiled import CompiledController
 from mpc_casadi.codegen.generator import generate
-from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
+from mpc_casadi.core.errors import (
+    CodegenError,
+    ConcurrentUseError,
+    DimensionError,
+    ValidationError,
+)
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.shell.fallback import STEP_SOURCES
 from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
+from mpc_casadi.shell.stuck import StuckSensorDetector
 
 RUNTIME_FLAGS = ("-O3",)
 """Added to the compile of the run time's library: -O3 unrolls and pairs the independent sums
@@ -87,7 +94,13 @@ class CompiledRuntime:
         self.controller = controller
         self.nu, self.ny, self.nx = controller.nu, controller.ny, self.compiled.nx
         self._raise = controller.fallback.on_invalid_input == "raise"
+        scr = controller.screening
+        self._y_lo, self._y_hi = scr.output_min, scr.output_max
+        self._stuck = StuckSensorDetector(
+            controller.ny, controller.fallback.stuck_after, controller.constraints.u_max
+        )
         self._bind()
+        self._lock = threading.Lock()
         if record is None:
             self._log_size = controller._log_size
         elif isinstance(record, bool):
@@ -168,6 +181,7 @@ class CompiledRuntime:
         self.log: list[StepRecord] = []
         self.counters = StepCounters()
         self.last_error = ""
+        self._stuck.reset()
 
     def _load(self, value: Any, name: str, buf: np.ndarray) -> None:
         if type(value) is np.ndarray and value.shape == buf.shape:
@@ -184,6 +198,9 @@ class CompiledRuntime:
     def make_step(self, y: Any, r: Any) -> np.ndarray:
         """One control step in C: measured outputs ``y`` and set-point ``r`` in, input out.
 
+        One thread at a time, as the Python controller: a call while another thread steps
+        raises :class:`~mpc_casadi.ConcurrentUseError`.
+
         Raises
         ------
         DimensionError
@@ -192,6 +209,16 @@ class CompiledRuntime:
             For NaN/inf input with ``on_invalid_input="raise"`` (nothing changes).
 
         """
+        if not self._lock.acquire(blocking=False):
+            raise ConcurrentUseError(
+                "this CompiledRuntime is stepping in another thread; build one per thread"
+            )
+        try:
+            return self._step_locked(y, r)
+        finally:
+            self._lock.release()
+
+    def _step_locked(self, y: Any, r: Any) -> np.ndarray:
         t0 = time.perf_counter()
         self._load(y, "y", self._y)
         self._load(r, "r", self._r)
@@ -209,6 +236,13 @@ class CompiledRuntime:
         u_prev = self._u
         u = self._u_out.copy()  # never modified in place: shared by the record and self._u
         self._u = u
+        stuck = False
+        if self._stuck.after:  # the shell's detector (flag only: the C step does not skip)
+            y = self._y
+            valid = bool(np.all((y >= self._y_lo) & (y <= self._y_hi)))
+            stuck = self._stuck.update(y if valid else None)
+            self._stuck.input_moved(u - u_prev, u)
+            self.counters.stuck_sensor += stuck
         st_code, iters, src_code = self._info.tolist()
         status = _STATUSES[st_code]
         source = STEP_SOURCES[src_code]
@@ -240,6 +274,7 @@ class CompiledRuntime:
                     measurement_ok=y_ok,
                     setpoint_ok=r_ok,
                     budget_overrun=status in _BUDGET,
+                    stuck_sensor=stuck,
                 )
             )
             if len(self.log) > 2 * self._log_size:

@@ -10,7 +10,14 @@ from mpc_casadi.core.buffers import BufferedCall
 from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel, with_jacobians
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
-from mpc_casadi.core.validation import as_matrix, as_vector, check_psd, positive_float, positive_int
+from mpc_casadi.core.validation import (
+    all_finite,
+    as_matrix,
+    as_vector,
+    check_psd,
+    positive_float,
+    positive_int,
+)
 
 
 def _cov(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
@@ -130,10 +137,44 @@ class DisturbanceEKF:
         self._z = np.concatenate([x, d])
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
         self._P = self.P0.copy()
+        self._bad = False
+        self._prior: tuple[np.ndarray, np.ndarray] | None = None
+        self.rejected_updates = 0
+
+    def set_plausible_output(self, y_min: Any, y_max: Any) -> None:
+        """Never adopt an estimate whose output h(ẑ) lies outside ``[y_min, y_max]``."""
+        ny = self.dynamics.ny
+        self._y_range = (as_vector(y_min, "y_min", ny), as_vector(y_max, "y_max", ny))
+
+    _y_range: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def recovering(self) -> bool:
+        """True after a rejected update, until a measurement re-initialises the filter."""
+        return self._bad
+
+    def _adopt(self, z: np.ndarray, P: np.ndarray) -> bool:
+        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate."""
+        ok = all_finite(z, P)
+        cache = None
+        if ok and self._y_range is not None:
+            yh, C = self._out_call(z)
+            lo, hi = self._y_range
+            ok = bool(((yh >= lo) & (yh <= hi)).all()) and all_finite(C)
+            cache = (yh.copy(), C.copy())
+        if not ok:
+            self.rejected_updates += 1
+            self._bad = True
+            return False
+        self._z = z
+        self._P = 0.5 * (P + P.T)
+        self._cache = cache
+        return True
 
     def reinitialize(self, y: np.ndarray) -> None:
         """Restart the covariance and take ``y`` as a fresh measurement (after a real jump)."""
         self._P = self.P0.copy()
+        self._bad = False
         self.correct(y)
 
     def _output(self) -> tuple[np.ndarray, np.ndarray]:
@@ -148,26 +189,45 @@ class DisturbanceEKF:
         return self._output()[0].copy()
 
     def correct(self, y: np.ndarray | None) -> np.ndarray:
-        """Measurement update with ``y`` (validated, length ny; None: no measurement)."""
+        """Measurement update with ``y`` (validated, length ny; None: no measurement).
+
+        An update giving a non-finite or implausible estimate is not adopted (the last good
+        estimate stays; :attr:`rejected_updates` counts it); the first measurement after such
+        an episode re-initialises the filter from the last good estimate (covariance ``P0``).
+        """
         if y is not None:
-            yh, C = self._output()
-            PCt = self._P @ C.T
-            S = C @ PCt + self.R
-            K = np.linalg.solve(S, PCt.T).T
-            self._z = self._z + K @ (y - yh)
-            self._cache = None
-            IKC = self._eye - K @ C
-            P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
-            self._P = 0.5 * (P + P.T)
+            if self._bad:
+                self._P = self.P0.copy()
+                self._cache = None
+                self._bad = False
+            prior = (self._z, self._P)
+            try:
+                yh, C = self._output()
+                PCt = self._P @ C.T
+                S = C @ PCt + self.R
+                K = np.linalg.solve(S, PCt.T).T
+                z = self._z + K @ (y - yh)
+                IKC = self._eye - K @ C
+                P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
+            except (np.linalg.LinAlgError, ValueError):
+                z = P = np.full(1, np.nan)
+            if self._adopt(z, P):
+                self._prior = prior
         return self._z.copy()
 
     def predict(self, u: np.ndarray) -> np.ndarray:
-        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k)."""
+        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k).
+
+        A non-finite or implausible prediction (e.g. outside the model's domain) is not
+        adopted: the estimate goes back to the one before this step's measurement update (the
+        update may have left the model's domain), see :meth:`correct`.
+        """
         zf, A, _ = self._step_call(self._z, u)
-        self._z = zf.copy()
-        self._cache = None
-        P = A @ self._P @ A.T + self.Q
-        self._P = 0.5 * (P + P.T)
+        if not self._adopt(zf.copy(), A @ self._P @ A.T + self.Q) and self._prior is not None:
+            # the model is not defined at the corrected estimate: back to the one before
+            self._z, self._P = self._prior
+            self._cache = None
+        self._prior = None
         return self._z.copy()
 
 
