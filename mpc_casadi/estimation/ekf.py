@@ -11,6 +11,7 @@ from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel, with_jaco
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
 from mpc_casadi.core.validation import as_matrix, as_vector, check_psd, positive_float, positive_int
+from mpc_casadi.estimation.mhe import MovingHorizonEstimator
 
 
 def _cov(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
@@ -261,8 +262,8 @@ def offset_free_kinds(
 def make_estimator(
     spec: Any, model: Model | DiscreteModel, dt: float, x0: np.ndarray, substeps: int,
     integrator: str, u0: np.ndarray | None = None,
-) -> DisturbanceEKF | StateFeedback:
-    """The controller's estimator from a spec, a kind, or an instance.
+) -> DisturbanceEKF | StateFeedback | MovingHorizonEstimator:
+    """The controller's estimator from a spec, a kind, or an instance (EKF, MHE, state).
 
     None: an output-disturbance EKF, or an input-disturbance one when only that is detectable
     (:func:`offset_free_kinds`), so that the controller is offset-free.
@@ -275,7 +276,7 @@ def make_estimator(
         return DisturbanceEKF(model, dt, spec, x0=x0, substeps=substeps, integrator=integrator)
     if spec == "state":
         return StateFeedback(model, dt, x0, substeps=substeps, integrator=integrator)
-    if isinstance(spec, (DisturbanceEKF, StateFeedback)):
+    if isinstance(spec, (DisturbanceEKF, StateFeedback, MovingHorizonEstimator)):
         if spec.dynamics.nx != model.nx or spec.dynamics.nu != model.nu:
             raise DimensionError(
                 f"estimator is for {spec.dynamics.nx} states / {spec.dynamics.nu} inputs, the "
@@ -283,8 +284,8 @@ def make_estimator(
             )
         return spec
     raise ValidationError(
-        f"estimator must be None, 'output', 'input', 'state', a DisturbanceEKF or a "
-        f"StateFeedback, got {spec!r}"
+        f"estimator must be None, 'output', 'input', 'state', a DisturbanceEKF, a "
+        f"MovingHorizonEstimator or a StateFeedback, got {spec!r}"
     )
 
 

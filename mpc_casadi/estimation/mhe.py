@@ -172,10 +172,12 @@ class MovingHorizonEstimator:
         self._x0 = np.zeros(nx) if x0 is None else as_vector(x0, "x0", nx)
         self._d0 = np.zeros(nd) if d0 is None else as_vector(d0, "d0", nd)
         self.z_min, self.z_max = self._bounds(state_bounds, disturbance_bounds)
-        step = dyn.step_function(self.dt, substeps, integrator)
-        self._F = step
-        self._Fjac = with_jacobians(step)
-        self._hjac = dyn.output_jac
+        self.n_p = 0  # estimated model parameters (appended to z inside the window)
+        self._F, self._h = self._window_functions(substeps, integrator)
+        self._Fjac = with_jacobians(self._F)
+        sym = ca.SX.sym("z", self._F.size1_in(0))
+        yz = self._h(sym)
+        self._hjac = ca.Function("h_jac", [sym], [yz, ca.jacobian(yz, sym)], ["z"], ["y", "C"])
         self._mapped: dict[tuple[str, int], ca.Function] = {}
         self._nlps: dict[int, Any] = {}
         self._backend_name = self.settings.backend
@@ -210,6 +212,11 @@ class MovingHorizonEstimator:
             lo.append(b_lo)
             hi.append(b_hi)
         return np.concatenate(lo), np.concatenate(hi)
+
+    def _window_functions(self, substeps: int, integrator: str) -> tuple[ca.Function, ca.Function]:
+        """The step ``(ζ, u) -> ζ⁺`` and output ``ζ -> y`` of the window's variable ζ."""
+        dyn = self.dynamics
+        return dyn.step_function(self.dt, substeps, integrator), dyn.output
 
     def _map(self, which: str, n: int) -> ca.Function:
         key = (which, n)
@@ -521,7 +528,7 @@ class MovingHorizonEstimator:
             J += ca.sumsqr(Lw @ W[:, i])
             g.append(Z[:, i + 1] - self._F(Z[:, i], U[:, i]) - G @ W[:, i])
         for i in range(L + 1):
-            J += M[i] * ca.sumsqr(Lr @ (Y[:, i] - dyn.output(Z[:, i])))
+            J += M[i] * ca.sumsqr(Lr @ (Y[:, i] - self._h(Z[:, i])))
         nlp = {
             "x": ca.vertcat(ca.vec(Z), ca.vec(W)),
             "p": ca.vertcat(zbar, ca.vec(La), ca.vec(Y), M, ca.vec(U)),

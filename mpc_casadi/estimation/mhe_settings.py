@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from mpc_casadi.core.errors import ValidationError
+from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import one_of, positive_float, positive_int
 
 MHE_SOLVERS = ("sqp", "rti", "ipopt")
@@ -71,6 +72,9 @@ class MHESettings:
         if isinstance(self.accept, str) or not isinstance(self.accept, (tuple, list)):
             raise ValidationError(f"accept must be a tuple of status names, got {self.accept!r}")
         object.__setattr__(self, "accept", tuple(self.accept))
+        allowed = [st.value for st in SolverStatus]
+        for st in self.accept:
+            one_of(st, "accepted status", allowed)
         if self.backend is not None and not isinstance(self.backend, str):
             raise ValidationError(f"backend must be a name or None, got {self.backend!r}")
         if not isinstance(self.ipopt_options, dict):

@@ -15,6 +15,7 @@ from mpc_casadi.core.model import Model
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import as_vector, positive_int, to_float_array
 from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
+from mpc_casadi.estimation.mhe import MovingHorizonEstimator
 from mpc_casadi.nmpc.settings import NMPCSettings
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP
 from mpc_casadi.qp.problem import QPProblem
@@ -97,7 +98,9 @@ class NMPCController:
         None (an output-disturbance EKF, or an input-disturbance one when the output kind is
         not detectable, e.g. an integrating output: always offset-free), ``"output"``,
         ``"input"`` (EKFs with that disturbance model), ``"state"`` (the measurement is the
-        full state), or a :class:`DisturbanceEKF` / :class:`StateFeedback` instance.
+        full state), or a :class:`DisturbanceEKF` / :class:`StateFeedback` /
+        :class:`~mpc_casadi.estimation.mhe.MovingHorizonEstimator` instance (built for the
+        controller's ``dt``; its disturbance kind sets the offset-free model).
     state_bounds
         Hard state bounds ``(x_min, x_max)`` on the predicted states (±inf: none).
     output_constraints
@@ -165,7 +168,7 @@ class NMPCController:
         est_sub = max(1, -(-settings.substeps // m))
         c = self.constraints
         self._u0 = np.clip(np.zeros(nu), c.u_min, c.u_max) if u0 is None else c.check_input(u0)
-        self.estimator: DisturbanceEKF | StateFeedback = make_estimator(
+        self.estimator: DisturbanceEKF | StateFeedback | MovingHorizonEstimator = make_estimator(
             estimator, model, settings.dt, x0, est_sub, settings.integrator, self._u0
         )
         self.ocp = MultipleShootingOCP(
