@@ -1,4 +1,4 @@
-"""Moving horizon estimation: the Kalman-filter anchor, bounds, IPOPT = SQP, parameters, bad input."""
+"""Moving horizon estimation: KF anchor, bounds, IPOPT = SQP, parameters, bad input."""
 
 import casadi as ca
 import numpy as np
@@ -110,9 +110,7 @@ def test_ipopt_and_sqp_agree_on_a_nonlinear_model():
         )
         for s in ("sqp", "ipopt")
     }
-    from mpc_casadi.core.dynamics import DiscreteModel as DM_
-
-    plant = DM_.from_model(model, 0.05, 4)
+    plant = DiscreteModel.from_model(model, 0.05, 4)
     u_prev = None
     diffs = []
     for k in range(30):

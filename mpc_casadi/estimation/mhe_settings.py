@@ -15,7 +15,7 @@ ARRIVAL_UPDATES = ("ekf", "smoothed", "fixed")
 
 @dataclass(frozen=True)
 class MHESettings:
-    """Frozen, self-validating settings of :class:`~mpc_casadi.estimation.mhe.MovingHorizonEstimator`.
+    """Frozen, self-validating settings of the moving horizon estimator.
 
     Parameters
     ----------
@@ -83,4 +83,4 @@ class MHESettings:
             )
 
 
-__all__ = ["ARRIVAL_UPDATES", "MHESettings", "MHE_SOLVERS"]
+__all__ = ["ARRIVAL_UPDATES", "MHE_SOLVERS", "MHESettings"]
