@@ -10,6 +10,7 @@ from mpc_casadi.core.buffers import BufferedCall
 from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel, with_jacobians
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
+from mpc_casadi.core.parameters import parameter_vector
 from mpc_casadi.core.validation import as_matrix, as_vector, check_psd, positive_float, positive_int
 
 
@@ -35,6 +36,9 @@ class DisturbanceEKF:
 
     Use: :meth:`correct` with the measurement of step k (returns ẑ(k|k)), then :meth:`predict`
     with the input applied over the next period (ẑ(k+1|k)).
+
+    A model with parameters is filtered at the values of :meth:`set_parameters` (default: the
+    nominal ones): ``f(x, u, p)`` and ``g(x, p)`` with ``p`` given per step (``predict(u, p)``).
 
     Parameters
     ----------
@@ -83,12 +87,26 @@ class DisturbanceEKF:
         self.P0 = _cov(P0, nz, "P0", np.r_[np.full(nx, 1e-2), np.full(nd, 1.0)])
         self._x0 = np.zeros(nx) if x0 is None else as_vector(x0, "x0", nx)
         self._d0 = np.zeros(nd) if d0 is None else as_vector(d0, "d0", nd)
-        self._step = with_jacobians(dyn.step_function(self.dt, substeps, integrator))
-        self._out = dyn.output_jac
+        self._parametric = dyn.n_p > 0
+        self._p = dyn.p_nominal.copy()
+        self._step = with_jacobians(
+            dyn.step_function(self.dt, substeps, integrator, parametric=self._parametric)
+        )
+        self._out = dyn.output_jac_p if self._parametric else dyn.output_jac
         self._step_call = BufferedCall(self._step)
         self._out_call = BufferedCall(self._out)
         self._eye = np.eye(nz)
         self.reset()
+
+    @property
+    def p(self) -> np.ndarray:
+        """The parameter values the filter uses (empty without parameters)."""
+        return self._p.copy()
+
+    def set_parameters(self, p: Any) -> None:
+        """Use the parameter values ``p`` from now on (typed errors for bad shapes or NaN)."""
+        self._p = parameter_vector(p, self.dynamics.n_p, "p")
+        self._cache = None
 
     @property
     def kind(self) -> str:
@@ -139,7 +157,8 @@ class DisturbanceEKF:
     def _output(self) -> tuple[np.ndarray, np.ndarray]:
         """h(ẑ) and its Jacobian, evaluated once per estimate (the preparation phase may)."""
         if self._cache is None:
-            yh, C = self._out_call(self._z)
+            args = (self._z, self._p) if self._parametric else (self._z,)
+            yh, C = self._out_call(*args)
             self._cache = (yh.copy(), C.copy())
         return self._cache
 
@@ -161,9 +180,16 @@ class DisturbanceEKF:
             self._P = 0.5 * (P + P.T)
         return self._z.copy()
 
-    def predict(self, u: np.ndarray) -> np.ndarray:
-        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k)."""
-        zf, A, _ = self._step_call(self._z, u)
+    def predict(self, u: np.ndarray, p: Any = None) -> np.ndarray:
+        """Time update over one period with the applied input ``u``; returns ẑ(k+1|k).
+
+        ``p``: the parameter values over the period (None: those of :meth:`set_parameters`).
+        """
+        if self._parametric:
+            pv = self._p if p is None else parameter_vector(p, self.dynamics.n_p, "p")
+            zf, A, _ = self._step_call(self._z, u, pv)
+        else:
+            zf, A, _ = self._step_call(self._z, u)
         self._z = zf.copy()
         self._cache = None
         P = A @ self._P @ A.T + self.Q
@@ -184,8 +210,18 @@ class StateFeedback:
         self.dt = positive_float(dt, "dt")
         nx = self.dynamics.nx
         self._x0 = np.zeros(nx) if x0 is None else as_vector(x0, "x0", nx)
-        self._step = self.dynamics.step_function(self.dt, substeps, integrator)
+        self._step = self.dynamics.step_function(self.dt, substeps, integrator, parametric=True)
+        self._p = self.dynamics.p_nominal.copy()
         self.reset()
+
+    @property
+    def p(self) -> np.ndarray:
+        """The parameter values of the open-loop prediction."""
+        return self._p.copy()
+
+    def set_parameters(self, p: Any) -> None:
+        """Use the parameter values ``p`` from now on."""
+        self._p = parameter_vector(p, self.dynamics.n_p, "p")
 
     kind = "none"
 
@@ -228,9 +264,10 @@ class StateFeedback:
             self._z = y.copy()
         return self._z.copy()
 
-    def predict(self, u: np.ndarray) -> np.ndarray:
-        """Open-loop prediction over one period."""
-        self._z = np.asarray(self._step(self._z, u)).reshape(-1)
+    def predict(self, u: np.ndarray, p: Any = None) -> np.ndarray:
+        """Open-loop prediction over one period (``p``: parameters, None: the current ones)."""
+        pv = self._p if p is None else parameter_vector(p, self.dynamics.n_p, "p")
+        self._z = np.asarray(self._step(self._z, u, pv)).reshape(-1)
         return self._z.copy()
 
 

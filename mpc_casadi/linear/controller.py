@@ -175,14 +175,17 @@ class MPCController:
         dt: float,
         settings: MPCSettings,
         constraints: InputConstraints | None = None,
+        *,
+        p: Any = None,
         **kwargs: Any,
     ) -> MPCController:
         """Linearise a CasADi model at ``(x_op, u_op)``, discretise (ZOH), build the controller.
 
         Without ``u0`` the controller starts from the trim input ``u_op`` (clipped into the
-        amplitude bounds), so a plant held at its operating point stays there.
+        amplitude bounds), so a plant held at its operating point stays there. ``p``: the
+        model parameters to linearise at (None: the nominal values).
         """
-        plant = model.linearize(x_op, u_op).discretize(dt)
+        plant = model.linearize(x_op, u_op, p).discretize(dt)
         if kwargs.get("u0") is None:
             kwargs["u0"] = cls._initial_input_near(u_op, constraints, plant.nu)
         return cls(plant, settings, constraints, **kwargs)

@@ -12,6 +12,7 @@ from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
 from mpc_casadi.core.dynamics import DiscreteModel
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
+from mpc_casadi.core.parameters import parameter_preview
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import as_vector, positive_int, to_float_array
 from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
@@ -107,6 +108,10 @@ class NMPCController:
     record
         Keep a step record per step (True: the last 100 000; an int: that many; False: none);
         with records the solved QPs are kept too (:meth:`solved_problems`).
+    p
+        Model parameter values (a model with parameters): one vector, or a preview with one row
+        per node ``(Np+1, n_p)`` (or per interval, ``(Np, n_p)``); None: the nominal values.
+        Changed per step by ``make_step(y, r, p=...)`` or :meth:`set_parameters`.
 
     """
 
@@ -125,6 +130,7 @@ class NMPCController:
         output_constraints: SoftOutputConstraints | None = None,
         fallback: FallbackSettings | None = None,
         record: bool | int = True,
+        p: Any = None,
     ) -> None:
         from mpc_casadi.qp.solvers import get_backend
 
@@ -172,6 +178,10 @@ class NMPCController:
             self.estimator.dynamics, settings, self.constraints,
             StateBounds.of(state_bounds, model.nx), output_constraints,
         )
+        self._P = self.ocp.P_nominal.copy()
+        if p is not None:
+            self._P = parameter_preview(p, self.ocp.n_p, self.ocp.N + 1, "p")
+        self._p_pending = self._P[0].copy()
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
@@ -237,6 +247,26 @@ class NMPCController:
         """The current trajectory guess: nodes ``(N+1, nz)`` and moves ``(Nc, nu)``."""
         return self._Z.copy(), self._U.copy()
 
+    @property
+    def parameters(self) -> np.ndarray:
+        """The parameter values at the nodes ``(Np+1, n_p)`` used by the coming step."""
+        return self._P.copy()
+
+    def set_parameters(self, p: Any) -> None:
+        """Parameter values for the coming steps: one vector or a preview ``(Np+1, n_p)``.
+
+        Raises a :class:`~mpc_casadi.DimensionError` for a wrong shape and a
+        :class:`~mpc_casadi.ValidationError` for NaN or infinite values. A prepared RTI step
+        is prepared again at the new values (set them before :meth:`prepare` to keep the
+        preparation out of the feedback phase).
+        """
+        P = parameter_preview(p, self.ocp.n_p, self.ocp.N + 1, "p")
+        if np.array_equal(P, self._P):
+            return
+        self._P = P
+        if self._prepared is not None:
+            self._prepared = None
+
     def solved_problems(self) -> list[QPProblem]:
         """Every QP solved by the recorded steps (SQP: several per step), in order."""
         return list(self._problems)
@@ -248,7 +278,7 @@ class NMPCController:
         x0 = self._x0 if x0 is None else as_vector(x0, "x0", self.model.nx)
         self.estimator.reset(x0)
         self._U = np.tile(self._u, (self.settings.Nc, 1))
-        self._Z = self.ocp.simulate(self.estimator.z_hat, self._U)
+        self._Z = self.ocp.simulate(self.estimator.z_hat, self._U, self._P)
         self._eps = np.zeros(self.ocp.n_slack)
         self._plan: np.ndarray | None = None
         self._prepared: tuple[SubQP, Any, float] | None = None
@@ -264,7 +294,7 @@ class NMPCController:
     def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
         from mpc_casadi.qp.solvers import make_backend
 
-        lin = self.ocp.linearize(Z, U)
+        lin = self.ocp.linearize(Z, U, self._P)
         qp = self.ocp.subproblem(lin, self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
         return qp, backend
@@ -277,7 +307,10 @@ class NMPCController:
         """
         t0 = time.perf_counter()
         if self._pending is not None:  # the time update of the last step, then the shift
-            self.estimator.predict(self._pending)
+            if self.ocp.n_p:
+                self.estimator.predict(self._pending, self._p_pending)
+            else:
+                self.estimator.predict(self._pending)
             self._pending = None
             self._shift_guess()
         self._Z[0] = self.estimator.z_hat
@@ -292,9 +325,15 @@ class NMPCController:
                 built = None
         self._prepared = (built, time.perf_counter() - t0)  # type: ignore[assignment]
 
-    def make_step(self, y: Any, r: Any) -> np.ndarray:
-        """One control step: measurement ``y`` and set-point ``r`` in, applied input out."""
+    def make_step(self, y: Any, r: Any, p: Any = None) -> np.ndarray:
+        """One control step: measurement ``y`` and set-point ``r`` in, applied input out.
+
+        ``p``: parameter values from this step on (a vector or a preview, see
+        :meth:`set_parameters`; None: keep the current ones).
+        """
         t0 = time.perf_counter()
+        if p is not None:
+            self.set_parameters(p)
         if self._prepared is None:
             self.prepare()
         u = self.feedback(y, r)
@@ -360,6 +399,9 @@ class NMPCController:
             r_arr = self._r_last
         elif self._clip_setpoint:
             r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
+        if self.ocp.n_p:
+            self.estimator.set_parameters(self._P[0])
+            self._p_pending = self._P[0].copy()
         z = self.estimator.correct(y_arr)
         u_prev = self._u
         status = SolverStatus.INVALID_INPUT
@@ -420,7 +462,7 @@ class NMPCController:
         if self.settings.steps_per_interval != 1:
             return
         Z, U = self._Z, self._U
-        last = self.ocp.propagate(Z[-1], U[-1])
+        last = self.ocp.propagate(Z[-1], U[-1], self._P[-1])
         self._Z = np.vstack([Z[1:], last])
         self._U = np.vstack([U[1:], U[-1:]])
 
@@ -487,7 +529,7 @@ class NMPCController:
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray] | None, SolverStatus]:
         Z, U = self._Z.copy(), self._U.copy()
         Z[0] = z
-        res = self.nlp.solve(z, r, self._u, Z, U, self._eps)  # type: ignore[union-attr]
+        res = self.nlp.solve(z, r, self._u, Z, U, self._eps, self._P)  # type: ignore[union-attr]
         info["qps"] = res.iterations
         info["iterations"] = res.iterations
         info["solve_time"] = res.solve_time

@@ -41,7 +41,8 @@ class NLPResult:
 class IpoptOCP:
     """The OCP of a :class:`MultipleShootingOCP` as one NLP in ``w = [U; z_1 … z_N; ε]``.
 
-    Parameters ``p = [z_0; r; u_prev]``. The dynamics are equalities, input rows and soft
+    Parameters ``p = [z_0; r; u_prev; vec(P)]`` (``P`` the model parameters at the nodes).
+    The dynamics are equalities, input rows and soft
     output rows inequalities, state bounds and ``ε ≥ 0`` variable bounds; the cost is the same
     as the QP subproblems' (exact Hessian, not Gauss–Newton). Built once; :meth:`solve`
     warm-starts from the given guess. Bounds are not relaxed (``bound_relax_factor = 0``).
@@ -59,12 +60,14 @@ class IpoptOCP:
         z0 = sym.sym("z0", nz)
         r = sym.sym("r", ny)
         u_prev = sym.sym("u_prev", nu)
+        Pv = sym.sym("P", ocp.n_p * (N + 1))
+        Pm = ca.reshape(Pv, ocp.n_p, N + 1)
         U = ca.reshape(Uv, nu, Nc)
         Z = ca.horzcat(z0, ca.reshape(Zv, nz, N))
         Fm = ocp.step_fn.map(N)
         Uint = ca.horzcat(*[U[:, int(j)] for j in ocp.cidx])
-        dyn = Fm(Z[:, :N], Uint) - Z[:, 1:]
-        Y = ocp.dyn.output.map(N)(Z[:, 1:])
+        dyn = Fm(Z[:, :N], Uint, Pm[:, :N]) - Z[:, 1:]
+        Y = ocp.dyn.output_p.map(N)(Z[:, 1:], Pm[:, 1:])
         Qw = ca.DM(ocp.Qw.T)
         E = Y - ca.repmat(r, 1, N)
         J = 0.5 * ca.sum1(ca.sum2(Qw * E**2))
@@ -103,7 +106,7 @@ class IpoptOCP:
             lbx[-ns:] = 0.0
         self.lbx, self.ubx = lbx, ubx
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
-        nlp = {"x": ca.vertcat(Uv, Zv, Ev), "p": ca.vertcat(z0, r, u_prev), "f": J,
+        nlp = {"x": ca.vertcat(Uv, Zv, Ev), "p": ca.vertcat(z0, r, u_prev, Pv), "f": J,
                "g": ca.vertcat(*g)}
         opts: dict[str, Any] = {
             "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
@@ -118,13 +121,18 @@ class IpoptOCP:
 
     def solve(
         self, z0: np.ndarray, r: np.ndarray, u_prev: np.ndarray, Z: np.ndarray, U: np.ndarray,
-        eps: np.ndarray,
+        eps: np.ndarray, P: np.ndarray | None = None,
     ) -> NLPResult:
-        """Solve from the guess ``(Z, U, eps)`` (``Z[0]`` is ignored: the parameter z0 is used)."""
+        """Solve from the guess ``(Z, U, eps)`` (``Z[0]`` is ignored: the parameter z0 is used).
+
+        ``P``: the model parameters at the nodes ``(N+1, n_p)`` (None: the nominal ones).
+        """
         ocp = self.ocp
+        P = ocp.P_nominal if P is None else P
         w0 = np.concatenate([U.reshape(-1), Z[1:].reshape(-1), eps])
         t0 = time.perf_counter()
-        sol = self.solver(x0=w0, p=np.concatenate([z0, r, u_prev]), lbx=self.lbx,
+        pv = np.concatenate([z0, r, u_prev, P.reshape(-1)])  # row-major (N+1, n_p): columns
+        sol = self.solver(x0=w0, p=pv, lbx=self.lbx,
                           ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         elapsed = time.perf_counter() - t0
         stats = self.solver.stats()

@@ -60,6 +60,7 @@ class Linearization:
     defects: np.ndarray  # (N, nz): F(z_i, u_i) − z_{i+1}
     y: np.ndarray  # (N, ny): outputs at nodes 1…N
     C: np.ndarray  # (N, ny, nz)
+    P: np.ndarray | None = None  # (N+1, n_p): the parameter values linearised at
 
 
 class PreparedQP(QPProblem):
@@ -192,22 +193,32 @@ class MultipleShootingOCP:
         nz, nu, ny, nx = dynamics.nz, dynamics.nu, dynamics.ny, dynamics.nx
         self.N, self.Nc, self.nz, self.nu, self.ny, self.nx = N, Nc, nz, nu, ny, nx
         self.n_du = Nc * nu
-        self.step_fn = dynamics.step_function(s.shooting_dt, s.substeps, s.integrator)
+        n_p = dynamics.n_p
+        self.n_p = n_p
+        #: parameter values at the nodes 0…N (interval i and node i use row i)
+        self.P_nominal = np.tile(dynamics.p_nominal, (N + 1, 1))
+        self.step_fn = dynamics.step_function(
+            s.shooting_dt, s.substeps, s.integrator, parametric=True
+        )
         self.step_jac = with_jacobians(self.step_fn)
         jac_map = self.step_jac.map(N, "serial")
-        out_map = dynamics.output_jac.map(N, "serial")
+        out_map = dynamics.output_jac_p.map(N, "serial")
         sim = self.step_fn.mapaccum("simulate", N)
         self.jac_map, self.out_map = jac_map, out_map  # used through linearize_fn below
         self.simulate_fn = maybe_compile(sim, "nmpc_simulate", s.compile)
         # every interval's step and Jacobians and every node's output Jacobian in one call,
         # returned as one dense column (one conversion to numpy per linearisation)
         Zs, Us = ca.MX.sym("Z", nz, N + 1), ca.MX.sym("U", nu, N)
-        zf, A, B = jac_map(Zs[:, :N], Us)
-        y, C = out_map(Zs[:, 1:])
+        Ps = ca.MX.sym("P", n_p, N + 1)
+        zf, A, B = jac_map(Zs[:, :N], Us, Ps[:, :N])
+        y, C = out_map(Zs[:, 1:], Ps[:, 1:])
         packed = ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))
-        lin_fn = ca.Function("nmpc_linearize", [Zs, Us], [packed], ["Z", "U"], ["packed"])
+        lin_fn = ca.Function("nmpc_linearize", [Zs, Us, Ps], [packed], ["Z", "U", "P"],
+                             ["packed"])
         self.linearize_fn = maybe_compile(lin_fn, "nmpc_linearize", s.compile)
-        self._linearize_call = BufferedCall(self.linearize_fn, ((N + 1, nz), (N, nu)))
+        self._linearize_call = BufferedCall(
+            self.linearize_fn, ((N + 1, nz), (N, nu), (N + 1, n_p))
+        )
         self._step_call = BufferedCall(self.step_fn)
         sizes = np.array([nz * N, nz * nz * N, nz * nu * N, ny * N, ny * nz * N])
         self._lin_split = np.cumsum(sizes)[:-1]
@@ -325,25 +336,38 @@ class MultipleShootingOCP:
         return self.n_du + self.n_slack
 
     # -- numerics ------------------------------------------------------------------------------
-    def simulate(self, z0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """Nodes ``(N+1, nz)`` of the trajectory from ``z0`` under the moves ``U (Nc, nu)``."""
-        Zs = np.asarray(self.simulate_fn(z0, U[self.cidx].T))
+    def simulate(
+        self, z0: np.ndarray, U: np.ndarray, P: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Nodes ``(N+1, nz)`` of the trajectory from ``z0`` under the moves ``U (Nc, nu)``.
+
+        ``P``: parameter values at the nodes ``(N+1, n_p)`` (None: the nominal ones).
+        """
+        P = self.P_nominal if P is None else P
+        Zs = np.asarray(self.simulate_fn(z0, U[self.cidx].T, P[: self.N].T))
         return np.vstack([z0, Zs.T])
 
-    def propagate(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One shooting interval ``z⁺ = F(z, u)`` (a new array)."""
-        return self._step_call(z, u)[0].copy()
+    def propagate(self, z: np.ndarray, u: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
+        """One shooting interval ``z⁺ = F(z, u, p)`` (a new array)."""
+        return self._step_call(z, u, self.P_nominal[0] if p is None else p)[0].copy()
 
-    def linearize(self, Z: np.ndarray, U: np.ndarray) -> Linearization:
-        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (one CasADi call)."""
+    def linearize(
+        self, Z: np.ndarray, U: np.ndarray, P: np.ndarray | None = None
+    ) -> Linearization:
+        """Interval Jacobians, defects and output Jacobians along ``(Z, U)`` (one CasADi call).
+
+        ``P``: parameter values at the nodes ``(N+1, n_p)`` (None: the nominal ones).
+        """
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
-        packed = self._linearize_call(Z, U[self.cidx])[0]
+        P = self.P_nominal if P is None else P
+        packed = self._linearize_call(Z, U[self.cidx], P)[0]
         zf, A, B, y, C = np.split(packed, self._lin_split)  # column-major blocks
         A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
         B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
         C = np.ascontiguousarray(C.reshape(N, nz, ny).transpose(0, 2, 1))
         defects = zf.reshape(N, nz) - Z[1:]
-        return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C)
+        return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C,
+                             P)
 
     def _input_terms(self, U: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of the input cost at U, and the input-row right-hand sides in δU."""
@@ -518,10 +542,12 @@ class MultipleShootingOCP:
 
     # -- the NLP cost, for checks --------------------------------------------------------------
     def cost(
-        self, Z: np.ndarray, U: np.ndarray, eps: np.ndarray, r: np.ndarray, u_prev: np.ndarray
+        self, Z: np.ndarray, U: np.ndarray, eps: np.ndarray, r: np.ndarray, u_prev: np.ndarray,
+        P: np.ndarray | None = None,
     ) -> float:
         """The OCP cost of a trajectory (nodes ``Z`` 0…N, moves ``U``, slacks ``eps``)."""
-        y = np.asarray(self.dyn.output.map(self.N)(Z[1:].T)).T
+        P = self.P_nominal if P is None else P
+        y = np.asarray(self.dyn.output_p.map(self.N)(Z[1:].T, P[1:].T)).T
         val = 0.5 * float(np.sum(self.Qw * (y - r) ** 2))
         val += 0.5 * float(np.sum(self.Wx * (Z[1:, : self.nx] - self.x_ref) ** 2))
         u = U.reshape(-1)

@@ -117,6 +117,10 @@ class Simulator:
         Measurement noise and offset.
     plant_step
         One of :data:`PLANT_STEPS`. All give the same trajectories (to rounding) for ``"rk"``.
+    p
+        The plant's parameter values (a :class:`Model` with parameters; None: its nominal
+        values). The plant may run other values than the controller; :meth:`set_parameters`
+        changes them between steps (e.g. a time-varying parameter).
 
     """
 
@@ -128,6 +132,7 @@ class Simulator:
     projection: Projection | None = None
     sensors: SensorSettings = field(default_factory=SensorSettings)
     plant_step: str = "auto"
+    p: Any = None
 
     def __post_init__(self) -> None:
         self.dt = positive_float(self.dt, "dt")
@@ -145,8 +150,26 @@ class Simulator:
                 f"model must be a Model or a LinearModel, got {type(self.model).__name__}"
             )
         self.x0 = as_vector(self.x0, "x0", self.model.nx)
-        self._build(self.model)
+        self._parametric_model = self.model if getattr(self.model, "n_p", 0) else None
+        if self._parametric_model is None and self.p is not None and np.size(self.p):
+            raise ValidationError("p was given but the plant model has no parameters")
+        if self._parametric_model is not None:
+            self.p = self._parametric_model.parameters(self.p)
+            self._build(self._parametric_model.at_parameters(self.p))
+        else:
+            self._build(self.model)
         self.reset()
+
+    def set_parameters(self, p: Any) -> None:
+        """Run the plant at the parameter values ``p`` from now on (state kept)."""
+        base = self._parametric_model
+        if base is None:
+            raise ValidationError("the plant model has no parameters")
+        pv = base.parameters(p)
+        if np.array_equal(pv, self.p):
+            return
+        self.p = pv
+        self._build(base.at_parameters(pv))
 
     # -- construction -----------------------------------------------------------------------
     @property
@@ -216,6 +239,12 @@ class Simulator:
             raise ValidationError(
                 f"replacement model must have {self.model.nx} states and {self.model.nu} inputs"
             )
+        if getattr(model, "n_p", 0):
+            self._parametric_model = model
+            self.p = model.parameters(None)
+            model = model.at_parameters(self.p)
+        else:
+            self._parametric_model = None
         self._build(model)
 
     def reset(self, x0: Any = None) -> None:
