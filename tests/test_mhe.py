@@ -216,3 +216,60 @@ def test_nmpc_with_mhe_equals_nmpc_with_ekf_on_a_linear_model():
         u = [c.make_step(Y[k], r) for c in ctrls]
         assert np.max(np.abs(u[0] - u[1])) < 1e-7
     assert ctrls[1].estimator is mhe and mhe.window_length == 4
+
+
+def spring(p_nominal: float = 2.0) -> Model:
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    k = ca.SX.sym("k", 1)
+    rhs = ca.vertcat(x[1], -k[0] * x[0] - 0.2 * x[1] + u[0])
+    return Model(x, u, rhs, x[:1], p=k, p_nominal=[p_nominal])
+
+
+@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+def test_model_parameters_are_estimated_within_bounds(solver):
+    model = spring()
+    plant = DiscreteModel.from_model(model, 0.1, 4)
+    rng = np.random.default_rng(2)
+    mhe = MovingHorizonEstimator(
+        model, 0.1, "none", Q=[1e-6, 1e-6], R=[1e-4], P0=[0.1, 0.1], x0=[1.0, 0.0],
+        settings=MHESettings(window=15, solver=solver), estimate_parameters=True,
+        parameter_covariance=[4.0], parameter_bounds=([0.5], [4.5]),
+    )
+    assert mhe.n_p == 1 and np.allclose(mhe.p_hat, [2.0])
+    xs, u_prev, p_hist = np.array([1.0, 0.0]), None, []
+    for k in range(50):
+        y = plant.output(xs, [4.0]) + rng.normal(0.0, 0.01, 1)
+        z = mhe.make_step(y, u_prev)
+        p_hist.append(mhe.p_hat[0])
+        u_prev = np.array([0.5 * np.sin(0.5 * k)])
+        xs = plant.step(xs, u_prev, [4.0])
+    assert z.shape == (2,)
+    assert abs(p_hist[-1] - 4.0) < 0.1
+    assert max(p_hist) <= 4.5 + 1e-7 and min(p_hist) >= 0.5 - 1e-7
+    mhe.set_parameters([1.0])  # validated only: the parameter is estimated
+    assert abs(mhe.p[0] - p_hist[-1]) < 1e-12
+    with pytest.raises(DimensionError):
+        mhe.set_parameters([1.0, 2.0])
+    with pytest.raises(ValidationError):
+        mhe.predict([0.0], p=[np.nan])
+
+
+def test_given_parameters_equal_the_ekf_with_the_same_values():
+    """A linear-in-x model whose parameter changes per step (given, not estimated): KF anchor."""
+    model = spring()
+    kw = {"Q": [1e-4, 1e-4], "R": [1e-3], "P0": [0.2, 0.2], "x0": [0.5, 0.0]}
+    mhe = MovingHorizonEstimator(model, 0.1, "none", settings=MHESettings(window=5), **kw)
+    ekf = DisturbanceEKF(model, 0.1, "none", **kw)
+    rng = np.random.default_rng(4)
+    diffs = []
+    for k in range(20):
+        p = [1.5 + np.sin(0.2 * k)]
+        y = rng.normal(0.0, 0.05, 1)
+        if k:
+            mhe.predict([0.3], p=p)
+            ekf.predict([0.3], p)
+        diffs.append(np.max(np.abs(mhe.correct(y) - ekf.correct(y))))
+    assert max(diffs) < 1e-8
+    with pytest.raises(ValidationError):
+        MovingHorizonEstimator(linear_model(), 0.1, "none", estimate_parameters=True)

@@ -9,9 +9,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel, with_jacobians
+from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
+from mpc_casadi.core.parameters import parameter_vector
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import (
     as_matrix,
@@ -149,6 +150,11 @@ class MovingHorizonEstimator:
         disturbance_bounds: Any = None,
         substeps: int = 1,
         integrator: str = "rk4",
+        estimate_parameters: bool = False,
+        p0: Any = None,
+        parameter_covariance: Any = None,
+        parameter_noise: Any = None,
+        parameter_bounds: Any = None,
     ) -> None:
         self.dynamics = AugmentedDynamics(model, kind)
         self.settings = MHESettings() if settings is None else settings
@@ -160,24 +166,50 @@ class MovingHorizonEstimator:
         positive_int(substeps, "substeps")
         dyn = self.dynamics
         nx, nd, nz, ny = dyn.nx, dyn.nd, dyn.nz, dyn.ny
-        self.Q = _covariance(Q, nz, "Q", np.r_[np.full(nx, 1e-6), np.full(nd, 1e-4)])
+        if not isinstance(estimate_parameters, bool):
+            raise ValidationError(
+                f"estimate_parameters must be a bool, got {estimate_parameters!r}"
+            )
+        if estimate_parameters and dyn.n_p == 0:
+            raise ValidationError("estimate_parameters=True needs a model with parameters p")
+        #: estimated model parameters (appended to z inside the window: ζ = [z; p])
+        self.n_p = dyn.n_p if estimate_parameters else 0
+        self._nq = dyn.n_p - self.n_p  # parameters given per step (set_parameters / predict)
+        npe = self.n_p
+        self._p = dyn.p_nominal.copy()
+        Qz = _covariance(Q, nz, "Q", np.r_[np.full(nx, 1e-6), np.full(nd, 1e-4)])
+        P0z = _covariance(P0, nz, "P0", np.r_[np.full(nx, 1e-2), np.full(nd, 1.0)])
+        Qp = _covariance(parameter_noise, npe, "parameter_noise", np.zeros(npe))
+        P0p = _covariance(parameter_covariance, npe, "parameter_covariance", np.ones(npe))
+        self.Q = np.block([[Qz, np.zeros((nz, npe))], [np.zeros((npe, nz)), Qp]])
+        self.P0 = np.block([[P0z, np.zeros((nz, npe))], [np.zeros((npe, nz)), P0p]])
         self.R = _covariance(R, ny, "R", np.full(ny, 1e-4))
         check_psd(self.R, "R", strict=True)
-        self.P0 = _covariance(P0, nz, "P0", np.r_[np.full(nx, 1e-2), np.full(nd, 1.0)])
         check_psd(self.P0, "P0", strict=True)
+        if npe:
+            self._p0 = self._p.copy() if p0 is None else as_vector(p0, "p0", npe)
+        else:
+            if p0 is not None or parameter_bounds is not None:
+                raise ValidationError("p0 and parameter_bounds need estimate_parameters=True")
+            self._p0 = np.zeros(0)
         self._G, qw = _noise_map(self.Q)
         self.nw = self._G.shape[1]
         self._Lw = np.diag(1.0 / np.sqrt(qw))
         self._Lr = _inverse_sqrt(self.R)
         self._x0 = np.zeros(nx) if x0 is None else as_vector(x0, "x0", nx)
         self._d0 = np.zeros(nd) if d0 is None else as_vector(d0, "d0", nd)
-        self.z_min, self.z_max = self._bounds(state_bounds, disturbance_bounds)
-        self.n_p = 0  # estimated model parameters (appended to z inside the window)
+        self.z_min, self.z_max = self._bounds(state_bounds, disturbance_bounds, parameter_bounds)
+        self._n = nz + npe
         self._F, self._h = self._window_functions(substeps, integrator)
-        self._Fjac = with_jacobians(self._F)
-        sym = ca.SX.sym("z", self._F.size1_in(0))
-        yz = self._h(sym)
-        self._hjac = ca.Function("h_jac", [sym], [yz, ca.jacobian(yz, sym)], ["z"], ["y", "C"])
+        sym = ca.SX if self._F.is_a("SXFunction") else ca.MX
+        zs, us, qs = sym.sym("z", self._n), sym.sym("u", dyn.nu), sym.sym("q", self._nq)
+        zf = self._F(zs, us, qs)
+        self._Fjac = ca.Function("F_jac", [zs, us, qs], [zf, ca.jacobian(zf, zs)],
+                                 ["z", "u", "q"], ["zf", "A"])
+        zs, qs = ca.SX.sym("z", self._n), ca.SX.sym("q", self._nq)
+        yz = self._h(zs, qs)
+        self._hjac = ca.Function("h_jac", [zs, qs], [yz, ca.jacobian(yz, zs)], ["z", "q"],
+                                 ["y", "C"])
         self._mapped: dict[tuple[str, int], ca.Function] = {}
         self._nlps: dict[int, Any] = {}
         self._backend_name = self.settings.backend
@@ -188,15 +220,18 @@ class MovingHorizonEstimator:
                 names = available_backends()
                 self._backend_name = next((b for b in MHE_BACKENDS if b in names), names[0])
             get_backend(self._backend_name)  # unknown names fail here, with install hints
-        self._eye = np.eye(nz)
+        self._eye = np.eye(self._n)
         self.reset()
 
     # -- set-up helpers ---------------------------------------------------------------------
-    def _bounds(self, state_bounds: Any, disturbance_bounds: Any) -> tuple[np.ndarray, np.ndarray]:
+    def _bounds(
+        self, state_bounds: Any, disturbance_bounds: Any, parameter_bounds: Any
+    ) -> tuple[np.ndarray, np.ndarray]:
         dyn = self.dynamics
         lo, hi = [], []
         for bounds, n, name in ((state_bounds, dyn.nx, "state_bounds"),
-                                (disturbance_bounds, dyn.nd, "disturbance_bounds")):
+                                (disturbance_bounds, dyn.nd, "disturbance_bounds"),
+                                (parameter_bounds, self.n_p, "parameter_bounds")):
             if bounds is None:
                 lo.append(np.full(n, -np.inf))
                 hi.append(np.full(n, np.inf))
@@ -214,9 +249,24 @@ class MovingHorizonEstimator:
         return np.concatenate(lo), np.concatenate(hi)
 
     def _window_functions(self, substeps: int, integrator: str) -> tuple[ca.Function, ca.Function]:
-        """The step ``(ζ, u) -> ζ⁺`` and output ``ζ -> y`` of the window's variable ζ."""
+        """Step ``(ζ, u, q) -> ζ⁺`` and output ``(ζ, q) -> y`` of the window variable ζ.
+
+        ζ = [z; p] with the estimated parameters p constant in the model (p⁺ = p, plus the
+        parameter noise of Q); q: the parameters given per step (all of them when none is
+        estimated).
+        """
         dyn = self.dynamics
-        return dyn.step_function(self.dt, substeps, integrator), dyn.output
+        nz, n, nq = dyn.nz, dyn.nz + self.n_p, self._nq
+        step = dyn.step_function(self.dt, substeps, integrator, parametric=True)
+        sym = ca.SX if step.is_a("SXFunction") else ca.MX
+        zeta, u, q = sym.sym("zeta", n), sym.sym("u", dyn.nu), sym.sym("q", nq)
+        p = zeta[nz:] if self.n_p else q
+        F = ca.Function("F_window", [zeta, u, q], [ca.vertcat(step(zeta[:nz], u, p), zeta[nz:])],
+                        ["z", "u", "q"], ["zf"])
+        zeta, q = ca.SX.sym("zeta", n), ca.SX.sym("q", nq)
+        p = zeta[nz:] if self.n_p else q
+        h = ca.Function("h_window", [zeta, q], [dyn.output_p(zeta[:nz], p)], ["z", "q"], ["y"])
+        return F, h
 
     def _map(self, which: str, n: int) -> ca.Function:
         key = (which, n)
@@ -239,7 +289,27 @@ class MovingHorizonEstimator:
     @property
     def z_hat(self) -> np.ndarray:
         """Current estimate of the augmented state [x; d]."""
-        return self._z.copy()
+        return self._z[: self.dynamics.nz].copy()
+
+    @property
+    def p_hat(self) -> np.ndarray:
+        """Current estimate of the model parameters (``estimate_parameters``; else empty)."""
+        return self._z[self.dynamics.nz :].copy()
+
+    @property
+    def p(self) -> np.ndarray:
+        """The model parameters the estimator uses now (estimated or given)."""
+        return self.p_hat if self.n_p else self._p.copy()
+
+    def set_parameters(self, p: Any) -> None:
+        """Parameter values for the coming samples (typed errors for bad shapes or NaN).
+
+        With ``estimate_parameters`` the parameters are estimated and ``p`` is only validated
+        (the NMPC passes its values every step; the estimate is :attr:`p_hat`).
+        """
+        value = parameter_vector(p, self.dynamics.n_p, "p")
+        if not self.n_p:
+            self._p = value
 
     @property
     def x_hat(self) -> np.ndarray:
@@ -249,7 +319,7 @@ class MovingHorizonEstimator:
     @property
     def d_hat(self) -> np.ndarray:
         """Current disturbance estimate."""
-        return self._z[self.dynamics.nx :].copy()
+        return self._z[self.dynamics.nx : self.dynamics.nz].copy()
 
     @property
     def P(self) -> np.ndarray:
@@ -263,12 +333,12 @@ class MovingHorizonEstimator:
 
     @property
     def window_estimates(self) -> np.ndarray:
-        """The last solution over the window, nodes ``(L+1, nz)`` (oldest first)."""
+        """The last solution over the window, nodes ``(L+1, nz + n_p)`` (oldest first)."""
         return self._Zg.copy()
 
     @property
     def noise_estimates(self) -> np.ndarray:
-        """The last solution's process noise ``G w_i`` per transition, ``(L, nz)``."""
+        """The last solution's process noise ``G w_i`` per transition, ``(L, nz + n_p)``."""
         return self._Wg @ self._G.T
 
     @property
@@ -281,7 +351,7 @@ class MovingHorizonEstimator:
         dyn = self.dynamics
         x = self._x0 if x0 is None else as_vector(x0, "x0", dyn.nx)
         d = self._d0 if d0 is None else as_vector(d0, "d0", dyn.nd)
-        self._restart(np.concatenate([x, d]), self.P0.copy())
+        self._restart(np.concatenate([x, d, self._p0]), self.P0.copy())
         self.log: list[MHEStepRecord] = []
         self.counters = {"solution": 0, "prediction": 0, "invalid_measurement": 0}
 
@@ -290,6 +360,7 @@ class MovingHorizonEstimator:
         self._P = P
         self._z = zbar.copy()
         self._Y: list[np.ndarray | None] = [None]  # one measurement slot per node
+        self._Qv: list[np.ndarray] = [self._q()]  # given parameters per node
         self._U: list[np.ndarray] = []
         self._Zg = zbar[None, :].copy()
         self._Wg = np.zeros((0, self.nw))
@@ -300,38 +371,49 @@ class MovingHorizonEstimator:
         self._restart(self._z, self.P0.copy())
         self.correct(y)
 
+    def _q(self) -> np.ndarray:
+        return np.zeros(0) if self.n_p else self._p.copy()
+
     def predicted_output(self) -> np.ndarray:
         """The output expected now, h(ẑ)."""
-        return np.asarray(self._hjac(self._z)[0]).reshape(-1)
+        return np.asarray(self._h(self._z, self._Qv[-1])).reshape(-1)
 
-    def predict(self, u: Any) -> np.ndarray:
+    def predict(self, u: Any, p: Any = None) -> np.ndarray:
         """Add the input applied over the coming period; the estimate becomes the prediction.
 
         The window gains a node (F(ẑ, u), its measurement to come); when it then holds more
         than ``settings.window`` transitions the oldest node leaves and the arrival cost moves.
+        ``p``: the given parameters over the period (None: those of :meth:`set_parameters`).
+        Returns the predicted [x; d].
         """
         u = as_vector(u, "u", self.dynamics.nu)
-        z_next = np.asarray(self._F(self._z, u)).reshape(-1)
+        if p is not None:
+            value = parameter_vector(p, self.dynamics.n_p, "p")
+            if not self.n_p:
+                self._Qv[-1] = value
+        q = self._Qv[-1]
+        z_next = np.asarray(self._F(self._z, u, q)).reshape(-1)
         self._U.append(u.copy())
         self._Y.append(None)
-        last = np.asarray(self._F(self._Zg[-1], u)).reshape(-1)
+        self._Qv.append(self._q())
+        last = np.asarray(self._F(self._Zg[-1], u, q)).reshape(-1)
         self._Zg = np.vstack([self._Zg, last])
         self._Wg = np.vstack([self._Wg, np.zeros((1, self.nw))])
         if len(self._U) > self.settings.window:
             self._slide()
         self._z = z_next
-        return self._z.copy()
+        return self.z_hat
 
     def _slide(self) -> None:
         """Drop the oldest node; move the arrival cost (z̄, P) to the next node."""
-        y_old, u_old = self._Y[0], self._U[0]
+        y_old, u_old, q_old = self._Y[0], self._U[0], self._Qv[0]
         rule = self.settings.arrival_update
         lin = self._zbar if rule == "ekf" else self._Zg[0]
         P = self._P
         if rule != "fixed":
             zc = lin.copy()
             if y_old is not None:
-                yh, C = (np.asarray(a) for a in self._hjac(lin))
+                yh, C = (np.asarray(a) for a in self._hjac(lin, q_old))
                 yh = yh.reshape(-1)
                 PCt = P @ C.T
                 K = np.linalg.solve(C @ PCt + self.R, PCt.T).T
@@ -339,7 +421,7 @@ class MovingHorizonEstimator:
                     zc = lin + K @ (y_old - yh)
                 IKC = self._eye - K @ C
                 P = IKC @ P @ IKC.T + K @ self.R @ K.T
-            zf, A, _ = (np.asarray(a) for a in self._Fjac(zc, u_old))
+            zf, A = (np.asarray(a) for a in self._Fjac(zc, u_old, q_old))
             P = A @ P @ A.T + self.Q
             self._P = 0.5 * (P + P.T)
             zbar = zf.reshape(-1) if rule == "ekf" else self._Zg[1].copy()
@@ -348,6 +430,7 @@ class MovingHorizonEstimator:
         self._zbar = zbar
         self._Y.pop(0)
         self._U.pop(0)
+        self._Qv.pop(0)
         self._Zg = self._Zg[1:].copy()
         self._Wg = self._Wg[1:].copy()
         self._lam_g = None
@@ -356,7 +439,8 @@ class MovingHorizonEstimator:
         """Measurement update: solve the window with ``y`` as the newest measurement.
 
         ``y`` of the wrong length raises :class:`DimensionError`; None or a non-finite ``y`` is
-        skipped (weight 0, flagged in the log). Returns the estimate ẑ(k|k).
+        skipped (weight 0, flagged in the log). Returns the estimate ẑ(k|k) = [x̂; d̂]
+        (the parameter estimate is :attr:`p_hat`).
         """
         ok = y is not None
         if ok:
@@ -389,7 +473,7 @@ class MovingHorizonEstimator:
             MHEStepRecord(status, source, ok, len(self._U), iters, solve_time,
                           self.cost(self._Zg, self._Wg), norm)
         )
-        return self._z.copy()
+        return self.z_hat
 
     def make_step(self, y: Any, u: Any = None) -> np.ndarray:
         """One estimator step: ``u`` the input applied since the last call, ``y`` the new sample.
@@ -401,21 +485,22 @@ class MovingHorizonEstimator:
         return self.correct(y)
 
     # -- the window problem -----------------------------------------------------------------
-    def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         ny = self.dynamics.ny
         Y = np.array([np.zeros(ny) if y is None else y for y in self._Y]).reshape(-1, ny)
         mask = np.array([0.0 if y is None else 1.0 for y in self._Y])
         U = np.array(self._U).reshape(-1, self.dynamics.nu)
-        return Y, mask, U
+        Qv = np.array(self._Qv).reshape(len(self._Qv), self._nq)
+        return Y, mask, U, Qv
 
     def cost(self, Z: np.ndarray, W: np.ndarray) -> float:
         """The window objective (½ of the weighted squares) at nodes ``Z`` and noises ``W``."""
-        Y, mask, _ = self._data()
+        Y, mask, _, Qv = self._data()
         La = _inverse_sqrt(self._P)
         total = float(np.sum((La @ (Z[0] - self._zbar)) ** 2)) + float(
             np.sum((W @ self._Lw.T) ** 2)
         )
-        Yh = np.asarray(self._map("h", Z.shape[0])(Z.T)[0]).T.reshape(Z.shape[0], -1)
+        Yh = np.asarray(self._map("h", Z.shape[0])(Z.T, Qv.T)[0]).T.reshape(Z.shape[0], -1)
         total += float(np.sum(mask[:, None] * ((Y - Yh) @ self._Lr.T) ** 2))
         return 0.5 * total
 
@@ -423,9 +508,9 @@ class MovingHorizonEstimator:
         from mpc_casadi.qp.solvers import make_backend
 
         s = self.settings
-        Y, mask, U = self._data()
+        Y, mask, U, Qv = self._data()
         L = U.shape[0]
-        nz, nw, ny = self.dynamics.nz, self.nw, self.dynamics.ny
+        nz, nw, ny = self._n, self.nw, self.dynamics.ny
         G, Lw, Lr = self._G, self._Lw, self._Lr
         La = _inverse_sqrt(self._P)
         Z, W = self._Zg.copy(), self._Wg.copy()
@@ -437,11 +522,11 @@ class MovingHorizonEstimator:
         qps = 0
         for _ in range(max_qps):
             if L:
-                Fz, A, _B = self._map("F", L)(Z[:-1].T, U.T)
+                Fz, A = self._map("F", L)(Z[:-1].T, U.T, Qv[:-1].T)
                 Fz = np.asarray(Fz).T
                 A = np.asarray(A).reshape(nz, L, nz).transpose(1, 0, 2)
                 c = Z[1:] - Fz - W @ G.T  # defects of z_{i+1} = F(z_i, u_i) + G w_i
-            yh, C = self._map("h", L + 1)(Z.T)
+            yh, C = self._map("h", L + 1)(Z.T, Qv.T)
             yh = np.asarray(yh).T.reshape(L + 1, ny)
             C = np.asarray(C).reshape(ny, L + 1, nz).transpose(1, 0, 2)
             # δz_i = S_i ξ + e_i with ξ = [δz_0; δw_0; …]
@@ -511,7 +596,7 @@ class MovingHorizonEstimator:
         if L in self._nlps:
             return self._nlps[L]
         dyn = self.dynamics
-        nz, nw, ny, nu = dyn.nz, self.nw, dyn.ny, dyn.nu
+        nz, nw, ny, nu, nq = self._n, self.nw, dyn.ny, dyn.nu, self._nq
         sym = ca.SX if self._F.is_a("SXFunction") else ca.MX
         Z = sym.sym("Z", nz, L + 1)
         W = sym.sym("W", nw, L)
@@ -520,18 +605,19 @@ class MovingHorizonEstimator:
         Y = sym.sym("Y", ny, L + 1)
         M = sym.sym("M", L + 1)
         U = sym.sym("U", nu, L)
+        Qv = sym.sym("Qv", nq, L + 1)
         G = ca.DM(self._G)
         Lw, Lr = ca.DM(self._Lw), ca.DM(self._Lr)
         J = ca.sumsqr(La @ (Z[:, 0] - zbar))
         g = []
         for i in range(L):
             J += ca.sumsqr(Lw @ W[:, i])
-            g.append(Z[:, i + 1] - self._F(Z[:, i], U[:, i]) - G @ W[:, i])
+            g.append(Z[:, i + 1] - self._F(Z[:, i], U[:, i], Qv[:, i]) - G @ W[:, i])
         for i in range(L + 1):
-            J += M[i] * ca.sumsqr(Lr @ (Y[:, i] - self._h(Z[:, i])))
+            J += M[i] * ca.sumsqr(Lr @ (Y[:, i] - self._h(Z[:, i], Qv[:, i])))
         nlp = {
             "x": ca.vertcat(ca.vec(Z), ca.vec(W)),
-            "p": ca.vertcat(zbar, ca.vec(La), ca.vec(Y), M, ca.vec(U)),
+            "p": ca.vertcat(zbar, ca.vec(La), ca.vec(Y), M, ca.vec(U), ca.vec(Qv)),
             "f": 0.5 * J,
             "g": ca.vertcat(*g) if g else sym(0, 1),
         }
@@ -544,12 +630,13 @@ class MovingHorizonEstimator:
         return self._nlps[L]
 
     def _solve_ipopt(self) -> tuple[Any, SolverStatus, int, float]:
-        Y, mask, U = self._data()
+        Y, mask, U, Qv = self._data()
         L = U.shape[0]
-        nz, nw = self.dynamics.nz, self.nw
+        nz, nw = self._n, self.nw
         solver = self._nlp(L)
         La = _inverse_sqrt(self._P)
-        p = np.concatenate([self._zbar, La.T.reshape(-1), Y.reshape(-1), mask, U.reshape(-1)])
+        p = np.concatenate([self._zbar, La.T.reshape(-1), Y.reshape(-1), mask, U.reshape(-1),
+                            Qv.reshape(-1)])
         x0 = np.concatenate([self._Zg.reshape(-1), self._Wg.reshape(-1)])
         lbx = np.concatenate([np.tile(self.z_min, L + 1), np.full(L * nw, -np.inf)])
         ubx = np.concatenate([np.tile(self.z_max, L + 1), np.full(L * nw, np.inf)])
@@ -586,7 +673,7 @@ class MovingHorizonEstimator:
     def __repr__(self) -> str:
         s = self.settings
         return (
-            f"MovingHorizonEstimator(nz={self.dynamics.nz}, kind={self.kind!r}, "
+            f"MovingHorizonEstimator(nz={self.dynamics.nz}, n_p={self.n_p}, kind={self.kind!r}, "
             f"window={s.window}, solver={s.solver!r}, arrival_update={s.arrival_update!r}, "
             f"updates={len(self.log)})"
         )
