@@ -30,6 +30,9 @@ MHE_BACKENDS = ("qpsolvers:daqp", "proxqp", "daqp", "osqp", "hildreth")
 
 _IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
+#: Weight μ of the bound violation in the SQP line search's merit ½‖r‖² + μ·violation.
+MERIT_PENALTY = 1e6
+
 
 def _covariance(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
     if value is None:
@@ -504,92 +507,118 @@ class MovingHorizonEstimator:
         total += float(np.sum(mask[:, None] * ((Y - Yh) @ self._Lr.T) ** 2))
         return 0.5 * total
 
+    def _gauss_newton(self, L: int) -> ca.Function:
+        """Residuals and Jacobians of the window with L transitions (built once per length).
+
+        The nodes are rolled out from ξ = (z_first, w_0, …, w_{L−1}): z_{i+1} = F(z_i, u_i) +
+        G w_i (single shooting inside the window, so every iterate satisfies the model), and
+        ``(ξ, U, Qv, Y, M, z̄, La) -> (r, ∂r/∂ξ, Z, ∂Z/∂ξ)`` with the weighted residuals
+        r = [La (z_first − z̄); Lw w_i; M_i Lr (y_i − h(z_i))] (cost ½‖r‖²).
+        """
+        key = ("gn", L)
+        if key in self._mapped:
+            return self._mapped[key]
+        dyn = self.dynamics
+        n, nw, ny, nu, nq = self._n, self.nw, dyn.ny, dyn.nu, self._nq
+        sym = ca.SX if self._F.is_a("SXFunction") else ca.MX
+        xi = sym.sym("xi", n + L * nw)
+        U = sym.sym("U", nu, L)
+        Qv = sym.sym("Qv", nq, L + 1)
+        Y = sym.sym("Y", ny, L + 1)
+        M = sym.sym("M", L + 1)
+        zbar = sym.sym("zbar", n)
+        La = sym.sym("La", n, n)
+        G, Lw, Lr = ca.DM(self._G), ca.DM(self._Lw), ca.DM(self._Lr)
+        z = xi[:n]
+        nodes = [z]
+        res = [La @ (z - zbar)]
+        for i in range(L):
+            w = xi[n + i * nw : n + (i + 1) * nw]
+            res.append(Lw @ w)
+            z = self._F(z, U[:, i], Qv[:, i]) + G @ w
+            nodes.append(z)
+        for i in range(L + 1):
+            res.append(M[i] * (Lr @ (Y[:, i] - self._h(nodes[i], Qv[:, i]))))
+        r = ca.vertcat(*res)
+        Z = ca.vertcat(*nodes)
+        fun = ca.Function(
+            f"mhe_gn_{L}", [xi, U, Qv, Y, M, zbar, La],
+            [r, ca.densify(ca.jacobian(r, xi)), Z, ca.densify(ca.jacobian(Z, xi))],
+            ["xi", "U", "Qv", "Y", "M", "zbar", "La"], ["r", "J", "Z", "S"],
+        )
+        self._mapped[key] = fun
+        return fun
+
+    def _violation(self, Z: np.ndarray) -> float:
+        """Sum of the bound violations of the stacked nodes ``Z`` ((L+1)·n)."""
+        n_nodes = Z.shape[0] // self._n
+        lo, hi = np.tile(self.z_min, n_nodes), np.tile(self.z_max, n_nodes)
+        return float(np.sum(np.maximum(lo - Z, 0.0)) + np.sum(np.maximum(Z - hi, 0.0)))
+
     def _solve_sqp(self) -> tuple[Any, SolverStatus, int, float]:
+        """Gauss–Newton SQP (RTI: one QP) with a backtracking line search.
+
+        The merit is ½‖r‖² + μ·(bound violation), μ = :data:`MERIT_PENALTY`.
+        """
         from mpc_casadi.qp.solvers import make_backend
 
         s = self.settings
         Y, mask, U, Qv = self._data()
         L = U.shape[0]
-        nz, nw, ny = self._n, self.nw, self.dynamics.ny
-        G, Lw, Lr = self._G, self._Lw, self._Lr
+        n, nw = self._n, self.nw
+        fun = self._gauss_newton(L)
         La = _inverse_sqrt(self._P)
-        Z, W = self._Zg.copy(), self._Wg.copy()
-        n = nz + L * nw
+        args = [U.T, Qv.T, Y.T, mask, self._zbar, La]
+        xi = np.concatenate([self._Zg[0], self._Wg.reshape(-1)])
+        lo_n, hi_n = np.tile(self.z_min, L + 1), np.tile(self.z_max, L + 1)
+        fin_hi, fin_lo = np.isfinite(hi_n), np.isfinite(lo_n)
         max_qps = 1 if s.solver == "rti" else s.max_iter
         best = None
         status = SolverStatus.NUMERICAL_ERROR
         norm = float("nan")
         qps = 0
+        r, J, Z, S = (np.asarray(a) for a in fun(xi, *args))
+        r, Z = r.reshape(-1), Z.reshape(-1)
+        merit = 0.5 * float(r @ r) + MERIT_PENALTY * self._violation(Z)
         for _ in range(max_qps):
-            if L:
-                Fz, A = self._map("F", L)(Z[:-1].T, U.T, Qv[:-1].T)
-                Fz = np.asarray(Fz).T
-                A = np.asarray(A).reshape(nz, L, nz).transpose(1, 0, 2)
-                c = Z[1:] - Fz - W @ G.T  # defects of z_{i+1} = F(z_i, u_i) + G w_i
-            yh, C = self._map("h", L + 1)(Z.T, Qv.T)
-            yh = np.asarray(yh).T.reshape(L + 1, ny)
-            C = np.asarray(C).reshape(ny, L + 1, nz).transpose(1, 0, 2)
-            # δz_i = S_i ξ + e_i with ξ = [δz_0; δw_0; …]
-            S = np.zeros((L + 1, nz, n))
-            e = np.zeros((L + 1, nz))
-            S[0, :, :nz] = np.eye(nz)
-            for i in range(L):
-                S[i + 1] = A[i] @ S[i]
-                S[i + 1, :, nz + i * nw : nz + (i + 1) * nw] += G
-                e[i + 1] = A[i] @ e[i] - c[i]
-            rows_J = [La @ S[0]]
-            rows_r = [La @ (Z[0] - self._zbar)]
-            for i in range(L):
-                Jw = np.zeros((nw, n))
-                Jw[:, nz + i * nw : nz + (i + 1) * nw] = Lw
-                rows_J.append(Jw)
-                rows_r.append(Lw @ W[i])
-            for i in range(L + 1):
-                if mask[i]:
-                    rows_J.append(-Lr @ C[i] @ S[i])
-                    rows_r.append(Lr @ (Y[i] - yh[i] - C[i] @ e[i]))
-            J = np.vstack(rows_J)
-            r0 = np.concatenate(rows_r)
-            Gi, hi = self._bound_rows(Z, S, e)
-            qp = QPProblem(J.T @ J, J.T @ r0, Gi, hi)
-            backend = make_backend(self._backend_name, qp, s.backend_settings)
-            sol = backend.solve()
+            Gi = np.vstack([S[fin_hi], -S[fin_lo]])
+            hi = np.concatenate([(hi_n - Z)[fin_hi], (Z - lo_n)[fin_lo]])
+            qp = QPProblem(J.T @ J, J.T @ r, Gi, hi) if hi.size else QPProblem(J.T @ J, J.T @ r)
+            sol = make_backend(self._backend_name, qp, s.backend_settings).solve()
             qps += 1
             status = sol.status
-            h_scale = 1.0 + (float(np.max(np.abs(hi[np.isfinite(hi)]), initial=0.0))
-                             if hi is not None else 0.0)
+            h_scale = 1.0 + float(np.max(np.abs(hi), initial=0.0))
             if not (sol.status.value in s.accept and np.isfinite(sol.x).all()
                     and sol.residuals.primal <= s.max_primal_residual * h_scale):
                 break
-            dZ = S @ sol.x + e
-            dW = sol.x[nz:].reshape(L, nw)
-            Z = Z + dZ
-            W = W + dW
-            norm = max(float(np.max(np.abs(dZ))), float(np.max(np.abs(dW), initial=0.0)))
-            best = (Z.copy(), W.copy())
+            step = sol.x
+            predicted = float(qp.q @ step + 0.5 * step @ qp.P @ step)  # ≤ 0
+            alpha = 1.0
+            while True:  # backtracking: sufficient decrease of the merit
+                xi_t = xi + alpha * step
+                r_t, J_t, Z_t, S_t = (np.asarray(a) for a in fun(xi_t, *args))
+                r_t, Z_t = r_t.reshape(-1), Z_t.reshape(-1)
+                merit_t = 0.5 * float(r_t @ r_t) + MERIT_PENALTY * self._violation(Z_t)
+                if merit_t <= merit + 1e-4 * alpha * min(predicted, 0.0) or alpha < 1e-3:
+                    break
+                alpha *= 0.5
+            norm = alpha * max(float(np.max(np.abs(step), initial=0.0)),
+                               float(np.max(np.abs(Z_t - Z), initial=0.0)))
+            if merit_t > merit and alpha < 1e-3:  # no descent left: keep the last iterate
+                if best is None:
+                    best = (Z.reshape(L + 1, n).copy(), xi[n:].reshape(L, nw).copy())
+                norm = 0.0
+                break
+            xi, r, J, Z, S, merit = xi_t, r_t, J_t, Z_t, S_t, merit_t
+            best = (Z.reshape(L + 1, n).copy(), xi[n:].reshape(L, nw).copy())
             if norm <= s.tol:
                 break
         if best is not None and s.solver == "sqp" and not norm <= s.tol:
             status = SolverStatus.MAX_ITER
+        if best is not None:
+            Zb = best[0]
+            Zb[-1] = np.clip(Zb[-1], self.z_min, self.z_max)  # a rollout's residual violation
         return best, status, qps, norm
-
-    def _bound_rows(
-        self, Z: np.ndarray, S: np.ndarray, e: np.ndarray
-    ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Rows ±S_i ξ ≤ … of the finite node bounds z_min ≤ z_i + S_i ξ + e_i ≤ z_max."""
-        hi_fin = np.isfinite(self.z_max)
-        lo_fin = np.isfinite(self.z_min)
-        if not (hi_fin.any() or lo_fin.any()):
-            return None, None
-        Gs, hs = [], []
-        for i in range(Z.shape[0]):
-            if hi_fin.any():
-                Gs.append(S[i][hi_fin])
-                hs.append((self.z_max - Z[i] - e[i])[hi_fin])
-            if lo_fin.any():
-                Gs.append(-S[i][lo_fin])
-                hs.append((Z[i] + e[i] - self.z_min)[lo_fin])
-        return np.vstack(Gs), np.concatenate(hs)
 
     def _nlp(self, L: int) -> Any:
         """IPOPT solver of the window with L transitions (built once per length)."""
