@@ -9,6 +9,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mpc_casadi.core.buffers import BufferedCall
 from mpc_casadi.core.dynamics import AugmentedDynamics, DiscreteModel
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.model import Model
@@ -29,6 +30,9 @@ from mpc_casadi.qp.problem import QPProblem
 MHE_BACKENDS = ("qpsolvers:daqp", "proxqp", "daqp", "osqp", "hildreth")
 
 _IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+#: Updates kept in :attr:`MovingHorizonEstimator.log` (the last ones).
+LOG_SIZE = 100_000
 
 #: Weight μ of the bound violation in the SQP line search's merit ½‖r‖² + μ·violation.
 MERIT_PENALTY = 1e6
@@ -474,8 +478,10 @@ class MovingHorizonEstimator:
         self.counters[source] += 1
         self.log.append(
             MHEStepRecord(status, source, ok, len(self._U), iters, solve_time,
-                          self.cost(self._Zg, self._Wg), norm)
+                          self._last_cost if result is not None else float("nan"), norm)
         )
+        if len(self.log) > 2 * LOG_SIZE:
+            del self.log[:-LOG_SIZE]
         return self.z_hat
 
     def make_step(self, y: Any, u: Any = None) -> np.ndarray:
@@ -507,7 +513,7 @@ class MovingHorizonEstimator:
         total += float(np.sum(mask[:, None] * ((Y - Yh) @ self._Lr.T) ** 2))
         return 0.5 * total
 
-    def _gauss_newton(self, L: int) -> ca.Function:
+    def _gauss_newton(self, L: int) -> BufferedCall:
         """Residuals and Jacobians of the window with L transitions (built once per length).
 
         The nodes are rolled out from ξ = (z_first, w_0, …, w_{L−1}): z_{i+1} = F(z_i, u_i) +
@@ -546,8 +552,8 @@ class MovingHorizonEstimator:
             [r, ca.densify(ca.jacobian(r, xi)), Z, ca.densify(ca.jacobian(Z, xi))],
             ["xi", "U", "Qv", "Y", "M", "zbar", "La"], ["r", "J", "Z", "S"],
         )
-        self._mapped[key] = fun
-        return fun
+        self._mapped[key] = BufferedCall(fun)
+        return self._mapped[key]
 
     def _violation(self, Z: np.ndarray) -> float:
         """Sum of the bound violations of the stacked nodes ``Z`` ((L+1)·n)."""
@@ -568,7 +574,7 @@ class MovingHorizonEstimator:
         n, nw = self._n, self.nw
         fun = self._gauss_newton(L)
         La = _inverse_sqrt(self._P)
-        args = [U.T, Qv.T, Y.T, mask, self._zbar, La]
+        args = [U.reshape(-1), Qv.reshape(-1), Y.reshape(-1), mask, self._zbar, La.T.reshape(-1)]
         xi = np.concatenate([self._Zg[0], self._Wg.reshape(-1)])
         lo_n, hi_n = np.tile(self.z_min, L + 1), np.tile(self.z_max, L + 1)
         fin_hi, fin_lo = np.isfinite(hi_n), np.isfinite(lo_n)
@@ -577,8 +583,7 @@ class MovingHorizonEstimator:
         status = SolverStatus.NUMERICAL_ERROR
         norm = float("nan")
         qps = 0
-        r, J, Z, S = (np.asarray(a) for a in fun(xi, *args))
-        r, Z = r.reshape(-1), Z.reshape(-1)
+        r, J, Z, S = (a.copy() for a in fun(xi, *args))
         merit = 0.5 * float(r @ r) + MERIT_PENALTY * self._violation(Z)
         for _ in range(max_qps):
             Gi = np.vstack([S[fin_hi], -S[fin_lo]])
@@ -596,8 +601,7 @@ class MovingHorizonEstimator:
             alpha = 1.0
             while True:  # backtracking: sufficient decrease of the merit
                 xi_t = xi + alpha * step
-                r_t, J_t, Z_t, S_t = (np.asarray(a) for a in fun(xi_t, *args))
-                r_t, Z_t = r_t.reshape(-1), Z_t.reshape(-1)
+                r_t, J_t, Z_t, S_t = (a.copy() for a in fun(xi_t, *args))
                 merit_t = 0.5 * float(r_t @ r_t) + MERIT_PENALTY * self._violation(Z_t)
                 if merit_t <= merit + 1e-4 * alpha * min(predicted, 0.0) or alpha < 1e-3:
                     break
@@ -607,10 +611,12 @@ class MovingHorizonEstimator:
             if merit_t > merit and alpha < 1e-3:  # no descent left: keep the last iterate
                 if best is None:
                     best = (Z.reshape(L + 1, n).copy(), xi[n:].reshape(L, nw).copy())
+                    self._last_cost = 0.5 * float(r @ r)
                 norm = 0.0
                 break
             xi, r, J, Z, S, merit = xi_t, r_t, J_t, Z_t, S_t, merit_t
             best = (Z.reshape(L + 1, n).copy(), xi[n:].reshape(L, nw).copy())
+            self._last_cost = 0.5 * float(r @ r)
             if norm <= s.tol:
                 break
         if best is not None and s.solver == "sqp" and not norm <= s.tol:
@@ -682,6 +688,7 @@ class MovingHorizonEstimator:
             status = SolverStatus.MAX_ITER if "Maximum" in ret else SolverStatus.NUMERICAL_ERROR
             return None, status, iters, float("nan")
         self._lam_g = np.asarray(res["lam_g"]).reshape(-1)
+        self._last_cost = float(res["f"])
         Z = x[: (L + 1) * nz].reshape(L + 1, nz)
         W = x[(L + 1) * nz :].reshape(L, nw)
         status = SolverStatus.SOLVED if ret == _IPOPT_OK[0] else SolverStatus.SOLVED_INACCURATE
