@@ -216,6 +216,9 @@ def test_nmpc_with_mhe_equals_nmpc_with_ekf_on_a_linear_model():
         u = [c.make_step(Y[k], r) for c in ctrls]
         assert np.max(np.abs(u[0] - u[1])) < 1e-7
     assert ctrls[1].estimator is mhe and mhe.window_length == 4
+    slow = MovingHorizonEstimator(model, 0.2, "output")
+    with pytest.raises(ValidationError):
+        NMPCController(model, settings, x0=np.zeros(3), estimator=slow)
 
 
 def spring(p_nominal: float = 2.0) -> Model:
@@ -273,3 +276,21 @@ def test_given_parameters_equal_the_ekf_with_the_same_values():
     assert max(diffs) < 1e-8
     with pytest.raises(ValidationError):
         MovingHorizonEstimator(linear_model(), 0.1, "none", estimate_parameters=True)
+
+
+def test_nmpc_with_mhe_on_a_parametric_model_equals_the_ekf():
+    """The controller passes its parameter values to the estimator (set_parameters, predict)."""
+    from mpc_casadi.nmpc import NMPCController, NMPCSettings
+
+    model = spring()
+    settings = NMPCSettings(Np=6, dt=0.1, output_weight=1.0, du_weight=0.1, solver="rti")
+    kw = {"Q": [1e-4, 1e-4, 1e-3], "R": [1e-3], "P0": [0.2, 0.2, 1.0]}
+    ests = [DisturbanceEKF(model, 0.1, "output", **kw),
+            MovingHorizonEstimator(model, 0.1, "output", settings=MHESettings(window=3), **kw)]
+    ctrls = [NMPCController(model, settings, x0=np.zeros(2), estimator=e) for e in ests]
+    rng = np.random.default_rng(5)
+    for k in range(10):
+        y, p = rng.normal(0.0, 0.05, 1), [1.5 + 0.5 * np.sin(0.3 * k)]
+        u = [c.make_step(y, np.array([0.2]), p=p) for c in ctrls]
+        assert np.max(np.abs(u[0] - u[1])) < 1e-7
+    np.testing.assert_allclose(ests[1].p, ests[0].p)

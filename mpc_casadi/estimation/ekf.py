@@ -319,6 +319,8 @@ def make_estimator(
                 f"estimator is for {spec.dynamics.nx} states / {spec.dynamics.nu} inputs, the "
                 f"model has {model.nx} / {model.nu}"
             )
+        if isinstance(spec, MovingHorizonEstimator) and abs(spec.dt - dt) > 1e-12 * dt:
+            raise ValidationError(f"the MHE samples every {spec.dt} s, the controller every {dt} s")
         return spec
     raise ValidationError(
         f"estimator must be None, 'output', 'input', 'state', a DisturbanceEKF, a "
