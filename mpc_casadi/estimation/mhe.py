@@ -105,12 +105,14 @@ class MovingHorizonEstimator:
     the first node, moved by ``settings.arrival_update`` each time the window slides (the
     "ekf" rule makes the MHE on a linear model exactly the Kalman filter).
 
-    Solved by Gauss–Newton SQP/RTI (each QP condensed onto ``(δz_{k-L}, δw)`` and built as a
-    :class:`~mpc_casadi.QPProblem`, solved by a backend of
+    Solved by IPOPT (CasADi ``nlpsol`` on the multiple-shooting form above) or by Gauss–Newton
+    SQP/RTI: the window's nodes are rolled out from ξ = (z_{k-L}, w) (so every iterate satisfies
+    the model), each QP in δξ (Hessian JᵀJ of the weighted residuals, the node bounds
+    linearised) is built as a :class:`~mpc_casadi.QPProblem`, solved by a backend of
     :func:`mpc_casadi.qp.solvers.make_backend` and used only when its status is accepted and the
-    toolkit's primal residual passes) or by IPOPT. When no answer is accepted the estimate is
-    the prediction F(ẑ, u) of the last estimate. Warm start: the last solution shifted by one
-    sample.
+    toolkit's primal residual passes; a backtracking line search on ½‖r‖² + μ·(bound violation)
+    takes the step. When no answer is accepted the estimate is the prediction F(ẑ, u) of the
+    last estimate. Warm start: the last solution shifted by one sample, the new node predicted.
 
     It has the interface of :class:`~mpc_casadi.estimation.ekf.DisturbanceEKF` (``correct``,
     ``predict``, ``z_hat``, ``dynamics``, …), so ``NMPCController(..., estimator=mhe)`` uses it,
@@ -136,6 +138,13 @@ class MovingHorizonEstimator:
         ``(lower, upper)`` on every node's x and d (±inf: none).
     substeps, integrator
         Integration of a continuous model, as in the NMPC.
+    estimate_parameters
+        Estimate the model's parameters p (a :class:`Model` with ``p``) as constants of the
+        window (p⁺ = p + noise): ``p0`` their prior (default: the nominal values),
+        ``parameter_covariance`` its covariance (default I), ``parameter_noise`` their
+        random-walk covariance per sample (default 0: constant), ``parameter_bounds``
+        ``(lower, upper)``. Otherwise the parameters are given: :meth:`set_parameters` or
+        ``predict(u, p)``, as for the EKF.
 
     """
 
@@ -371,7 +380,6 @@ class MovingHorizonEstimator:
         self._U: list[np.ndarray] = []
         self._Zg = zbar[None, :].copy()
         self._Wg = np.zeros((0, self.nw))
-        self._lam_g: Any = None
 
     def reinitialize(self, y: np.ndarray) -> None:
         """Restart the window at the current estimate with P0 and take ``y`` (a real jump)."""
@@ -440,7 +448,6 @@ class MovingHorizonEstimator:
         self._Qv.pop(0)
         self._Zg = self._Zg[1:].copy()
         self._Wg = self._Wg[1:].copy()
-        self._lam_g = None
 
     def correct(self, y: Any) -> np.ndarray:
         """Measurement update: solve the window with ``y`` as the newest measurement.
@@ -677,8 +684,6 @@ class MovingHorizonEstimator:
         ubx = np.concatenate([np.tile(self.z_max, L + 1), np.full(L * nw, np.inf)])
         x0 = np.clip(x0, lbx, ubx)
         args = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": 0.0, "ubg": 0.0}
-        if self._lam_g is not None and self._lam_g.shape[0] == L * nz:
-            args["lam_g0"] = self._lam_g
         res = solver(**args)
         stats = solver.stats()
         iters = int(stats.get("iter_count", 0))
@@ -687,7 +692,6 @@ class MovingHorizonEstimator:
         if ret not in _IPOPT_OK or not np.isfinite(x).all():
             status = SolverStatus.MAX_ITER if "Maximum" in ret else SolverStatus.NUMERICAL_ERROR
             return None, status, iters, float("nan")
-        self._lam_g = np.asarray(res["lam_g"]).reshape(-1)
         self._last_cost = float(res["f"])
         Z = x[: (L + 1) * nz].reshape(L + 1, nz)
         W = x[(L + 1) * nz :].reshape(L, nw)
