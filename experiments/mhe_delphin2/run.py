@@ -80,17 +80,21 @@ def estimators(depth_noise: float, pitch_noise_deg: float) -> dict[str, object]:
     return ests
 
 
-def estimate(name: str, est, data: dict) -> tuple[np.ndarray, list[float]]:
-    est.reset()
-    Z, times = [], []
+def estimate_all(ests: dict, data: dict) -> dict[str, tuple[np.ndarray, list[float]]]:
+    """Every estimator over the same data, interleaved sample by sample (CPU time per update)."""
+    out: dict[str, tuple[list, list]] = {name: ([], []) for name in ests}
+    for est in ests.values():
+        est.reset()
     Y, U = data["Y"], data["U"]
     for k in range(Y.shape[0]):
-        t0 = time.process_time()
-        if k:
-            est.predict(U[k - 1])
-        Z.append(est.correct(Y[k]))
-        times.append(time.process_time() - t0)
-    return np.array(Z), times
+        for name, est in ests.items():
+            t0 = time.process_time()
+            if k:
+                est.predict(U[k - 1])
+            z = est.correct(Y[k])
+            out[name][1].append(time.process_time() - t0)
+            out[name][0].append(z)
+    return {name: (np.array(Z), times) for name, (Z, times) in out.items()}
 
 
 def metrics(Z: np.ndarray, data: dict) -> dict:
@@ -115,17 +119,19 @@ def estimation_experiment(quick: bool) -> list[dict]:
     duration = 70.0
     rows = []
     for depth_noise, pitch_noise in cases:
+        ests = estimators(depth_noise, pitch_noise)  # reset before each run
         for seed in seeds:
             data = record(duration, depth_noise, pitch_noise, seed)
-            ests = estimators(depth_noise, pitch_noise)
-            for est in ests.values():  # untimed warm-up: builds every window's solver
-                est.reset()
-                for k in range(WINDOW + 2):
-                    if k:
-                        est.predict(data["U"][k - 1])
-                    est.correct(data["Y"][k])
+            if seed == seeds[0]:
+                for est in ests.values():  # untimed warm-up: builds every window's solver
+                    est.reset()
+                    for k in range(WINDOW + 2):
+                        if k:
+                            est.predict(data["U"][k - 1])
+                        est.correct(data["Y"][k])
+            results = estimate_all(ests, data)
             for name in CONTENDERS:
-                Z, times = estimate(name, ests[name], data)
+                Z, times = results[name]
                 row = {"contender": name, "depth_noise_m": depth_noise,
                        "pitch_noise_deg": pitch_noise, "seed": seed, **metrics(Z, data),
                        "step_ms_median": 1e3 * float(np.median(times)),
