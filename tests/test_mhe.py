@@ -294,3 +294,21 @@ def test_nmpc_with_mhe_on_a_parametric_model_equals_the_ekf():
         u = [c.make_step(y, np.array([0.2]), p=p) for c in ctrls]
         assert np.max(np.abs(u[0] - u[1])) < 1e-7
     np.testing.assert_allclose(ests[1].p, ests[0].p)
+
+
+@pytest.mark.parametrize("rule", ["smoothed", "fixed"])
+def test_other_arrival_updates_track_the_state(rule):
+    """The smoothed and fixed arrival costs are not the KF, but estimate as well (RMS ≤ 1.5×)."""
+    X, Y, U = linear_data(40, seed=6)
+    model = linear_model()
+    kw = {"Q": Q, "R": R, "P0": P0}
+    mhe = MovingHorizonEstimator(model, 0.1, "none", settings=MHESettings(window=5,
+                                 arrival_update=rule), **kw)
+    Zm = run(mhe, Y, U)
+    Zk = run_ekf(DisturbanceEKF(model, 0.1, "none", **kw), Y, U)
+    assert np.max(np.abs(Zm - Zk)) > 1e-6  # a different estimator
+    rms_m = np.sqrt(np.mean((Zm - X) ** 2))
+    rms_k = np.sqrt(np.mean((Zk - X) ** 2))
+    assert rms_m <= 1.5 * rms_k
+    if rule == "fixed":
+        np.testing.assert_allclose(mhe.P, P0)
