@@ -12,9 +12,11 @@ from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
 from mpc_casadi.core.dynamics import DiscreteModel
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.model import Model
+from mpc_casadi.core.parameters import parameter_preview
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import all_finite, as_vector
 from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
+from mpc_casadi.estimation.mhe import MovingHorizonEstimator
 from mpc_casadi.nmpc.settings import NMPCSettings
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP
 from mpc_casadi.qp.problem import QPProblem
@@ -90,7 +92,9 @@ class NMPCController(ControllerShell):
         None (an output-disturbance EKF, or an input-disturbance one when the output kind is
         not detectable, e.g. an integrating output: always offset-free), ``"output"``,
         ``"input"`` (EKFs with that disturbance model), ``"state"`` (the measurement is the
-        full state), or a :class:`DisturbanceEKF` / :class:`StateFeedback` instance.
+        full state), or a :class:`DisturbanceEKF` / :class:`StateFeedback` /
+        :class:`~mpc_casadi.estimation.mhe.MovingHorizonEstimator` instance (built for the
+        controller's ``dt``; its disturbance kind sets the offset-free model).
     state_bounds
         Hard state bounds ``(x_min, x_max)`` on the predicted states (±inf: none).
     output_constraints
@@ -100,6 +104,10 @@ class NMPCController(ControllerShell):
     record
         Keep a step record per step (True: the last 100 000; an int: that many; False: none);
         with records the solved QPs are kept too (:meth:`solved_problems`).
+    p
+        Model parameter values (a model with parameters): one vector, or a preview with one row
+        per node ``(Np+1, n_p)`` (or per interval, ``(Np, n_p)``); None: the nominal values.
+        Changed per step by ``make_step(y, r, p=...)`` or :meth:`set_parameters`.
 
     """
 
@@ -120,6 +128,7 @@ class NMPCController(ControllerShell):
         output_constraints: SoftOutputConstraints | None = None,
         fallback: FallbackSettings | None = None,
         record: bool | int = True,
+        p: Any = None,
     ) -> None:
         from mpc_casadi.qp.solvers import get_backend
 
@@ -160,13 +169,17 @@ class NMPCController(ControllerShell):
         est_sub = max(1, -(-settings.substeps // m))
         c = self.constraints
         self._u0 = np.clip(np.zeros(nu), c.u_min, c.u_max) if u0 is None else c.check_input(u0)
-        self.estimator: DisturbanceEKF | StateFeedback = make_estimator(
+        self.estimator: DisturbanceEKF | StateFeedback | MovingHorizonEstimator = make_estimator(
             estimator, model, settings.dt, x0, est_sub, settings.integrator, self._u0
         )
         self.ocp = MultipleShootingOCP(
             self.estimator.dynamics, settings, self.constraints,
             StateBounds.of(state_bounds, model.nx), output_constraints,
         )
+        self._P = self.ocp.P_nominal.copy()
+        if p is not None:
+            self._P = parameter_preview(p, self.ocp.n_p, self.ocp.N + 1, "p")
+        self._p_pending = self._P[0].copy()
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
@@ -265,6 +278,26 @@ class NMPCController(ControllerShell):
         """The current trajectory guess: nodes ``(N+1, nz)`` and moves ``(Nc, nu)``."""
         return self._Z.copy(), self._U.copy()
 
+    @property
+    def parameters(self) -> np.ndarray:
+        """The parameter values at the nodes ``(Np+1, n_p)`` used by the coming step."""
+        return self._P.copy()
+
+    def set_parameters(self, p: Any) -> None:
+        """Parameter values for the coming steps: one vector or a preview ``(Np+1, n_p)``.
+
+        Raises a :class:`~mpc_casadi.DimensionError` for a wrong shape and a
+        :class:`~mpc_casadi.ValidationError` for NaN or infinite values. A prepared RTI step
+        is prepared again at the new values (set them before :meth:`prepare` to keep the
+        preparation out of the feedback phase).
+        """
+        P = parameter_preview(p, self.ocp.n_p, self.ocp.N + 1, "p")
+        if np.array_equal(P, self._P):
+            return
+        self._P = P
+        if self._prepared is not None:
+            self._prepared = None
+
     def solved_problems(self) -> list[QPProblem]:
         """Every QP solved by the recorded steps (SQP: several per step), in order."""
         return list(self._problems)
@@ -278,7 +311,7 @@ class NMPCController(ControllerShell):
             x0 = self._x0 if x0 is None else as_vector(x0, "x0", self.model.nx)
             self.estimator.reset(x0)
             self._U = np.tile(self._u, (self.settings.Nc, 1))
-            self._Z = self.ocp.simulate(self.estimator.z_hat, self._U)
+            self._Z = self.ocp.simulate(self.estimator.z_hat, self._U, self._P)
             self._eps = np.zeros(self.ocp.n_slack)
             self._prepared: tuple[SubQP, Any, float] | None = None
             self._last_problem: QPProblem | None = None
@@ -298,7 +331,7 @@ class NMPCController(ControllerShell):
     def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
         from mpc_casadi.qp.solvers import make_backend
 
-        lin = self.ocp.linearize(Z, U)
+        lin = self.ocp.linearize(Z, U, self._P)
         if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
             raise ValidationError("non-finite linearisation along the trajectory guess")
         qp = self.ocp.subproblem(lin, self._u)
@@ -311,7 +344,7 @@ class NMPCController(ControllerShell):
         self._U = np.tile(self._u, (self.settings.Nc, 1))
         with np.errstate(all="ignore"):
             try:
-                Z = self.ocp.simulate(z, self._U)
+                Z = self.ocp.simulate(z, self._U, self._P)
             except Exception:  # a model evaluation error: the constant guess below
                 Z = np.full((self.ocp.N + 1, z.shape[0]), np.nan)
         if not np.isfinite(Z).all():
@@ -337,7 +370,10 @@ class NMPCController(ControllerShell):
     def _prepare(self) -> None:
         t0 = time.perf_counter()
         if self._pending is not None:  # the time update of the last step, then the shift
-            self.estimator.predict(self._pending)
+            if self.ocp.n_p:
+                self.estimator.predict(self._pending, self._p_pending)
+            else:
+                self.estimator.predict(self._pending)
             self._pending = None
             self._shift_guess()
         z = self.estimator.z_hat
@@ -359,13 +395,16 @@ class NMPCController(ControllerShell):
                         self._reseed_guess(z)
         self._prepared = (built, time.perf_counter() - t0)  # type: ignore[assignment]
 
-    def make_step(self, y: Any, r: Any, d: Any = None) -> np.ndarray:
+    def make_step(self, y: Any, r: Any, p: Any = None, d: Any = None) -> np.ndarray:
         """One control step: measurement ``y`` and set-point ``r`` in, applied input out.
 
-        The screening, gate, fallback ladder and records are the shell's
-        (:class:`~mpc_casadi.shell.controller.ControllerShell`); ``d`` must be None (no
-        measured disturbance).
+        ``p``: parameter values from this step on (a vector or a preview, see
+        :meth:`set_parameters`; None: keep the current ones). The screening, gate, fallback
+        ladder and records are the shell's (:class:`~mpc_casadi.shell.controller.ControllerShell`);
+        ``d`` must be None (no measured disturbance).
         """
+        if p is not None:
+            self.set_parameters(p)
         return ControllerShell.make_step(self, y, r, d)
 
     def _before_step(self) -> None:
@@ -415,6 +454,9 @@ class NMPCController(ControllerShell):
     def _estimate(self, y: np.ndarray | None, mask: Any, reacquired: bool) -> np.ndarray:
         del mask
         est = self.estimator
+        if self.ocp.n_p:  # the parameters of this period, for the update and the next prediction
+            est.set_parameters(self._P[0])
+            self._p_pending = self._P[0].copy()
         if reacquired:  # reinitialize has used y already
             return est.z_hat
         if not self._initialized:
@@ -474,7 +516,7 @@ class NMPCController(ControllerShell):
         if self.settings.steps_per_interval != 1:
             return
         Z, U = self._Z, self._U
-        last = self.ocp.propagate(Z[-1], U[-1])
+        last = self.ocp.propagate(Z[-1], U[-1], self._P[-1])
         self._Z = np.vstack([Z[1:], last])
         self._U = np.vstack([U[1:], U[-1:]])
 
@@ -547,7 +589,7 @@ class NMPCController(ControllerShell):
         with np.errstate(all="ignore"):
             worst = 0.0
             for i in range(ocp.N):
-                zn = ocp.propagate(Z[i], U[int(ocp.cidx[i])])
+                zn = ocp.propagate(Z[i], U[int(ocp.cidx[i])], self._P[i])
                 worst = max(worst, float(np.max(np.abs(zn - Z[i + 1]))))
             value = worst / (1.0 + float(np.max(np.abs(Z))))
         return value if np.isfinite(value) else float("inf")
@@ -557,7 +599,7 @@ class NMPCController(ControllerShell):
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray] | None, SolverStatus]:
         Z, U = self._Z.copy(), self._U.copy()
         Z[0] = z
-        res = self.nlp.solve(z, r, self._u, Z, U, self._eps)  # type: ignore[union-attr]
+        res = self.nlp.solve(z, r, self._u, Z, U, self._eps, self._P)  # type: ignore[union-attr]
         info["qps"] = res.iterations
         info["iterations"] = res.iterations
         info["solve_time"] = res.solve_time
