@@ -177,7 +177,7 @@ class DisturbanceEKF:
         ok = all_finite(z, P)
         cache = None
         if ok and self._y_range is not None:
-            yh, C = self._out_call(z)
+            yh, C = self._out_call(*((z, self._p) if self._parametric else (z,)))
             lo, hi = self._y_range
             ok = bool(((yh >= lo) & (yh <= hi)).all()) and all_finite(C)
             cache = (yh.copy(), C.copy())
