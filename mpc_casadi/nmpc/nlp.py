@@ -172,13 +172,12 @@ class IpoptOCP:
                                                                        initial=0.0)))
         native = str(stats.get("return_status", ""))
         status = _IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
-        p = np.concatenate([z0, r, u_prev])
         with np.errstate(all="ignore"):
             bviol = float(max(np.max(w - self.ubx, initial=0.0), np.max(self.lbx - w,
                                                                           initial=0.0)))
             scale = 1.0 + max(self._bound_scale, float(np.max(np.abs(z0), initial=0.0)))
             primal = max(viol, bviol) / scale
-            grad_L, grad_f = self._kkt(w, p, sol["lam_g"], sol["lam_x"])
+            grad_L, grad_f = self._kkt(w, pv, sol["lam_g"], sol["lam_x"])
             dual = float(np.max(np.abs(np.asarray(grad_L)), initial=0.0)) / (
                 1.0 + float(np.max(np.abs(np.asarray(grad_f)), initial=0.0))
             )
