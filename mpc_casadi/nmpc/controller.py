@@ -172,6 +172,19 @@ class NMPCController:
             self.estimator.dynamics, settings, self.constraints,
             StateBounds.of(state_bounds, model.nx), output_constraints,
         )
+        from mpc_casadi.nmpc.structured import (
+            StructuredOCP,
+            resolve_formulation,
+            structured_default_backend,
+        )
+
+        #: The QP form used (``settings.formulation`` with "auto" decided).
+        self.formulation = resolve_formulation(settings.formulation, self.ocp, backend)
+        self.structured = None
+        if self.formulation == "structured" and settings.solver != "ipopt":
+            self.structured = StructuredOCP(self.ocp)
+            if backend is None:
+                self.backend_name = structured_default_backend()
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
@@ -264,8 +277,10 @@ class NMPCController:
     def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
         from mpc_casadi.qp.solvers import make_backend
 
-        lin = self.ocp.linearize(Z, U)
-        qp = self.ocp.subproblem(lin, self._u)
+        if self.structured is not None:
+            qp = self.structured.subproblem(Z, U, self._u)
+        else:
+            qp = self.ocp.subproblem(self.ocp.linearize(Z, U), self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
         return qp, backend
 

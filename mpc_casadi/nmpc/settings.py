@@ -12,7 +12,7 @@ from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.validation import one_of, positive_float, positive_int, to_float_array
 
 NMPC_SOLVERS = ("rti", "sqp", "ipopt")
-NMPC_FORMULATIONS = ("condensed", "sparse")
+NMPC_FORMULATIONS = ("condensed", "sparse", "structured", "auto")
 INTEGRATORS = ("rk4", "cvodes", "idas", "collocation")
 
 
@@ -68,7 +68,13 @@ class NMPCSettings:
         ``"rti"`` (one QP per step, prepared before the measurement), ``"sqp"`` (Gauss–Newton
         SQP to convergence) or ``"ipopt"`` (the full NLP through CasADi ``nlpsol``).
     formulation
-        QP subproblem form: ``"condensed"`` (inputs only, dense) or ``"sparse"`` (states too).
+        QP subproblem form: ``"condensed"`` (inputs only, dense), ``"sparse"`` (states too,
+        one block of equalities), ``"structured"`` (the multiple-shooting QP in stage
+        structure, sparse throughout, built by one CasADi function per step and solved by a
+        Riccati solver, ``backend="hpipm"``, or any backend with sparse data; see
+        :mod:`mpc_casadi.nmpc.structured`) or ``"auto"`` (structured when
+        :func:`~mpc_casadi.nmpc.structured.auto_formulation` says so and the backend is HPIPM,
+        not given, or takes sparse data; condensed otherwise).
     max_iter, tol
         SQP iteration limit and step tolerance ``‖Δw‖∞ ≤ tol`` (also IPOPT's ``tol``).
     constrained_moves

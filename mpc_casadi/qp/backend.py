@@ -167,6 +167,8 @@ class QPBackend(ABC):
     bound_kind: ClassVar[str] = "iterations"
     #: Whether :meth:`reset_warm_start` builds a new workspace (libraries with hidden state).
     rebuild_on_reset: ClassVar[bool] = False
+    #: Whether the backend takes scipy.sparse P, G, A as they are (else it gets dense copies).
+    accepts_sparse: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -187,7 +189,7 @@ class QPBackend(ABC):
             raise ValidationError(f"verify must be VerifySettings, got {type(verify).__name__}")
         self.settings = settings
         self.verify = verify or VerifySettings()
-        self.problem = problem
+        self.problem = problem if self.accepts_sparse else problem.densified()
         self.convex = problem.is_convex()
         self.time_limit: float | None = None
         self._warm: dict[str, np.ndarray] | None = None
@@ -375,7 +377,7 @@ class QPBackend(ABC):
 
     def _certify(self, sol: QPSolution) -> None:
         """Keep an infeasibility claim only with a checked certificate; else make it UNKNOWN."""
-        p = self.problem
+        p = self.problem.densified()
         primal = sol.status is SolverStatus.PRIMAL_INFEASIBLE
         cert = sol.info.get("certificate")
         checks: list[tuple[str, CertificateCheck]] = []

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.status import SolverStatus
@@ -69,6 +70,9 @@ class QPProblem:
     :class:`~mpc_casadi.ValidationError` (see :func:`check_bound_vectors`), and so does a
     finite entry beyond ±:data:`MAX_MAGNITUDE` (1e150). Any number of
     variables ``n ≥ 0`` is accepted; an ``n = 0`` problem is solved by the toolkit itself.
+    ``P``, ``G`` and ``A`` may be scipy.sparse matrices: they are kept sparse (CSC) and the
+    residuals use sparse products; a backend that takes dense data only gets
+    :meth:`densified`.
     """
 
     P: np.ndarray
@@ -81,18 +85,19 @@ class QPProblem:
     ub: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        P = as_matrix(self.P, "P")
+        P = _as_matrix(self.P, "P")
         n = P.shape[0]
         if P.shape != (n, n):
             raise DimensionError(f"P must be square, got shape {P.shape}")
-        object.__setattr__(self, "P", 0.5 * (P + P.T))
+        P = 0.5 * (P + P.T)
+        object.__setattr__(self, "P", sp.csc_matrix(P) if sp.issparse(P) else P)
         object.__setattr__(self, "q", as_vector(self.q, "q", n))
         for mat, vec in (("G", "h"), ("A", "b")):
             M, v = getattr(self, mat), getattr(self, vec)
             if (M is None) != (v is None):
                 raise ValidationError(f"{mat} and {vec} must be given together")
             if M is not None:
-                M = as_matrix(M, mat, (None, n))
+                M = _as_matrix(M, mat, (None, n))
                 v = as_vector(v, vec, M.shape[0], allow_inf=(vec == "h"))
                 object.__setattr__(self, mat, M)
                 object.__setattr__(self, vec, v)
@@ -104,7 +109,27 @@ class QPProblem:
         for name in ("P", "q", "G", "h", "A", "b", "lb", "ub"):
             arr = getattr(self, name)
             if arr is not None:
-                check_magnitude(arr, name)
+                check_magnitude(arr.data if sp.issparse(arr) else arr, name)
+
+    @property
+    def is_sparse(self) -> bool:
+        """True when P, G or A is a scipy.sparse matrix (stored as CSC)."""
+        return any(sp.issparse(M) for M in (self.P, self.G, self.A))
+
+    def densified(self) -> QPProblem:
+        """Return the problem with dense numpy matrices (itself when it is dense already).
+
+        The per-step structured NMPC QPs are sparse; a backend that only takes dense data
+        gets this copy (see :attr:`mpc_casadi.qp.backend.QPBackend.accepts_sparse`).
+        """
+        if not self.is_sparse:
+            return self
+        dense = {k: (M.toarray() if sp.issparse(M) else M)
+                 for k, M in (("P", self.P), ("G", self.G), ("A", self.A))}
+        new = copy.copy(self)
+        for key, val in dense.items():
+            object.__setattr__(new, key, val)
+        return new
 
     @property
     def n(self) -> int:
@@ -140,8 +165,8 @@ class QPProblem:
         return float(0.5 * x @ self.P @ x + self.q @ x)
 
     def min_eigenvalue(self) -> float:
-        """Smallest eigenvalue of P (the convexity check)."""
-        return float(np.linalg.eigvalsh(self.P).min()) if self.n else 0.0
+        """Smallest eigenvalue of P (the convexity check; a sparse P is densified for it)."""
+        return float(np.linalg.eigvalsh(_dense(self.P)).min()) if self.n else 0.0
 
     def is_convex(self, tol: float = CONVEXITY_TOL) -> bool:
         """Return True when P is positive semidefinite up to ``tol``·‖P‖₂.
@@ -152,7 +177,7 @@ class QPProblem:
         """
         if not self.n:
             return True
-        eig = np.linalg.eigvalsh(self.P)
+        eig = np.linalg.eigvalsh(_dense(self.P))
         scale = float(np.abs(eig).max())
         return float(eig.min()) >= -tol * scale
 
@@ -161,7 +186,7 @@ class QPProblem:
         n = self.n
         G_parts, h_parts = [], []
         if self.G is not None:
-            G_parts.append(self.G)
+            G_parts.append(_dense(self.G))
             h_parts.append(self.h)
         eye = np.eye(n)
         if self.ub is not None:
@@ -292,6 +317,26 @@ class QPProblem:
         import qpsolvers
 
         return qpsolvers.Problem(self.P, self.q, self.G, self.h, self.A, self.b, self.lb, self.ub)
+
+
+def _as_matrix(value: Any, name: str, shape: tuple[int | None, int | None] | None = None) -> Any:
+    """A scipy.sparse matrix checked (shape, finite) and kept sparse; else :func:`as_matrix`."""
+    if not sp.issparse(value):
+        return as_matrix(value, name, shape)
+    M = sp.csc_matrix(value, dtype=float)
+    if shape is not None:
+        for axis, expected in enumerate(shape):
+            if expected is not None and M.shape[axis] != expected:
+                raise DimensionError(f"{name} must have {expected} columns, got shape {M.shape}")
+    if not np.all(np.isfinite(M.data)):
+        raise ValidationError(f"{name} contains NaN or infinite entries")
+    M.sort_indices()
+    return M
+
+
+def _dense(M: Any) -> np.ndarray:
+    """A dense array of a numpy or scipy.sparse matrix."""
+    return M.toarray() if sp.issparse(M) else M
 
 
 def _amax(v: np.ndarray) -> float:

@@ -20,6 +20,7 @@ KNOWN_BACKENDS: dict[str, str] = {
     "daqp": "pip install daqp",
     "qpsolvers:<solver>": "pip install qpsolvers <solver> (e.g. daqp, quadprog, piqp, clarabel)",
     "casadi:<plugin>": "pip install casadi (plugins: qpoases, qrqp, osqp, proxqp, highs, daqp)",
+    "hpipm": "pip install casadi (its hpipm plugin; stage-structured QPs only)",
 }
 
 
@@ -67,6 +68,23 @@ def _casadi_registry() -> dict[str, type[QPBackend]]:
     return {f"casadi:{plugin}": make_casadi_backend(plugin) for plugin in plugins}
 
 
+@lru_cache(maxsize=1)
+def _structured_registry() -> dict[str, type[QPBackend]]:
+    """Backends that need a :class:`~mpc_casadi.qp.staged.StagedQP` (not in the general list)."""
+    from mpc_casadi.qp.solvers.hpipm_ import HpipmBackend, hpipm_available
+
+    return {"hpipm": HpipmBackend} if hpipm_available() else {}
+
+
+def structured_backends() -> list[str]:
+    """Names of the stage-structure-exploiting backends usable here (e.g. ``"hpipm"``).
+
+    They solve :class:`~mpc_casadi.qp.staged.StagedQP` problems only, so they are not part of
+    :func:`available_backends` (whose backends solve any QP).
+    """
+    return list(_structured_registry())
+
+
 def _registry() -> dict[str, type[QPBackend]]:
     return {**_core_registry(), **_casadi_registry()}
 
@@ -109,6 +127,9 @@ def get_backend(name: str) -> type[QPBackend]:
     core = _core_registry()
     if name in core:
         return core[name]
+    structured = _structured_registry()
+    if name in structured:
+        return structured[name]
     reg = _registry()
     if name in reg:
         return reg[name]
@@ -143,4 +164,5 @@ __all__ = [
     "get_backend",
     "make_backend",
     "solve_qp",
+    "structured_backends",
 ]

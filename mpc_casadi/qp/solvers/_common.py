@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.status import SolverStatus
@@ -67,8 +68,12 @@ class Stacked:
 
 
 def stack(problem: QPProblem, *, with_box: bool = True) -> Stacked:
-    """Build ``l ≤ C x ≤ u`` from G x ≤ h, A x = b and (if ``with_box``) lb ≤ x ≤ ub."""
+    """Build ``l ≤ C x ≤ u`` from G x ≤ h, A x = b and (if ``with_box``) lb ≤ x ≤ ub.
+
+    ``C`` is a scipy.sparse CSC matrix when the problem is sparse, else a dense array.
+    """
     n = problem.n
+    sparse = problem.is_sparse
     C, lo, up = [], [], []
     if problem.G is not None:
         C.append(problem.G)
@@ -81,13 +86,15 @@ def stack(problem: QPProblem, *, with_box: bool = True) -> Stacked:
     n_box = n if with_box and has_box(problem) else 0
     if n_box:
         lb, ub = box_vectors(problem)
-        C.append(np.eye(n))
+        C.append(sp.identity(n, format="csc") if sparse else np.eye(n))
         lo.append(lb)
         up.append(ub)
     if not C:
-        return Stacked(np.zeros((0, n)), np.zeros(0), np.zeros(0), 0, 0, 0)
+        empty = sp.csc_matrix((0, n)) if sparse else np.zeros((0, n))
+        return Stacked(empty, np.zeros(0), np.zeros(0), 0, 0, 0)
+    mat = sp.vstack(C, format="csc") if sparse else np.vstack(C)
     return Stacked(
-        np.vstack(C), np.concatenate(lo), np.concatenate(up), problem.m_ineq, problem.m_eq, n_box
+        mat, np.concatenate(lo), np.concatenate(up), problem.m_ineq, problem.m_eq, n_box
     )
 
 

@@ -131,6 +131,7 @@ class OSQPBackend(QPBackend):
     settings_type: ClassVar[type] = OSQPSettings
     bound_kind: ClassVar[str] = "time"
     rebuild_on_reset: ClassVar[bool] = True  # adaptive rho and the factorisation it implies
+    accepts_sparse: ClassVar[bool] = True
 
     def _apply_time_limit(self, seconds: float) -> None:
         """OSQP's native ``time_limit`` (the settings' own limit wins when it is shorter)."""

@@ -252,6 +252,10 @@ def _bound_kind(solver: str) -> str:
     return "none" if solver == "quadprog" else "iterations"
 
 
+#: qpsolvers solvers that take scipy.sparse matrices natively (the others get dense copies).
+SPARSE_SOLVERS = frozenset({"clarabel", "osqp", "piqp", "proxqp", "scs", "highs", "qpalm"})
+
+
 def make_qpsolvers_backend(solver: str) -> type[QpsolversBackend]:
     """Create the backend class registered as ``qpsolvers:<solver>``."""
     return type(
@@ -261,6 +265,7 @@ def make_qpsolvers_backend(solver: str) -> type[QpsolversBackend]:
             "name": f"qpsolvers:{solver}",
             "solver": solver,
             "bound_kind": _bound_kind(solver),
+            "accepts_sparse": solver in SPARSE_SOLVERS,
             "install_hint": f"pip install qpsolvers {solver}",
             "__doc__": f"``{solver}`` through qpsolvers (see :class:`QpsolversBackend`).",
             "__module__": __name__,

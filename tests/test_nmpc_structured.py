@@ -1,0 +1,183 @@
+"""The structured NMPC QP: same ΔU as the condensed RTI/SQP and as linear MPC, every backend."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import random_qp, settings_for
+
+from mpc_casadi import InputConstraints, MPCController, MPCSettings, SoftOutputConstraints
+from mpc_casadi.core.errors import DimensionError, ValidationError
+from mpc_casadi.core.quiet import c_stdout_silenced
+from mpc_casadi.delphin2 import delphin2_linear, delphin2_model
+from mpc_casadi.nmpc import DiscreteModel, NMPCController, NMPCSettings
+from mpc_casadi.nmpc.structured import (
+    FormulationNotSupportedError,
+    StructuredOCP,
+    auto_formulation,
+)
+from mpc_casadi.qp.problem import QPProblem
+from mpc_casadi.qp.solvers import available_backends, get_backend, make_backend, structured_backends
+from mpc_casadi.qp.staged import StagedQP, StageStructure
+
+DT = 0.1
+N, NC = 12, 4
+WEIGHTS = {"du": [1.25, 2.0], "y": [200.0, 600.0]}
+TIGHT = InputConstraints(u_min=[-0.3, -0.3], u_max=[0.4, 0.4], du_min=-0.1, du_max=0.12)
+LOOSE = InputConstraints(u_min=[-1e3, -1e3], u_max=[1e3, 1e3])
+
+#: ΔU agreement per backend on the structured QP (interior point / ADMM stop at tolerances).
+STRUCT_TOL = {"hpipm": 1e-7, "osqp": 1e-6, "qpsolvers:clarabel": 1e-4, "qpsolvers:piqp": 1e-5,
+              "qpsolvers:osqp": 1e-4, "qpsolvers:proxqp": 1e-5}
+#: Backends that take the structured QP's sparse data as it is.
+SPARSE_BACKENDS = [b for b in structured_backends() + available_backends()
+                   if b in STRUCT_TOL and (b == "hpipm" or get_backend(b).accepts_sparse)]
+
+
+@pytest.fixture(scope="module")
+def linear_plant():
+    return delphin2_linear(variant="paper").discretize(DT)
+
+
+def _cases(plant, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        x_prev = 0.3 * rng.standard_normal(plant.nx)
+        u_prev = rng.uniform(-0.25, 0.35, plant.nu)
+        x = plant.A @ x_prev + plant.B @ u_prev
+        yield x_prev, x, u_prev, rng.uniform(-1.0, 1.0, plant.ny)
+
+
+def _linear_du(ctrl, x_prev, x, u_prev, r):
+    xa = np.concatenate([x - x_prev, ctrl.plant.C @ x])
+    sol = make_backend("qpsolvers:quadprog", ctrl.formulation.problem(xa, r, u_prev)).solve()
+    assert sol.status.value == "solved"
+    return ctrl.formulation.delta_u(sol.x)
+
+
+def _nmpc_du(ctrl, x, u_prev, r):
+    _, U = ctrl.solve_ocp(x, r, u_prev)
+    return (U - np.vstack([u_prev, U[:-1]])).reshape(-1)
+
+
+@pytest.mark.parametrize("backend", SPARSE_BACKENDS)
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+@pytest.mark.parametrize("limits", ["unconstrained", "constrained"])
+def test_structured_on_a_linear_model_equals_linear_mpc(linear_plant, backend, solver, limits):
+    cons = TIGHT if limits == "constrained" else LOOSE
+    lin = MPCController(
+        linear_plant, MPCSettings(N, NC, du_weight=WEIGHTS["du"], output_weight=WEIGHTS["y"]),
+        cons, backend="qpsolvers:quadprog",
+    )
+    settings = NMPCSettings(Np=N, dt=DT, Nc=NC, du_weight=WEIGHTS["du"],
+                            output_weight=WEIGHTS["y"], solver=solver, formulation="structured")
+    with c_stdout_silenced():
+        ctrl = NMPCController(DiscreteModel.from_linear(linear_plant), settings, cons,
+                              backend=backend, backend_settings=settings_for(backend),
+                              x0=np.zeros(linear_plant.nx), estimator="state")
+        assert ctrl.formulation == "structured"
+        for x_prev, x, u_prev, r in _cases(linear_plant, 4, seed=3):
+            np.testing.assert_allclose(_nmpc_du(ctrl, x, u_prev, r),
+                                       _linear_du(lin, x_prev, x, u_prev, r),
+                                       atol=STRUCT_TOL[backend])
+
+
+def _delphin2(formulation: str, backend: str, Nc: int, **kw):
+    model = delphin2_model()
+    c = InputConstraints(u_min=-10.0, u_max=10.0, du_min=-0.3, du_max=0.3)
+    s = NMPCSettings(Np=25, dt=DT, Nc=Nc, du_weight=1.25, output_weight=[200.0, 200.0][: model.ny],
+                     formulation=formulation, **kw)
+    return NMPCController(model, s, c, backend=backend, x0=np.zeros(model.nx))
+
+
+@pytest.mark.parametrize("Nc", [6, 25])
+def test_structured_rti_closed_loop_equals_condensed_on_delphin2(Nc):
+    """Nonlinear model, rate and amplitude limits active: the same RTI step every time."""
+    ref = _delphin2("condensed", "qpsolvers:quadprog", Nc)
+    new = _delphin2("structured", "hpipm", Nc)
+    model = ref.model
+    x = np.zeros(model.nx)
+    r = np.array([1.0, 0.0][: model.ny])
+    from mpc_casadi.sim.simulator import Simulator
+
+    sim = Simulator(model, DT, x0=x)
+    y = sim.measure()
+    worst, active = 0.0, 0
+    for _ in range(15):
+        u_ref = ref.make_step(y, r)
+        u_new = new.make_step(y, r)
+        worst = max(worst, float(np.max(np.abs(u_ref - u_new))))
+        active += int(np.any(np.abs(np.abs(ref.log[-1].du_applied) - 0.3) < 1e-9))
+        assert new.log[-1].status.value == "solved"
+        y = sim.make_step(u_ref)
+    assert worst <= 1e-6
+    assert active >= 1  # the rate limit shaped the answer
+
+
+def test_auto_rule_and_refusals():
+    assert auto_formulation(50, 8, 8, 2, False) == "condensed"
+    assert auto_formulation(50, 50, 8, 2, False) == "structured"
+    assert auto_formulation(50, 50, 8, 2, True) == "condensed"
+    ctrl = _delphin2("auto", None, 25)
+    assert ctrl.formulation == "structured" and ctrl.backend_name in ("hpipm", "osqp")
+    assert _delphin2("auto", None, 4).formulation == "condensed"
+    assert _delphin2("auto", "qpsolvers:quadprog", 25).formulation == "condensed"
+    soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
+    model = delphin2_model()
+    s = NMPCSettings(Np=10, dt=DT, Nc=10, formulation="structured")
+    with pytest.raises(FormulationNotSupportedError, match="not supported by formulation"):
+        NMPCController(model, s, x0=np.zeros(model.nx), output_constraints=soft)
+    if "hpipm" in structured_backends():
+        with pytest.raises(FormulationNotSupportedError, match="stage-structured"):
+            _delphin2("condensed", "hpipm", 4)
+        with pytest.raises(ValidationError, match="StagedQP"):
+            make_backend("hpipm", random_qp(0))
+
+
+def test_compiled_structured_preparation_gives_the_same_qp():
+    plain = _delphin2("structured", "osqp", 4)
+    so = StructuredOCP(plain.ocp, compile=True)
+    if shutil.which("gcc"):
+        assert so.prepare_fn.class_name() == "External"  # really generated C
+    Z, U = plain.trajectory
+    U = U + 0.3
+    a = plain.structured.subproblem(Z, U, U[0] - 0.1)
+    b = so.subproblem(Z, U, U[0] - 0.1)
+    for x, y in ((a.P, b.P), (a.A, b.A)):
+        np.testing.assert_allclose(x.toarray(), y.toarray(), atol=1e-12)
+    for x, y in ((a.q0, b.q0), (a.b0, b.b0), (a.Qr, b.Qr), (a.lb, b.lb), (a.ub, b.ub)):
+        np.testing.assert_allclose(x, y, atol=1e-12)
+
+
+def test_sparse_qpproblem_residuals_and_densified_backends():
+    dense = random_qp(4, n=7)
+    sparse = QPProblem(sp.csc_matrix(dense.P), dense.q, sp.csc_matrix(dense.G), dense.h,
+                       sp.csc_matrix(dense.A), dense.b, dense.lb, dense.ub)
+    assert sparse.is_sparse and not dense.is_sparse
+    ref = make_backend("qpsolvers:quadprog", dense).solve()
+    r1 = dense.residuals(ref.x, ref.z, ref.y, ref.z_box)
+    r2 = sparse.residuals(ref.x, ref.z, ref.y, ref.z_box)
+    assert r1.primal == pytest.approx(r2.primal, abs=1e-14)
+    assert r1.dual == pytest.approx(r2.dual, abs=1e-12)
+    for name in ("qpsolvers:quadprog", "osqp", "hildreth"):
+        be = make_backend(name, sparse)
+        assert be.problem.is_sparse == get_backend(name).accepts_sparse
+        sol = be.solve()
+        assert sol.status.value == "solved", name
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-5)
+    with pytest.raises(ValidationError, match="NaN"):
+        QPProblem(sp.csc_matrix([[1.0, np.nan], [np.nan, 1.0]]), [0.0, 0.0])
+
+
+def test_stage_structure_is_checked():
+    with pytest.raises(DimensionError, match="last stage"):
+        StageStructure((0, 2), (1, 1), np.zeros(2, int), np.zeros(0, int))
+    with pytest.raises(DimensionError, match="dynamics rows"):
+        StageStructure((0, 2), (1, 0), np.zeros(1, int), np.zeros(0, int))
+    st = StageStructure((0, 2), (1, 0), np.zeros(2, int), np.zeros(0, int), convex=True)
+    qp = StagedQP(np.eye(3), np.ones(3), A=np.array([[1.0, -1, 0], [0.5, 0, -1]]),
+                  b=np.zeros(2), stages=st)
+    assert qp.is_convex() and st.n == 3 and st.ng() == [0, 0]
