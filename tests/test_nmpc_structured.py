@@ -181,3 +181,34 @@ def test_stage_structure_is_checked():
     qp = StagedQP(np.eye(3), np.ones(3), A=np.array([[1.0, -1, 0], [0.5, 0, -1]]),
                   b=np.zeros(2), stages=st)
     assert qp.is_convex() and st.n == 3 and st.ng() == [0, 0]
+
+
+def test_casadi_condensing_reproduces_the_numpy_condensing():
+    from mpc_casadi.nmpc.condensing import CasadiCondensing
+
+    ctrl = _delphin2("condensed", "qpsolvers:quadprog", 5)
+    ocp = ctrl.ocp
+    Z, U = ctrl.trajectory
+    rng = np.random.default_rng(1)
+    U = U + 0.5 * rng.standard_normal(U.shape)
+    Z = Z + 0.01 * rng.standard_normal(Z.shape)
+    cond = CasadiCondensing.build(ocp, Z, U, U[0])
+    assert cond is not None
+    U2 = U + 0.2
+    ref = ocp.condensed(ocp.linearize(Z, U2), U2[0] - 0.1)
+    new = cond.subproblem(Z, U2, U2[0] - 0.1)
+    for name in ("P", "q0", "Qz", "Qr", "G", "h0"):
+        np.testing.assert_allclose(getattr(new, name), getattr(ref, name), rtol=1e-10,
+                                   atol=1e-10)
+    dz0, r = 0.01 * rng.standard_normal(ocp.nz), np.array([0.5, -0.1])
+    x = rng.standard_normal(ocp.n_du)
+    for a, b in zip(new.step(x, dz0), ref.step(x, dz0), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+    np.testing.assert_allclose(new.vectors(dz0, r)["q"], ref.vectors(dz0, r)["q"], atol=1e-10)
+    # features it does not model: the reference stays in use
+    soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
+    model = delphin2_model()
+    s = NMPCSettings(Np=10, dt=DT, Nc=3)
+    with_soft = NMPCController(model, s, x0=np.zeros(model.nx), output_constraints=soft)
+    Zs, Us = with_soft.trajectory
+    assert CasadiCondensing.build(with_soft.ocp, Zs, Us, Us[0]) is None

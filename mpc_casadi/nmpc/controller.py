@@ -181,6 +181,15 @@ class NMPCController:
         #: The QP form used (``settings.formulation`` with "auto" decided).
         self.formulation = resolve_formulation(settings.formulation, self.ocp, backend)
         self.structured = None
+        # the condensed QP as one generated-C function with compile=True (CasADi's virtual
+        # machine was slower than the numpy condensing: see mpc_casadi.nmpc.condensing)
+        self.condensing = None
+        if self.formulation == "condensed" and settings.solver != "ipopt" and settings.compile:
+            from mpc_casadi.nmpc.condensing import CasadiCondensing
+
+            U0 = np.tile(self._u0, (settings.Nc, 1))
+            Z0 = self.ocp.simulate(self.estimator.z_hat, U0)
+            self.condensing = CasadiCondensing.build(self.ocp, Z0, U0 + 0.01, self._u0)
         if self.formulation == "structured" and settings.solver != "ipopt":
             self.structured = StructuredOCP(self.ocp)
             if backend is None:
@@ -279,6 +288,8 @@ class NMPCController:
 
         if self.structured is not None:
             qp = self.structured.subproblem(Z, U, self._u)
+        elif self.condensing is not None:
+            qp = self.condensing.subproblem(Z, U, self._u)
         else:
             qp = self.ocp.subproblem(self.ocp.linearize(Z, U), self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)

@@ -40,7 +40,11 @@ class HpipmSettings:
     iter_max
         Interior-point iteration cap.
     tol
-        HPIPM's stationarity, equality, inequality and complementarity tolerances.
+        HPIPM's stationarity, equality and inequality tolerances.
+    comp_tol
+        HPIPM's complementarity tolerance. Measured on 60 Delphin2 RTI QPs (N = 25–50): all
+        four at 1e-10, 1 answer failed the toolkit's duality-gap test; all at 1e-12, 2 stopped
+        at the iteration cap; (1e-12, 1e-11) solved all 60 in 6.2 iterations on average.
     inf
         What an infinite bound becomes inside HPIPM (the plugin bounds every variable). With
         CasADi's 1e8, and with 1e6, HPIPM met its complementarity tolerance on none of the
@@ -53,13 +57,15 @@ class HpipmSettings:
 
     mode: str = "balance"
     iter_max: int = 60
-    tol: float = 1e-10
+    tol: float = 1e-12
+    comp_tol: float = 1e-11
     inf: float = 1e4
 
     def __post_init__(self) -> None:
         one_of(self.mode, "mode", HPIPM_MODES)
         positive_int(self.iter_max, "iter_max")
         positive_float(self.tol, "tol")
+        positive_float(self.comp_tol, "comp_tol")
         positive_float(self.inf, "inf")
 
     def conic_options(self, nx: list[int], nu: list[int], ng: list[int]) -> dict[str, Any]:
@@ -69,7 +75,7 @@ class HpipmSettings:
             "N": len(nx) - 1, "nx": nx, "nu": nu, "ng": ng, "inf": self.inf,
             "error_on_fail": False,
             "hpipm": {"mode": self.mode, "iter_max": self.iter_max, "res_g_max": t,
-                      "res_b_max": t, "res_d_max": t, "res_m_max": t},
+                      "res_b_max": t, "res_d_max": t, "res_m_max": self.comp_tol},
         }
 
 
