@@ -15,6 +15,7 @@ from mpc_casadi.core.quiet import c_stdout_silenced
 from mpc_casadi.delphin2 import delphin2_linear, delphin2_model
 from mpc_casadi.nmpc import DiscreteModel, NMPCController, NMPCSettings
 from mpc_casadi.nmpc.structured import (
+    AUTO_MOVES_PER_STATE,
     FormulationNotSupportedError,
     StructuredOCP,
     auto_formulation,
@@ -118,15 +119,21 @@ def test_structured_rti_closed_loop_equals_condensed_on_delphin2(Nc):
 
 
 def test_auto_rule_and_refusals():
-    assert auto_formulation(50, 8, 8, 2, False) == "condensed"
-    assert auto_formulation(50, 50, 8, 2, False) == "structured"
-    assert auto_formulation(50, 50, 8, 2, True) == "condensed"
-    ctrl = _delphin2("auto", None, 25)
-    assert ctrl.formulation == "structured" and ctrl.backend_name in ("hpipm", "osqp")
-    assert _delphin2("auto", None, 4).formulation == "condensed"
-    assert _delphin2("auto", "qpsolvers:quadprog", 25).formulation == "condensed"
-    soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
+    assert auto_formulation(400, 8, 8, 2, False) == "condensed"
+    assert auto_formulation(100, 100, 8, 2, False) == "condensed"
+    assert auto_formulation(200, 200, 8, 2, False) == "structured"
+    assert auto_formulation(200, 200, 8, 2, True) == "condensed"
     model = delphin2_model()
+    nz_nu = model.nx + model.ny + model.nu  # output-disturbance augmentation
+    Nc = int(AUTO_MOVES_PER_STATE * nz_nu / model.nu) + 1
+    s = NMPCSettings(Np=Nc, dt=DT, Nc=Nc, formulation="auto")
+    ctrl = NMPCController(model, s, x0=np.zeros(model.nx))
+    assert ctrl.formulation == "structured" and ctrl.backend_name in ("hpipm", "osqp")
+    s = NMPCSettings(Np=Nc, dt=DT, Nc=Nc, formulation="auto")
+    ctrl = NMPCController(model, s, x0=np.zeros(model.nx), backend="qpsolvers:quadprog")
+    assert ctrl.formulation == "condensed"
+    assert _delphin2("auto", None, 25).formulation == "condensed"
+    soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
     s = NMPCSettings(Np=10, dt=DT, Nc=10, formulation="structured")
     with pytest.raises(FormulationNotSupportedError, match="not supported by formulation"):
         NMPCController(model, s, x0=np.zeros(model.nx), output_constraints=soft)

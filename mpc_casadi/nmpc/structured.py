@@ -16,10 +16,11 @@ from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 from mpc_casadi.qp.problem import QPProblem
 from mpc_casadi.qp.staged import StageStructure, staged_qp
 
-#: ``formulation="auto"`` picks the structured QP when the condensed one would have more than
-#: this many variables per stage state, i.e. when ``Nc·nu > AUTO_MOVES_PER_STATE · (nz + nu)``
-#: (see :func:`auto_formulation`).
-AUTO_MOVES_PER_STATE = 2.0
+#: ``formulation="auto"`` picks the structured QP when ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)``
+#: (see :func:`auto_formulation`). Measured on the Delphin2 RTI (nz + nu = 10; CPU ms per step,
+#: condensed with DAQP against structured with HPIPM, loaded 2-core machine): Nc = N = 100,
+#: 5.0 against 7.2; Nc = N = 200, 59 against 14; Nc = 8, condensed cheaper at every N ≤ 400.
+AUTO_MOVES_PER_STATE = 25.0
 
 
 class FormulationNotSupportedError(ValidationError):
@@ -31,9 +32,10 @@ def auto_formulation(N: int, Nc: int, nz: int, nu: int, has_soft: bool) -> str:
 
     The condensed QP has ``Nc·nu`` variables and a dense Hessian: its solve grows with
     ``(Nc·nu)³`` and its condensing with ``N·nz²·Nc·nu``; the structured QP's Riccati solve
-    grows with ``N·(nz + 2nu)³`` and pays a fixed overhead per call. The rule: structured when
-    ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)`` (many free moves), condensed otherwise (e.g.
-    Delphin2 with Nc = 8: condensed at every N; Nc = N ≥ 25: structured). Soft output
+    grows with ``N·(nz + 2nu)³`` and pays a fixed overhead per call (CasADi's HPIPM plugin
+    builds its workspace in every call). The rule: structured when
+    ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)`` (many free moves), condensed otherwise
+    (Delphin2, nz + nu = 10: condensed up to Nc = 125, structured beyond). Soft output
     constraints are not supported by the structured form yet: always condensed then.
     """
     del N
