@@ -219,3 +219,24 @@ def test_casadi_condensing_reproduces_the_numpy_condensing():
     with_soft = NMPCController(model, s, x0=np.zeros(model.nx), output_constraints=soft)
     Zs, Us = with_soft.trajectory
     assert CasadiCondensing.build(with_soft.ocp, Zs, Us, Us[0]) is None
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs a C compiler")
+def test_compiled_rti_closed_loop_equals_the_default_rti():
+    """compile=True: the generated-C condensing; same inputs as the numpy RTI, step by step."""
+    from mpc_casadi.sim.simulator import Simulator
+
+    ref = _delphin2("condensed", "qpsolvers:quadprog", 4)
+    model = ref.model
+    c = ref.constraints
+    s = NMPCSettings(Np=25, dt=DT, Nc=4, du_weight=1.25, output_weight=[200.0, 200.0],
+                     compile=True)
+    fast = NMPCController(model, s, c, backend="qpsolvers:quadprog", x0=np.zeros(model.nx))
+    assert fast.condensing is not None
+    assert fast.condensing.prepare_fn.class_name() == "External"
+    sim = Simulator(model, DT, x0=np.zeros(model.nx))
+    y, r = sim.measure(), np.array([1.0, 0.0])
+    for _ in range(12):
+        u_ref, u_new = ref.make_step(y, r), fast.make_step(y, r)
+        np.testing.assert_allclose(u_new, u_ref, atol=1e-9)
+        y = sim.make_step(u_ref)

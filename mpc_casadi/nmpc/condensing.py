@@ -12,6 +12,17 @@ from mpc_casadi.nmpc.transcription import Linearization, MultipleShootingOCP, Su
 #: Relative agreement with :meth:`MultipleShootingOCP.condensed` required by the self-check.
 SELF_CHECK_RTOL = 1e-9
 
+#: The generated-C condensing is used up to ``Nc·nu ≤ COMPILED_MAX_MOVES_PER_STATE·(nz + nu)``.
+#: Measured (Delphin2 RTI, nz + nu = 10, CPU per step against the numpy condensing): Nc = 8,
+#: 0.8× at N = 50 and 0.7× at N = 200; Nc = N = 50, 1.2×; Nc = N = 200, 4.3× (the dense
+#: products of the generated code grow with (Nc·nu)² per interval).
+COMPILED_MAX_MOVES_PER_STATE = 2.0
+
+
+def compiled_condensing_pays(ocp: MultipleShootingOCP) -> bool:
+    """Whether the generated-C condensing was measured faster than numpy for this size."""
+    return ocp.n_du <= COMPILED_MAX_MOVES_PER_STATE * (ocp.nz + ocp.nu)
+
 
 class CasadiCondensing:
     """:meth:`MultipleShootingOCP.condensed` for OCPs without state bounds or soft constraints.
@@ -139,4 +150,9 @@ class CasadiCondensing:
         )
 
 
-__all__ = ["SELF_CHECK_RTOL", "CasadiCondensing"]
+__all__ = [
+    "COMPILED_MAX_MOVES_PER_STATE",
+    "SELF_CHECK_RTOL",
+    "CasadiCondensing",
+    "compiled_condensing_pays",
+]

@@ -181,12 +181,13 @@ class NMPCController:
         #: The QP form used (``settings.formulation`` with "auto" decided).
         self.formulation = resolve_formulation(settings.formulation, self.ocp, backend)
         self.structured = None
-        # the condensed QP as one generated-C function with compile=True (CasADi's virtual
-        # machine was slower than the numpy condensing: see mpc_casadi.nmpc.condensing)
-        self.condensing = None
-        if self.formulation == "condensed" and settings.solver != "ipopt" and settings.compile:
-            from mpc_casadi.nmpc.condensing import CasadiCondensing
+        # the condensed QP as one generated-C function with compile=True and few moves (see
+        # mpc_casadi.nmpc.condensing for where it was measured faster than numpy)
+        from mpc_casadi.nmpc.condensing import CasadiCondensing, compiled_condensing_pays
 
+        self.condensing = None
+        if (self.formulation == "condensed" and settings.solver != "ipopt" and settings.compile
+                and compiled_condensing_pays(self.ocp)):
             U0 = np.tile(self._u0, (settings.Nc, 1))
             Z0 = self.ocp.simulate(self.estimator.z_hat, U0)
             self.condensing = CasadiCondensing.build(self.ocp, Z0, U0 + 0.01, self._u0)
