@@ -172,29 +172,13 @@ class NMPCController:
             self.estimator.dynamics, settings, self.constraints,
             StateBounds.of(state_bounds, model.nx), output_constraints,
         )
-        from mpc_casadi.nmpc.structured import (
-            StructuredOCP,
-            resolve_formulation,
-            structured_default_backend,
-        )
+        from mpc_casadi.nmpc.structured import choose_qp_form
 
+        form = choose_qp_form(self.ocp, backend, self.estimator.z_hat, self._u0)
         #: The QP form used (``settings.formulation`` with "auto" decided).
-        self.formulation = resolve_formulation(settings.formulation, self.ocp, backend)
-        self.structured = None
-        # the condensed QP as one generated-C function with compile=True and few moves (see
-        # mpc_casadi.nmpc.condensing for where it was measured faster than numpy)
-        from mpc_casadi.nmpc.condensing import CasadiCondensing, compiled_condensing_pays
-
-        self.condensing = None
-        if (self.formulation == "condensed" and settings.solver != "ipopt" and settings.compile
-                and compiled_condensing_pays(self.ocp)):
-            U0 = np.tile(self._u0, (settings.Nc, 1))
-            Z0 = self.ocp.simulate(self.estimator.z_hat, U0)
-            self.condensing = CasadiCondensing.build(self.ocp, Z0, U0 + 0.01, self._u0)
-        if self.formulation == "structured" and settings.solver != "ipopt":
-            self.structured = StructuredOCP(self.ocp)
-            if backend is None:
-                self.backend_name = structured_default_backend()
+        self.formulation = form.formulation
+        self.structured, self.condensing = form.structured, form.condensing
+        self.backend_name = form.backend or self.backend_name
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP

@@ -77,6 +77,41 @@ def structured_default_backend() -> str:
 
 
 @dataclass
+class QPForm:
+    """How a controller builds its QP subproblems (see :func:`choose_qp_form`)."""
+
+    formulation: str
+    structured: StructuredOCP | None = None
+    condensing: object | None = None  # a mpc_casadi.nmpc.condensing.CasadiCondensing
+    backend: str | None = None  # the backend to use instead of the default (None: keep it)
+
+
+def choose_qp_form(ocp: MultipleShootingOCP, backend: str | None, z0: np.ndarray,
+                   u0: np.ndarray) -> QPForm:
+    """The QP builders of a controller: structured, generated-C condensing or numpy condensing.
+
+    ``formulation="auto"`` is decided by :func:`resolve_formulation`; the structured form gets
+    HPIPM when no backend is given; ``compile=True`` with few moves gets the generated-C
+    condensing (:func:`~mpc_casadi.nmpc.condensing.compiled_condensing_pays`), self-checked
+    against the numpy one at the initial guess ``(z0, u0)``.
+    """
+    from mpc_casadi.nmpc.condensing import CasadiCondensing, compiled_condensing_pays
+
+    s = ocp.settings
+    form = QPForm(resolve_formulation(s.formulation, ocp, backend))
+    if s.solver == "ipopt":
+        return form
+    if form.formulation == "structured":
+        form.structured = StructuredOCP(ocp)
+        if backend is None:
+            form.backend = structured_default_backend()
+    elif form.formulation == "condensed" and s.compile and compiled_condensing_pays(ocp):
+        U0 = np.tile(u0, (s.Nc, 1))
+        form.condensing = CasadiCondensing.build(ocp, ocp.simulate(z0, U0), U0 + 0.01, u0)
+    return form
+
+
+@dataclass
 class StagePoint:
     """The trajectory a structured QP was built at (nodes ``Z`` 0…N, moves ``U``)."""
 
@@ -395,10 +430,12 @@ def _scatter(n: int, idx: list[int], values: ca.MX) -> ca.MX:
 __all__ = [
     "AUTO_MOVES_PER_STATE",
     "FormulationNotSupportedError",
+    "QPForm",
     "StagePoint",
     "StructuredOCP",
     "StructuredSubQP",
     "auto_formulation",
+    "choose_qp_form",
     "resolve_formulation",
     "structured_default_backend",
 ]
