@@ -180,6 +180,13 @@ class NMPCController(ControllerShell):
         if p is not None:
             self._P = parameter_preview(p, self.ocp.n_p, self.ocp.N + 1, "p")
         self._p_pending = self._P[0].copy()
+        from mpc_casadi.nmpc.structured import choose_qp_form
+
+        form = choose_qp_form(self.ocp, backend, self.estimator.z_hat, self._u0)
+        #: The QP form used (``settings.formulation`` with "auto" decided).
+        self.formulation = form.formulation
+        self.structured, self.condensing = form.structured, form.condensing
+        self.backend_name = form.backend or self.backend_name
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
@@ -331,10 +338,15 @@ class NMPCController(ControllerShell):
     def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
         from mpc_casadi.qp.solvers import make_backend
 
-        lin = self.ocp.linearize(Z, U, self._P)
-        if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
-            raise ValidationError("non-finite linearisation along the trajectory guess")
-        qp = self.ocp.subproblem(lin, self._u)
+        if self.structured is not None:
+            qp = self.structured.subproblem(Z, U, self._u)
+        elif self.condensing is not None:
+            qp = self.condensing.subproblem(Z, U, self._u)
+        else:
+            lin = self.ocp.linearize(Z, U, self._P)
+            if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
+                raise ValidationError("non-finite linearisation along the trajectory guess")
+            qp = self.ocp.subproblem(lin, self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
         return qp, backend
 
