@@ -51,8 +51,8 @@ class CasadiCondensing:
         ncol = nU + nz + 1
         Zs, Us, up = ca.MX.sym("Z", nz, N + 1), ca.MX.sym("U", nu, Nc), ca.MX.sym("u_prev", nu)
         Uint = ca.horzcat(*[Us[:, int(j)] for j in ocp.cidx])
-        zf, Aj, Bj = ocp.jac_map(Zs[:, :N], Uint)
-        y, Cj = ocp.out_map(Zs[:, 1:])
+        zf, Aj, Bj = ocp.jac_map(Zs[:, :N], Uint, ca.DM(0, N))  # no model parameters here
+        y, Cj = ocp.out_map(Zs[:, 1:], ca.DM(0, N))
         W = ca.horzcat(ca.MX.zeros(nz, nU), ca.MX.eye(nz), ca.MX.zeros(nz, 1))
         Ws, CWs = [], []
         for i in range(N):

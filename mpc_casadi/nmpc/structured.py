@@ -226,8 +226,8 @@ class StructuredOCP:
         # ---- symbols and the linearisation (the existing mapped Jacobian functions)
         Zs, Us, up = ca.MX.sym("Z", nz, N + 1), ca.MX.sym("U", nu, Nc), ca.MX.sym("u_prev", nu)
         Uint = ca.horzcat(*[Us[:, int(j)] for j in ocp.cidx])
-        zf, Ajac, Bjac = ocp.jac_map(Zs[:, :N], Uint)
-        y, Cjac = ocp.out_map(Zs[:, 1:])
+        zf, Ajac, Bjac = ocp.jac_map(Zs[:, :N], Uint, ca.DM(0, N))  # no model parameters here
+        y, Cjac = ocp.out_map(Zs[:, 1:], ca.DM(0, N))
         Rd, Wu, Wx = ocp.Rd, ocp.Wu, ocp.Wx
         Qw = ocp.Qw  # (N, ny)
         # ---- Hessian: blocks placed at (rows, cols); one permutation puts them in CSC order

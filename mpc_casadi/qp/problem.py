@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -131,6 +132,7 @@ class QPProblem:
         new = copy.copy(self)
         for key, val in dense.items():
             object.__setattr__(new, key, val)
+        new.__dict__.pop(_KERNEL_KEY, None)  # the dense copy gets its own residual kernel
         return new
 
     @property
@@ -178,7 +180,8 @@ class QPProblem:
         if k is None:
             from mpc_casadi.qp import _residual_kernel
 
-            lib = _residual_kernel.load() if self.n else None
+            # dense data only: sparse (structured) problems use the sparse products below
+            lib = _residual_kernel.load() if self.n and not self.is_sparse else None
             k = False if lib is None else _residual_kernel.ResidualKernel(
                 lib, self.P, self.G, self.A, self.lb is not None, self.ub is not None
             )
