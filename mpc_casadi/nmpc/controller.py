@@ -112,6 +112,23 @@ class NMPCController:
         Model parameter values (a model with parameters): one vector, or a preview with one row
         per node ``(Np+1, n_p)`` (or per interval, ``(Np, n_p)``); None: the nominal values.
         Changed per step by ``make_step(y, r, p=...)`` or :meth:`set_parameters`.
+    cost
+        :class:`NonlinearLeastSquares`, :class:`StageCost`, :class:`TerminalCost` or a list
+        of them, replacing the settings' output, state and input tracking terms (the settings'
+        ``du_weight`` on Δu stays). None: the tracking cost of ``settings``.
+    path_constraints, terminal_constraints
+        :class:`PathConstraints` / :class:`TerminalConstraints` (or lists), hard or soft.
+    scaling
+        A :class:`~mpc_casadi.core.scaling.Scaling`, or ``"auto"`` (from ``x0``, the input
+        limits and the state bounds), used by every solver.
+    scenarios
+        A :class:`ScenarioTree`: robust multi-stage NMPC over uncertain parameter values.
+    hessian
+        :class:`HessianSettings` of the SQP/RTI subproblems (Gauss–Newton by default).
+
+    Any of the last six selects the general OCP (:class:`~mpc_casadi.nmpc.general.GeneralOCP`):
+    one NLP in scaled variables, solved by IPOPT or by SQP/RTI on its QP subproblems (its RTI
+    linearises in the feedback phase).
 
     """
 
@@ -131,6 +148,12 @@ class NMPCController:
         fallback: FallbackSettings | None = None,
         record: bool | int = True,
         p: Any = None,
+        cost: Any = None,
+        path_constraints: Any = None,
+        terminal_constraints: Any = None,
+        scaling: Any = None,
+        scenarios: Any = None,
+        hessian: Any = None,
     ) -> None:
         from mpc_casadi.qp.solvers import get_backend
 
@@ -174,14 +197,21 @@ class NMPCController:
         self.estimator: DisturbanceEKF | StateFeedback = make_estimator(
             estimator, model, settings.dt, x0, est_sub, settings.integrator, self._u0
         )
+        sb = StateBounds.of(state_bounds, model.nx)
         self.ocp = MultipleShootingOCP(
-            self.estimator.dynamics, settings, self.constraints,
-            StateBounds.of(state_bounds, model.nx), output_constraints,
+            self.estimator.dynamics, settings, self.constraints, sb, output_constraints,
+            check_cost=cost is None,
         )
         self._P = self.ocp.P_nominal.copy()
         if p is not None:
             self._P = parameter_preview(p, self.ocp.n_p, self.ocp.N + 1, "p")
         self._p_pending = self._P[0].copy()
+        self.general = None
+        if any(v is not None for v in (cost, path_constraints, terminal_constraints, scaling,
+                                       scenarios, hessian)):
+            self.general = _general_ocp(self.ocp, model, x0, self.constraints, sb, self._P,
+                                        cost, path_constraints, terminal_constraints, scaling,
+                                        scenarios, hessian)
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
@@ -280,6 +310,8 @@ class NMPCController:
         self._U = np.tile(self._u, (self.settings.Nc, 1))
         self._Z = self.ocp.simulate(self.estimator.z_hat, self._U, self._P)
         self._eps = np.zeros(self.ocp.n_slack)
+        if self.general is not None:
+            self.general.w = None
         self._plan: np.ndarray | None = None
         self._prepared: tuple[SubQP, Any, float] | None = None
         self._last_problem: QPProblem | None = None
@@ -317,7 +349,7 @@ class NMPCController:
         if self._gate is not None:
             self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         built: Any = None
-        if self.settings.solver != "ipopt":
+        if self.settings.solver != "ipopt" and self.general is None:
             try:
                 built = self._build(self._Z, self._U)
             except Exception as exc:  # the step then falls back; the loop never stops
@@ -411,7 +443,9 @@ class NMPCController:
         if r_arr is not None:
             self._r_last = r_arr.copy()
             try:
-                if self.settings.solver == "ipopt":
+                if self.general is not None:
+                    result, status = self._solve_general(z, r_arr, info)
+                elif self.settings.solver == "ipopt":
                     result, status = self._solve_ipopt(z, r_arr, info)
                 else:
                     result, status = self._solve_sqp(built, z, r_arr, info)
@@ -462,6 +496,8 @@ class NMPCController:
         if self.settings.steps_per_interval != 1:
             return
         Z, U = self._Z, self._U
+        if self.general is not None:
+            self.general.shift(Z[0], self._P)
         last = self.ocp.propagate(Z[-1], U[-1], self._P[-1])
         self._Z = np.vstack([Z[1:], last])
         self._U = np.vstack([U[1:], U[-1:]])
@@ -540,6 +576,33 @@ class NMPCController:
             return None, res.status
         return (res.Z, res.U, res.eps), res.status
 
+    def _solve_general(
+        self, z: np.ndarray, r: np.ndarray, info: dict
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray] | None, SolverStatus]:
+        """The general OCP (costs, nonlinear constraints, scaling, scenarios) by its solver."""
+        g = self.general
+        s = self.settings
+        if g.w is None:
+            g.w = g.initial_guess(z, self._U, self._P)
+        if s.solver == "ipopt":
+            res = g.solve_ipopt(z, r, self._u, self._P, g.w)
+            ok = res.status.value in self.fallback.accept and np.isfinite(res.U).all()
+        else:
+            max_qps = 1 if s.solver == "rti" else s.max_iter
+            res = g.solve_sqp(z, r, self._u, self._P, g.w, self.backend_name,
+                              self.backend_settings, self.fallback, max_qps, s.tol,
+                              self._record_problem)
+            ok = res.U.size > 0
+        info["qps"] = res.qps
+        info["iterations"] = res.iterations
+        info["solve_time"] = res.solve_time
+        info["residual"] = res.residual
+        info["converged"] = res.converged
+        info["step_norm"] = res.step_norm
+        if not ok:
+            return None, res.status
+        return (res.Z, res.U, res.eps), res.status
+
     def solve_ocp(self, z: Any, r: Any, u_prev: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """Solve the OCP once at the augmented state ``z`` (no estimator, no input applied).
 
@@ -555,7 +618,9 @@ class NMPCController:
         try:
             info = {"iterations": 0, "qps": 0, "solve_time": 0.0, "residual": float("nan"),
                     "converged": False, "step_norm": float("nan")}
-            if self.settings.solver == "ipopt":
+            if self.general is not None:
+                result, status = self._solve_general(z, r, info)
+            elif self.settings.solver == "ipopt":
                 result, status = self._solve_ipopt(z, r, info)
             else:
                 result, status = self._solve_sqp(None, z, r, info)
@@ -566,3 +631,40 @@ class NMPCController:
         self._Z, self._U, self._eps = result
         self.last_info = info
         return result[0].copy(), result[1].copy()
+
+
+def _general_ocp(
+    ocp: MultipleShootingOCP, model: Any, x0: np.ndarray, c: InputConstraints, sb: Any,
+    P: np.ndarray, cost: Any, path: Any, terminal: Any, scaling: Any, scenarios: Any,
+    hessian: Any,
+) -> Any:
+    """The :class:`~mpc_casadi.nmpc.general.GeneralOCP` of the new constructor arguments."""
+    from mpc_casadi.core.scaling import Scaling
+    from mpc_casadi.nmpc.costs import cost_terms
+    from mpc_casadi.nmpc.general import GeneralOCP
+    from mpc_casadi.nmpc.hessian import HessianSettings
+    from mpc_casadi.nmpc.multistage import ScenarioTree
+    from mpc_casadi.nmpc.nonlinear_constraints import (
+        PathConstraints,
+        TerminalConstraints,
+        constraint_terms,
+    )
+
+    if isinstance(scaling, str):
+        if scaling != "auto":
+            raise ValidationError(f"scaling must be a Scaling, 'auto' or None, got {scaling!r}")
+        xb = None if sb is None else (sb.x_min, sb.x_max)
+        scaling = Scaling.auto(x0, (c.u_min, c.u_max), xb)
+    if scaling is not None and not isinstance(scaling, Scaling):
+        raise ValidationError(f"scaling must be a Scaling, 'auto' or None, got "
+                              f"{type(scaling).__name__}")
+    if scenarios is not None and not isinstance(scenarios, ScenarioTree):
+        raise ValidationError(f"scenarios must be a ScenarioTree, got "
+                              f"{type(scenarios).__name__}")
+    if hessian is not None and not isinstance(hessian, HessianSettings):
+        raise ValidationError(f"hessian must be HessianSettings, got {type(hessian).__name__}")
+    del P
+    return GeneralOCP(
+        ocp, model, cost_terms(cost), constraint_terms(path, PathConstraints),
+        constraint_terms(terminal, TerminalConstraints), scaling, scenarios, hessian,
+    )

@@ -183,6 +183,8 @@ class MultipleShootingOCP:
         constraints: InputConstraints,
         state_bounds: StateBounds | None = None,
         soft: SoftOutputConstraints | None = None,
+        *,
+        check_cost: bool = True,
     ) -> None:
         s = settings
         self.dyn, self.settings = dynamics, s
@@ -243,7 +245,7 @@ class MultipleShootingOCP:
         Hu = D.T @ (Rbar[:, None] * D) + np.diag(Wubar)
         self.Hu = 0.5 * (Hu + Hu.T)
         self.Rbar, self.Wubar = Rbar, Wubar
-        if not np.all(np.linalg.eigvalsh(self.Hu) > 0) and not np.any(qy > 0):
+        if check_cost and not np.all(np.linalg.eigvalsh(self.Hu) > 0) and not np.any(qy > 0):
             raise ValidationError("the cost must weigh outputs, inputs or input increments")
         self._build_input_rows()
         self._build_state_rows()
