@@ -17,7 +17,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 from mpc_casadi.core.buffers import BufferedCall
 from mpc_casadi.core.errors import DimensionError, ValidationError
@@ -510,7 +509,8 @@ class GeneralOCP:
         H = 0.5 * (H + H.T)
         A, b = Jg[:ne], -g[:ne]
         G, h = Jg[ne:], -g[ne:]
-        info: dict[str, Any] = {"J": float(J[0]), "convexified_blocks": changed, "g": g.copy()}
+        info: dict[str, Any] = {"J": float(J[0]), "convexified_blocks": changed, "g": g.copy(),
+                                "grad": grad.copy()}
         if not condensed:
             qp = QPProblem(H, grad.copy(), G.copy() if G.shape[0] else None,
                            h.copy() if G.shape[0] else None, A.copy() if ne else None,
@@ -521,8 +521,7 @@ class GeneralOCP:
         Az = A[:, iz]
         Av = A[:, iv]
         # dz = M dv + m from A_z dz + A_v dv = b (A_z is lower triangular: node order)
-        rhs = np.column_stack([-Av, b])
-        sol = scipy.linalg.solve_triangular(Az, rhs, lower=True, check_finite=False)
+        sol = self._forward(Az, np.column_stack([-Av, b]))
         M, mvec = sol[:, :-1], sol[:, -1]
         Hvv, Hvz, Hzz = H[np.ix_(iv, iv)], H[np.ix_(iv, iz)], H[np.ix_(iz, iz)]
         HzzM = Hzz @ M
@@ -554,9 +553,38 @@ class GeneralOCP:
             rz = (info["H"] @ d + info["grad"])[self.iz]
             if self.n_in:
                 rz = rz + info["G"][:, self.iz].T @ zi
-            ye = scipy.linalg.solve_triangular(info["Az"].T, -rz, lower=False,
-                                               check_finite=False)
+            ye = self._backward(info["Az"], -rz)
         return d, np.concatenate([ye, zi])
+
+    def _forward(self, Az: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Solve ``A_z X = rhs``: ``A_z = −I + (sub-diagonal node blocks)``, per scenario."""
+        nz, N = self.nz, self.N
+        X = np.empty_like(rhs)
+        for si in range(self.S):
+            for i in range(N):
+                b = si * N + i
+                rows = slice(b * nz, (b + 1) * nz)
+                if i == 0:
+                    X[rows] = -rhs[rows]
+                else:
+                    prev = slice((b - 1) * nz, b * nz)
+                    X[rows] = Az[rows, prev] @ X[prev] - rhs[rows]
+        return X
+
+    def _backward(self, Az: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Solve ``A_zᵀ y = rhs`` (the transpose of :meth:`_forward`)."""
+        nz, N = self.nz, self.N
+        y = np.empty_like(rhs)
+        for si in range(self.S):
+            for i in reversed(range(N)):
+                b = si * N + i
+                rows = slice(b * nz, (b + 1) * nz)
+                if i == N - 1:
+                    y[rows] = -rhs[rows]
+                else:
+                    nxt = slice((b + 1) * nz, (b + 2) * nz)
+                    y[rows] = Az[nxt, rows].T @ y[nxt] - rhs[rows]
+        return y
 
     def solve_sqp(self, z0: np.ndarray, r: np.ndarray, u_prev: np.ndarray, P: np.ndarray,
                   guess: np.ndarray, backend_name: str, backend_settings: Any, fallback: Any,
@@ -587,9 +615,10 @@ class GeneralOCP:
             if not fallback.accepts(sol):
                 break
             d, lam = self.expand(sol.x, info, sol.z, sol.y)
-            w = w + d
-            self.lam = lam
-            step = float(np.max(np.abs(d), initial=0.0))
+            alpha = 1.0 if max_qps == 1 else self._line_search(w, d, lam, theta, info)
+            w = w + alpha * d
+            self.lam = lam if alpha == 1.0 else self.lam + alpha * (lam - self.lam)
+            step = alpha * float(np.max(np.abs(d), initial=0.0))
             best = w.copy()
             if step <= tol:
                 converged = True
@@ -603,6 +632,33 @@ class GeneralOCP:
         Z, U, eps = self.decode(best, z0)
         return GeneralResult(Z, U, eps, status, iters, qps, t_solve, residual, converged, step,
                              float("nan"))
+
+    def _merit(self, w: np.ndarray, theta: np.ndarray, mu: float) -> float:
+        J, g = self._nlp_call(w, theta)
+        ne = self.n_eq
+        return float(J[0]) + mu * (float(np.abs(g[:ne]).sum())
+                                   + float(np.maximum(g[ne:], 0.0).sum()))
+
+    def _line_search(self, w: np.ndarray, d: np.ndarray, lam: np.ndarray, theta: np.ndarray,
+                     info: dict[str, Any]) -> float:
+        """Backtracking on the exact L1 merit ``J + μ(‖g_eq‖₁ + ‖g_in⁺‖₁)``, μ > max |λ|.
+
+        Armijo condition with the merit's directional derivative ``∇Jᵀd − μ·infeasibility``
+        (a descent direction for the QP step); the full step when it is accepted, at least
+        1/16 of it otherwise.
+        """
+        g = info["g"]
+        ne = self.n_eq
+        mu = 1.5 * float(np.max(np.abs(lam), initial=0.0)) + 1e-3
+        infeas = float(np.abs(g[:ne]).sum()) + float(np.maximum(g[ne:], 0.0).sum())
+        phi0 = info["J"] + mu * infeas
+        slope = float(info["grad"] @ d) - mu * infeas
+        alpha = 1.0
+        while alpha > 1.0 / 16:
+            if self._merit(w + alpha * d, theta, mu) <= phi0 + 1e-4 * alpha * min(slope, 0.0):
+                return alpha
+            alpha *= 0.5
+        return alpha
 
     # -- IPOPT ----------------------------------------------------------------------------------
     def _ipopt_solver(self) -> Any:
