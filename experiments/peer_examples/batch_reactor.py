@@ -60,7 +60,7 @@ def toolkit_controller(solver: str, robust: bool) -> NMPCController:
     """The toolkit's economic NMPC (multi-stage with ``robust``)."""
     m = model()
     s = NMPCSettings(Np=NP, dt=DT, solver=solver, du_weight=2.0 * RTERM, output_weight=0.0,
-                     substeps=2, max_iter=30, tol=1e-6, formulation="condensed")
+                     substeps=3, max_iter=30, tol=1e-6, formulation="condensed")
     tree = ScenarioTree({"Y_x": Y_X_VALUES, "S_in": S_IN_VALUES}, n_robust=1) if robust else None
     return NMPCController(
         m, s, InputConstraints(u_min=0.0, u_max=U_MAX), x0=X0, u0=[0.0], estimator="state",

@@ -633,29 +633,37 @@ class GeneralOCP:
         return GeneralResult(Z, U, eps, status, iters, qps, t_solve, residual, converged, step,
                              float("nan"))
 
-    def _merit(self, w: np.ndarray, theta: np.ndarray, mu: float) -> float:
+    def _measures(self, w: np.ndarray, theta: np.ndarray) -> tuple[float, float]:
+        """Cost and infeasibility ``‖g_eq‖₁ + ‖g_in⁺‖₁`` at ``w``."""
         J, g = self._nlp_call(w, theta)
         ne = self.n_eq
-        return float(J[0]) + mu * (float(np.abs(g[:ne]).sum())
-                                   + float(np.maximum(g[ne:], 0.0).sum()))
+        return float(J[0]), float(np.abs(g[:ne]).sum()) + float(np.maximum(g[ne:], 0.0).sum())
 
     def _line_search(self, w: np.ndarray, d: np.ndarray, lam: np.ndarray, theta: np.ndarray,
                      info: dict[str, Any]) -> float:
-        """Backtracking on the exact L1 merit ``J + μ(‖g_eq‖₁ + ‖g_in⁺‖₁)``, μ > max |λ|.
+        """Backtracking with a filter-type acceptance test (no memory beyond this iterate).
 
-        Armijo condition with the merit's directional derivative ``∇Jᵀd − μ·infeasibility``
-        (a descent direction for the QP step); the full step when it is accepted, at least
-        1/16 of it otherwise.
+        A trial step ``α d`` is accepted when it reduces the infeasibility
+        ``‖g_eq‖₁ + ‖g_in⁺‖₁``, or reduces the cost without raising the infeasibility, or
+        satisfies the Armijo condition on the exact L1 merit ``J + μ·infeasibility`` with
+        ``μ = 1.5 max |λ|``; the full step when accepted, at least 1/16 of it otherwise.
         """
         g = info["g"]
         ne = self.n_eq
         mu = 1.5 * float(np.max(np.abs(lam), initial=0.0)) + 1e-3
-        infeas = float(np.abs(g[:ne]).sum()) + float(np.maximum(g[ne:], 0.0).sum())
-        phi0 = info["J"] + mu * infeas
-        slope = float(info["grad"] @ d) - mu * infeas
+        th0 = float(np.abs(g[:ne]).sum()) + float(np.maximum(g[ne:], 0.0).sum())
+        J0 = info["J"]
+        phi0 = J0 + mu * th0
+        slope = float(info["grad"] @ d) - mu * th0
+        noise = 1e-12 * max(1.0, abs(J0))  # rounding near convergence
+        gamma = 1e-5
         alpha = 1.0
         while alpha > 1.0 / 16:
-            if self._merit(w + alpha * d, theta, mu) <= phi0 + 1e-4 * alpha * min(slope, 0.0):
+            J, th = self._measures(w + alpha * d, theta)
+            if (th <= (1 - gamma) * th0 and th0 > noise) or (
+                J <= J0 - gamma * th0 - 1e-4 * alpha * max(-slope, 0.0) + noise
+                and th <= max(th0, 1e-8) * 1.0 + noise
+            ) or (J + mu * th <= phi0 + 1e-4 * alpha * min(slope, 0.0) + noise):
                 return alpha
             alpha *= 0.5
         return alpha
