@@ -10,19 +10,26 @@ module of this folder exposing ``run(quick: bool) -> list[dict]``; adding one is
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import json
 import os
-import sys
-import warnings
-from pathlib import Path
+
+# one BLAS thread for every contender (set before numpy loads): on the shared 2-core machine
+# multi-threaded BLAS made the toolkit's small dense products ~18× slower in CPU time
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 
 #: the example modules of this folder, in order (one line per example)
 EXAMPLES = [
     "batch_reactor",
+    "delphin2_robust",
 ]
 
 KEYS = ("example", "contender", "objective", "max_violation", "step_ms_median")
