@@ -275,3 +275,14 @@ def test_robust_holds_constraint_where_nominal_does_not():
             worst = peak
         else:
             assert peak <= 0.7 + 1e-3 < worst
+
+
+@pytest.mark.parametrize("solver", ["rti", "sqp"])
+def test_general_path_keeps_soft_output_constraints(solver):
+    from mpc_casadi import SoftOutputConstraints
+
+    soft = SoftOutputConstraints(y_min=[-np.inf], y_max=[0.5], penalty=5.0)
+    runs = [run(NMPCController(tank(), settings(solver), LIMITS, x0=X0, estimator="input",
+                               output_constraints=soft, **kw), steps=12)[0]
+            for kw in ({}, {"scaling": Scaling()})]
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-9, rtol=0)
