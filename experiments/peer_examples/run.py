@@ -30,6 +30,7 @@ HERE = Path(__file__).resolve().parent
 EXAMPLES = [
     "batch_reactor",
     "delphin2_robust",
+    "mhe_param",
 ]
 
 KEYS = ("example", "contender", "objective", "max_violation", "step_ms_median")
