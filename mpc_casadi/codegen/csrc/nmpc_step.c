@@ -1,0 +1,429 @@
+/* The NMPC real-time-iteration step (fixed source), the order of NMPCController.make_step:
+ * preparation (EKF time update with the last input, shift of the guess, re-seed when needed,
+ * the condensed QP of the CasADi function nmpc_condensed_qp), the EKF measurement update, one
+ * DAQP solve on static workspaces (the data qpsolvers hands to DAQP: H, f, A = G, bupper = h,
+ * blower = -1e30), the acceptance rule (an answer, finite x, primal residual <= max_primal *
+ * (1 + ||h||_inf)), the fallback ladder (plan, shifted plan, hold) and the clamp to the rate and
+ * amplitude limits. Static memory only; double precision. */
+#include <math.h>
+#include <string.h>
+
+#include "nmpc_config.h"
+#include "nmpc_funcs.h"
+#include "nmpc_step.h"
+#include "api.h"
+#include "daqp.h"
+#include "utils.h"
+
+#define N NMPC_N
+#define NC NMPC_NC
+#define NZ NMPC_NZ
+#define NU NMPC_NU
+#define NY NMPC_NY
+#define NQP NMPC_NQP
+#define NM NMPC_NM
+#define N1 (NQP + 1)
+#define NCOL (NQP + NZ + 1)
+
+/* CasADi work arrays (the largest of the generated functions) */
+static const double* c_arg[NMPC_SZ_ARG + 1];
+static double* c_res[NMPC_SZ_RES + 1];
+static int c_iw[NMPC_SZ_IW + 1];
+static double c_w[NMPC_SZ_W + 1];
+
+/* controller state */
+static double s_z[NZ], s_P[NZ * NZ], s_prior_z[NZ], s_prior_P[NZ * NZ];
+static int s_has_prior, s_bad, s_has_pending, s_reseed, s_plan_len, s_reseeds;
+static double s_pending[NU], s_u[NU];
+static double s_Z[(N + 1) * NZ], s_U[NC * NU], s_plan[NC * NU];
+static double s_packed[NMPC_NPACKED];
+
+/* DAQP on static arrays (allocate_daqp_workspace + allocate_daqp_ldp would malloc these) */
+static DAQPWorkspace dq_work;
+static DAQPSettings dq_settings;
+static DAQPProblem dq_qp;
+static c_float dq_lam[N1], dq_lam_star[N1], dq_D[N1], dq_xldl[N1], dq_zldl[N1];
+static c_float dq_L[N1 * (N1 + 1) / 2];
+static int dq_WS[N1];
+static c_float dq_u[NQP], dq_xold[NQP];
+static int dq_prox_mask[NQP];
+static c_float dq_scaling[NM], dq_M[NQP * NM], dq_Mu[NM], dq_dupper[NM], dq_dlower[NM];
+static int dq_sense[NM], dq_sense0[NM];
+static c_float dq_Rinv[(NQP + 1) * NQP / 2], dq_v[NQP];
+static c_float dq_H[NQP * NQP], dq_f[NQP], dq_A[NM * NQP], dq_bupper[NM], dq_blower[NM];
+static c_float dq_x[NQP], dq_y[NM];
+
+static int finite(const double* v, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        if (!isfinite(v[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+static void daqp_arrays(void)
+{
+    DAQPWorkspace* w = &dq_work;
+    memset(w, 0, sizeof(*w));
+    daqp_default_settings(&dq_settings); /* the defaults daqp.solve uses */
+#if NMPC_DAQP_SET /* DaqpSettings.native() of the native backend */
+    dq_settings.primal_tol = NMPC_DAQP_PRIMAL_TOL;
+    dq_settings.dual_tol = NMPC_DAQP_DUAL_TOL;
+    dq_settings.iter_limit = NMPC_DAQP_ITER_LIMIT;
+    dq_settings.eps_prox = NMPC_DAQP_EPS_PROX;
+    dq_settings.time_limit = NMPC_DAQP_TIME_LIMIT;
+#endif
+    w->settings = &dq_settings;
+    w->n = NQP;
+    w->Rinv = dq_Rinv;
+    w->RinvD = 0;
+    w->v = dq_v;
+    w->scaling = dq_scaling;
+    w->Mu = dq_Mu;
+    w->M = dq_M;
+    w->dupper = dq_dupper;
+    w->dlower = dq_dlower;
+    w->sense = dq_sense;
+    w->lam = dq_lam;
+    w->lam_star = dq_lam_star;
+    w->WS = dq_WS;
+    w->D = dq_D;
+    w->xldl = dq_xldl;
+    w->zldl = dq_zldl;
+    w->L = dq_L;
+    memset(dq_u, 0, sizeof(dq_u));
+    memset(dq_prox_mask, 0, sizeof(dq_prox_mask));
+    w->u = dq_u;
+    w->x = w->u;
+    w->xold = dq_xold;
+    w->prox_mask = dq_prox_mask;
+    w->n_prox = 0;
+    w->outer_iter = 1;
+    reset_daqp_workspace(w);
+}
+
+/* one new QP (H changes every step): set up as setup_daqp does, solve from the empty set */
+static int qp_solve(int* iterations)
+{
+    int i, flag;
+    DAQPResult res;
+    daqp_arrays();
+    for (i = 0; i < NM; ++i) {
+        dq_blower[i] = -DAQP_INF;
+        dq_sense0[i] = 0;
+    }
+    dq_qp.n = NQP;
+    dq_qp.m = NM;
+    dq_qp.ms = 0;
+    dq_qp.H = dq_H;
+    dq_qp.f = dq_f;
+    dq_qp.A = dq_A;
+    dq_qp.bupper = dq_bupper;
+    dq_qp.blower = dq_blower;
+    dq_qp.sense = dq_sense0;
+    dq_qp.break_points = 0;
+    dq_qp.nh = 0;
+    dq_qp.problem_type = 0;
+    flag = daqp_update_ldp(DAQP_UPDATE_M | DAQP_UPDATE_d | DAQP_UPDATE_sense | DAQP_UPDATE_Rinv
+                               | DAQP_UPDATE_v,
+                           &dq_work, &dq_qp);
+    *iterations = 0;
+    if (flag < 0) {
+        return flag;
+    }
+    memset(&res, 0, sizeof(res));
+    res.x = dq_x;
+    res.lam = dq_y;
+    daqp_solve(&res, &dq_work);
+    *iterations = res.iter;
+    return res.exitflag;
+}
+
+static void call(int (*f)(const double**, double**, int*, double*, int))
+{
+    f(c_arg, c_res, c_iw, c_w, 0);
+}
+
+/* DisturbanceEKF._adopt: finite and (with a range) h(z) inside [y_lo, y_hi] with finite C */
+static int adopt(const double* z, const double* P, const double* yh, const double* Cv)
+{
+    int i;
+    if (!finite(z, NZ) || !finite(P, NZ * NZ)) {
+        return 0;
+    }
+#if NMPC_YRANGE
+    for (i = 0; i < NY; ++i) {
+        if (!(yh[i] >= nmpc_y_lo[i] && yh[i] <= nmpc_y_hi[i])) {
+            return 0;
+        }
+    }
+    if (!finite(Cv, NY * NZ)) {
+        return 0;
+    }
+#else
+    (void)yh;
+    (void)Cv;
+    (void)i;
+#endif
+    memcpy(s_z, z, sizeof(s_z));
+    memcpy(s_P, P, sizeof(s_P));
+    return 1;
+}
+
+static void predict(void)
+{
+    static double zf[NZ], Pf[NZ * NZ], yf[NY], Cf[NY * NZ];
+    c_arg[0] = s_z;
+    c_arg[1] = s_P;
+    c_arg[2] = s_pending;
+    c_res[0] = zf;
+    c_res[1] = Pf;
+    c_res[2] = yf;
+    c_res[3] = Cf;
+    call(nmpc_ekf_predict);
+#if NMPC_EKF
+    if (!adopt(zf, Pf, yf, Cf)) {
+        s_bad = 1;
+        if (s_has_prior) {
+            memcpy(s_z, s_prior_z, sizeof(s_z));
+            memcpy(s_P, s_prior_P, sizeof(s_P));
+        }
+    }
+    s_has_prior = 0;
+#else
+    memcpy(s_z, zf, sizeof(s_z));
+#endif
+}
+
+static void correct(const double* y)
+{
+    static double zc[NZ], Pc[NZ * NZ], yc[NY], Cc[NY * NZ];
+#if NMPC_EKF
+    double pz[NZ], pP[NZ * NZ];
+    if (s_bad) {
+        memcpy(s_P, nmpc_P0, sizeof(s_P));
+        s_bad = 0;
+    }
+    memcpy(pz, s_z, sizeof(pz));
+    memcpy(pP, s_P, sizeof(pP));
+#endif
+    c_arg[0] = s_z;
+    c_arg[1] = s_P;
+    c_arg[2] = y;
+    c_res[0] = zc;
+    c_res[1] = Pc;
+    c_res[2] = yc;
+    c_res[3] = Cc;
+    call(nmpc_ekf_correct);
+#if NMPC_EKF
+    if (adopt(zc, Pc, yc, Cc)) {
+        memcpy(s_prior_z, pz, sizeof(pz));
+        memcpy(s_prior_P, pP, sizeof(pP));
+        s_has_prior = 1;
+    } else {
+        s_bad = 1;
+    }
+#else
+    memcpy(s_z, zc, sizeof(s_z));
+#endif
+}
+
+/* NMPCController._reseed_guess: the estimate under a held input (constant if not finite) */
+static void reseed(void)
+{
+    int i, j;
+    static double Zs[N * NZ];
+    s_reseeds += 1;
+    for (i = 0; i < NC; ++i) {
+        for (j = 0; j < NU; ++j) {
+            s_U[i * NU + j] = s_u[j];
+        }
+    }
+    c_arg[0] = s_z;
+    c_arg[1] = s_U;
+    c_res[0] = Zs;
+    call(nmpc_simulate);
+    memcpy(s_Z, s_z, sizeof(s_z));
+    memcpy(s_Z + NZ, Zs, sizeof(Zs));
+    if (!finite(s_Z, (N + 1) * NZ)) {
+        for (i = 0; i <= N; ++i) {
+            memcpy(s_Z + i * NZ, s_z, sizeof(s_z));
+        }
+    }
+    s_reseed = 0;
+}
+
+/* preparation: returns 1 when the condensed QP is built (finite) */
+static int prepare(void)
+{
+    int attempt;
+    if (s_has_pending) {
+        static double last[NZ];
+        predict();
+        s_has_pending = 0;
+        c_arg[0] = s_Z + N * NZ;
+        c_arg[1] = s_U + (NC - 1) * NU;
+        c_res[0] = last;
+        call(nmpc_propagate);
+        memmove(s_Z, s_Z + NZ, sizeof(double) * N * NZ);
+        memcpy(s_Z + N * NZ, last, sizeof(last));
+        memmove(s_U, s_U + NU, sizeof(double) * (NC - 1) * NU);
+    }
+    if (s_reseed || !finite(s_Z, (N + 1) * NZ) || !finite(s_U, NC * NU)) {
+        reseed();
+    }
+    memcpy(s_Z, s_z, sizeof(s_z));
+    for (attempt = 0; attempt < 2; ++attempt) {
+        c_arg[0] = s_Z;
+        c_arg[1] = s_U;
+        c_arg[2] = s_u;
+        c_res[0] = s_packed;
+        call(nmpc_condensed_qp);
+        if (finite(s_packed, NMPC_NPACKED)) {
+            return 1;
+        }
+        if (attempt == 0) {
+            reseed();
+            memcpy(s_Z, s_z, sizeof(s_z));
+        }
+    }
+    return 0;
+}
+
+void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0)
+{
+    memcpy(s_z, z0, sizeof(s_z));
+#if NMPC_EKF
+    memcpy(s_P, nmpc_P0, sizeof(s_P));
+#else
+    memset(s_P, 0, sizeof(s_P));
+#endif
+    memcpy(s_u, u0, sizeof(s_u));
+    memcpy(s_Z, Z0, sizeof(s_Z));
+    memcpy(s_U, U0, sizeof(s_U));
+    s_has_prior = s_bad = s_has_pending = s_reseed = s_plan_len = s_reseeds = 0;
+}
+
+int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info)
+{
+    int i, j, k, flag = 0, iters = 0, built, accepted = 0, source;
+    double dz0[NZ], primal = NAN, du[NU];
+    const double* p = s_packed;
+    built = prepare();
+    if (y_ok) {
+        correct(y);
+    }
+    if (solve && built) {
+        /* SubQP.vectors: q = q0 + Qr r + Qz dz0; h = h0 (no state dependence of input rows) */
+        for (k = 0; k < NZ; ++k) {
+            dz0[k] = s_z[k] - s_Z[k];
+        }
+        for (i = 0; i < NQP; ++i) {
+            double a = 0.0, b = 0.0;
+            for (k = 0; k < NY; ++k) {
+                a += p[NMPC_OFF_QR + k * NQP + i] * r[k];
+            }
+            for (k = 0; k < NZ; ++k) {
+                b += p[NMPC_OFF_QZ + k * NQP + i] * dz0[k];
+            }
+            dq_f[i] = (p[NMPC_OFF_Q0 + i] + a) + b;
+            for (j = 0; j < NQP; ++j) {
+                dq_H[i * NQP + j] = p[NMPC_OFF_H + j * NQP + i];
+            }
+        }
+        for (i = 0; i < NM; ++i) {
+            double h = p[NMPC_OFF_H0 + i];
+            dq_bupper[i] = h < DAQP_INF ? h : DAQP_INF;
+            for (j = 0; j < NQP; ++j) {
+                dq_A[i * NQP + j] = nmpc_G[i * NQP + j];
+            }
+        }
+        flag = qp_solve(&iters);
+        if ((flag == 1 || flag == 2) && finite(dq_x, NQP)) {
+            /* QPProblem.residuals primal: the largest violation of G x <= h; h_scale */
+            double worst = 0.0, hs = 0.0;
+            for (i = 0; i < NM; ++i) {
+                double g = 0.0, h = p[NMPC_OFF_H0 + i];
+                for (j = 0; j < NQP; ++j) {
+                    g += nmpc_G[i * NQP + j] * dq_x[j];
+                }
+                if (g - h > worst) {
+                    worst = g - h;
+                }
+                if (isfinite(h) && fabs(h) > hs) {
+                    hs = fabs(h);
+                }
+            }
+            primal = worst;
+            accepted = isfinite(primal) && primal <= NMPC_MAX_PRIMAL * (1.0 + hs);
+        }
+    }
+    if (accepted) {
+        /* SubQP.step: U = U_lin + dU, Z = Z_lin + [dz0; Psi dz0 + Gam x + c] */
+        const double* W = p + NMPC_OFF_W;
+        for (i = 0; i < NQP; ++i) {
+            s_U[i] += dq_x[i];
+        }
+        for (k = 0; k < NZ; ++k) {
+            s_Z[k] += dz0[k];
+        }
+        for (i = 0; i < N; ++i) {
+            const double* Wi = W + i * NCOL * NZ; /* column-major nz x ncol */
+            for (k = 0; k < NZ; ++k) {
+                double a = 0.0, b = 0.0;
+                for (j = 0; j < NZ; ++j) {
+                    a += Wi[(NQP + j) * NZ + k] * dz0[j];
+                }
+                for (j = 0; j < NQP; ++j) {
+                    b += Wi[j * NZ + k] * dq_x[j];
+                }
+                s_Z[(i + 1) * NZ + k] += (a + b) + Wi[(NCOL - 1) * NZ + k];
+            }
+        }
+        memcpy(s_plan, s_U, sizeof(s_U));
+        s_plan_len = NC;
+        source = NMPC_SRC_QP;
+    } else {
+        s_reseed = 1;
+        if (s_plan_len > 1) {
+            memmove(s_plan, s_plan + NU, sizeof(double) * (s_plan_len - 1) * NU);
+            s_plan_len -= 1;
+            source = NMPC_SRC_SHIFTED;
+        } else {
+            s_plan_len = 0;
+            source = NMPC_SRC_HOLD;
+        }
+    }
+    for (j = 0; j < NU; ++j) {
+        /* InputConstraints.clamp: rate, then amplitude (a non-finite move is no move) */
+        double d = source == NMPC_SRC_HOLD ? 0.0 : s_plan[j] - s_u[j];
+        if (!isfinite(d)) {
+            d = 0.0;
+        }
+        d = fmin(fmax(d, nmpc_du_min[j]), nmpc_du_max[j]);
+        du[j] = fmin(fmax(s_u[j] + d, nmpc_u_min[j]), nmpc_u_max[j]);
+    }
+    for (j = 0; j < NU; ++j) {
+        s_u[j] = du[j];
+        s_pending[j] = du[j];
+        u[j] = du[j];
+    }
+    s_has_pending = 1;
+    info[0] = source;
+    info[1] = flag;
+    info[2] = iters;
+    info[3] = primal;
+    info[4] = s_reseeds;
+    info[5] = accepted;
+    return 0;
+}
+
+void nmpc_state(double* z_hat, double* Z, double* U)
+{
+    memcpy(z_hat, s_z, sizeof(s_z));
+    memcpy(Z, s_Z, sizeof(s_Z));
+    memcpy(U, s_U, sizeof(s_U));
+}

@@ -1,0 +1,234 @@
+"""Generate the NMPC real-time-iteration step (RTI, condensed, DAQP) as C99 with static memory."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mpc_casadi.core.errors import CodegenError
+
+#: The CasADi functions emitted into ``nmpc_funcs.c`` (one C file, static work arrays).
+FUNCTIONS = ("nmpc_ekf_predict", "nmpc_ekf_correct", "nmpc_propagate", "nmpc_simulate",
+             "nmpc_condensed_qp")
+#: Fixed C sources of the step (``csrc/``).
+STEP_SOURCES = ("nmpc_step.c", "nmpc_step.h")
+#: DAQP exit flags with an answer (``qpsolvers`` returns x only for these).
+DAQP_FLAGS_WITH_ANSWER = (1, 2)
+
+SCOPE = (
+    "an NMPCController with solver 'rti', formulation 'condensed', the default EKF, an EKF "
+    "(DisturbanceEKF) or StateFeedback, no soft output constraints, no state bounds, no model "
+    "parameters, no general costs/constraints/scaling/scenarios/Hessian settings, one shooting "
+    "interval per control period, no innovation gate, on_stuck_sensor='flag' (not counted), "
+    "init_samples=1, the QP backend 'daqp' or 'qpsolvers:daqp' (solved in C by the vendored DAQP)"
+)
+
+
+def _refuse(what: str) -> None:
+    raise CodegenError(f"{what} is not supported in generated C yet (scope: {SCOPE})")
+
+
+def check_nmpc_scope(ctrl: Any) -> None:
+    """Raise a :class:`~mpc_casadi.CodegenError` for a feature outside the generated C scope."""
+    from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback
+    from mpc_casadi.nmpc.controller import NMPCController
+
+    if not isinstance(ctrl, NMPCController):
+        raise CodegenError(f"compile_nmpc needs an NMPCController, got {type(ctrl).__name__}")
+    s = ctrl.settings
+    if s.solver != "rti":
+        _refuse(f"solver {s.solver!r}")
+    if ctrl.formulation != "condensed":
+        _refuse(f"formulation {ctrl.formulation!r}")
+    if ctrl.general is not None:
+        _refuse("a general OCP (costs, nonlinear constraints, scaling, scenarios, Hessian)")
+    ocp = ctrl.ocp
+    if ocp.soft is not None or ocp.n_slack:
+        _refuse("soft output constraints")
+    if ocp.state_bounds is not None:
+        _refuse("state bounds")
+    if ocp.n_p:
+        _refuse("a model with parameters")
+    if s.steps_per_interval != 1:
+        _refuse(f"steps_per_interval={s.steps_per_interval}")
+    est = ctrl.estimator
+    if not isinstance(est, (DisturbanceEKF, StateFeedback)):
+        _refuse(f"the estimator {type(est).__name__}")
+    if ctrl._gate.limit is not None:
+        _refuse("the innovation gate (set FallbackSettings(max_innovation=inf))")
+    if ctrl._stuck.after and ctrl._skip_stuck:
+        _refuse("on_stuck_sensor='skip'")
+    if ctrl.fallback.init_samples != 1:
+        _refuse(f"init_samples={ctrl.fallback.init_samples}")
+    if ctrl.backend_name not in ("daqp", "qpsolvers:daqp"):
+        _refuse(f"the QP backend {ctrl.backend_name!r} (generated C solves with DAQP)")
+    if ctrl.backend_name == "qpsolvers:daqp" and ctrl.backend_settings is not None:
+        _refuse("backend_settings of 'qpsolvers:daqp'")
+    if ocp.G_in.shape[0] == 0:
+        _refuse("an OCP without input constraint rows")
+
+
+def _ekf_functions(est: Any) -> tuple[ca.Function, ca.Function]:
+    """The EKF's time and measurement updates as CasADi functions (the Python equations)."""
+    from mpc_casadi.estimation.ekf import StateFeedback
+
+    nz = est.dynamics.nz
+    nu = est.dynamics.nu
+    z, u = ca.MX.sym("z", nz), ca.MX.sym("u", nu)
+    P = ca.MX.sym("P", nz, nz)
+    if isinstance(est, StateFeedback):
+        zf = est._step(z, u, ca.DM(est._p))
+        pred = ca.Function("nmpc_ekf_predict", [z, P, u], [zf, P, ca.MX.zeros(0), ca.MX.zeros(0)])
+        y = ca.MX.sym("y", nz)
+        corr = ca.Function("nmpc_ekf_correct", [z, P, y], [y, P, ca.MX.zeros(0), ca.MX.zeros(0)])
+        return pred, corr
+    ny = est.dynamics.ny
+    zf, A, _ = est._step(z, u)
+    Pf = ca.mtimes(ca.mtimes(A, P), A.T) + ca.DM(est.Q)
+    Pf = 0.5 * (Pf + Pf.T)
+    yf, Cf = est._out(zf)
+    pred = ca.Function("nmpc_ekf_predict", [z, P, u], [zf, Pf, yf, ca.vec(Cf)])
+    y = ca.MX.sym("y", ny)
+    yh, C = est._out(z)
+    PCt = ca.mtimes(P, C.T)
+    S = ca.mtimes(C, PCt) + ca.DM(est.R)
+    K = ca.solve(S, PCt.T, "qr").T
+    zc = z + ca.mtimes(K, y - yh)
+    IKC = ca.DM.eye(nz) - ca.mtimes(K, C)
+    Pc = ca.mtimes(ca.mtimes(IKC, P), IKC.T) + ca.mtimes(ca.mtimes(K, ca.DM(est.R)), K.T)
+    Pc = 0.5 * (Pc + Pc.T)
+    yc, Cc = est._out(zc)
+    corr = ca.Function("nmpc_ekf_correct", [z, P, y], [zc, Pc, yc, ca.vec(Cc)])
+    return pred, corr
+
+
+def _c_array(name: str, values: Any, ctype: str = "double") -> str:
+    v = np.asarray(values, dtype=float).reshape(-1)
+    if ctype == "int":
+        body = ", ".join(str(int(x)) for x in v) or "0"
+    else:
+        body = ", ".join(repr(float(x)) if np.isfinite(x) else
+                         ("1e30" if x > 0 else "-1e30") for x in v) or "0.0"
+    return f"static const {ctype} {name}[{max(1, v.size)}] = {{{body}}};\n"
+
+
+@dataclass(frozen=True)
+class NMPCBundle:
+    """The generated sources of one NMPC step: folder, C files and dimensions."""
+
+    folder: Path
+    sources: tuple[Path, ...]
+    dims: dict[str, int]
+
+
+def generate_nmpc(ctrl: Any, folder: str | Path) -> NMPCBundle:
+    """Write the C99 sources of ``ctrl``'s RTI step into ``folder``.
+
+    ``nmpc_funcs.c`` (CasADi's code generator: the EKF updates, one shooting interval, the
+    rollout and the condensed QP of :class:`~mpc_casadi.nmpc.condensing.CasadiCondensing`),
+    ``nmpc_config.h`` (dimensions, weights, limits, the constant constraint matrix) and the
+    fixed step ``nmpc_step.c`` (estimator, preparation, DAQP on static workspaces, acceptance,
+    fallback ladder, clamping). Double precision only. Raises a CodegenError outside
+    :data:`SCOPE`.
+    """
+    from mpc_casadi.estimation.ekf import StateFeedback
+    from mpc_casadi.nmpc.condensing import CasadiCondensing
+
+    check_nmpc_scope(ctrl)
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    ocp, est = ctrl.ocp, ctrl.estimator
+    N, Nc, nz, nu, ny = ocp.N, ocp.Nc, ocp.nz, ocp.nu, ocp.ny
+    pred, corr = _ekf_functions(est)
+    zs, us = ca.MX.sym("z", nz), ca.MX.sym("u", nu)
+    prop = ca.Function("nmpc_propagate", [zs, us],
+                       [ocp.step_fn(zs, us, ca.DM(ocp.P_nominal[0]))])
+    Us = ca.MX.sym("U", nu, Nc)
+    Uint = ca.horzcat(*[Us[:, int(j)] for j in ocp.cidx])
+    sim = ca.Function("nmpc_simulate", [zs, Us],
+                      [ocp.simulate_fn(zs, Uint, ca.DM(ocp.P_nominal[:N].T))])
+    cond = CasadiCondensing(ocp)
+    qp_fun = cond.prepare_fn
+    qp_fun = ca.Function("nmpc_condensed_qp", qp_fun.mx_in(), qp_fun.call(qp_fun.mx_in()))
+    funs = [pred, corr, prop, sim, qp_fun]
+    gen = ca.CodeGenerator("nmpc_funcs.c", {"with_header": True, "with_mem": False,
+                                            "casadi_real": "double", "casadi_int": "int"})
+    for f in funs:
+        gen.add(f)
+    gen.generate(str(out) + "/")
+    nU = ocp.n_du
+    m = int(ocp.G_in.shape[0])
+    packed = int(qp_fun.size1_out(0))
+    sizes = {"H": nU * nU, "Q0": nU, "QZ": nz * nU, "QR": ny * nU,
+             "W": N * (nU + nz + 1) * nz, "H0": m}
+    if sum(sizes.values()) != packed:
+        raise CodegenError("the condensed QP function's packed output has an unexpected size")
+    work = {k: 0 for k in ("arg", "res", "iw", "w")}
+    for f in funs:
+        work["arg"] = max(work["arg"], f.sz_arg())
+        work["res"] = max(work["res"], f.sz_res())
+        work["iw"] = max(work["iw"], f.sz_iw())
+        work["w"] = max(work["w"], f.sz_w())
+    c = ctrl.constraints
+    is_ekf = not isinstance(est, StateFeedback)
+    yr = getattr(est, "_y_range", None)
+    nmeas = est.measurement_size
+    dims = {"N": N, "NC": Nc, "NZ": nz, "NU": nu, "NY": ny, "NMEAS": nmeas, "NQP": nU, "NM": m,
+            "NPACKED": packed, "EKF": int(is_ekf), "YRANGE": int(is_ekf and yr is not None),
+            "SZ_ARG": work["arg"], "SZ_RES": work["res"], "SZ_IW": work["iw"],
+            "SZ_W": work["w"]}
+    lines = ["/* Generated by mpc_casadi.codegen.nmpc_generator: the NMPC step's data. */\n",
+             "#ifndef NMPC_CONFIG_H\n#define NMPC_CONFIG_H\n"]
+    lines += [f"#define NMPC_{k} {v}\n" for k, v in dims.items()]
+    offs = np.cumsum([0, *sizes.values()])
+    for (k, _), o in zip(sizes.items(), offs[:-1], strict=True):
+        lines.append(f"#define NMPC_OFF_{k} {int(o)}\n")
+    fb = ctrl.fallback
+    lines.append(f"#define NMPC_MAX_PRIMAL {float(fb.max_primal_residual)!r}\n")
+    if ctrl.backend_name == "daqp":  # DaqpBackend's settings; qpsolvers: DAQP's defaults
+        from mpc_casadi.qp.solvers.daqp_ import DaqpSettings
+
+        ds = ctrl.backend_settings or DaqpSettings()
+        if not isinstance(ds, DaqpSettings):
+            raise CodegenError(f"backend_settings must be DaqpSettings, got {type(ds).__name__}")
+        lines.append("#define NMPC_DAQP_SET 1\n")
+        for k, v in ds.native().items():
+            lines.append(f"#define NMPC_DAQP_{k.upper()} {v!r}\n")
+    else:
+        lines.append("#define NMPC_DAQP_SET 0\n")
+    G = np.asarray(ocp._G_in_cond, dtype=float)  # row-major, as qpsolvers hands it to DAQP
+    lines.append(_c_array("nmpc_G", G))
+    lines.append(_c_array("nmpc_u_min", c.u_min))
+    lines.append(_c_array("nmpc_u_max", c.u_max))
+    lines.append(_c_array("nmpc_du_min", c.du_min))
+    lines.append(_c_array("nmpc_du_max", c.du_max))
+    if is_ekf:
+        lines.append(_c_array("nmpc_P0", est.P0.T))
+        lo, hi = yr if yr is not None else (np.zeros(ny), np.zeros(ny))
+        lines.append(_c_array("nmpc_y_lo", lo))
+        lines.append(_c_array("nmpc_y_hi", hi))
+    lines.append("#endif\n")
+    (out / "nmpc_config.h").write_text("".join(lines))
+    root = resources.files("mpc_casadi.codegen").joinpath("csrc")
+    for name in (*STEP_SOURCES, "nmpc_bench.c"):
+        with resources.as_file(root.joinpath(name)) as src:
+            shutil.copy(src, out / name)
+    droot = resources.files("mpc_casadi.codegen").joinpath("daqp_csrc")
+    (out / "daqp").mkdir(exist_ok=True)
+    from mpc_casadi.codegen.daqp_variant import vendor_files
+
+    for name in vendor_files():
+        with resources.as_file(droot.joinpath(name)) as src:
+            shutil.copy(src, out / "daqp" / name)
+    daqp_c = tuple(sorted((out / "daqp").glob("*.c")))
+    sources = (out / "nmpc_funcs.c", out / "nmpc_step.c", *daqp_c)
+    return NMPCBundle(out, sources, dims)
+
+
+__all__ = ["FUNCTIONS", "SCOPE", "NMPCBundle", "check_nmpc_scope", "generate_nmpc"]
