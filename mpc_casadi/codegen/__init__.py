@@ -19,6 +19,7 @@ from mpc_casadi.codegen.build import (
 from mpc_casadi.codegen.casadi_export import casadi_step
 from mpc_casadi.codegen.compiled import CompiledController
 from mpc_casadi.codegen.generator import PRECISIONS, VARIANTS, CodegenResult, generate
+from mpc_casadi.codegen.nmpc_runtime import CompiledNMPC, compile_nmpc
 from mpc_casadi.codegen.runtime import CompiledRuntime, compile_controller
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "VARIANTS",
     "CodegenResult",
     "CompiledController",
+    "CompiledNMPC",
     "CompiledRuntime",
     "arm_size",
     "arm_size_objects",
@@ -38,6 +40,7 @@ __all__ = [
     "build_shared",
     "casadi_step",
     "compile_controller",
+    "compile_nmpc",
     "compile_objects",
     "generate",
     "parse_trace_output",

@@ -70,6 +70,10 @@ def check_nmpc_scope(ctrl: Any) -> None:
         _refuse(f"the QP backend {ctrl.backend_name!r} (generated C solves with DAQP)")
     if ctrl.backend_name == "qpsolvers:daqp" and ctrl.backend_settings is not None:
         _refuse("backend_settings of 'qpsolvers:daqp'")
+    acc = set(ctrl.fallback.accept)
+    if len(acc & {"solved", "solved_inaccurate"}) == 1:
+        _refuse("an acceptance rule with only one of 'solved' and 'solved_inaccurate' (the C "
+                "step does not run the toolkit's downgrade check)")
     if ocp.G_in.shape[0] == 0:
         _refuse("an OCP without input constraint rows")
 
@@ -190,6 +194,7 @@ def generate_nmpc(ctrl: Any, folder: str | Path) -> NMPCBundle:
     for (k, _), o in zip(sizes.items(), offs[:-1], strict=True):
         lines.append(f"#define NMPC_OFF_{k} {int(o)}\n")
     fb = ctrl.fallback
+    lines.append(f"#define NMPC_ACCEPT {int('solved' in fb.accept)}\n")
     lines.append(f"#define NMPC_MAX_PRIMAL {float(fb.max_primal_residual)!r}\n")
     if ctrl.backend_name == "daqp":  # DaqpBackend's settings; qpsolvers: DAQP's defaults
         from mpc_casadi.qp.solvers.daqp_ import DaqpSettings

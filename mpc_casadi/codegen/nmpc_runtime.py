@@ -17,13 +17,17 @@ from mpc_casadi.qp.solvers.qpsolvers_ import DAQP_STATUS_MAP
 
 #: Flags of the run time's library: no fast-math, no FMA contraction (results as the source says).
 NMPC_FLAGS = ("-std=c99", "-O3", "-ffp-contract=off")
+#: The optimisation flag of :data:`NMPC_FLAGS` (``compile_nmpc(..., opt="-O1")`` builds faster).
+DEFAULT_OPT = "-O3"
 SOURCES = ("qp", "shifted_plan", "hold")
 
 
 def build_nmpc(bundle: NMPCBundle, out: Path, *, cc: str = "gcc", shared: bool = True,
-               extra_sources: tuple[Path, ...] = (), extra_flags: tuple[str, ...] = ()) -> Path:
+               extra_sources: tuple[Path, ...] = (), extra_flags: tuple[str, ...] = (),
+               opt: str = DEFAULT_OPT) -> Path:
     """Compile the bundle (a shared library, or an executable with ``extra_sources``' main)."""
-    cmd = [cc, *NMPC_FLAGS, *extra_flags, "-I", str(bundle.folder), "-I",
+    flags = [opt if f == DEFAULT_OPT else f for f in NMPC_FLAGS]
+    cmd = [cc, *flags, *extra_flags, "-I", str(bundle.folder), "-I",
            str(bundle.folder / "daqp")]
     if shared:
         cmd += ["-fPIC", "-shared"]
@@ -43,7 +47,8 @@ class CompiledNMPC:
     :attr:`counters`. The C step starts from the controller's state after ``reset()``.
     """
 
-    def __init__(self, ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc") -> None:
+    def __init__(self, ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
+                 opt: str = DEFAULT_OPT) -> None:
         check_nmpc_scope(ctrl)
         if ctrl._pending is not None or ctrl.log:
             raise CodegenError("compile the NMPC controller before its first step (or reset it)")
@@ -53,7 +58,7 @@ class CompiledNMPC:
             work_dir = self._tmp.name
         self.folder = Path(work_dir)
         self.bundle = generate_nmpc(ctrl, self.folder)
-        self.library = build_nmpc(self.bundle, self.folder / "libnmpc.so", cc=cc)
+        self.library = build_nmpc(self.bundle, self.folder / "libnmpc.so", cc=cc, opt=opt)
         self._lib = ctypes.CDLL(str(self.library))
         d = self.bundle.dims
         self._dims = d
@@ -126,13 +131,17 @@ class CompiledNMPC:
         return z, Z, U
 
 
-def compile_nmpc(ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc") -> CompiledNMPC:
+def compile_nmpc(ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
+                 opt: str = DEFAULT_OPT) -> CompiledNMPC:
     """Generate, compile (gcc) and load ``ctrl``'s RTI step as C; see :class:`CompiledNMPC`.
+
+    ``opt``: gcc's optimisation flag (no fast-math and no FMA contraction at any level, so
+    the numbers do not depend on it).
 
     Raises a :class:`~mpc_casadi.CodegenError` for a controller outside
     :data:`mpc_casadi.codegen.nmpc_generator.SCOPE`.
     """
-    return CompiledNMPC(ctrl, work_dir, cc)
+    return CompiledNMPC(ctrl, work_dir, cc, opt)
 
 
-__all__ = ["NMPC_FLAGS", "CompiledNMPC", "build_nmpc", "compile_nmpc"]
+__all__ = ["DEFAULT_OPT", "NMPC_FLAGS", "CompiledNMPC", "build_nmpc", "compile_nmpc"]

@@ -358,7 +358,7 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
                 }
             }
             primal = worst;
-            accepted = isfinite(primal) && primal <= NMPC_MAX_PRIMAL * (1.0 + hs);
+            accepted = NMPC_ACCEPT && isfinite(primal) && primal <= NMPC_MAX_PRIMAL * (1.0 + hs);
         }
     }
     if (accepted) {
