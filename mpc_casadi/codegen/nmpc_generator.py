@@ -131,7 +131,7 @@ class NMPCBundle:
     dims: dict[str, int]
 
 
-def generate_nmpc(ctrl: Any, folder: str | Path) -> NMPCBundle:
+def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBundle:
     """Write the C99 sources of ``ctrl``'s RTI step into ``folder``.
 
     ``nmpc_funcs.c`` (CasADi's code generator: the EKF updates, one shooting interval, the
@@ -160,6 +160,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path) -> NMPCBundle:
     cond = CasadiCondensing(ocp)
     qp_fun = cond.prepare_fn
     qp_fun = ca.Function("nmpc_condensed_qp", qp_fun.mx_in(), qp_fun.call(qp_fun.mx_in()))
+    if expand:  # one SX graph: the interval functions inlined (no calls, no map loops)
+        qp_fun = qp_fun.expand()
     funs = [pred, corr, prop, sim, qp_fun]
     gen = ca.CodeGenerator("nmpc_funcs.c", {"with_header": True, "with_mem": False,
                                             "casadi_real": "double", "casadi_int": "int"})

@@ -48,7 +48,7 @@ class CompiledNMPC:
     """
 
     def __init__(self, ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
-                 opt: str = DEFAULT_OPT) -> None:
+                 opt: str = DEFAULT_OPT, expand: bool = False) -> None:
         check_nmpc_scope(ctrl)
         if ctrl._pending is not None or ctrl.log:
             raise CodegenError("compile the NMPC controller before its first step (or reset it)")
@@ -57,7 +57,7 @@ class CompiledNMPC:
             self._tmp = tempfile.TemporaryDirectory(prefix="mpcg_nmpc_")
             work_dir = self._tmp.name
         self.folder = Path(work_dir)
-        self.bundle = generate_nmpc(ctrl, self.folder)
+        self.bundle = generate_nmpc(ctrl, self.folder, expand)
         self.library = build_nmpc(self.bundle, self.folder / "libnmpc.so", cc=cc, opt=opt)
         self._lib = ctypes.CDLL(str(self.library))
         d = self.bundle.dims
@@ -132,16 +132,17 @@ class CompiledNMPC:
 
 
 def compile_nmpc(ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
-                 opt: str = DEFAULT_OPT) -> CompiledNMPC:
+                 opt: str = DEFAULT_OPT, expand: bool = False) -> CompiledNMPC:
     """Generate, compile (gcc) and load ``ctrl``'s RTI step as C; see :class:`CompiledNMPC`.
 
     ``opt``: gcc's optimisation flag (no fast-math and no FMA contraction at any level, so
-    the numbers do not depend on it).
+    the numbers do not depend on it). ``expand``: the condensed QP as one SX graph (see
+    :func:`~mpc_casadi.codegen.nmpc_generator.generate_nmpc`; gcc -O3 then takes about 80 s).
 
     Raises a :class:`~mpc_casadi.CodegenError` for a controller outside
     :data:`mpc_casadi.codegen.nmpc_generator.SCOPE`.
     """
-    return CompiledNMPC(ctrl, work_dir, cc, opt)
+    return CompiledNMPC(ctrl, work_dir, cc, opt, expand)
 
 
 __all__ = ["DEFAULT_OPT", "NMPC_FLAGS", "CompiledNMPC", "build_nmpc", "compile_nmpc"]
