@@ -36,9 +36,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--expand", action="store_true",
                     help="the condensed QP as one SX graph (gcc -O3 takes about 80 s)")
+    ap.add_argument("--keep", default=None, help="build in this folder and keep it")
     a = ap.parse_args()
     print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand)
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp_dir:
+        tmp = a.keep or tmp_dir
         py, fresh = make(), make()
         t0 = time.perf_counter()
         cc = compile_nmpc(fresh, Path(tmp) / "lib", expand=a.expand)
