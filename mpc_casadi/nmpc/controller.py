@@ -122,8 +122,11 @@ class NMPCController(ControllerShell):
     hessian
         :class:`HessianSettings` of the SQP/RTI subproblems (Gauss–Newton by default).
 
-    Any of the last six selects the general OCP (:class:`~mpc_casadi.nmpc.general.GeneralOCP`):
-    one NLP in scaled variables, solved by IPOPT or by SQP/RTI on its QP subproblems (its RTI
+    Notes
+    -----
+    Any of ``cost``, ``path_constraints``, ``terminal_constraints``, ``scaling``, ``scenarios``
+    and ``hessian`` selects the general OCP (:class:`~mpc_casadi.nmpc.general.GeneralOCP`): one
+    NLP in scaled variables, solved by IPOPT or by SQP/RTI on its QP subproblems (its RTI
     linearises in the feedback phase).
 
     """
