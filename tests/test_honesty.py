@@ -374,13 +374,18 @@ def test_time_limit_is_honoured(backend):
     assert sol.solve_time < 1.0
 
 
-def test_backend_info_flags_unbounded_backends():
+def test_backend_info_says_how_every_backend_is_bounded():
+    # issue 18: no backend is left unbounded any more (quadprog and the iteration-capped ones
+    # get the process guard); the library's own limit where it has one
     info = backend_info()
     assert set(info) == set(BACKENDS)
-    assert {v["bound"] for v in info.values()} <= {"time", "iterations", "none"}
+    assert {v["bound"] for v in info.values()} <= {"time", "process"}
+    assert all(v["bound_detail"] for v in info.values())
     if "qpsolvers:quadprog" in info:
-        assert info["qpsolvers:quadprog"]["bound"] == "none"
-    assert info["hildreth"]["bound"] == "iterations"
+        assert info["qpsolvers:quadprog"]["bound"] == "process"
+    assert info["hildreth"]["bound"] == "time"
+    if "osqp" in info:
+        assert info["osqp"]["bound"] == "time"
 
 
 # -- 6. seeded random convex QPs over scales and conditioning ------------------------------------

@@ -153,18 +153,30 @@ class QPBackend(ABC):
     ``SOLVED_INACCURATE``, an infeasibility claim without a checked certificate is ``UNKNOWN``.
 
     Subclasses implement :meth:`_setup`, :meth:`_solve` and optionally :meth:`_update` (fast
-    in-place update; the default re-runs :meth:`_setup`), :meth:`_apply_time_limit`, and set
-    :attr:`rebuild_on_reset` when the library keeps state that only a new workspace forgets.
-    Exceptions of the library during setup or update become :class:`SolverError`; during a solve
-    they become the status ``NUMERICAL_ERROR``.
+    in-place update; the default re-runs :meth:`_setup`), :meth:`_apply_time_limit` (with
+    ``bound_kind = "time"``), and set :attr:`rebuild_on_reset` when the library keeps state that
+    only a new workspace forgets. Exceptions of the library during setup or update become
+    :class:`SolverError`; during a solve they become the status ``NUMERICAL_ERROR``.
+
+    Two rules make a backend recover from bad data (issue 18): a workspace is never rebuilt on
+    the data of a failed solve — :meth:`reset_warm_start` only marks it stale and the next
+    :meth:`solve` builds it from the data it is about to solve — and a backend with
+    :attr:`rebuild_on_reset` also rebuilds when an update moves the scale of q or of the bounds
+    by more than :data:`SCALE_JUMP` since the workspace was built (OSQP's cost scaling and
+    adapted ρ, ProxQP's preconditioner and proximal parameters are tuned to the data they saw),
+    or after a solve that ended without a verified answer (MAX_ITER, TIME_LIMIT, UNKNOWN,
+    NUMERICAL_ERROR). A ``nonconvex`` claim of a library on a problem that passes the toolkit's
+    convexity check (:meth:`QPProblem.is_convex`) is a numerical failure, ``NUMERICAL_ERROR``.
     """
 
     name: ClassVar[str] = ""
     install_hint: ClassVar[str] = ""
     settings_type: ClassVar[type] = object
-    #: How a solve can be bounded: "time" (a native wall-clock limit), "iterations" (only an
-    #: iteration cap), or "none" (cannot be bounded from outside; flagged in backend_info()).
-    bound_kind: ClassVar[str] = "iterations"
+    #: How :meth:`set_time_limit` bounds a solve: "time" (the library's own wall-clock limit,
+    #: set by :meth:`_apply_time_limit`) or "process" (the library has none: with a limit set,
+    #: every solve runs in a worker process that is killed when the limit is reached,
+    #: :class:`mpc_casadi.qp.guard.ProcessGuard`).
+    bound_kind: ClassVar[str] = "process"
     #: Whether :meth:`reset_warm_start` builds a new workspace (libraries with hidden state).
     rebuild_on_reset: ClassVar[bool] = False
 
@@ -192,14 +204,27 @@ class QPBackend(ABC):
         self.time_limit: float | None = None
         self._warm: dict[str, np.ndarray] | None = None
         self._dirty = False
+        self._stale = False
+        self._guard: Any = None
+        self._scales = _data_scales(problem)
         t0 = time.perf_counter()
         self._guarded_setup()
         self.setup_time = time.perf_counter() - t0
+
+    @classmethod
+    def worker_spec(cls) -> tuple[str, str, Any]:
+        """``(module, attribute, argument)`` that rebuild this class in a worker process.
+
+        ``getattr(import_module(module), attribute)`` is the class, or, with an argument, the
+        factory that makes it (the registry's ``qpsolvers:<solver>`` and ``casadi:<plugin>``).
+        """
+        return cls.__module__, cls.__qualname__, None
 
     def _guarded_setup(self) -> None:
         """Run :meth:`_setup` (not for n = 0 or a non-convex P), wrapping library exceptions."""
         if not self.convex or self.problem.n == 0:
             return
+        self._scales = _data_scales(self.problem)
         try:
             self._setup()
             if self.time_limit is not None:
@@ -233,18 +258,34 @@ class QPBackend(ABC):
 
     # -- public API -----------------------------------------------------------------------------
     def set_time_limit(self, seconds: float | None) -> None:
-        """Bound every later solve to about ``seconds`` (``None``: the settings' own limits).
+        """Bound every later solve to ``seconds`` of wall-clock time (``None``: no bound).
 
-        Backends with ``bound_kind == "time"`` apply a native wall-clock limit; "iterations"
-        backends get an iteration cap sized for it where their settings allow (see each
-        backend's ``_apply_time_limit``); "none" backends cannot be bounded. A solve that
-        exceeds the limit anyway is flagged with ``info["over_time_limit"]``.
+        Backends with ``bound_kind == "time"`` apply the library's own limit; "process"
+        backends (no such limit in the library) solve in a worker process from now on, killed
+        when a solve reaches the limit (:class:`~mpc_casadi.qp.guard.ProcessGuard`; about
+        0.1–0.5 ms of overhead per solve). A solve stopped by the limit, or that ends without a
+        verified answer after using it up, has the status ``TIME_LIMIT``; one that returns a
+        verified answer late keeps it and is flagged with ``info["over_time_limit"]``.
         """
         if seconds is not None:
             seconds = positive_float(seconds, "time_limit")
         self.time_limit = seconds
-        if seconds is not None and self.convex and self.problem.n:
-            self._apply_time_limit(seconds)
+        if not (self.convex and self.problem.n):
+            return
+        if self.bound_kind == "time":
+            if seconds is not None:
+                self._apply_time_limit(seconds)
+            return
+        if seconds is None:
+            if self._guard is not None:
+                self._guard.close()
+                self._guard = None
+                self._stale = True  # the in-process workspace missed the worker's solves
+        elif self._guard is None:
+            from mpc_casadi.qp.guard import ProcessGuard
+
+            self._guard = ProcessGuard(self.worker_spec(), self.problem, self.settings)
+            self._guard.wait_ready()
 
     def update(
         self,
@@ -283,7 +324,9 @@ class QPBackend(ABC):
             if lb is not None and ub is not None and np.any(lb > ub):
                 check_bound_vectors(lb=lb, ub=ub)
         self.problem = self.problem.with_vectors(changed)
-        if self.convex and self.problem.n:
+        if self.rebuild_on_reset and not self._stale and _scale_jumped(self._scales, changed):
+            self._stale = True  # the workspace was tuned to data of another scale
+        if self.convex and self.problem.n and self._guard is None and not self._stale:
             try:
                 self._update(changed)
             except MpcCasadiError:
@@ -298,13 +341,41 @@ class QPBackend(ABC):
         """Forget any warm start, so the next solve is a cold one.
 
         Backends whose library keeps hidden state (active sets, proximal parameters, hot-start
-        data: :attr:`rebuild_on_reset`) build a new workspace here, once per reset after a
-        solve: the next solve behaves as a freshly constructed backend.
+        data: :attr:`rebuild_on_reset`) get a new workspace, built at the next :meth:`solve`
+        from the data of that solve (never from the data of the failure that caused the
+        reset): the next solve behaves as a freshly constructed backend.
         """
         self._warm = None
+        if self._guard is not None:
+            self._guard.request_reset()
         if self.rebuild_on_reset and self._dirty:
             self._dirty = False
-            self._guarded_setup()
+            self._stale = True
+
+    def raw_solve(self) -> QPSolution:
+        """One library solve of the current (convex, n > 0) problem, not yet verified.
+
+        Builds the workspace first when it is stale; library exceptions become
+        ``NUMERICAL_ERROR``. :meth:`solve` calls it (in the process guard's worker for a
+        "process" backend with a time limit) and then verifies the answer.
+        """
+        n = self.problem.n
+        self._dirty = True
+        try:
+            if self._stale:  # a new workspace has no previous result to warm start from
+                self._stale = False
+                self._warm = None
+                self._guarded_setup()
+            return self._solve()
+        except Exception as exc:  # a backend failure is a status, never a crash of the loop
+            if isinstance(exc, SolverError):
+                self._stale = True
+            return QPSolution(
+                x=np.full(n, np.nan),
+                status=SolverStatus.NUMERICAL_ERROR,
+                backend=self.name,
+                native_status=f"{type(exc).__name__}: {exc}",
+            )
 
     def solve(self) -> QPSolution:
         """Solve the current problem and return a verified :class:`QPSolution`."""
@@ -320,25 +391,28 @@ class QPBackend(ABC):
         t0 = time.perf_counter()
         if n == 0:
             sol = _solve_empty(self.problem)
-        else:
+        elif self._guard is not None and self.time_limit is not None:
             self._dirty = True
-            try:
-                sol = self._solve()
-            except Exception as exc:  # a backend failure is a status, never a crash of the loop
-                sol = QPSolution(
-                    x=np.full(n, np.nan),
-                    status=SolverStatus.NUMERICAL_ERROR,
-                    backend=self.name,
-                    native_status=f"{type(exc).__name__}: {exc}",
-                )
+            sol = self._guard.solve(self.problem, self.time_limit, self.name)
+        else:
+            sol = self.raw_solve()
         elapsed = time.perf_counter() - t0
-        if not sol.solve_time:
-            sol.solve_time = elapsed
+        if sol.status is SolverStatus.NONCONVEX:  # the toolkit's check passed: not the library's
+            sol.info["unverified_claim"] = "nonconvex"
+            sol.status = SolverStatus.NUMERICAL_ERROR
+            sol.x = np.full(n, np.nan)
+        sol.solve_time = elapsed  # wall-clock of the whole call (worker round trip included)
         if self.time_limit is not None and elapsed > self.time_limit:
             sol.info["over_time_limit"] = elapsed
+            if sol.status in _BUDGET_LIKE:
+                sol.info["status_before_time_limit"] = sol.status.value
+                sol.status = SolverStatus.TIME_LIMIT
         sol.setup_time = self.setup_time
         sol.backend = self.name
-        return self._verified(sol)
+        sol = self._verified(sol)
+        if self.rebuild_on_reset and sol.status in _REBUILD_AFTER:
+            self.reset_warm_start()
+        return sol
 
     def _verified(self, sol: QPSolution) -> QPSolution:
         p = self.problem
@@ -414,6 +488,37 @@ class QPBackend(ABC):
             "no certificate"
         )
         sol.status = SolverStatus.UNKNOWN
+
+
+#: Factor by which the scale of q or of the bounds may move before a workspace tuned to the old
+#: scale is rebuilt (see :class:`QPBackend`).
+SCALE_JUMP = 1e3
+
+#: Statuses that a solve ending after its time limit reports as TIME_LIMIT.
+_BUDGET_LIKE = (SolverStatus.MAX_ITER, SolverStatus.UNKNOWN, SolverStatus.NUMERICAL_ERROR)
+#: Statuses after which a backend with hidden state starts the next solve from a new workspace.
+_REBUILD_AFTER = (
+    SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT, SolverStatus.UNKNOWN,
+    SolverStatus.NUMERICAL_ERROR,
+)
+
+
+def _data_scales(p: QPProblem) -> tuple[float, float]:
+    """``(1 + ‖q‖∞, 1 + ‖h, b, lb, ub‖∞)`` over finite entries: the scales a workspace saw."""
+    q = float(np.abs(p.q).max()) if p.n else 0.0
+    return 1.0 + q, 1.0 + _inf_norm(p.h, p.b, p.lb, p.ub)
+
+
+def _scale_jumped(scales: tuple[float, float], changed: dict[str, np.ndarray]) -> bool:
+    """True when a changed vector's ‖·‖∞ left [scale/SCALE_JUMP, scale·SCALE_JUMP]."""
+    for key, vec in changed.items():
+        ref = scales[0] if key == "q" else scales[1]
+        s = 1.0 + _inf_norm(vec)
+        if key != "q" and s < ref:
+            continue  # one bound vector shrinking says nothing about the others
+        if s > ref * SCALE_JUMP or s * SCALE_JUMP < ref:
+            return True
+    return False
 
 
 def _solve_empty(p: QPProblem) -> QPSolution:

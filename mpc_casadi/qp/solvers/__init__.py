@@ -80,9 +80,10 @@ def backend_info(name: str | None = None) -> dict[str, dict[str, Any]]:
     """Properties of each available backend (or of ``name`` only), keyed by registry name.
 
     Keys of each entry: ``bound`` — how :meth:`QPBackend.set_time_limit` bounds a solve
-    ("time": a native wall-clock limit; "iterations": only the backend's iteration cap, no
-    wall-clock guarantee; "none": cannot be bounded), ``rebuild_on_reset`` — whether
-    :meth:`QPBackend.reset_warm_start` builds a new workspace, and ``install_hint``.
+    ("time": the library's own wall-clock limit; "process": the library has none, so with a
+    limit set each solve runs in a worker process that is killed at the limit), ``bound_detail``
+    — that guard in words, ``rebuild_on_reset`` — whether :meth:`QPBackend.reset_warm_start`
+    builds a new workspace, and ``install_hint``.
     """
     names = available_backends() if name is None else [name]
     out = {}
@@ -90,10 +91,26 @@ def backend_info(name: str | None = None) -> dict[str, dict[str, Any]]:
         cls = get_backend(n)
         out[n] = {
             "bound": cls.bound_kind,
+            "bound_detail": BOUND_DETAILS[cls.bound_kind],
             "rebuild_on_reset": cls.rebuild_on_reset,
             "install_hint": cls.install_hint,
         }
     return out
+
+
+#: What each ``bound`` of :func:`backend_info` guarantees.
+BOUND_DETAILS: dict[str, str] = {
+    "time": (
+        "the library's own wall-clock limit, checked between its iterations (one iteration, "
+        "or a rebuild of the workspace, can overrun it); an unverified answer after the limit "
+        "is TIME_LIMIT"
+    ),
+    "process": (
+        "no limit in the library: with set_time_limit(s) every solve runs in a worker process "
+        "(about 0.1-0.5 ms of overhead) that is killed after s seconds; the solve then returns "
+        "TIME_LIMIT and a new worker is built on the current data"
+    ),
+}
 
 
 def get_backend(name: str) -> type[QPBackend]:
@@ -134,6 +151,7 @@ def solve_qp(
 
 
 __all__ = [
+    "BOUND_DETAILS",
     "DEFAULT_BACKEND",
     "KNOWN_BACKENDS",
     "HildrethBackend",

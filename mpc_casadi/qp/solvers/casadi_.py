@@ -171,7 +171,9 @@ class CasadiConicSettings:
 WARM_START_DEFAULT: dict[str, bool] = {"qrqp": False}
 
 #: Plugins with a native wall-clock limit, and how to set it (seconds → conic options). CasADi
-#: 3.8.2's osqp interface rejects OSQP's ``time_limit`` ("Not recognised"): iterations only.
+#: 3.8.2's osqp interface rejects OSQP's ``time_limit`` ("Not recognised") and its daqp one
+#: ``time_limit`` ("Unknown option"); qrqp and proxqp have iteration caps only (qrqp 40 s and
+#: proxqp 24 s measured on Maros–Meszaros problems): those are bounded by the process guard.
 TIME_LIMIT_OPTIONS: dict[str, Any] = {
     "qpoases": lambda t: {"CPUtime": t},
     "highs": lambda t: {"highs": {"time_limit": t}},
@@ -202,6 +204,11 @@ class CasadiConicBackend(QPBackend):
     # qpOASES keeps its hot-start active set inside the Function: after one QP with absurd data
     # it fails every later one ("Unable to perform homotopy") until the Function is rebuilt.
     rebuild_on_reset: ClassVar[bool] = True
+
+    @classmethod
+    def worker_spec(cls) -> tuple[str, str, Any]:
+        """Rebuilt in a worker by :func:`make_casadi_backend` (the class is made at run time)."""
+        return __name__, "make_casadi_backend", cls.plugin
 
     def _apply_time_limit(self, seconds: float) -> None:
         """Rebuild the conic Function with the plugin's native time limit (if it has one)."""
@@ -280,7 +287,7 @@ def make_casadi_backend(plugin: str) -> type[CasadiConicBackend]:
         {
             "name": f"casadi:{plugin}",
             "plugin": plugin,
-            "bound_kind": "time" if plugin in TIME_LIMIT_OPTIONS else "iterations",
+            "bound_kind": "time" if plugin in TIME_LIMIT_OPTIONS else "process",
             "install_hint": "pip install casadi (a build that ships the plugin)",
             "__doc__": f"CasADi conic plugin ``{plugin}`` (see :class:`CasadiConicBackend`).",
             "__module__": __name__,

@@ -109,6 +109,7 @@ class DaqpBackend(QPBackend):
 
     name: ClassVar[str] = "daqp"
     install_hint: ClassVar[str] = "pip install daqp"
+    bound_kind: ClassVar[str] = "time"  # DAQP's own time_limit
     settings_type: ClassVar[type] = DaqpSettings
 
     def _setup(self) -> None:
@@ -132,6 +133,13 @@ class DaqpBackend(QPBackend):
         )
         self._setup_flag = int(flag)
         self._need_cold = False
+
+    def _apply_time_limit(self, seconds: float) -> None:
+        """DAQP's native ``time_limit`` (the settings' own limit wins when it is shorter)."""
+        own = self.settings.time_limit
+        native = self.settings.native()
+        native["time_limit"] = float(min(seconds, own) if own > 0 else seconds)
+        self._model.settings = native
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """DAQP's (bu, bl) for the current vectors, ±inf clipped to ±``DAQP_INF``."""

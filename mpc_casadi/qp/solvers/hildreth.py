@@ -171,6 +171,11 @@ class HildrethBackend(QPBackend):
     #: Use the compiled sweep when a C compiler is available (class-wide switch, for tests).
     use_kernel: ClassVar[bool] = True
     install_hint: ClassVar[str] = "built in (needs only numpy and scipy)"
+    bound_kind: ClassVar[str] = "time"  # its own time budget, checked after every sweep
+
+    def _apply_time_limit(self, seconds: float) -> None:
+        """Nothing to set: :meth:`_iterate` reads ``self.time_limit`` at every solve."""
+        del seconds
     settings_type: ClassVar[type] = HildrethSettings
 
     def _setup(self) -> None:
@@ -398,7 +403,10 @@ class HildrethBackend(QPBackend):
         next_try = 2 * settle
         it = 0
         tol = s.tol
-        deadline = time.perf_counter() + s.time_limit if s.time_limit > 0 else 0.0
+        budget = s.time_limit
+        if self.time_limit is not None:  # set_time_limit: the shorter of the two
+            budget = min(budget, self.time_limit) if budget > 0 else self.time_limit
+        deadline = time.perf_counter() + budget if budget > 0 else 0.0
         while True:
             left = max(deadline - time.perf_counter(), 1e-9) if deadline else 0.0
             it, st, d2 = run(it, settle, next_try, left)
@@ -411,7 +419,7 @@ class HildrethBackend(QPBackend):
                 )
             if st == 5:
                 return current().copy(), it, SolverStatus.TIME_LIMIT, (
-                    f"time budget {s.time_limit:g} s used up after {it} sweeps"
+                    f"time budget {budget:g} s used up after {it} sweeps"
                 )
             settle, next_try = 2 * settle, 2 * it
         lam = current().copy()

@@ -84,7 +84,8 @@ class ProxQPBackend(QPBackend):
     name: ClassVar[str] = "proxqp"
     install_hint: ClassVar[str] = "pip install proxsuite"
     settings_type: ClassVar[type] = ProxQPSettings
-    bound_kind: ClassVar[str] = "iterations"  # proxsuite has no wall-clock limit: max_iter only
+    # proxsuite has no wall-clock limit (max_iter × max_iter_in inner iterations: 150 s measured
+    # on a 2-variable QP with q = 1e140): the default "process" guard bounds it
     rebuild_on_reset: ClassVar[bool] = True  # proximal parameters survive NO_INITIAL_GUESS
 
     def _vectors(self) -> dict[str, np.ndarray | None]:

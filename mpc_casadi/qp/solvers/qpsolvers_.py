@@ -59,6 +59,7 @@ DAQP_STATUS_MAP: dict[int, SolverStatus] = {
     -4: SolverStatus.MAX_ITER,
     -5: SolverStatus.NONCONVEX,
     -6: SolverStatus.NUMERICAL_ERROR,
+    -7: SolverStatus.TIME_LIMIT,
 }
 
 
@@ -124,7 +125,10 @@ class QpsolversSettings:
 
 
 #: Solvers reached through qpsolvers that take a wall-clock limit, and its keyword (seconds).
-TIME_LIMIT_KEYWORDS: dict[str, str] = {"osqp": "time_limit", "clarabel": "time_limit"}
+#: The others (proxqp, piqp, quadprog, ...) are bounded by the toolkit's process guard.
+TIME_LIMIT_KEYWORDS: dict[str, str] = {
+    "osqp": "time_limit", "clarabel": "time_limit", "daqp": "time_limit",
+}
 
 
 def _native_status(
@@ -195,6 +199,11 @@ class QpsolversBackend(QPBackend):
     solver: ClassVar[str] = ""
     settings_type: ClassVar[type] = QpsolversSettings
 
+    @classmethod
+    def worker_spec(cls) -> tuple[str, str, Any]:
+        """Rebuilt in a worker by :func:`make_qpsolvers_backend` (the class is made at run time)."""
+        return __name__, "make_qpsolvers_backend", cls.solver
+
     def _setup(self) -> None:
         pass
 
@@ -224,7 +233,7 @@ class QpsolversBackend(QPBackend):
             str(w.message) for w in caught
             if not str(w.message).startswith(("Converted ", "The default value of raise_error"))
         ]
-        status, native = _native_status(self.solver, sol, messages, s.options)
+        status, native = _native_status(self.solver, sol, messages, options)
         x = sol.x if sol.x is not None and status.has_iterate else np.full(p.n, np.nan)
         x = np.asarray(x, dtype=float)
         if status.has_iterate:
@@ -246,10 +255,8 @@ class QpsolversBackend(QPBackend):
 
 
 def _bound_kind(solver: str) -> str:
-    """Quadprog (Goldfarb–Idnani) offers neither a time nor an iteration limit."""
-    if solver in TIME_LIMIT_KEYWORDS:
-        return "time"
-    return "none" if solver == "quadprog" else "iterations"
+    """"time" for a solver with a native limit, else "process" (the toolkit's guard)."""
+    return "time" if solver in TIME_LIMIT_KEYWORDS else "process"
 
 
 def make_qpsolvers_backend(solver: str) -> type[QpsolversBackend]:
