@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import re
 import sys
@@ -29,6 +30,30 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _number(kind: type, minimum: float | None = None, *, strict: bool = False) -> Any:
+    """An argparse ``type``: a finite ``kind`` (float or int) ≥ (or >, ``strict``) ``minimum``.
+
+    ``nan``, ``inf`` and out-of-range values become a one-line usage error (exit code 2).
+    """
+    what = "a finite number" if kind is float else "an integer"
+    if minimum is not None:
+        what += f" {'>' if strict else '≥'} {minimum:g}"
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if not math.isfinite(value) or (
+            minimum is not None and (value <= minimum if strict else value < minimum)
+        ):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
 
 
 def _checked_out(path: Path) -> Path:
@@ -321,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="small grid: Np ∈ {25, 50}, 40 s runs")
     p.add_argument(
         "--depth-offset",
-        type=float,
+        type=_number(float),
         default=0.0,
         metavar="M",
         help="constant depth transducer offset in m (default: %(default)s)",
@@ -370,19 +395,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--prefix", default="mpc", help="symbol prefix (default: %(default)s)")
     p.add_argument(
-        "--osqp-rho", type=float, metavar="RHO",
+        "--osqp-rho", type=_number(float, 0.0, strict=True), metavar="RHO",
         help="variant osqp: fixed ADMM step ρ (default: the controller's OSQP settings, or 0.1)",
     )
     p.add_argument(
-        "--osqp-max-iter", type=int, metavar="N",
+        "--osqp-max-iter", type=_number(int, 1), metavar="N",
         help="variant osqp: ADMM iteration cap (default: 20000)",
     )
     p.add_argument(
-        "--osqp-eps-abs", type=float, metavar="EPS",
+        "--osqp-eps-abs", type=_number(float, 0.0), metavar="EPS",
         help="variant osqp: absolute tolerance (default: 1e-6)",
     )
     p.add_argument(
-        "--osqp-eps-rel", type=float, metavar="EPS",
+        "--osqp-eps-rel", type=_number(float, 0.0), metavar="EPS",
         help="variant osqp: relative tolerance (default: 1e-6)",
     )
     p.add_argument(
@@ -407,7 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="serial, threads, processes, local (default: a LocalCluster on all cores) or "
         "tcp://HOST:PORT (default from $DASK_SCHEDULER_ADDRESS)",
     )
-    p.add_argument("--workers", type=int, default=None, help="local workers (default: cores)")
+    p.add_argument(
+        "--workers", type=_number(int, 1), default=None, help="local workers (default: cores)"
+    )
     p.add_argument("--no-resume", action="store_true", help="discard rows already written")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_sweep)

@@ -11,6 +11,7 @@ import numpy as np
 from mpc_casadi.codegen.generator import CodegenResult
 from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
 from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.validation import to_float_array
 from mpc_casadi.shell.fallback import STEP_SOURCES
 
 _STATUSES = list(SolverStatus)
@@ -102,7 +103,7 @@ class CompiledController:
                 raise ValidationError(
                     "d was given but the controller was generated without a measured disturbance"
                 )
-            arr = np.asarray(d, dtype=float).reshape(-1)
+            arr = to_float_array(d, "d").reshape(-1)
             if arr.shape[0] != self.nd:
                 raise DimensionError(f"d must be a vector of length {self.nd}, got {arr.shape}")
             with np.errstate(over="ignore"):
@@ -111,7 +112,7 @@ class CompiledController:
             if rc < 0:
                 raise CodegenError(f"{self.result.prefix}_set_disturbance returned error {rc}")
         for name, val, buf in (("y", y, self._y), ("r", r, self._r)):
-            arr = np.asarray(val, dtype=float).reshape(-1)
+            arr = to_float_array(val, name).reshape(-1)
             if arr.shape[0] != self.ny:
                 raise DimensionError(
                     f"{name} must be a vector of length {self.ny}, got {arr.shape}"

@@ -15,6 +15,7 @@ from mpc_casadi.codegen.compiled import CompiledController
 from mpc_casadi.codegen.generator import generate
 from mpc_casadi.core.errors import CodegenError, DimensionError, ValidationError
 from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.validation import to_float_array
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.shell.fallback import STEP_SOURCES
 from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
@@ -159,13 +160,11 @@ class CompiledRuntime:
         self.last_error = ""
 
     def _load(self, value: Any, name: str, buf: np.ndarray) -> None:
-        if type(value) is np.ndarray and value.shape == buf.shape:
+        if type(value) is np.ndarray and value.shape == buf.shape and value.dtype.kind in "fiu":
             np.copyto(buf, value)
             return
-        try:
-            arr = np.asarray(value, dtype=float).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise DimensionError(f"{name} must be a vector of length {self.ny}: {exc}") from exc
+        # complex, text or objects whose __float__ raises: ValidationError naming the value
+        arr = to_float_array(value, name).reshape(-1)
         if arr.shape[0] != self.ny:
             raise DimensionError(f"{name} must be a vector of length {self.ny}, got {arr.shape}")
         buf[:] = arr

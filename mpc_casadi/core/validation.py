@@ -85,13 +85,17 @@ def positive_int(value: Any, name: str, minimum: int = 1) -> int:
 
 def positive_float(value: Any, name: str, *, allow_zero: bool = False) -> float:
     """Return ``value`` as a finite float > 0 (or ≥ 0 with ``allow_zero``)."""
+    if isinstance(value, (str, bytes, complex, np.complexfloating)):
+        raise ValidationError(f"{name} must be a real number, got {describe(value)}")
     try:
         v = float(value)
-    except (TypeError, ValueError):
-        raise ValidationError(f"{name} must be a number, got {value!r}") from None
+    except Exception as exc:  # any failing __float__ (ArithmeticError, ...): a typed error
+        raise ValidationError(
+            f"{name} must be a number, got {describe(value)} ({type(exc).__name__})"
+        ) from None
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         bound = "≥ 0" if allow_zero else "> 0"
-        raise ValidationError(f"{name} must be a finite number {bound}, got {value!r}")
+        raise ValidationError(f"{name} must be a finite number {bound}, got {describe(value)}")
     return v
 
 
@@ -138,18 +142,36 @@ def to_float_array(value: Any, name: str) -> np.ndarray:
         raw = np.asarray(value)
     except (TypeError, ValueError):  # ragged nested lists: numpy cannot even build them
         raise ValidationError(
-            f"{name} must be a numeric array with rows of equal length, got {value!r}"
+            f"{name} must be a numeric array with rows of equal length, got {describe(value)}"
+        ) from None
+    except Exception as exc:  # an __array__ or __len__ that raises
+        raise ValidationError(
+            f"{name} must be a numeric array, got {describe(value)} ({type(exc).__name__})"
         ) from None
     if raw.dtype.kind in "US" or (
         raw.dtype.kind == "O" and any(isinstance(v, (str, bytes)) for v in raw.flat)
     ):
-        raise ValidationError(f"{name} must be numeric, got text in {value!r}")
-    if np.iscomplexobj(raw):
-        raise ValidationError(f"{name} must be real, got complex values {value!r}")
+        raise ValidationError(f"{name} must be numeric, got text in {describe(value)}")
+    if np.iscomplexobj(raw) or (
+        raw.dtype.kind == "O"
+        and any(isinstance(v, (complex, np.complexfloating)) for v in raw.flat)
+    ):
+        raise ValidationError(f"{name} must be real, got complex values {describe(value)}")
     try:
         return np.asarray(raw, dtype=float)
-    except (TypeError, ValueError):
-        raise ValidationError(f"{name} must be numeric, got {value!r}") from None
+    except Exception as exc:  # any failing __float__ of an element (ArithmeticError, ...)
+        raise ValidationError(
+            f"{name} must be numeric, got {describe(value)} ({type(exc).__name__}: {exc})"
+        ) from None
+
+
+def describe(value: Any, limit: int = 200) -> str:
+    """``repr(value)`` cut to ``limit`` characters, safe for objects whose ``__repr__`` raises."""
+    try:
+        text = repr(value)
+    except Exception:
+        text = f"<{type(value).__name__} object>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _fmt_shape(shape: tuple[int | None, int | None]) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import contextlib
 import importlib
 import os
 import subprocess
@@ -29,7 +30,9 @@ PRELOAD = (
 _VECTORS = ("q", "h", "b", "lb", "ub")
 #: Seconds before the limit at which an unfinished solve is killed (the kill and the hand-over
 #: to the spare worker take about 1–5 ms), so that the whole call ends within the limit.
-KILL_MARGIN = 0.01
+KILL_MARGIN = 0.02
+#: Idle workers kept imported and ready (two: a second kill in a row still finds one ready).
+SPARES = 2
 #: Seconds :meth:`ProcessGuard.wait_ready` waits for a new worker (imports and setup).
 STARTUP_TIMEOUT = 60.0
 
@@ -81,6 +84,20 @@ def worker_main(fd: int) -> None:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
+#: The worker's program: the package root is registered without running its ``__init__``
+#: (which imports every layer, ~1 s), so that a worker imports only the QP layer it needs.
+_WORKER_CODE = """
+import importlib.util, sys, types
+spec = importlib.util.find_spec("mpc_casadi")
+root = types.ModuleType("mpc_casadi")
+root.__path__ = list(spec.submodule_search_locations)
+root.__spec__ = spec
+sys.modules["mpc_casadi"] = root
+from mpc_casadi.qp.guard import worker_main
+worker_main({fd})
+"""
+
+
 class _Worker:
     """One worker process and its end of the socket pair."""
 
@@ -89,7 +106,7 @@ class _Worker:
         fd = child.fileno()
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
-        code = f"from mpc_casadi.qp.guard import worker_main; worker_main({fd})"
+        code = _WORKER_CODE.format(fd=fd)
         self.proc = subprocess.Popen(
             [sys.executable, "-c", code],
             pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env, close_fds=True,
@@ -108,7 +125,10 @@ class _Worker:
             pass
         if self.proc.poll() is None:
             self.proc.kill()
-        _zombies.append(self.proc)
+        try:
+            self.proc.wait(timeout=0.002)  # usually reaped at once; else later
+        except subprocess.TimeoutExpired:
+            _zombies.append(self.proc)
 
 
 #: Killed workers not yet reaped (reaped when the next spare starts).
@@ -121,44 +141,57 @@ def _reap() -> None:
             proc.wait(timeout=1.0)
         except subprocess.TimeoutExpired:
             continue
-        _zombies.remove(proc)
+        with contextlib.suppress(ValueError):  # another thread reaped it first
+            _zombies.remove(proc)
 
 
 _spare_lock = threading.Lock()
-_spare: _Worker | None = None
+_spares: list[_Worker] = []
 
 
-def _new_spare() -> None:
-    global _spare
+def _fill_spares() -> None:
     with _spare_lock:
-        if _spare is None or not _spare.alive():
-            _spare = _Worker()
+        _spares[:] = [w for w in _spares if w.alive()]
+        while len(_spares) < SPARES:
+            _spares.append(_Worker())
     _reap()
 
 
 def _take_worker() -> _Worker:
-    """The idle spare worker (already importing) or a new one; a new spare starts behind it.
+    """An idle spare worker (already importing) or a new one; new spares start behind it.
 
-    The new spare is started from a thread, so that a restart after a killed solve costs the
+    The spares are refilled from a thread, so that a restart after a killed solve costs the
     caller only the hand-over, not the start of a process.
     """
-    global _spare
     with _spare_lock:
-        w = _spare if _spare is not None and _spare.alive() else None
-        _spare = None
+        w = None
+        while _spares and w is None:
+            cand = _spares.pop(0)
+            w = cand if cand.alive() else None
     if w is None:
         w = _Worker()
-    threading.Thread(target=_new_spare, daemon=True).start()
+    threading.Thread(target=_fill_spares, daemon=True).start()
     return w
 
 
+_guards: weakref.WeakSet[ProcessGuard] = weakref.WeakSet()
+
+
 @atexit.register
-def _stop_spare() -> None:
-    global _spare
+def _stop_all() -> None:
+    """At exit: end the spares and every guard's worker, and reap them."""
+    for guard in list(_guards):
+        guard.close()
     with _spare_lock:
-        if _spare is not None:
-            _spare.stop()
-            _spare = None
+        for w in _spares:
+            w.stop()
+        _spares.clear()
+    for proc in list(_zombies):
+        try:
+            proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            pass
+    _zombies.clear()
 
 
 class ProcessGuard:
@@ -168,8 +201,9 @@ class ProcessGuard:
     the current vectors with each solve request and sends back the raw, unverified answer; the
     caller verifies it. When no answer arrives within the time left, the worker is killed (the
     library cannot be interrupted from inside), the solve returns ``TIME_LIMIT`` and a new
-    worker is started at once on the current data, so the next solve finds it ready. A worker
-    that dies (a crash of the library) gives ``NUMERICAL_ERROR`` and is replaced the same way.
+    worker (the idle spare, already imported) is set up on the current data from a thread, so
+    the next solve finds it ready. A worker that dies (a crash of the library) gives
+    ``NUMERICAL_ERROR`` and is replaced the same way.
     """
 
     def __init__(self, spec: tuple[str, str, Any], problem: QPProblem, settings: Any) -> None:
@@ -177,43 +211,71 @@ class ProcessGuard:
         self.settings = settings
         self.restarts = 0
         self._pending_reset = False
+        self._worker: _Worker | None = None
+        self._ready = False
+        self._starting: threading.Thread | None = None
+        # a new worker is always set up on this (the data the guard was made with): the data
+        # of the solve that had to be killed may be what stalls the library, even in its setup;
+        # every solve sends its own vectors anyway
+        self._template = problem
         self._start(problem)
+        _guards.add(self)
 
     def _start(self, problem: QPProblem) -> None:
         w = _take_worker()
         w.conn.send(("setup", self.spec, problem, self.settings))
-        self._proc, self._conn, self._ready = w.proc, w.conn, False
-        self._finalizer = weakref.finalize(self, w.stop)
+        self._worker, self._ready = w, False
 
     def wait_ready(self, timeout: float = STARTUP_TIMEOUT) -> None:
         """Block until the worker has imported the libraries and built its workspace."""
-        if not self._ready and self._conn.poll(timeout):
+        self._join_start(timeout)
+        if not self._ready and self._worker is not None and self._worker.conn.poll(timeout):
             self._check_ready()
 
+    def _join_start(self, timeout: float) -> bool:
+        if self._starting is not None:
+            self._starting.join(timeout)
+            if self._starting.is_alive():
+                return False
+            self._starting = None
+        return True
+
     def _check_ready(self) -> None:
-        kind, detail = self._conn.recv()
+        assert self._worker is not None
+        kind, detail = self._worker.conn.recv()
         if kind != "ready":
             raise SolverError(f"the process guard's worker could not set up the backend: {detail}")
         self._ready = True
 
     def close(self) -> None:
         """End the worker."""
-        self._finalizer()
+        self._join_start(STARTUP_TIMEOUT)
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
 
     def request_reset(self) -> None:
         """Make the next solve start cold (forwarded to the worker's ``reset_warm_start``)."""
         self._pending_reset = True
 
-    def _restart(self, problem: QPProblem) -> None:
-        self._finalizer()
+    def _restart(self) -> None:
+        """Kill the worker now; hand over to a new one from a thread (off the caller's time)."""
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
         self.restarts += 1
         self._pending_reset = False
-        self._start(problem)
+        self._starting = threading.Thread(target=self._start, args=(self._template,), daemon=True)
+        self._starting.start()
 
     def solve(self, problem: QPProblem, seconds: float, name: str) -> QPSolution:
         """Solve ``problem`` (its current vectors) in the worker within ``seconds``."""
         t0 = time.perf_counter()
         n = problem.n
+        deadline = t0 + seconds - min(KILL_MARGIN, 0.1 * seconds)
+
+        def left() -> float:
+            return max(deadline - time.perf_counter(), 0.0)
 
         def failed(status: SolverStatus, why: str) -> QPSolution:
             return QPSolution(
@@ -221,29 +283,28 @@ class ProcessGuard:
                 info={"guard_restarts": self.restarts},
             )
 
-        deadline = t0 + seconds - min(KILL_MARGIN, 0.1 * seconds)
-
-        def wait() -> bool:
-            return self._conn.poll(max(deadline - time.perf_counter(), 0.0))
-
+        not_ready = failed(SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s")
         try:
+            if not self._join_start(left()) or self._worker is None:
+                return not_ready
+            conn = self._worker.conn
             if not self._ready:
-                if not wait():  # still starting: no solve was sent, nothing to kill
-                    return failed(SolverStatus.TIME_LIMIT, f"worker not ready within {seconds:g} s")
+                if not conn.poll(left()):  # still starting: no solve was sent, nothing to kill
+                    return not_ready
                 self._check_ready()
             vectors = {k: getattr(problem, k) for k in _VECTORS if getattr(problem, k) is not None}
-            self._conn.send(("solve", vectors, self._pending_reset))
+            conn.send(("solve", vectors, self._pending_reset))
             self._pending_reset = False
-            if not wait():
-                self._restart(problem)
+            if not conn.poll(left()):
+                self._restart()
                 return failed(
                     SolverStatus.TIME_LIMIT,
                     f"killed by the toolkit's process guard after {seconds:g} s "
                     "(the library has no time limit of its own)",
                 )
-            kind, payload = self._conn.recv()
+            kind, payload = conn.recv()
         except (EOFError, OSError, SolverError) as exc:
-            self._restart(problem)
+            self._restart()
             why = f"worker failed: {type(exc).__name__}: {exc}"
             return failed(SolverStatus.NUMERICAL_ERROR, why)
         if kind != "ok":

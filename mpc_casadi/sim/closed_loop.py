@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.validation import positive_int
 from mpc_casadi.linear.controller import MPCController
 from mpc_casadi.sim.simulator import Simulator
@@ -42,6 +43,37 @@ class ClosedLoopResult:
         return int(np.count_nonzero(np.any(bad, axis=1)))
 
 
+#: Relative tolerance of the controller/simulator period check.
+PERIOD_RTOL = 1e-9
+
+
+def controller_period(controller: Any) -> float | None:
+    """The control period a controller was built for, or None when it exposes none.
+
+    Looked up as ``controller.plant.dt`` (:class:`MPCController`), ``controller.settings.dt``
+    (:class:`NMPCController`), ``controller.dt``, then on ``controller.controller`` (the Python
+    controller behind a compiled runtime).
+    """
+    for path in (("plant", "dt"), ("settings", "dt"), ("dt",)):
+        obj = controller
+        for attr in path:
+            obj = getattr(obj, attr, None)
+            if obj is None:
+                break
+        if obj is None or isinstance(obj, bool):
+            continue
+        try:
+            value = float(obj)
+        except Exception:  # not a number: not a period
+            continue
+        if np.isfinite(value) and value > 0:
+            return value
+    inner = getattr(controller, "controller", None)
+    if inner is not None and inner is not controller:
+        return controller_period(inner)
+    return None
+
+
 def run_closed_loop(
     controller: MPCController,
     simulator: Simulator,
@@ -53,8 +85,10 @@ def run_closed_loop(
 ) -> ClosedLoopResult:
     """Run ``steps`` control periods from the simulator's current state.
 
-    At sample k the simulator's measurement is passed (optionally through
-    ``measurement_filter(k, y)``, e.g. to inject dropouts or spikes) to the controller with the
+    A controller whose period (:func:`controller_period`) differs from ``simulator.dt`` is
+    refused with a :class:`ValidationError`. At sample k the simulator's measurement is passed
+    (optionally through ``measurement_filter(k, y)``, e.g. to inject dropouts or spikes) to the
+    controller with the
     set-point ``r(t_k)`` (a vector, or a reference preview of shape (Np, ny) whose first row is
     recorded in ``r``); the returned input is applied for one period. ``events`` are
     ``(time, action)`` pairs; the action is called once on the simulator when that time is
@@ -62,6 +96,13 @@ def run_closed_loop(
     """
     steps = positive_int(steps, "steps")
     dt = simulator.dt
+    period = controller_period(controller)
+    if period is not None and abs(period - dt) > PERIOD_RTOL * max(period, dt):
+        raise ValidationError(
+            f"the controller's period is {period:g} s but the simulator's dt is {dt:g} s: each "
+            "make_step would be applied for the wrong time; build the controller (or the "
+            f"simulator) with the same period"
+        )
     ny, nu = simulator.model.ny, simulator.model.nu
     if callable(setpoint):
         r_fn = setpoint

@@ -221,7 +221,7 @@ class QpsolversBackend(QPBackend):
             warnings.simplefilter("always")
             try:
                 sol = qpsolvers.solve_problem(
-                    p.to_qpsolvers(), solver=self.solver, initvals=initvals,
+                    _without_empty_blocks(p), solver=self.solver, initvals=initvals,
                     verbose=s.verbose, **options,
                 )
             except qpsolvers.ProblemError as exc:
@@ -252,6 +252,17 @@ class QpsolversBackend(QPBackend):
             z_box=dual(sol.z_box, p.lb is not None or p.ub is not None), status=status,
             backend=self.name, native_status=native, iterations=int(iters or 0), info=info,
         )
+
+
+def _without_empty_blocks(p: Any) -> Any:
+    """``p.to_qpsolvers()`` with a zero-row G or A dropped.
+
+    Quadprog indexes past an empty block ("IndexError: Out of bounds on buffer access" on a
+    valid QP); no solver needs the empty rows.
+    """
+    G, h = (p.G, p.h) if p.m_ineq else (None, None)
+    A, b = (p.A, p.b) if p.m_eq else (None, None)
+    return qpsolvers.Problem(p.P, p.q, G, h, A, b, p.lb, p.ub)
 
 
 def _bound_kind(solver: str) -> str:
