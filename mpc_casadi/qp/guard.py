@@ -33,6 +33,8 @@ _VECTORS = ("q", "h", "b", "lb", "ub")
 KILL_MARGIN = 0.02
 #: Idle workers kept imported and ready (two: a second kill in a row still finds one ready).
 SPARES = 2
+#: Most idle workers kept (workers of closed guards return to the pool up to this number).
+MAX_POOL = 4
 #: Seconds :meth:`ProcessGuard.wait_ready` waits for a new worker (imports and setup).
 STARTUP_TIMEOUT = 60.0
 
@@ -157,6 +159,21 @@ def _fill_spares() -> None:
     _reap()
 
 
+def _give_back(worker: _Worker) -> None:
+    """Return an idle, set-up worker to the pool (its imports are the expensive part)."""
+    try:
+        while worker.conn.poll(0):  # nothing should be pending; drop it if it is
+            worker.conn.recv()
+    except (EOFError, OSError):
+        worker.stop()
+        return
+    with _spare_lock:
+        if worker.alive() and len(_spares) < MAX_POOL:
+            _spares.insert(0, worker)
+            return
+    worker.stop()
+
+
 def _take_worker() -> _Worker:
     """An idle spare worker (already importing) or a new one; new spares start behind it.
 
@@ -194,6 +211,25 @@ def _stop_all() -> None:
     _zombies.clear()
 
 
+class _Slot:
+    """The worker a guard currently uses (separate from the guard, for its finalizer)."""
+
+    def __init__(self) -> None:
+        self.worker: _Worker | None = None
+        self.ready = False
+
+    def release(self) -> None:
+        """Give a ready worker back to the pool, end one that is still starting."""
+        w, self.worker = self.worker, None
+        if w is None:
+            return
+        if self.ready:
+            _give_back(w)
+        else:
+            w.stop()
+        self.ready = False
+
+
 class ProcessGuard:
     """Runs one backend's solves in a worker process and kills it when a solve overruns.
 
@@ -201,9 +237,10 @@ class ProcessGuard:
     the current vectors with each solve request and sends back the raw, unverified answer; the
     caller verifies it. When no answer arrives within the time left, the worker is killed (the
     library cannot be interrupted from inside), the solve returns ``TIME_LIMIT`` and a new
-    worker (the idle spare, already imported) is set up on the current data from a thread, so
-    the next solve finds it ready. A worker that dies (a crash of the library) gives
-    ``NUMERICAL_ERROR`` and is replaced the same way.
+    worker (an idle one of the pool, already imported) is set up on the guard's first data from
+    a thread, so the next solve finds it ready. A worker that dies (a crash of the library)
+    gives ``NUMERICAL_ERROR`` and is replaced the same way. A closed (or collected) guard gives
+    its worker back to the pool.
     """
 
     def __init__(self, spec: tuple[str, str, Any], problem: QPProblem, settings: Any) -> None:
@@ -211,25 +248,26 @@ class ProcessGuard:
         self.settings = settings
         self.restarts = 0
         self._pending_reset = False
-        self._worker: _Worker | None = None
-        self._ready = False
+        self._slot = _Slot()
         self._starting: threading.Thread | None = None
         # a new worker is always set up on this (the data the guard was made with): the data
         # of the solve that had to be killed may be what stalls the library, even in its setup;
         # every solve sends its own vectors anyway
         self._template = problem
+        self._finalizer = weakref.finalize(self, _Slot.release, self._slot)
         self._start(problem)
         _guards.add(self)
 
     def _start(self, problem: QPProblem) -> None:
         w = _take_worker()
         w.conn.send(("setup", self.spec, problem, self.settings))
-        self._worker, self._ready = w, False
+        self._slot.worker, self._slot.ready = w, False
 
     def wait_ready(self, timeout: float = STARTUP_TIMEOUT) -> None:
         """Block until the worker has imported the libraries and built its workspace."""
         self._join_start(timeout)
-        if not self._ready and self._worker is not None and self._worker.conn.poll(timeout):
+        w = self._slot.worker
+        if not self._slot.ready and w is not None and w.conn.poll(timeout):
             self._check_ready()
 
     def _join_start(self, timeout: float) -> bool:
@@ -241,18 +279,17 @@ class ProcessGuard:
         return True
 
     def _check_ready(self) -> None:
-        assert self._worker is not None
-        kind, detail = self._worker.conn.recv()
+        w = self._slot.worker
+        assert w is not None
+        kind, detail = w.conn.recv()
         if kind != "ready":
             raise SolverError(f"the process guard's worker could not set up the backend: {detail}")
-        self._ready = True
+        self._slot.ready = True
 
     def close(self) -> None:
-        """End the worker."""
+        """Give the worker back to the pool (or end it if it is not ready)."""
         self._join_start(STARTUP_TIMEOUT)
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
+        self._finalizer()
 
     def request_reset(self) -> None:
         """Make the next solve start cold (forwarded to the worker's ``reset_warm_start``)."""
@@ -260,9 +297,9 @@ class ProcessGuard:
 
     def _restart(self) -> None:
         """Kill the worker now; hand over to a new one from a thread (off the caller's time)."""
-        if self._worker is not None:
-            self._worker.stop()
-            self._worker = None
+        w, self._slot.worker, self._slot.ready = self._slot.worker, None, False
+        if w is not None:
+            w.stop()
         self.restarts += 1
         self._pending_reset = False
         self._starting = threading.Thread(target=self._start, args=(self._template,), daemon=True)
@@ -285,13 +322,15 @@ class ProcessGuard:
 
         not_ready = failed(SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s")
         try:
-            if not self._join_start(left()) or self._worker is None:
+            if not self._join_start(left()) or self._slot.worker is None:
                 return not_ready
-            conn = self._worker.conn
-            if not self._ready:
+            conn = self._slot.worker.conn
+            if not self._slot.ready:
                 if not conn.poll(left()):  # still starting: no solve was sent, nothing to kill
                     return not_ready
                 self._check_ready()
+                if left() < 0.5 * seconds:  # ready now: the next solve gets its whole budget
+                    return not_ready
             vectors = {k: getattr(problem, k) for k in _VECTORS if getattr(problem, k) is not None}
             conn.send(("solve", vectors, self._pending_reset))
             self._pending_reset = False
