@@ -101,30 +101,14 @@ def test_reset_after_a_failure_rebuilds_on_the_restored_data(backend):
         np.testing.assert_allclose(sol.x, reference(p), atol=1e-5)
 
 
-def test_osqp_recovers_after_an_episode_of_absurd_finite_data():
-    # the linear controller's case of issue 18 at the backend level: 30 depth readings of 1e6 m
-    # make q about 1e7 for 30 steps; OSQP's adapted rho (and scaling) then stayed tuned to it
-    # and every later QP ended at MAX_ITER with a wrong x — accepted and applied for 260 steps
-    # (the vehicle ended at 1.49 m for a 1 m set-point)
-    pytest.importorskip("osqp")
-    p = base_problem(3)
-    x_ref = reference(p)
-    b = make_backend("osqp", p)
-    b.set_time_limit(3.0)  # the controller's default limit (30 periods of 0.1 s)
-    assert b.solve().status is S.SOLVED
-    rng = np.random.default_rng(1)
-    for _ in range(30):  # every answer has an iterate: nothing makes a controller reset
-        b.update(q=9e6 * (1 + 1e-6 * rng.standard_normal(p.n)) * np.sign(p.q))
-        b.solve()
-    b.update(q=p.q)
-    for _ in range(5):
-        sol = b.solve()
-        assert sol.status is S.SOLVED, (sol.status, sol.native_status)
-        np.testing.assert_allclose(sol.x, x_ref, atol=1e-5)
-
-
 def test_linear_controller_recovers_after_thirty_absurd_depth_readings():
-    """The closed loop of issue 18 item 4 with the fallback defaults of that report, spelt out."""
+    """The closed loop of issue 18 item 4, with the fallback defaults of that report spelt out.
+
+    30 depth readings of 1e6 m make q about 9e6 for 30 steps; OSQP's adapted ρ then stayed tuned
+    to that scale and every later QP ended at MAX_ITER with a wrong x, accepted and applied (the
+    vehicle ended 1.04 m off; 1.49 m in the report). The backend now rebuilds its workspace when
+    the data's scale jumps and after an unverified answer.
+    """
     pytest.importorskip("osqp")
     from dataclasses import replace
 

@@ -65,6 +65,27 @@ def test_reset_and_signal_checks(constrained):
         rt.reset(u0=[1.0, 1.0])
 
 
+class _BadFloat:
+    def __float__(self):
+        raise ArithmeticError("no value")
+
+
+def test_complex_and_unconvertible_input_raise_validation_errors(constrained):
+    # issue 18: a complex ndarray of the right shape escaped as a plain TypeError (np.copyto)
+    _, _, _, trace, rt = constrained
+    rt.reset()
+    with pytest.raises(ValidationError, match="complex"):
+        rt.make_step(np.array([1.0 + 1j, 0.0]), trace.r[0])
+    with pytest.raises(ValidationError, match="complex"):
+        rt.make_step(trace.y[0], [1j, 0.0])
+    with pytest.raises(ValidationError, match="ArithmeticError"):
+        rt.make_step([_BadFloat(), 0.0], trace.r[0])
+    with pytest.raises(ValidationError, match="ArithmeticError"):
+        rt.compiled.make_step([_BadFloat(), 0.0], trace.r[0])
+    assert len(rt.log) == 0  # nothing was stepped
+    np.testing.assert_array_equal(rt.make_step(trace.y[0], trace.r[0]), trace.u[0])
+
+
 def test_unsupported_features_raise_typed_errors():
     with pytest.raises(CodegenError, match="backend='hildreth'"):
         compile_controller(delphin2_controller(replace(PAPER_FIG2, backend="daqp")))

@@ -1,8 +1,15 @@
-"""Bounded solves: every backend on Maros–Meszaros and the issue-18 cases, under a budget.
+"""Bounded, honest, recovering QP backends: the issue-18 cases and Maros–Meszaros under a budget.
 
-Run: ``python experiments/bounded_solves/run.py [--budget 0.5] [--backends a,b] [--mm]``.
-Each (backend, problem) runs in its own subprocess with a hard 120 s timeout, so that the
-version of the toolkit on the path (e.g. the one before the guard) can be measured too.
+Run: ``python experiments/bounded_solves/run.py [--budget 0.5] [--backends a,b] [--mm all]``.
+Every (backend, case) runs in a subprocess with a hard timeout (``--timeout``), so the toolkit
+on ``PYTHONPATH`` can be measured whatever it does, e.g. the version before the guard with
+``--budget 0`` (no time limit set). Cases:
+
+``q1e140:<kind>``  P = I (n = 2), q = [1e140, 0], ``kind`` none / box / G: status and wall time
+``restore``        a normal QP, then q = [1e140, 0], reset, the normal QP again three times:
+                   the statuses and whether x equals a fresh backend's
+``zero_rows``      a QP with 0-row G and A blocks (quadprog failed it)
+``mm:<NAME>``      a Maros–Meszaros problem of :func:`load_maros_meszaros`
 """
 
 from __future__ import annotations
@@ -11,53 +18,85 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 
 CHILD = r'''
 import json, sys, time
 import numpy as np
 from mpc_casadi.qp.problem import QPProblem
 from mpc_casadi.qp.solvers import make_backend
-from mpc_casadi.qp.testsets import load_maros_meszaros
-name, case, budget = sys.argv[1], sys.argv[2], float(sys.argv[3])
-if case.startswith("mm:"):
-    p = load_maros_meszaros([case[3:]])[case[3:]].problem
-else:
-    kw = {"box": dict(lb=-np.ones(2), ub=np.ones(2)), "none": {},
-          "G": dict(G=np.array([[1.0, 1.0]]), h=np.array([1.0]))}[case.split(":")[1]]
-    p = QPProblem(np.eye(2), np.array([1e140, 0.0]), **kw)
-b = make_backend(name, p)
-if budget > 0:
-    b.set_time_limit(budget)
-t = time.perf_counter()
-s = b.solve()
-wall = time.perf_counter() - t
-print(json.dumps({"status": s.status.value, "wall": wall, "native": s.native_status[:80]}))
+name, budget, cases = sys.argv[1], float(sys.argv[2]), sys.argv[3].split(",")
+
+def bounded(p):
+    b = make_backend(name, p)
+    if budget > 0:
+        b.set_time_limit(budget)
+    return b
+
+def timed(b):
+    t = time.perf_counter()
+    s = b.solve()
+    return s, time.perf_counter() - t
+
+for case in cases:
+    out = {"case": case}
+    if case.startswith("mm:"):
+        from mpc_casadi.qp.testsets import load_maros_meszaros
+        s, w = timed(bounded(load_maros_meszaros([case[3:]])[case[3:]].problem))
+        out.update(status=s.status.value, wall=w)
+    elif case.startswith("q1e140:"):
+        kw = {"box": dict(lb=-np.ones(2), ub=np.ones(2)), "none": {},
+              "G": dict(G=np.array([[1.0, 1.0]]), h=np.array([1.0]))}[case.split(":")[1]]
+        s, w = timed(bounded(QPProblem(np.eye(2), np.array([1e140, 0.0]), **kw)))
+        out.update(status=s.status.value, wall=w)
+    elif case == "zero_rows":
+        p = QPProblem(np.eye(2), np.array([1.0, -1.0]), np.zeros((0, 2)), np.zeros(0),
+                      np.zeros((0, 2)), np.zeros(0))
+        s, w = timed(bounded(p))
+        ok = s.status.has_iterate and np.allclose(s.x, [-1.0, 1.0], atol=1e-5)
+        out.update(status=s.status.value, wall=w, x_ok=bool(ok))
+    elif case == "restore":
+        q0 = np.array([1.0, -1.0])
+        p = QPProblem(np.eye(2), q0, np.array([[1.0, 1.0]]), np.array([1.0]),
+                      lb=-5 * np.ones(2), ub=5 * np.ones(2))
+        b = bounded(p)
+        b.solve()
+        b.update(q=np.array([1e140, 0.0]))
+        s, w = timed(b)
+        b.reset_warm_start()
+        b.update(q=q0)
+        again = [b.solve() for _ in range(3)]
+        out.update(status=s.status.value, wall=w,
+                   restored=[a.status.value for a in again],
+                   x_ok=all(a.status.has_iterate and np.allclose(a.x, [-1.0, 1.0], atol=1e-4)
+                            for a in again))
+    print(json.dumps(out), flush=True)
 '''
 
 
-def run_one(name: str, case: str, budget: float, timeout: float) -> dict:
-    t = time.perf_counter()
-    try:
-        out = subprocess.run(
-            [sys.executable, "-c", CHILD, name, case, str(budget)], capture_output=True,
-            text=True, timeout=timeout,
-        )
-        line = [x for x in out.stdout.splitlines() if x.startswith("{")]
-        if line:
-            return json.loads(line[-1])
-        return {"status": f"crash rc={out.returncode}", "wall": time.perf_counter() - t}
-    except subprocess.TimeoutExpired:
-        return {"status": f"> {timeout:g} s (killed)", "wall": timeout}
+def run_backend(name: str, cases: list[str], budget: float, timeout: float) -> list[dict]:
+    """Run the cases of one backend, one subprocess per case (a stall cannot hide the rest)."""
+    rows = []
+    for case in cases:
+        try:
+            out = subprocess.run(
+                [sys.executable, "-c", CHILD, name, str(budget), case], capture_output=True,
+                text=True, timeout=timeout,
+            )
+            lines = [x for x in out.stdout.splitlines() if x.startswith("{")]
+            rows.append(json.loads(lines[-1]) if lines else
+                        {"case": case, "status": f"crash (rc {out.returncode})", "wall": None})
+        except subprocess.TimeoutExpired:
+            rows.append({"case": case, "status": f"> {timeout:g} s, killed", "wall": timeout})
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--budget", type=float, default=0.5)
+    ap.add_argument("--budget", type=float, default=0.5, help="set_time_limit (0: none)")
     ap.add_argument("--backends", default="")
-    ap.add_argument("--cases", default="q1e140:none,q1e140:box,q1e140:G")
+    ap.add_argument("--cases", default="q1e140:none,q1e140:box,q1e140:G,restore,zero_rows")
     ap.add_argument("--mm", default="", help="comma-separated Maros–Meszaros names, or 'all'")
-    ap.add_argument("--timeout", type=float, default=120.0)
+    ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args()
     from mpc_casadi.qp.solvers import available_backends
     from mpc_casadi.qp.testsets import MAROS_MESZAROS_DIR
@@ -68,13 +107,16 @@ def main() -> None:
         cases += [f"mm:{p.stem}" for p in sorted(MAROS_MESZAROS_DIR.glob("*.mat"))]
     elif args.mm:
         cases += [f"mm:{m}" for m in args.mm.split(",")]
-    worst = {}
+    worst: dict[str, float] = {}
     for name in names:
-        for case in cases:
-            r = run_one(name, case, args.budget, args.timeout)
-            worst[name] = max(worst.get(name, 0.0), r["wall"])
-            print(f"{name:20s} {case:16s} {r['status']:20s} {r['wall']:8.3f} s", flush=True)
-    print("worst wall-clock per backend:", json.dumps({k: round(v, 3) for k, v in worst.items()}))
+        for r in run_backend(name, cases, args.budget, args.timeout):
+            wall = r.get("wall")
+            worst[name] = max(worst.get(name, 0.0), wall or 0.0)
+            extra = {k: r[k] for k in ("restored", "x_ok") if k in r}
+            w = "   crash" if wall is None else f"{wall:8.3f}"
+            print(f"{name:20s} {r['case']:14s} {r['status']:22s} {w} s {extra or ''}", flush=True)
+    rounded = {k: round(v, 3) for k, v in worst.items()}
+    print("worst wall-clock per backend [s]:", json.dumps(rounded))
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ def worker_main(fd: int) -> None:
             importlib.import_module(name)
         except ImportError:  # an optional library that is not installed
             pass
+    conn.send(("idle", None))
     backend = None
     while True:
         try:
@@ -115,6 +116,25 @@ class _Worker:
         )
         child.close()
         self.conn = parent
+        self.imported = False
+        self._lock = threading.Lock()
+
+    def wait_imported(self, timeout: float) -> bool:
+        """Wait (at most ``timeout`` s) for the worker's "idle" message: its imports are done."""
+        if self.imported:
+            return True
+        end = time.perf_counter() + max(timeout, 0.0)
+        if not self._lock.acquire(timeout=max(timeout, 0.0)):
+            return False
+        try:
+            if not self.imported and self.conn.poll(max(end - time.perf_counter(), 0.0)):
+                kind, detail = self.conn.recv()
+                if kind != "idle":
+                    raise SolverError(f"the process guard's worker failed to start: {detail}")
+                self.imported = True
+        finally:
+            self._lock.release()
+        return self.imported
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -151,11 +171,31 @@ _spare_lock = threading.Lock()
 _spares: list[_Worker] = []
 
 
-def _fill_spares() -> None:
-    with _spare_lock:
-        _spares[:] = [w for w in _spares if w.alive()]
-        while len(_spares) < SPARES:
-            _spares.append(_Worker())
+_fill_lock = threading.Lock()
+
+
+def _fill_spares(first: _Worker | None = None) -> None:
+    """Start spares one at a time, each after the previous one (and ``first``) has imported.
+
+    Starting them together made every import compete for the CPU: on a loaded machine the
+    worker a guard waits for took 25 s instead of 2 s.
+    """
+    if not _fill_lock.acquire(blocking=False):
+        return  # another thread is filling the pool
+    try:
+        with contextlib.suppress(SolverError, OSError, EOFError):
+            if first is not None:
+                first.wait_imported(STARTUP_TIMEOUT)
+            while True:
+                with _spare_lock:
+                    _spares[:] = [w for w in _spares if w.alive()]
+                    if len(_spares) >= SPARES:
+                        break
+                    w = _Worker()
+                    _spares.append(w)
+                w.wait_imported(STARTUP_TIMEOUT)
+    finally:
+        _fill_lock.release()
     _reap()
 
 
@@ -185,9 +225,10 @@ def _take_worker() -> _Worker:
         while _spares and w is None:
             cand = _spares.pop(0)
             w = cand if cand.alive() else None
+    cold = w is None
     if w is None:
         w = _Worker()
-    threading.Thread(target=_fill_spares, daemon=True).start()
+    threading.Thread(target=_fill_spares, args=(w if cold else None,), daemon=True).start()
     return w
 
 
@@ -267,7 +308,10 @@ class ProcessGuard:
         """Block until the worker has imported the libraries and built its workspace."""
         self._join_start(timeout)
         w = self._slot.worker
-        if not self._slot.ready and w is not None and w.conn.poll(timeout):
+        if (
+            not self._slot.ready and w is not None and w.wait_imported(timeout)
+            and w.conn.poll(timeout)
+        ):
             self._check_ready()
 
     def _join_start(self, timeout: float) -> bool:
@@ -326,7 +370,8 @@ class ProcessGuard:
                 return not_ready
             conn = self._slot.worker.conn
             if not self._slot.ready:
-                if not conn.poll(left()):  # still starting: no solve was sent, nothing to kill
+                # still starting: no solve was sent, nothing to kill
+                if not self._slot.worker.wait_imported(left()) or not conn.poll(left()):
                     return not_ready
                 self._check_ready()
                 if left() < 0.5 * seconds:  # ready now: the next solve gets its whole budget
