@@ -7,7 +7,8 @@ on ``PYTHONPATH`` can be measured whatever it does, e.g. the version before the 
 
 ``q1e140:<kind>``  P = I (n = 2), q = [1e140, 0], ``kind`` none / box / G: status and wall time
 ``restore``        a normal QP, then q = [1e140, 0], reset, the normal QP again three times:
-                   the statuses and whether x equals a fresh backend's
+                   the statuses and whether x equals a fresh backend's (answers "guard worker
+                   not ready", while a killed worker's successor starts, are counted and retried)
 ``zero_rows``      a QP with 0-row G and A blocks (quadprog failed it)
 ``mm:<NAME>``      a Maros–Meszaros problem of :func:`load_maros_meszaros`
 """
@@ -26,11 +27,24 @@ from mpc_casadi.qp.problem import QPProblem
 from mpc_casadi.qp.solvers import make_backend
 name, budget, cases = sys.argv[1], float(sys.argv[2]), sys.argv[3].split(",")
 
+START = {}
+
 def bounded(p):
     b = make_backend(name, p)
     if budget > 0:
+        t = time.perf_counter()
         b.set_time_limit(budget)
+        START["set_time_limit"] = time.perf_counter() - t
     return b
+
+def restored_solve(b):
+    """Solve; answers "worker not ready" (a guard worker still starting) are counted, retried."""
+    waits = 0
+    while True:
+        s, w = timed(b)
+        if not (s.status.value == "time_limit" and "not ready" in s.native_status) or waits > 200:
+            return s, w, waits
+        waits += 1
 
 def timed(b):
     t = time.perf_counter()
@@ -64,11 +78,17 @@ for case in cases:
         s, w = timed(b)
         b.reset_warm_start()
         b.update(q=q0)
-        again = [b.solve() for _ in range(3)]
-        out.update(status=s.status.value, wall=w,
+        again, walls, waits = [], [], 0
+        for _ in range(3):
+            a, wa, nw = restored_solve(b)
+            again.append(a)
+            walls.append(wa)
+            waits += nw
+        out.update(status=s.status.value, wall=max([w, *walls]), not_ready_answers=waits,
                    restored=[a.status.value for a in again],
                    x_ok=all(a.status.has_iterate and np.allclose(a.x, [-1.0, 1.0], atol=1e-4)
                             for a in again))
+    out.update(START)
     print(json.dumps(out), flush=True)
 '''
 
@@ -112,7 +132,10 @@ def main() -> None:
         for r in run_backend(name, cases, args.budget, args.timeout):
             wall = r.get("wall")
             worst[name] = max(worst.get(name, 0.0), wall or 0.0)
-            extra = {k: r[k] for k in ("restored", "x_ok") if k in r}
+            extra = {
+                k: (round(r[k], 2) if isinstance(r[k], float) else r[k])
+                for k in ("restored", "x_ok", "not_ready_answers", "set_time_limit") if k in r
+            }
             w = "   crash" if wall is None else f"{wall:8.3f}"
             print(f"{name:20s} {r['case']:14s} {r['status']:22s} {w} s {extra or ''}", flush=True)
     rounded = {k: round(v, 3) for k, v in worst.items()}
