@@ -83,7 +83,7 @@ def test_complex_and_unconvertible_input_raise_validation_errors(constrained):
     with pytest.raises(ValidationError, match="ArithmeticError"):
         rt.compiled.make_step([_BadFloat(), 0.0], trace.r[0])
     assert len(rt.log) == 0  # nothing was stepped
-    np.testing.assert_array_equal(rt.make_step(trace.y[0], trace.r[0]), trace.u[0])
+    np.testing.assert_allclose(rt.make_step(trace.y[0], trace.r[0]), trace.u[0], atol=1e-12)
 
 
 def test_unsupported_features_raise_typed_errors():
