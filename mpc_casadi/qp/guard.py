@@ -167,7 +167,8 @@ def _reap() -> None:
             _zombies.remove(proc)
 
 
-_spare_lock = threading.Lock()
+# re-entrant: a guard collected by the GC inside a locked section gives its worker back here
+_spare_lock = threading.RLock()
 _spares: list[_Worker] = []
 
 
