@@ -1,0 +1,397 @@
+"""Wall-clock guard of QP libraries without a time limit: the solve runs in a killable worker."""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import importlib
+import os
+import subprocess
+import sys
+import threading
+import time
+import weakref
+from multiprocessing.connection import Connection, Pipe
+from typing import Any
+
+import numpy as np
+
+from mpc_casadi.core.errors import SolverError
+from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.qp.problem import QPProblem, QPSolution
+
+#: Modules a worker imports before it reports ready (the backends that need the guard).
+PRELOAD = (
+    "mpc_casadi.qp.solvers.proxqp_",
+    "mpc_casadi.qp.solvers.qpsolvers_",
+    "mpc_casadi.qp.solvers.casadi_",
+)
+
+_VECTORS = ("q", "h", "b", "lb", "ub")
+#: Seconds before the limit at which an unfinished solve is killed (the kill and the hand-over
+#: to the spare worker take about 1–5 ms), so that the whole call ends within the limit.
+KILL_MARGIN = 0.02
+#: Idle workers kept imported and ready (two: a second kill in a row still finds one ready).
+SPARES = 2
+#: Most idle workers kept (workers of closed guards return to the pool up to this number).
+MAX_POOL = 4
+#: Seconds :meth:`ProcessGuard.wait_ready` waits for a new worker (imports and setup).
+STARTUP_TIMEOUT = 60.0
+
+
+def backend_class(spec: tuple[str, str, Any]) -> type:
+    """Resolve a backend class from ``(module, attribute, argument)`` (see ``worker_spec``)."""
+    module, attr, arg = spec
+    obj = getattr(importlib.import_module(module), attr)
+    return obj if arg is None else obj(arg)
+
+
+def worker_main(fd: int) -> None:
+    """Worker loop on the socket ``fd``: one ``setup``, then ``solve`` requests until closed.
+
+    Started as ``python -c`` (never a fork of the caller, never a re-import of its main
+    script); it imports :data:`PRELOAD` first, so a spare worker is ready before it is needed.
+    """
+    conn = Connection(fd)
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional library that is not installed
+            pass
+    conn.send(("idle", None))
+    backend = None
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            if msg[0] == "setup":
+                _, spec, problem, settings = msg
+                backend = backend_class(spec)(problem, settings)
+                conn.send(("ready", None))
+            elif msg[0] == "solve" and backend is not None:
+                _, vectors, reset = msg
+                changed = {
+                    k: v for k, v in vectors.items()
+                    if not np.array_equal(v, getattr(backend.problem, k))
+                }
+                if changed:
+                    backend.update(**changed)
+                if reset:
+                    backend.reset_warm_start()
+                conn.send(("ok", backend.raw_solve()))
+            else:
+                return
+        except Exception as exc:  # reported to the parent, which returns it as a status
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+#: The worker's program: the package root is registered without running its ``__init__``
+#: (which imports every layer, ~1 s), so that a worker imports only the QP layer it needs.
+_WORKER_CODE = """
+import importlib.util, sys, types
+spec = importlib.util.find_spec("mpc_casadi")
+root = types.ModuleType("mpc_casadi")
+root.__path__ = list(spec.submodule_search_locations)
+root.__spec__ = spec
+sys.modules["mpc_casadi"] = root
+from mpc_casadi.qp.guard import worker_main
+worker_main({fd})
+"""
+
+
+class _Worker:
+    """One worker process and its end of the socket pair."""
+
+    def __init__(self) -> None:
+        parent, child = Pipe(duplex=True)
+        fd = child.fileno()
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        code = _WORKER_CODE.format(fd=fd)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code],
+            pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env, close_fds=True,
+        )
+        child.close()
+        self.conn = parent
+        self.imported = False
+        self._lock = threading.Lock()
+
+    def wait_imported(self, timeout: float) -> bool:
+        """Wait (at most ``timeout`` s) for the worker's "idle" message: its imports are done."""
+        if self.imported:
+            return True
+        end = time.perf_counter() + max(timeout, 0.0)
+        if not self._lock.acquire(timeout=max(timeout, 0.0)):
+            return False
+        try:
+            if not self.imported and self.conn.poll(max(end - time.perf_counter(), 0.0)):
+                kind, detail = self.conn.recv()
+                if kind != "idle":
+                    raise SolverError(f"the process guard's worker failed to start: {detail}")
+                self.imported = True
+        finally:
+            self._lock.release()
+        return self.imported
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        """Kill the process at once; it is reaped later (off the time-critical path)."""
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+        if self.proc.poll() is None:
+            self.proc.kill()
+        try:
+            self.proc.wait(timeout=0.002)  # usually reaped at once; else later
+        except subprocess.TimeoutExpired:
+            _zombies.append(self.proc)
+
+
+#: Killed workers not yet reaped (reaped when the next spare starts).
+_zombies: list[subprocess.Popen] = []
+
+
+def _reap() -> None:
+    for proc in list(_zombies):
+        try:
+            proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            continue
+        with contextlib.suppress(ValueError):  # another thread reaped it first
+            _zombies.remove(proc)
+
+
+# re-entrant: a guard collected by the GC inside a locked section gives its worker back here
+_spare_lock = threading.RLock()
+_spares: list[_Worker] = []
+
+
+_fill_lock = threading.Lock()
+
+
+def _fill_spares(first: _Worker | None = None) -> None:
+    """Start spares one at a time, each after the previous one (and ``first``) has imported.
+
+    Starting them together made every import compete for the CPU: on a loaded machine the
+    worker a guard waits for took 25 s instead of 2 s.
+    """
+    if not _fill_lock.acquire(blocking=False):
+        return  # another thread is filling the pool
+    try:
+        with contextlib.suppress(SolverError, OSError, EOFError):
+            if first is not None:
+                first.wait_imported(STARTUP_TIMEOUT)
+            while True:
+                with _spare_lock:
+                    _spares[:] = [w for w in _spares if w.alive()]
+                    if len(_spares) >= SPARES:
+                        break
+                    w = _Worker()
+                    _spares.append(w)
+                w.wait_imported(STARTUP_TIMEOUT)
+    finally:
+        _fill_lock.release()
+    _reap()
+
+
+def _give_back(worker: _Worker) -> None:
+    """Return an idle, set-up worker to the pool (its imports are the expensive part)."""
+    try:
+        while worker.conn.poll(0):  # nothing should be pending; drop it if it is
+            worker.conn.recv()
+    except (EOFError, OSError):
+        worker.stop()
+        return
+    with _spare_lock:
+        if worker.alive() and len(_spares) < MAX_POOL:
+            _spares.insert(0, worker)
+            return
+    worker.stop()
+
+
+def _take_worker() -> _Worker:
+    """An idle spare worker (already importing) or a new one; new spares start behind it.
+
+    The spares are refilled from a thread, so that a restart after a killed solve costs the
+    caller only the hand-over, not the start of a process.
+    """
+    with _spare_lock:
+        w = None
+        while _spares and w is None:
+            cand = _spares.pop(0)
+            w = cand if cand.alive() else None
+    cold = w is None
+    if w is None:
+        w = _Worker()
+    threading.Thread(target=_fill_spares, args=(w if cold else None,), daemon=True).start()
+    return w
+
+
+_guards: weakref.WeakSet[ProcessGuard] = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_all() -> None:
+    """At exit: end the spares and every guard's worker, and reap them."""
+    for guard in list(_guards):
+        guard.close()
+    with _spare_lock:
+        for w in _spares:
+            w.stop()
+        _spares.clear()
+    for proc in list(_zombies):
+        try:
+            proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            pass
+    _zombies.clear()
+
+
+class _Slot:
+    """The worker a guard currently uses (separate from the guard, for its finalizer)."""
+
+    def __init__(self) -> None:
+        self.worker: _Worker | None = None
+        self.ready = False
+
+    def release(self) -> None:
+        """Give a ready worker back to the pool, end one that is still starting."""
+        w, self.worker = self.worker, None
+        if w is None:
+            return
+        if self.ready:
+            _give_back(w)
+        else:
+            w.stop()
+        self.ready = False
+
+
+class ProcessGuard:
+    """Runs one backend's solves in a worker process and kills it when a solve overruns.
+
+    The worker holds its own instance of the backend (same class, problem and settings), gets
+    the current vectors with each solve request and sends back the raw, unverified answer; the
+    caller verifies it. When no answer arrives within the time left, the worker is killed (the
+    library cannot be interrupted from inside), the solve returns ``TIME_LIMIT`` and a new
+    worker (an idle one of the pool, already imported) is set up on the guard's first data from
+    a thread, so the next solve finds it ready. A worker that dies (a crash of the library)
+    gives ``NUMERICAL_ERROR`` and is replaced the same way. A closed (or collected) guard gives
+    its worker back to the pool.
+    """
+
+    def __init__(self, spec: tuple[str, str, Any], problem: QPProblem, settings: Any) -> None:
+        self.spec = spec
+        self.settings = settings
+        self.restarts = 0
+        self._pending_reset = False
+        self._slot = _Slot()
+        self._starting: threading.Thread | None = None
+        # a new worker is always set up on this (the data the guard was made with): the data
+        # of the solve that had to be killed may be what stalls the library, even in its setup;
+        # every solve sends its own vectors anyway
+        self._template = problem
+        self._finalizer = weakref.finalize(self, _Slot.release, self._slot)
+        self._start(problem)
+        _guards.add(self)
+
+    def _start(self, problem: QPProblem) -> None:
+        w = _take_worker()
+        w.conn.send(("setup", self.spec, problem, self.settings))
+        self._slot.worker, self._slot.ready = w, False
+
+    def wait_ready(self, timeout: float = STARTUP_TIMEOUT) -> None:
+        """Block until the worker has imported the libraries and built its workspace."""
+        self._join_start(timeout)
+        w = self._slot.worker
+        if (
+            not self._slot.ready and w is not None and w.wait_imported(timeout)
+            and w.conn.poll(timeout)
+        ):
+            self._check_ready()
+
+    def _join_start(self, timeout: float) -> bool:
+        if self._starting is not None:
+            self._starting.join(timeout)
+            if self._starting.is_alive():
+                return False
+            self._starting = None
+        return True
+
+    def _check_ready(self) -> None:
+        w = self._slot.worker
+        assert w is not None
+        kind, detail = w.conn.recv()
+        if kind != "ready":
+            raise SolverError(f"the process guard's worker could not set up the backend: {detail}")
+        self._slot.ready = True
+
+    def close(self) -> None:
+        """Give the worker back to the pool (or end it if it is not ready)."""
+        self._join_start(STARTUP_TIMEOUT)
+        self._finalizer()
+
+    def request_reset(self) -> None:
+        """Make the next solve start cold (forwarded to the worker's ``reset_warm_start``)."""
+        self._pending_reset = True
+
+    def _restart(self) -> None:
+        """Kill the worker now; hand over to a new one from a thread (off the caller's time)."""
+        w, self._slot.worker, self._slot.ready = self._slot.worker, None, False
+        if w is not None:
+            w.stop()
+        self.restarts += 1
+        self._pending_reset = False
+        self._starting = threading.Thread(target=self._start, args=(self._template,), daemon=True)
+        self._starting.start()
+
+    def solve(self, problem: QPProblem, seconds: float, name: str) -> QPSolution:
+        """Solve ``problem`` (its current vectors) in the worker within ``seconds``."""
+        t0 = time.perf_counter()
+        n = problem.n
+        deadline = t0 + seconds - min(KILL_MARGIN, 0.1 * seconds)
+
+        def left() -> float:
+            return max(deadline - time.perf_counter(), 0.0)
+
+        def failed(status: SolverStatus, why: str) -> QPSolution:
+            return QPSolution(
+                x=np.full(n, np.nan), status=status, backend=name, native_status=why,
+                info={"guard_restarts": self.restarts},
+            )
+
+        not_ready = failed(SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s")
+        try:
+            if not self._join_start(left()) or self._slot.worker is None:
+                return not_ready
+            conn = self._slot.worker.conn
+            if not self._slot.ready:
+                # still starting: no solve was sent, nothing to kill
+                if not self._slot.worker.wait_imported(left()) or not conn.poll(left()):
+                    return not_ready
+                self._check_ready()
+                if left() < 0.5 * seconds:  # ready now: the next solve gets its whole budget
+                    return not_ready
+            vectors = {k: getattr(problem, k) for k in _VECTORS if getattr(problem, k) is not None}
+            conn.send(("solve", vectors, self._pending_reset))
+            self._pending_reset = False
+            if not conn.poll(left()):
+                self._restart()
+                return failed(
+                    SolverStatus.TIME_LIMIT,
+                    f"killed by the toolkit's process guard after {seconds:g} s "
+                    "(the library has no time limit of its own)",
+                )
+            kind, payload = conn.recv()
+        except (EOFError, OSError, SolverError) as exc:
+            self._restart()
+            why = f"worker failed: {type(exc).__name__}: {exc}"
+            return failed(SolverStatus.NUMERICAL_ERROR, why)
+        if kind != "ok":
+            return failed(SolverStatus.NUMERICAL_ERROR, str(payload))
+        return payload
