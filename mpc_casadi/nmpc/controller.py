@@ -395,6 +395,8 @@ class NMPCController(ControllerShell):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
+        if self.fallback.solve_time_periods > 0 and backend.bound_kind == "time":
+            backend.set_time_limit(self.fallback.solve_time_periods * self.settings.dt)
         return qp, backend
 
     def _reseed_guess(self, z: np.ndarray) -> None:

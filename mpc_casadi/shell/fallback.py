@@ -84,14 +84,14 @@ class FallbackSettings:
     same QP is solved once more before falling back (counted in :attr:`StepCounters.cold_retries`
     and the step record's ``cold_retry``).
 
-    ``solve_time_periods``: every backend with a native time limit
-    (:func:`mpc_casadi.qp.solvers.backend_info`, ``bound == "time"``) gets a per-solve limit of
-    this many control periods ``plant.dt``; ``0`` disables it. The default, 30 periods (3 s at
-    10 Hz), ends the measured stalls (26–163 s on absurd data) without cutting a normal solve
-    short on a loaded machine (OSQP at its 20 000-iteration cap on the soft-ceiling loop took up
-    to 1.1 s per solve at a load of 10 on 2 cores). A real-time deployment sets 1.0 or less. A
-    time-out is not retried. Backends bounded only by iterations keep their iteration caps;
-    ``bound == "none"`` backends (quadprog) are unbounded.
+    ``solve_time_periods``: every solve gets a wall-clock limit of this many control periods
+    ``dt`` (:meth:`QPBackend.set_time_limit`): the library's own limit where it has one,
+    otherwise a worker process killed at the limit (:func:`mpc_casadi.qp.solvers.backend_info`
+    says which, ``bound``); ``0`` disables it. The default, 5 periods (0.5 s at 10 Hz), ends the
+    measured stalls (26–163 s on absurd data; worst measured stop 0.532 s on a 0.5 s limit) while
+    leaving a normal solve room on a loaded machine. A real-time deployment sets 1.0 or less. A
+    time-out is not retried. The nonlinear controller builds a backend per step and bounds only
+    backends with a native limit (its default DAQP has one); others keep their iteration caps.
 
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
@@ -121,7 +121,7 @@ class FallbackSettings:
     setpoint_valid_min: Any = None
     setpoint_valid_max: Any = None
     cold_retry: bool = True
-    solve_time_periods: float = 30.0
+    solve_time_periods: float = 5.0
     stuck_after: int = 5
     on_stuck_sensor: str = "flag"
 
