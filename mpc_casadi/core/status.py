@@ -32,3 +32,15 @@ class SolverStatus(str, Enum):
     def has_iterate(self) -> bool:
         """Return True when the backend returned a (possibly inaccurate) primal point."""
         return self in (SolverStatus.SOLVED, SolverStatus.SOLVED_INACCURATE, SolverStatus.MAX_ITER)
+
+
+#: IPOPT's ``return_status`` strings mapped to :class:`SolverStatus` (any other: ``UNKNOWN``).
+IPOPT_STATUS = {
+    "Solve_Succeeded": SolverStatus.SOLVED,
+    "Solved_To_Acceptable_Level": SolverStatus.SOLVED_INACCURATE,
+    "Maximum_Iterations_Exceeded": SolverStatus.MAX_ITER,
+    "Maximum_CpuTime_Exceeded": SolverStatus.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": SolverStatus.TIME_LIMIT,
+    "Infeasible_Problem_Detected": SolverStatus.PRIMAL_INFEASIBLE,
+    "Diverging_Iterates": SolverStatus.DUAL_INFEASIBLE,
+}

@@ -21,7 +21,7 @@ import numpy as np
 from mpc_casadi.core.buffers import BufferedCall
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.scaling import Scaling
-from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.status import IPOPT_STATUS, SolverStatus
 from mpc_casadi.nmpc.costs import NonlinearLeastSquares, StageCost, TerminalCost
 from mpc_casadi.nmpc.hessian import HessianSettings, convexify
 from mpc_casadi.nmpc.multistage import ScenarioTree
@@ -29,15 +29,6 @@ from mpc_casadi.nmpc.nonlinear_constraints import PathConstraints, TerminalConst
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 from mpc_casadi.qp.problem import QPProblem
 
-_IPOPT_STATUS = {
-    "Solve_Succeeded": SolverStatus.SOLVED,
-    "Solved_To_Acceptable_Level": SolverStatus.SOLVED_INACCURATE,
-    "Maximum_Iterations_Exceeded": SolverStatus.MAX_ITER,
-    "Maximum_CpuTime_Exceeded": SolverStatus.TIME_LIMIT,
-    "Maximum_WallTime_Exceeded": SolverStatus.TIME_LIMIT,
-    "Infeasible_Problem_Detected": SolverStatus.PRIMAL_INFEASIBLE,
-    "Diverging_Iterates": SolverStatus.DUAL_INFEASIBLE,
-}
 
 
 @dataclass
@@ -700,7 +691,7 @@ class GeneralOCP:
         viol = float(max(np.max(np.abs(gval[: self.n_eq]), initial=0.0),
                          np.max(gval[self.n_eq :], initial=0.0)))
         native = str(stats.get("return_status", ""))
-        status = _IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
+        status = IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
         it = int(stats.get("iter_count", 0))
         if not np.all(np.isfinite(w)):
             status = SolverStatus.NUMERICAL_ERROR

@@ -9,18 +9,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc_casadi.core.status import SolverStatus
+from mpc_casadi.core.status import IPOPT_STATUS, SolverStatus
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 
-_IPOPT_STATUS = {
-    "Solve_Succeeded": SolverStatus.SOLVED,
-    "Solved_To_Acceptable_Level": SolverStatus.SOLVED_INACCURATE,
-    "Maximum_Iterations_Exceeded": SolverStatus.MAX_ITER,
-    "Maximum_CpuTime_Exceeded": SolverStatus.TIME_LIMIT,
-    "Maximum_WallTime_Exceeded": SolverStatus.TIME_LIMIT,
-    "Infeasible_Problem_Detected": SolverStatus.PRIMAL_INFEASIBLE,
-    "Diverging_Iterates": SolverStatus.DUAL_INFEASIBLE,
-}
 
 
 @dataclass
@@ -171,7 +162,7 @@ class IpoptOCP:
         viol = float(max(np.max(gval - self.ubg, initial=0.0), np.max(self.lbg - gval,
                                                                        initial=0.0)))
         native = str(stats.get("return_status", ""))
-        status = _IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
+        status = IPOPT_STATUS.get(native, SolverStatus.UNKNOWN)
         with np.errstate(all="ignore"):
             bviol = float(max(np.max(w - self.ubx, initial=0.0), np.max(self.lbx - w,
                                                                           initial=0.0)))

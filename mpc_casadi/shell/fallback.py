@@ -87,9 +87,11 @@ class FallbackSettings:
     ``solve_time_periods``: every solve gets a wall-clock limit of this many control periods
     ``dt`` (:meth:`QPBackend.set_time_limit`): the library's own limit where it has one,
     otherwise a worker process killed at the limit (:func:`mpc_casadi.qp.solvers.backend_info`
-    says which, ``bound``); ``0`` disables it. The default, 5 periods (0.5 s at 10 Hz), ends the
-    measured stalls (26–163 s on absurd data; worst measured stop 0.532 s on a 0.5 s limit) while
-    leaving a normal solve room on a loaded machine. A real-time deployment sets 1.0 or less. A
+    says which, ``bound``); ``0`` disables it. The default, 30 periods (3 s at 10 Hz), ends the
+    measured stalls (26–163 s on absurd data; worst measured stop 0.532 s on a 0.5 s limit)
+    without cutting a normal solve short on a loaded machine: at 5 periods (0.5 s) a ProxQP solve
+    of the sparse Delphin2 QP at eps 1e-10, run in its worker process, timed out in the test
+    suite and the controller fell back. A real-time deployment sets 1.0 or less. A
     time-out is not retried. The nonlinear controller builds a backend per step and bounds only
     backends with a native limit (its default DAQP has one); others keep their iteration caps.
 
@@ -121,7 +123,7 @@ class FallbackSettings:
     setpoint_valid_min: Any = None
     setpoint_valid_max: Any = None
     cold_retry: bool = True
-    solve_time_periods: float = 5.0
+    solve_time_periods: float = 30.0
     stuck_after: int = 5
     on_stuck_sensor: str = "flag"
 
