@@ -30,7 +30,6 @@ from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 from mpc_casadi.qp.problem import QPProblem
 
 
-
 @dataclass
 class GeneralResult:
     """One solve of the general OCP (nominal scenario's trajectory, unscaled)."""

@@ -13,7 +13,6 @@ from mpc_casadi.core.status import IPOPT_STATUS, SolverStatus
 from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 
 
-
 @dataclass
 class NLPResult:
     """One IPOPT solve: nodes, moves, slacks, status and statistics."""
