@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from functools import lru_cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mpc_casadi.core.c_kernel import load_kernel
 
 #: :meth:`QPProblem.residuals` in C, test for test the same as the Python code (``max(a, b)``
 #: keeps ``a`` unless ``b > a``, as Python's; ``amax`` propagates NaN, as ``np.abs(v).max()``;
@@ -332,14 +328,6 @@ class Workspace(ctypes.Structure):
     ]
 
 
-def cache_dir() -> Path:
-    """Folder of the compiled kernels (``MPC_CASADI_CACHE``, else ``~/.cache/mpc_casadi``)."""
-    root = os.environ.get("MPC_CASADI_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "mpc_casadi"
-    )
-    return Path(root)
-
-
 @lru_cache(maxsize=1)
 def load() -> ctypes.CDLL | None:
     """The compiled kernel, built once per machine into the cache folder; None when unavailable.
@@ -347,33 +335,7 @@ def load() -> ctypes.CDLL | None:
     ``MPC_CASADI_PURE_PYTHON=1`` disables it; without a C compiler or when the build fails
     :meth:`QPProblem.residuals` uses its NumPy code (the same tests, equal to rounding).
     """
-    if os.environ.get("MPC_CASADI_PURE_PYTHON"):
-        return None
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if cc is None:
-        return None
-    digest = hashlib.sha256(SOURCE.encode()).hexdigest()[:16]
-    target = cache_dir() / f"qp_residuals_{digest}.so"
-    try:
-        if not target.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-                src = Path(tmp) / "residuals.c"
-                src.write_text(SOURCE)
-                out = Path(tmp) / target.name
-                subprocess.run(
-                    [cc, "-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared", str(src),
-                     "-o", str(out), "-lm"],
-                    check=True, capture_output=True, timeout=60,
-                )
-                os.replace(out, target)
-        lib = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError):
-        return None
-    fn = lib.mpc_casadi_residuals
-    fn.argtypes = [ctypes.c_void_p]
-    fn.restype = ctypes.c_int
-    return lib
+    return load_kernel(SOURCE, "qp_residuals", ("mpc_casadi_residuals",))
 
 
 class ResidualKernel:

@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
+
+from mpc_casadi.core.c_kernel import load_kernel
 
 #: The whole Hildreth iteration in C, operation for operation the same as
 #: ``HildrethBackend._sweeps_python``: λᵢ ← max(0, λᵢ − ω(Kᵢ + gᵢ)/Hᵢᵢ) over the rows in order
@@ -296,13 +292,6 @@ _D = ctypes.POINTER(ctypes.c_double)
 _I = ctypes.POINTER(ctypes.c_int)
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("MPC_CASADI_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "mpc_casadi"
-    )
-    return Path(root)
-
-
 @lru_cache(maxsize=1)
 def load() -> ctypes.CDLL | None:
     """The compiled kernel, built once per machine into the cache folder; None when unavailable.
@@ -310,45 +299,9 @@ def load() -> ctypes.CDLL | None:
     Set ``MPC_CASADI_PURE_PYTHON=1`` to disable it. Without a C compiler (``cc``/``gcc``) or if
     the build fails the backend silently uses the pure-Python sweep, which gives the same numbers.
     """
-    if os.environ.get("MPC_CASADI_PURE_PYTHON"):
-        return None
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if cc is None:
-        return None
-    digest = hashlib.sha256(SOURCE.encode()).hexdigest()[:16]
-    target = _cache_dir() / f"hildreth_solve_{digest}.so"
-    try:
-        if not target.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-                src = Path(tmp) / "sweeps.c"
-                src.write_text(SOURCE)
-                out = Path(tmp) / target.name
-                subprocess.run(
-                    [
-                        cc,
-                        "-std=c99",
-                        "-O2",
-                        "-ffp-contract=off",
-                        "-fPIC",
-                        "-shared",
-                        str(src),
-                        "-o",
-                        str(out),
-                    ],
-                    check=True,
-                    capture_output=True,
-                    timeout=60,
-                )
-                os.replace(out, target)
-        lib = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError):
-        return None
-    for name in ("mpc_casadi_hildreth_solve", "mpc_casadi_hildreth_finish"):
-        fn = getattr(lib, name)
-        fn.argtypes = [ctypes.c_void_p]
-        fn.restype = ctypes.c_int
-    return lib
+    return load_kernel(
+        SOURCE, "hildreth_solve", ("mpc_casadi_hildreth_solve", "mpc_casadi_hildreth_finish")
+    )
 
 
 class Workspace(ctypes.Structure):
