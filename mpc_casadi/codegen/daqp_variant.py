@@ -6,9 +6,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from mpc_casadi.codegen.cformat import finite_array
+from mpc_casadi.codegen.condensed_export import add_qp_data, condensed_qp
 from mpc_casadi.core.errors import CodegenError, ValidationError
 from mpc_casadi.core.status import SolverStatus
 
@@ -57,8 +55,6 @@ def export_daqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         Extra dimensions, the vendor (DAQP) C sources, and the include directories.
 
     """
-    from mpc_casadi.codegen.osqp_variant import condensed_formulation
-    from mpc_casadi.qp.solvers._common import stack
     from mpc_casadi.qp.solvers.daqp_ import STATUS_MAP
 
     if spec.precision != "double":
@@ -67,39 +63,13 @@ def export_daqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         )
     c = spec.controller
     settings = daqp_settings(c, spec.config.pop("_daqp_settings", None))
-    cond = condensed_formulation(c)
-    template = cond.template()
-    st = stack(template)
-    nz, nm = template.n, st.m_ineq
-    if st.m_eq or st.n_box or nz != spec.dims["ndu"] or nm != spec.dims["nm"]:
-        raise CodegenError("unexpected condensed problem (equalities, box rows or slacks)")
-    G = template.G if nm else np.zeros((0, nz))
-    verify = c.backend.verify
-    if verify.rule != "full":
-        raise CodegenError(
-            "the generated step implements VerifySettings(rule='full') only, got "
-            f"rule={verify.rule!r}"
-        )
+    qp = condensed_qp(spec)
     if not c.backend.convex:
         raise CodegenError("the QP is not convex; DAQP's step cannot be generated")
-    statuses = list(SolverStatus)
-    top = max(STATUS_MAP) + FLAG_OFFSET + 1
-    smap = np.full(top, statuses.index(SolverStatus.UNKNOWN), dtype=int)
-    for flag, status in STATUS_MAP.items():
-        if flag == -1:  # an infeasibility claim the C step cannot certify (no LP on board)
-            status = SolverStatus.UNKNOWN
-        smap[flag + FLAG_OFFSET] = statuses.index(status)
-    spec.arrays += [
-        ("Fq", finite_array("Fq", cond.Fq)),
-        ("Rq", finite_array("Rq", cond.Rq)),
-        ("G", finite_array("G", G)),
-        ("P", finite_array("P", template.P)),
-    ]
-    spec.int_arrays.append(("status_map", smap, "int"))
+    # an infeasibility claim the C step cannot certify (no LP on board) is UNKNOWN there
+    native = {f: (SolverStatus.UNKNOWN if f == -1 else st) for f, st in STATUS_MAP.items()}
+    verify, top = add_qp_data(spec, qp, native, FLAG_OFFSET)
     spec.scalars += [
-        ("eps_rel", float(verify.eps_rel)),
-        ("eps_gap_rel", float(verify.eps_gap_rel)),
-        ("eps_abs", float(verify.eps_abs)),
         ("daqp_primal_tol", float(settings.primal_tol)),
         ("daqp_dual_tol", float(settings.dual_tol)),
         ("daqp_eps_prox", float(settings.eps_prox)),
@@ -126,4 +96,4 @@ def export_daqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         dst.write_text(root.joinpath(name).read_text())
         if name.endswith(".c"):
             vendor.append(dst)
-    return {"nz": nz, "ncon": nm}, vendor, [out, ddir]
+    return {"nz": qp.template.n, "ncon": qp.stacked.m_ineq}, vendor, [out, ddir]

@@ -6,13 +6,10 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import scipy.sparse as sp
 
-from mpc_casadi.codegen.cformat import finite_array
+from mpc_casadi.codegen.condensed_export import add_qp_data, condensed_qp
 from mpc_casadi.core.errors import CodegenError, ValidationError
-from mpc_casadi.core.status import SolverStatus
-from mpc_casadi.linear.formulation import CondensedFormulation, SparseFormulation
 
 OSQP_DIR = "osqp"
 """Sub-directory of the bundle that holds OSQP's generated sources."""
@@ -48,12 +45,6 @@ def embedded_settings(settings: Any = None) -> Any:
     return dataclasses.replace(settings, polishing=False, adaptive_rho=False, verbose=False)
 
 
-def condensed_formulation(controller: Any) -> CondensedFormulation:
-    """The condensed formulation of a controller (the QP the Hildreth variant solves)."""
-    form = controller.formulation
-    return form.condensed if isinstance(form, SparseFormulation) else form
-
-
 def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[Path]]:
     """Export stage of the OSQP variant: data arrays and OSQP's generated solver.
 
@@ -65,8 +56,6 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     """
     import osqp
 
-    from mpc_casadi.qp.solvers._common import stack
-
     c = spec.controller
     settings = embedded_settings(
         spec.osqp if spec.osqp is not None
@@ -75,13 +64,8 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     rho = spec.config.pop("_osqp_rho", None)
     if rho is not None:
         settings = dataclasses.replace(settings, rho=float(rho))
-    cond = condensed_formulation(c)
-    template = cond.template()
-    st = stack(template)
-    nz, nm = template.n, st.m_ineq
-    if st.m_eq or st.n_box or nz != spec.dims["ndu"] or nm != spec.dims["nm"]:
-        raise CodegenError("unexpected condensed problem (equalities, box rows or slacks)")
-    G = template.G if nm else np.zeros((0, nz))
+    qp = condensed_qp(spec)
+    template, st = qp.template, qp.stacked
     # OSQP's embedded solver, set up exactly like OSQPBackend._setup
     solver = osqp.OSQP(algebra="builtin")
     solver.setup(
@@ -97,32 +81,9 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
         (odir / junk).unlink(missing_ok=True)
     vendor = sorted((odir / "src").glob("*.c")) + sorted(odir.glob("*workspace.c"))
     includes = [out, odir, odir / "inc" / "public", odir / "inc" / "private"]
-    # status map: OSQP status_val -> index in SolverStatus
     from mpc_casadi.qp.solvers.osqp_ import STATUS_MAP
 
-    statuses = list(SolverStatus)
-    top = max(STATUS_MAP) + 1
-    smap = np.full(top, statuses.index(SolverStatus.UNKNOWN), dtype=int)
-    for k, v in STATUS_MAP.items():
-        smap[k] = statuses.index(v)
-    verify = c.backend.verify
-    if verify.rule != "full":
-        raise CodegenError(
-            "the generated step implements VerifySettings(rule='full') only, got "
-            f"rule={verify.rule!r}"
-        )
-    spec.arrays += [
-        ("Fq", finite_array("Fq", cond.Fq)),
-        ("Rq", finite_array("Rq", cond.Rq)),
-        ("G", finite_array("G", G)),
-        ("P", finite_array("P", template.P)),
-    ]
-    spec.int_arrays.append(("status_map", smap, "int"))
-    spec.scalars += [
-        ("eps_rel", float(verify.eps_rel)),
-        ("eps_gap_rel", float(verify.eps_gap_rel)),
-        ("eps_abs", float(verify.eps_abs)),
-    ]
+    verify, top = add_qp_data(spec, qp, STATUS_MAP)
     spec.config.update(
         CHECK_DUAL=int(bool(verify.check_dual)), WARM_START=int(bool(settings.warm_start)),
         STATUS_MAP_SIZE=top, OSQP_SOLVER=f"{spec.prefix}_osqp_solver",
@@ -135,5 +96,6 @@ def export_osqp(spec: Any, out: Path) -> tuple[dict[str, int], list[Path], list[
     )
     spec.osqp = settings
     spec.settings["osqp_rho"] = float(settings.rho)
+    nz, nm = template.n, st.m_ineq
     extra = {"nz": nz, "ncon": nm, "ncon_alloc": max(nm, 1), "ntmp": max(nz, nm, 1)}
     return extra, vendor, includes
