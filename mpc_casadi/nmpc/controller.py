@@ -394,7 +394,9 @@ class NMPCController(ControllerShell):
             if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
-        backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
+        template = qp.template()
+        self.ocp.share_residual_kernel(template)
+        backend = make_backend(self.backend_name, template, self.backend_settings)
         if self.fallback.solve_time_periods > 0 and backend.bound_kind == "time":
             backend.set_time_limit(self.fallback.solve_time_periods * self.settings.dt)
         return qp, backend

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -16,7 +17,7 @@ from mpc_casadi.core.dynamics import AugmentedDynamics, with_jacobians
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.validation import as_vector
 from mpc_casadi.nmpc.settings import NMPCSettings
-from mpc_casadi.qp.problem import CONVEXITY_TOL, QPProblem
+from mpc_casadi.qp.problem import _KERNEL_KEY, CONVEXITY_TOL, QPProblem
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,20 @@ class PreparedQP(QPProblem):
 
 
 _QP_FIELDS = tuple(f.name for f in fields(QPProblem))
+
+
+def _expanded(fun: ca.Function) -> ca.Function:
+    """``fun`` as one SX function when it can be expanded (else ``fun`` itself).
+
+    The mapped interval Jacobians as one SX graph run in CasADi's virtual machine about 1.4×
+    faster than the MX map calling the SX interval function N times (Delphin2, N = 50: 0.22
+    against 0.30 ms), with the same operations in the same order (equal outputs). A model with
+    an integrator plugin (cvodes, idas, …) cannot be expanded and keeps the MX function.
+    """
+    try:
+        return fun.expand()
+    except RuntimeError:
+        return fun
 
 
 def _finite(*arrays: np.ndarray | None) -> bool:
@@ -217,6 +232,8 @@ class MultipleShootingOCP:
         packed = ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))
         lin_fn = ca.Function("nmpc_linearize", [Zs, Us, Ps], [packed], ["Z", "U", "P"],
                              ["packed"])
+        if not s.compile:
+            lin_fn = _expanded(lin_fn)
         self.linearize_fn = maybe_compile(lin_fn, "nmpc_linearize", s.compile)
         self._linearize_call = BufferedCall(
             self.linearize_fn, ((N + 1, nz), (N, nu), (N + 1, n_p))
@@ -248,6 +265,7 @@ class MultipleShootingOCP:
         if check_cost and not np.all(np.linalg.eigvalsh(self.Hu) > 0) and not np.any(qy > 0):
             raise ValidationError("the cost must weigh outputs, inputs or input increments")
         self._build_input_rows()
+        self._input_index()
         self._build_state_rows()
         self._build_soft_rows()
         # constant blocks of every step's QP, and what the structure says about convexity
@@ -371,53 +389,90 @@ class MultipleShootingOCP:
         return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C,
                              P)
 
+    def _input_index(self) -> None:
+        """Index form of ``G_in`` and ``Γ_in`` (rows with one or two ±1 entries), or None.
+
+        Their products are then two gathers: the same numbers as the dense products (one
+        rounding of ``±u_a ± u_b``, the zeros add nothing), without the ``O(m·Nc·nu)`` work.
+        """
+        self._in_index = None
+        G, Gm = self.G_in, self.Gam_in
+        if not (np.all(np.count_nonzero(G, axis=1) <= 2) and np.all(np.isin(G, (-1.0, 0.0, 1.0)))
+                and np.all(np.count_nonzero(Gm, axis=1) <= 1)
+                and np.all(np.isin(Gm, (-1.0, 0.0, 1.0)))):
+            return
+        m = G.shape[0]
+        c1, c2 = np.zeros(m, dtype=np.intp), np.zeros(m, dtype=np.intp)
+        s1, s2 = np.zeros(m), np.zeros(m)
+        for r in range(m):
+            nz = np.flatnonzero(G[r])
+            if nz.size:
+                c1[r], s1[r] = nz[0], G[r, nz[0]]
+            if nz.size == 2:
+                c2[r], s2[r] = nz[1], G[r, nz[1]]
+        gk = np.argmax(np.abs(Gm), axis=1) if Gm.shape[1] else np.zeros(m, dtype=np.intp)
+        gs = Gm[np.arange(m), gk] if Gm.shape[1] else np.zeros(m)
+        self._in_index = (c1, s1, c2, s2, gk, gs)
+        self._u_ref_tiled = np.tile(self.u_ref, self.Nc)
+
     def _input_terms(self, U: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of the input cost at U, and the input-row right-hand sides in δU."""
         u = U.reshape(-1)
-        du = self.D @ u
-        du[: self.nu] -= u_prev
-        g = self.D.T @ (self.Rbar * du) + self.Wubar * (u - np.tile(self.u_ref, self.Nc))
-        h = self.h0_in + self.Gam_in @ u_prev - self.G_in @ u
+        idx = self._in_index
+        if idx is None:
+            du = self.D @ u
+            du[: self.nu] -= u_prev
+            g = self.D.T @ (self.Rbar * du) + self.Wubar * (u - np.tile(self.u_ref, self.Nc))
+            h = self.h0_in + self.Gam_in @ u_prev - self.G_in @ u
+            return g, h
+        nu = self.nu
+        du = u.copy()  # D u: u_j − u_{j−1} per move (D = I − shift)
+        du[nu:] -= u[:-nu]
+        du[:nu] -= u_prev
+        rd = self.Rbar * du
+        g = rd.copy()  # Dᵀ rd
+        g[:-nu] -= rd[nu:]
+        g += self.Wubar * (u - self._u_ref_tiled)
+        c1, s1, c2, s2, gk, gs = idx
+        h = (self.h0_in + gs * u_prev[gk]) - (s1 * u[c1] + s2 * u[c2])
         return g, h
+
+    def _kernel(self) -> Any:
+        """The compiled condensing of this OCP (False without a C compiler; built once)."""
+        k = self.__dict__.get("_ckernel")
+        if k is None:
+            from mpc_casadi.nmpc import _condense_kernel
+
+            lib = _condense_kernel.load()
+            monotone = bool(np.all(np.diff(self.cidx) >= 0))
+            k = False if lib is None or not monotone else _condense_kernel.CondenseKernel(
+                lib, self.N, self.nz, self.nu, self.ny, self.nx, self.cidx, self.Qw, self.Hu,
+                self.Wx, self.x_ref, self._weigh_states,
+            )
+            self._ckernel = k
+        return k
 
     def condensed(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
         """The condensed QP in ``[δU; ε]`` (states eliminated along the linearisation).
 
         One forward pass propagates ``δz_i = Gam_i δU + Psi_i δz_0 + c_i`` as a single block
-        ``[Gam | Psi | c]``; the cost terms are then single BLAS products over all nodes.
+        ``[Gam | Psi | c]``; the cost terms are then single BLAS products over all nodes. With
+        a C compiler the pass and the products run in one compiled call
+        (:mod:`mpc_casadi.nmpc._condense_kernel`, the same products, equal to rounding).
         """
-        N, nz, nx, ny = self.N, self.nz, self.nx, self.ny
+        nz, nx = self.nz, self.nx
         nU = self.n_du
-        A, B, a = lin.A, lin.B, lin.defects
-        # W_{i+1} = A_i W_i + E_i, E_i = [B_i in the columns of move cidx_i | 0 | a_i]
-        W = np.zeros((N + 1, nz, nU + nz + 1))
-        W[0, :, nU : nU + nz] = np.eye(nz)
-        W[self._e_node, :, self._e_col] = B.transpose(0, 2, 1)
-        W[1:, :, -1] = a
-        tmp = np.empty((nz, nU + nz + 1))
-        for i in range(N):
-            np.matmul(A[i], W[i], out=tmp)
-            W[i + 1] += tmp
-        W = W[1:]
-        Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
-        CW = np.matmul(lin.C, W)  # (N, ny, nU + nz + 1)
-        Phi2 = CW[:, :, :nU].reshape(N * ny, nU)
-        PhiQ2 = Phi2 * self.Qw.reshape(-1, 1)
-        e0 = lin.y + CW[:, :, -1]
-        PhiQT = PhiQ2.T
-        H = PhiQT @ Phi2
-        H += self.Hu
+        kernel = self._kernel()
+        out = None
+        if kernel:
+            out = kernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z)
         gu, h_in = self._input_terms(lin.U, u_prev)
-        q0 = PhiQT @ e0.reshape(-1) + gu
-        Qz = PhiQT @ CW[:, :, nU : nU + nz].reshape(N * ny, nz)
-        Qr = -PhiQ2.reshape(N, ny, nU).sum(axis=0).T
-        if self._weigh_states:
-            Gam2 = Gam[:, :nx].reshape(N * nx, nU)
-            GxT = (Gam2 * self._wx_col).T
-            H += GxT @ Gam2
-            ex = lin.Z[1:, :nx] + c[:, :nx] - self.x_ref
-            q0 += GxT @ ex.reshape(-1)
-            Qz += GxT @ Psi[:, :nx].reshape(N * nx, nz)
+        if out is not None:
+            W, CW, e0, H, qy, Qz, Qr = out
+            q0 = qy + gu
+        else:
+            W, CW, e0, H, q0, Qz, Qr = self._condensed_numpy(lin, gu)
+        Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
         ns = self.n_slack
         G_rows, h_rows, Hz_rows = [self._G_in_cond], [h_in], [self._Hz_in]
         xb = lin.Z[1:, :nx] + c[:, :nx]
@@ -453,7 +508,6 @@ class MultipleShootingOCP:
             G, h, Hz = G_rows[0].copy(), h_rows[0], Hz_rows[0]  # scale its G in place)
         else:
             G, h, Hz = np.vstack(G_rows), np.concatenate(h_rows), np.vstack(Hz_rows)
-        H = 0.5 * (H + H.T)
         convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
         return SubQP(
             "condensed", H, q0, Qz, Qr,
@@ -461,6 +515,42 @@ class MultipleShootingOCP:
             Hz if has_g else None, None, None, None, lin, nU, ns,
             (Psi, Gam, c), convex=convex,
         )
+
+    def _condensed_numpy(self, lin: Linearization, gu: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(W, CW, e0, H, q0, Qz, Qr)`` of :meth:`condensed` in NumPy (no C compiler)."""
+        N, nz, nx, ny = self.N, self.nz, self.nx, self.ny
+        nU = self.n_du
+        A, B, a = lin.A, lin.B, lin.defects
+        # W_{i+1} = A_i W_i + E_i, E_i = [B_i in the columns of move cidx_i | 0 | a_i]
+        W = np.zeros((N + 1, nz, nU + nz + 1))
+        W[0, :, nU : nU + nz] = np.eye(nz)
+        W[self._e_node, :, self._e_col] = B.transpose(0, 2, 1)
+        W[1:, :, -1] = a
+        tmp = np.empty((nz, nU + nz + 1))
+        for i in range(N):
+            np.matmul(A[i], W[i], out=tmp)
+            W[i + 1] += tmp
+        W = W[1:]
+        Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
+        CW = np.matmul(lin.C, W)  # (N, ny, nU + nz + 1)
+        Phi2 = CW[:, :, :nU].reshape(N * ny, nU)
+        PhiQ2 = Phi2 * self.Qw.reshape(-1, 1)
+        e0 = lin.y + CW[:, :, -1]
+        PhiQT = PhiQ2.T
+        H = PhiQT @ Phi2
+        H += self.Hu
+        q0 = PhiQT @ e0.reshape(-1) + gu
+        Qz = PhiQT @ CW[:, :, nU : nU + nz].reshape(N * ny, nz)
+        Qr = -PhiQ2.reshape(N, ny, nU).sum(axis=0).T
+        if self._weigh_states:
+            Gam2 = Gam[:, :nx].reshape(N * nx, nU)
+            GxT = (Gam2 * self._wx_col).T
+            H += GxT @ Gam2
+            ex = lin.Z[1:, :nx] + c[:, :nx] - self.x_ref
+            q0 += GxT @ ex.reshape(-1)
+            Qz += GxT @ Psi[:, :nx].reshape(N * nx, nz)
+        H = 0.5 * (H + H.T)
+        return W, CW, e0, H, q0, Qz, Qr
 
     def sparse(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
         """The sparse QP in ``[δU; δz_1 … δz_N; ε]`` with the linearised dynamics as equalities."""
@@ -535,6 +625,29 @@ class MultipleShootingOCP:
             np.concatenate(h_rows) if has_g else None, None, Aeq, b0, Bz, lin, nU, ns,
             convex=convex,
         )
+
+    def share_residual_kernel(self, problem: QPProblem) -> None:
+        """Give a step's QP the compiled residual kernel this OCP keeps for its QP structure.
+
+        Every step builds a new QP of the same structure; one kernel
+        (:class:`~mpc_casadi.qp._residual_kernel.ResidualKernel`, rebound to each problem's
+        matrices when it is used) serves them all instead of one built per step. Sparse
+        problems, and machines without the kernel, keep the problem's own residuals.
+        """
+        if problem.n == 0 or problem.is_sparse or _KERNEL_KEY in problem.__dict__:
+            return
+        from mpc_casadi.qp import _residual_kernel
+
+        k = self.__dict__.get("_res_kernel")
+        has_lb, has_ub = problem.lb is not None, problem.ub is not None
+        if k is None or (k and not k.serves(problem.P, problem.G, problem.A, has_lb, has_ub)):
+            lib = _residual_kernel.load()
+            k = False if lib is None else _residual_kernel.ResidualKernel(
+                lib, problem.P, problem.G, problem.A, has_lb, has_ub
+            )
+            self._res_kernel = k
+        if k:
+            problem.__dict__[_KERNEL_KEY] = k
 
     def subproblem(self, lin: Linearization, u_prev: np.ndarray) -> SubQP:
         """The QP of ``settings.formulation``."""

@@ -324,8 +324,17 @@ class Workspace(ctypes.Structure):
     _fields_ = [
         *((f, ctypes.c_int) for f in ("n", "mG", "mA", "has_lb", "has_ub", "has_z", "has_y",
                                       "has_zb")),
-        *((f, _D) for f in ("P", "G", "A", *_VECTORS, "Px", "grad", "Gx", "Gtz", "out")),
+        *((f, ctypes.c_void_p) for f in ("P", "G", "A")),
+        *((f, _D) for f in (*_VECTORS, "Px", "grad", "Gx", "Gtz", "out")),
     ]
+
+
+def _address(arr: np.ndarray) -> int:
+    """The address of a C-contiguous float64 array's data (the cheapest way ctypes offers)."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(arr))
+    except (TypeError, ValueError):  # read-only or empty buffers
+        return int(arr.ctypes.data)
 
 
 @lru_cache(maxsize=1)
@@ -341,9 +350,13 @@ def load() -> ctypes.CDLL | None:
 class ResidualKernel:
     """The residuals of one problem structure (P, G, A and which bounds exist) in one C call.
 
-    Every buffer is allocated and bound once; per call the vectors are copied in, the C
-    function runs, and the twelve outputs are read from one array. Shared by the copies
-    :meth:`QPProblem.with_vectors` makes (same matrices); not for concurrent use from threads.
+    Every vector buffer is allocated and bound once; per call the vectors are copied in, the C
+    function runs, and the twelve outputs are read from one array. The matrices are read in
+    place: a call on a problem whose P, G or A is not the matrix object bound last binds the
+    new ones first (pointers only), so one kernel serves every problem of its structure — the
+    copies :meth:`QPProblem.with_vectors` makes (same matrices) and the new QP of each NMPC
+    step (:class:`~mpc_casadi.nmpc.transcription.MultipleShootingOCP` keeps one kernel). Not
+    for concurrent use from threads.
     """
 
     def __init__(self, lib: ctypes.CDLL, P: np.ndarray, G: np.ndarray | None,
@@ -353,9 +366,7 @@ class ResidualKernel:
         mG = 0 if G is None else G.shape[0]
         mA = 0 if A is None else A.shape[0]
         self.n, self.mG, self.mA = n, mG, mA
-        self._P = np.ascontiguousarray(P, dtype=np.float64)
-        self._G = np.ascontiguousarray(G if G is not None else np.zeros((0, n)), np.float64)
-        self._A = np.ascontiguousarray(A if A is not None else np.zeros((0, n)), np.float64)
+        self.has_lb, self.has_ub = bool(has_lb), bool(has_ub)
         k = max(n, 1)
         self.buf = {
             "q": np.zeros(k), "h": np.zeros(max(mG, 1)), "b": np.zeros(max(mA, 1)),
@@ -365,9 +376,6 @@ class ResidualKernel:
         self._scratch = [np.zeros(k), np.zeros(k), np.zeros(max(mG, mA, 1)), np.zeros(k)]
         self.out = np.zeros(12)
         ws = Workspace(n=n, mG=mG, mA=mA, has_lb=int(has_lb), has_ub=int(has_ub))
-        ws.P = self._P.ctypes.data_as(_D)
-        ws.G = self._G.ctypes.data_as(_D)
-        ws.A = self._A.ctypes.data_as(_D)
         for name in _VECTORS:
             setattr(ws, name, self.buf[name].ctypes.data_as(_D))
         for name, arr in zip(("Px", "grad", "Gx", "Gtz"), self._scratch, strict=True):
@@ -375,6 +383,30 @@ class ResidualKernel:
         ws.out = self.out.ctypes.data_as(_D)
         self.ws = ws
         self._ref = ctypes.c_void_p(ctypes.addressof(ws))
+        self._src: tuple[Any, Any, Any] = (None, None, None)
+        self._bind(P, G, A)
+
+    def serves(self, P: np.ndarray, G: np.ndarray | None, A: np.ndarray | None,
+               has_lb: bool, has_ub: bool) -> bool:
+        """True when a problem with these matrices and bounds has this kernel's structure."""
+        return (P.shape == (self.n, self.n) and (0 if G is None else G.shape[0]) == self.mG
+                and (0 if A is None else A.shape[0]) == self.mA
+                and bool(has_lb) == self.has_lb and bool(has_ub) == self.has_ub)
+
+    def _bind(self, P: np.ndarray, G: np.ndarray | None, A: np.ndarray | None) -> None:
+        """Point the workspace at these matrices (contiguous float64 copies when they are not)."""
+        ws = self.ws
+        Pc = np.ascontiguousarray(P, dtype=np.float64)
+        ws.P = _address(Pc)
+        Gc = Ac = None
+        if G is not None and self.mG:
+            Gc = np.ascontiguousarray(G, dtype=np.float64)
+            ws.G = _address(Gc)
+        if A is not None and self.mA:
+            Ac = np.ascontiguousarray(A, dtype=np.float64)
+            ws.A = _address(Ac)
+        self._held = (Pc, Gc, Ac)  # the bound data stays alive while bound
+        self._src = (P, G, A)
 
     def run(self, p: Any, x: np.ndarray, z: Any, y: Any, z_box: Any) -> tuple[int, list[float]]:
         """Residuals of ``p`` (a problem of this structure) at the point; (flag, 12 numbers).
@@ -389,6 +421,9 @@ class ResidualKernel:
         """
         ws = self.ws
         buf = self.buf
+        sP, sG, sA = self._src
+        if p.P is not sP or p.G is not sG or p.A is not sA:
+            self._bind(p.P, p.G, p.A)
         np.copyto(buf["x"], x)
         np.copyto(buf["q"], p.q)
         if self.mG:

@@ -217,3 +217,57 @@ class DaqpBackend(QPBackend):
             iterations=int(info["iterations"]),
             info={"native_solve_time": float(info["solve_time"]), "lambda": lam},
         )
+
+
+def solve_dense_once(
+    P: np.ndarray, q: np.ndarray, G: np.ndarray | None, h: np.ndarray | None,
+    A: np.ndarray | None, b: np.ndarray | None, lb: np.ndarray | None, ub: np.ndarray | None,
+    initvals: np.ndarray | None = None, **options: float | int,
+) -> tuple[np.ndarray, int, np.ndarray, int, int, dict]:
+    """One ``daqp.solve`` (set-up and solve) in qpsolvers' layout: ``(x, flag, lam, ms, mG, info)``.
+
+    The rows are those ``qpsolvers.solve_problem(..., solver="daqp")`` passes (simple bounds
+    first when ``lb`` or ``ub`` is given, ±1e30 where absent, then G, then A as equalities,
+    sense 5), so the answer is the one qpsolvers returns, without its problem and solution
+    objects and with DAQP's own exit flag (which qpsolvers drops) and iteration count. ``ms``
+    and ``mG`` split ``lam`` into ``z_box = lam[:ms]``, ``z = lam[ms:ms + mG]``, ``y`` the rest.
+    Empty G or A blocks are left out, as the toolkit's qpsolvers backend does.
+    """
+    if G is not None and G.shape[0] == 0:
+        G = h = None
+    if A is not None and A.shape[0] == 0:
+        A = b = None
+    n = q.shape[0]
+    meq = 0 if A is None else A.shape[0]
+    mineq = 0 if G is None else G.shape[0]
+    ms = ub.size if ub is not None else (lb.size if lb is not None else 0)
+    mtot = ms + mineq + meq
+    if ms == 0 and (mineq == 0 or meq == 0):
+        bupper = h if mineq > 0 else (b if meq > 0 else np.zeros(0))
+        blower = np.full(mineq + meq, -DAQP_INF)
+    else:
+        bupper = np.empty(mtot)
+        blower = np.full(mtot, -DAQP_INF)
+        if ms > 0:
+            bupper[:ms] = ub if ub is not None else DAQP_INF
+            if lb is not None:
+                blower[:ms] = lb
+        if mineq > 0:
+            bupper[ms : ms + mineq] = h
+        if meq > 0:
+            bupper[ms + mineq :] = b
+    if mineq > 0 and meq > 0:
+        Atot = np.empty((mineq + meq, n))
+        Atot[:mineq] = G
+        Atot[mineq:] = A
+    elif mineq > 0:
+        Atot = G
+    elif meq > 0:
+        Atot = A
+    else:
+        Atot = np.zeros((0, n))
+    sense = np.zeros(mtot, dtype=np.intc)
+    sense[ms + mineq :] = SENSE_EQUALITY
+    x, _obj, flag, info = daqp.solve(P, q, Atot, bupper, blower, sense, primal_start=initvals,
+                                     **options)
+    return x, int(flag), info["lam"], ms, mineq, info

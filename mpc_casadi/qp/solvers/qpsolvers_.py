@@ -217,6 +217,8 @@ class QpsolversBackend(QPBackend):
         options = dict(s.options)
         if self.time_limit is not None and self.solver in TIME_LIMIT_KEYWORDS:
             options.setdefault(TIME_LIMIT_KEYWORDS[self.solver], self.time_limit)
+        if self.solver == "daqp" and not s.verbose and not p.is_sparse:
+            return self._solve_daqp(initvals, options)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
@@ -251,6 +253,40 @@ class QpsolversBackend(QPBackend):
             x=x, z=dual(sol.z, p.G is not None), y=dual(sol.y, p.A is not None),
             z_box=dual(sol.z_box, p.lb is not None or p.ub is not None), status=status,
             backend=self.name, native_status=native, iterations=int(iters or 0), info=info,
+        )
+
+
+    def _solve_daqp(self, initvals: np.ndarray | None, options: dict[str, Any]) -> QPSolution:
+        """DAQP's answer as ``qpsolvers.solve_problem`` gives it, by the direct native call.
+
+        :func:`mpc_casadi.qp.solvers.daqp_.solve_dense_once` passes DAQP the arrays qpsolvers
+        would (same layout, same options), so x and the multipliers are the same; the exit
+        flag comes with the answer (no second solve to read it, :func:`daqp_exitflag`) and so
+        does the iteration count. Status: found (flag > 0) → SOLVED, else
+        :data:`DAQP_STATUS_MAP`.
+        """
+        from mpc_casadi.qp.solvers.daqp_ import solve_dense_once
+
+        p = self.problem
+        x, flag, lam, ms, mG, info = solve_dense_once(
+            p.P, p.q, p.G, p.h, p.A, p.b, p.lb, p.ub, initvals, **options
+        )
+        if flag > 0:
+            status, native = _SOLVED, "found"
+            x = np.asarray(x, dtype=float)
+            self._warm = {"x": x.copy()}
+            z = lam[ms : ms + mG] if p.G is not None and mG else None
+            y = lam[ms + mG :] if p.A is not None and p.m_eq else None
+            z_box = lam[:ms] if ms else None
+        else:
+            status = map_status(DAQP_STATUS_MAP, flag)
+            native = f"exitflag {flag}"
+            x = np.full(p.n, np.nan)
+            z = y = z_box = None
+        return QPSolution(
+            x=x, z=z, y=y, z_box=z_box, status=status, backend=self.name,
+            native_status=native, iterations=int(info.get("iterations", 0)),
+            info={"native_solve_time": float(info.get("solve_time", 0.0))},
         )
 
 
