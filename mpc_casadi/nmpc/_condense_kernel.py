@@ -16,7 +16,8 @@ from mpc_casadi.core.c_kernel import load_kernel
 #: ``C_i W_i``, ``e0``, the Hessian ``Φᵀ Q Φ + H_u (+ Gxᵀ W_x Gx)``, the gradient part
 #: ``Φᵀ Q e0 (+ Gxᵀ W_x e_x)``, ``Qz`` and ``Qr``. Structure used: node ``i+1`` depends on the
 #: moves ``0 … cidx_i`` only, so the columns of later moves (exact zeros in the NumPy code)
-#: are neither multiplied nor summed; the Hessian is summed on its upper triangle and mirrored.
+#: are neither multiplied nor summed, nor are the exact zeros of ``A_i`` and ``C_i`` (finite
+#: data: their products are zeros); the Hessian is summed on its upper triangle and mirrored.
 #: Returns 1 (nothing trusted) when an input is not finite: the caller then runs the NumPy code.
 SOURCE = r"""
 #if defined(__GNUC__) && !defined(__clang__)
@@ -80,6 +81,7 @@ int mpc_casadi_condense(mpc_casadi_condense_ws *w)
             for (k = 0; k < nz; ++k) {
                 const double ark = Ar[k];
                 const double *Wk = Wp + (long)k * ncol;
+                if (ark == 0.0) continue; /* exact zeros of the Jacobian add nothing */
                 for (c = 0; c < mprev; ++c) row[c] += ark * Wk[c];
                 for (c = nU; c < ncol; ++c) row[c] += ark * Wk[c];
             }
@@ -94,6 +96,7 @@ int mpc_casadi_condense(mpc_casadi_condense_ws *w)
             for (k = 0; k < nz; ++k) {
                 const double cqk = Cq[k];
                 const double *Wk = Wi + (long)k * ncol;
+                if (cqk == 0.0) continue;
                 for (c = 0; c < mcols; ++c) row[c] += cqk * Wk[c];
                 for (c = nU; c < ncol; ++c) row[c] += cqk * Wk[c];
             }
@@ -221,7 +224,7 @@ class CondenseKernel:
         np.copyto(self.y, y)
         np.copyto(self.Z, Z)
         out = np.empty(self.size)
-        self.ws.out = out.ctypes.data
+        self.ws.out = ctypes.addressof(ctypes.c_char.from_buffer(out))  # cheaper than .ctypes
         if self._fn(self._ref):
             return None
         o = self._offsets

@@ -382,9 +382,25 @@ class NMPCController(ControllerShell):
         finally:
             self._exit()
 
-    def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
-        from mpc_casadi.qp.solvers import make_backend
+    def _new_backend(self, problem: QPProblem) -> Any:
+        """``make_backend(self.backend_name, problem, self.backend_settings)``, set up faster.
 
+        The backend class, its default settings and the default verification settings are
+        looked up and built once per backend name and settings, not per step.
+        """
+        kit = self.__dict__.get("_backend_kit")
+        if kit is None or kit[0] != self.backend_name or kit[1] is not self.backend_settings:
+            from mpc_casadi.qp.backend import VerifySettings
+            from mpc_casadi.qp.solvers import get_backend
+
+            cls = get_backend(self.backend_name)
+            given = self.backend_settings
+            settings = cls.settings_type() if given is None else given
+            kit = (self.backend_name, given, cls, settings, VerifySettings())
+            self._backend_kit = kit
+        return kit[2](problem, kit[3], kit[4])
+
+    def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
         if self.structured is not None:
             qp = self.structured.subproblem(Z, U, self._u)
         elif self.condensing is not None:
@@ -396,7 +412,7 @@ class NMPCController(ControllerShell):
             qp = self.ocp.subproblem(lin, self._u)
         template = qp.template()
         self.ocp.share_residual_kernel(template)
-        backend = make_backend(self.backend_name, template, self.backend_settings)
+        backend = self._new_backend(template)
         if self.fallback.solve_time_periods > 0 and backend.bound_kind == "time":
             backend.set_time_limit(self.fallback.solve_time_periods * self.settings.dt)
         return qp, backend
@@ -584,8 +600,10 @@ class NMPCController(ControllerShell):
         if self.general is not None:
             self.general.shift(Z[0], self._P)
         last = self.ocp.propagate(Z[-1], U[-1], self._P[-1])
-        self._Z = np.vstack([Z[1:], last])
-        self._U = np.vstack([U[1:], U[-1:]])
+        Zs, Us = np.empty_like(Z), np.empty_like(U)  # [Z[1:]; last] and [U[1:]; U[-1]]
+        Zs[:-1], Zs[-1] = Z[1:], last
+        Us[:-1], Us[-1] = U[1:], U[-1]
+        self._Z, self._U = Zs, Us
 
     def _record_problem(self, prob: QPProblem) -> None:
         self._last_problem = prob

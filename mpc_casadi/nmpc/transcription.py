@@ -86,17 +86,25 @@ _QP_FIELDS = tuple(f.name for f in fields(QPProblem))
 
 
 def _expanded(fun: ca.Function) -> ca.Function:
-    """``fun`` as one SX function when it can be expanded (else ``fun`` itself).
+    """``fun`` as one SX function with common subexpressions merged, when it can be expanded.
 
-    The mapped interval Jacobians as one SX graph run in CasADi's virtual machine about 1.4×
-    faster than the MX map calling the SX interval function N times (Delphin2, N = 50: 0.22
-    against 0.30 ms), with the same operations in the same order (equal outputs). A model with
-    an integrator plugin (cvodes, idas, …) cannot be expanded and keeps the MX function.
+    The mapped interval Jacobians as one SX graph run in CasADi's virtual machine faster than
+    the MX map calling the SX interval function N times, and merging the repeated
+    subexpressions of the Jacobians (CasADi's ``cse``) removes 18 % of the instructions
+    (Delphin2, N = 50: 44 079 → 36 329; 0.30 → 0.17 ms per call): the same operations on the
+    same values, so the outputs are equal. A model with an integrator plugin (cvodes, idas, …)
+    cannot be expanded and keeps the MX function.
     """
     try:
-        return fun.expand()
+        sx = fun.expand()
     except RuntimeError:
         return fun
+    ins = sx.sx_in()
+    try:
+        return ca.Function(fun.name(), ins, sx.call(ins), fun.name_in(), fun.name_out(),
+                           {"cse": True})
+    except RuntimeError:  # a CasADi without the option
+        return sx
 
 
 def _finite(*arrays: np.ndarray | None) -> bool:
@@ -241,6 +249,8 @@ class MultipleShootingOCP:
         self._step_call = BufferedCall(self.step_fn)
         sizes = np.array([nz * N, nz * nz * N, nz * nu * N, ny * N, ny * nz * N])
         self._lin_split = np.cumsum(sizes)[:-1]
+        ends = np.cumsum(sizes).tolist()
+        self._lin_slices = [slice(a, b) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
         self.cidx = np.minimum(np.arange(N), Nc - 1)  # move used on each interval
         # weights
         qy = s.vector("output_weight", ny, "outputs")
@@ -381,7 +391,7 @@ class MultipleShootingOCP:
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
         P = self.P_nominal if P is None else P
         packed = self._linearize_call(Z, U[self.cidx], P)[0]
-        zf, A, B, y, C = np.split(packed, self._lin_split)  # column-major blocks
+        zf, A, B, y, C = (packed[sl] for sl in self._lin_slices)  # column-major blocks
         A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
         B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
         C = np.ascontiguousarray(C.reshape(N, nz, ny).transpose(0, 2, 1))

@@ -217,7 +217,7 @@ class QpsolversBackend(QPBackend):
         options = dict(s.options)
         if self.time_limit is not None and self.solver in TIME_LIMIT_KEYWORDS:
             options.setdefault(TIME_LIMIT_KEYWORDS[self.solver], self.time_limit)
-        if self.solver == "daqp" and not s.verbose and not p.is_sparse:
+        if self.solver == "daqp" and not s.verbose:  # dense: densified at construction
             return self._solve_daqp(initvals, options)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
