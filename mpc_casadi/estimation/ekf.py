@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from mpc_casadi.core.buffers import BufferedCall
@@ -31,6 +32,28 @@ def _cov(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
     arr = as_matrix(arr, name, (n, n))
     check_psd(arr, name)
     return 0.5 * (arr + arr.T)
+
+
+def _joseph_update(nz: int, ny: int) -> ca.Function:
+    """``(z, P, y, ŷ, C, R) -> (z⁺, P⁺)``: the EKF measurement update as one SX function.
+
+    ``K = P Cᵀ (C P Cᵀ + R)⁻¹``, ``z⁺ = z + K (y − ŷ)``, ``P⁺ = (I − K C) P (I − K C)ᵀ + K R Kᵀ``
+    (Joseph form). The matrix inputs are read as the transposes of numpy's C-ordered arrays
+    (:class:`~mpc_casadi.core.buffers.BufferedCall`) and transposed back here. One call replaces
+    about ten numpy products and a LAPACK solve per step (the same formulas; the
+    ``ny × ny`` solve by CasADi's QR instead of LU: equal to rounding). A singular ``C P Cᵀ + R``
+    gives non-finite values, which :meth:`DisturbanceEKF._adopt` does not adopt.
+    """
+    z, y, yh = ca.SX.sym("z", nz), ca.SX.sym("y", ny), ca.SX.sym("yh", ny)
+    Pt, Ct, Rt = ca.SX.sym("Pt", nz, nz), ca.SX.sym("Ct", nz, ny), ca.SX.sym("Rt", ny, ny)
+    P, C, R = Pt.T, Ct.T, Rt.T
+    PCt = ca.mtimes(P, C.T)
+    S = ca.mtimes(C, PCt) + R
+    K = ca.solve(S, PCt.T).T
+    IKC = ca.SX.eye(nz) - ca.mtimes(K, C)
+    Pn = ca.mtimes([IKC, P, IKC.T]) + ca.mtimes([K, R, K.T])
+    return ca.Function("ekf_joseph", [z, Pt, y, yh, Ct, Rt],
+                       [z + ca.mtimes(K, y - yh), Pn], {"cse": True})
 
 
 class DisturbanceEKF:
@@ -103,6 +126,9 @@ class DisturbanceEKF:
         self._out = dyn.output_jac_p if self._parametric else dyn.output_jac
         self._step_call = BufferedCall(self._step)
         self._out_call = BufferedCall(self._out)
+        self._correct_call = BufferedCall(
+            _joseph_update(nz, ny), ((nz,), (nz, nz), (ny,), (ny,), (ny, nz), (ny, ny))
+        )
         self._eye = np.eye(nz)
         self.reset()
 
@@ -223,12 +249,9 @@ class DisturbanceEKF:
             prior = (self._z, self._P)
             try:
                 yh, C = self._output()
-                PCt = self._P @ C.T
-                S = C @ PCt + self.R
-                K = np.linalg.solve(S, PCt.T).T
-                z = self._z + K @ (y - yh)
-                IKC = self._eye - K @ C
-                P = IKC @ self._P @ IKC.T + K @ self.R @ K.T  # Joseph form: stays PSD
+                # Joseph form (stays PSD), one CasADi call: see _joseph_update
+                zn, Pn = self._correct_call(self._z, self._P, y, yh, C, self.R)
+                z, P = zn.copy(), Pn.copy()
             except (np.linalg.LinAlgError, ValueError):
                 z = P = np.full(1, np.nan)
             if self._adopt(z, P):
