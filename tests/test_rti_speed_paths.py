@@ -168,3 +168,29 @@ def test_direct_daqp_call_equals_qpsolvers():
             if p.G is not None:
                 np.testing.assert_array_equal(sol.z, ref.z)
             assert sol.iterations >= 0
+
+
+@pytest.mark.parametrize("kind", ["input", "output"])
+def test_ekf_fused_updates_equal_the_matrix_formulas(kind):
+    from mpc_casadi.nmpc import DisturbanceEKF
+
+    ekf = DisturbanceEKF(_pendulum(), 0.1, kind, x0=[0.2, -0.1])
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        z0, P0 = ekf._z.copy(), ekf._P.copy()
+        u = rng.standard_normal(1)
+        zf, A, _ = (np.asarray(v, dtype=float) for v in ekf._step(z0, u))
+        ekf.predict(u)
+        np.testing.assert_allclose(ekf._z, zf.reshape(-1), rtol=1e-14, atol=1e-15)
+        Pp = A @ P0 @ A.T + ekf.Q
+        np.testing.assert_allclose(ekf._P, 0.5 * (Pp + Pp.T), rtol=1e-12, atol=1e-15)
+        z1, P1 = ekf._z.copy(), ekf._P.copy()
+        yh, C = (np.asarray(v, dtype=float) for v in ekf._out(z1))
+        yh = yh.reshape(-1)
+        y = yh + 0.05 * rng.standard_normal(yh.shape)
+        ekf.correct(y)
+        K = np.linalg.solve(C @ P1 @ C.T + ekf.R, (P1 @ C.T).T).T
+        IKC = np.eye(z1.size) - K @ C
+        Pc = IKC @ P1 @ IKC.T + K @ ekf.R @ K.T
+        np.testing.assert_allclose(ekf._z, z1 + K @ (y - yh), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(ekf._P, 0.5 * (Pc + Pc.T), rtol=1e-10, atol=1e-14)

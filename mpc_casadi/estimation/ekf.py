@@ -34,6 +34,22 @@ def _cov(value: Any, n: int, name: str, default: np.ndarray) -> np.ndarray:
     return 0.5 * (arr + arr.T)
 
 
+def _covariance_step(step: ca.Function, nz: int) -> ca.Function:
+    """``(z, u[, p], P, Q) -> (z⁺, A P Aᵀ + Q)`` from ``step = (z, u[, p]) -> (z⁺, A, B)``.
+
+    The EKF time update as one call (``A = ∂z⁺/∂z`` never leaves CasADi); the matrix inputs are
+    read transposed, as in :func:`_joseph_update`.
+    """
+    sym = ca.SX if step.is_a("SXFunction") else ca.MX
+    ins = [sym.sym(step.name_in(i), step.sparsity_in(i)) for i in range(step.n_in())]
+    zf, A, _ = step.call(ins)
+    Pt, Qt = sym.sym("Pt", nz, nz), sym.sym("Qt", nz, nz)
+    Pn = ca.mtimes([A, Pt.T, A.T]) + Qt.T
+    opts = {"cse": True} if sym is ca.SX else {}
+    return ca.Function("ekf_predict", [*ins, Pt, Qt], [zf, Pn], [*step.name_in(), "Pt", "Qt"],
+                       ["zf", "P"], opts)
+
+
 def _joseph_update(nz: int, ny: int) -> ca.Function:
     """``(z, P, y, ŷ, C, R) -> (z⁺, P⁺)``: the EKF measurement update as one SX function.
 
@@ -126,6 +142,10 @@ class DisturbanceEKF:
         self._out = dyn.output_jac_p if self._parametric else dyn.output_jac
         self._step_call = BufferedCall(self._step)
         self._out_call = BufferedCall(self._out)
+        pred = _covariance_step(self._step, nz)
+        self._predict_call = BufferedCall(
+            pred, tuple((pred.numel_in(i),) for i in range(pred.n_in() - 2)) + ((nz, nz),) * 2
+        )
         self._correct_call = BufferedCall(
             _joseph_update(nz, ny), ((nz,), (nz, nz), (ny,), (ny,), (ny, nz), (ny, ny))
         )
@@ -266,12 +286,13 @@ class DisturbanceEKF:
         adopted: the estimate goes back to the one before this step's measurement update (the
         update may have left the model's domain), see :meth:`correct`.
         """
+        # z⁺ = F(z, u) and A P Aᵀ + Q in one CasADi call (_covariance_step)
         if self._parametric:
             pv = self._p if p is None else parameter_vector(p, self.dynamics.n_p, "p")
-            zf, A, _ = self._step_call(self._z, u, pv)
+            zf, Pn = self._predict_call(self._z, u, pv, self._P, self.Q)
         else:
-            zf, A, _ = self._step_call(self._z, u)
-        if not self._adopt(zf.copy(), A @ self._P @ A.T + self.Q) and self._prior is not None:
+            zf, Pn = self._predict_call(self._z, u, self._P, self.Q)
+        if not self._adopt(zf.copy(), Pn.copy()) and self._prior is not None:
             # the model is not defined at the corrected estimate: back to the one before
             self._z, self._P = self._prior
             self._cache = None

@@ -650,9 +650,10 @@ class NMPCController(ControllerShell):
             dU, dZ, eps = qp.step(sol.x, dz0)
             U = qp.lin.U + dU
             Z = qp.lin.Z + dZ
-            step = max(float(np.max(np.abs(dU), initial=0.0)),
-                       float(np.max(np.abs(dZ[1:]), initial=0.0)),
-                       float(np.max(np.abs(eps - eps_prev), initial=0.0)))
+            amax = np.maximum.reduce  # ‖·‖∞ (NaN propagates), without np.max's wrappers
+            step = max(float(amax(np.abs(dU), axis=None, initial=0.0)),
+                       float(amax(np.abs(dZ[1:]), axis=None, initial=0.0)),
+                       float(amax(np.abs(eps - eps_prev), axis=None, initial=0.0)))
             eps_prev = eps
             info["step_norm"] = step
             best = (Z.copy(), U.copy(), eps.copy())

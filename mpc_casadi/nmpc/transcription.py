@@ -644,7 +644,8 @@ class MultipleShootingOCP:
         matrices when it is used) serves them all instead of one built per step. Sparse
         problems, and machines without the kernel, keep the problem's own residuals.
         """
-        if problem.n == 0 or problem.is_sparse or _KERNEL_KEY in problem.__dict__:
+        dense = all(M is None or type(M) is np.ndarray for M in (problem.P, problem.G, problem.A))
+        if problem.n == 0 or not dense or _KERNEL_KEY in problem.__dict__:
             return
         from mpc_casadi.qp import _residual_kernel
 
