@@ -15,7 +15,10 @@ from mpc_casadi.core.errors import CodegenError
 
 #: The CasADi functions emitted into ``nmpc_funcs.c`` (one C file, static work arrays).
 FUNCTIONS = ("nmpc_ekf_predict", "nmpc_ekf_correct", "nmpc_propagate", "nmpc_simulate",
-             "nmpc_condensed_qp")
+             "nmpc_condensed_qp", "nmpc_output")
+#: Real types of the step (``nmpc_real`` in ``nmpc_config.h``; CasADi's ``casadi_real`` and
+#: DAQP's ``c_float`` follow it: float defines ``DAQP_SINGLE_PRECISION``).
+PRECISIONS = ("double", "float")
 #: Fixed C sources of the step (``csrc/``).
 STEP_SOURCES = ("nmpc_step.c", "nmpc_step.h")
 #: DAQP exit flags with an answer (``qpsolvers`` returns x only for these).
@@ -25,8 +28,9 @@ SCOPE = (
     "an NMPCController with solver 'rti', formulation 'condensed', the default EKF, an EKF "
     "(DisturbanceEKF) or StateFeedback, no soft output constraints, no state bounds, no model "
     "parameters, no general costs/constraints/scaling/scenarios/Hessian settings, one shooting "
-    "interval per control period, no innovation gate, on_stuck_sensor='flag' (not counted), "
-    "init_samples=1, the QP backend 'daqp' or 'qpsolvers:daqp' (solved in C by the vendored DAQP)"
+    "interval per control period, on_stuck_sensor='flag' (not counted), init_samples=1, "
+    "partial_measurements=False, the QP backend 'daqp' or 'qpsolvers:daqp' (solved in C by the "
+    "vendored DAQP)"
 )
 
 
@@ -60,12 +64,12 @@ def check_nmpc_scope(ctrl: Any) -> None:
     est = ctrl.estimator
     if not isinstance(est, (DisturbanceEKF, StateFeedback)):
         _refuse(f"the estimator {type(est).__name__}")
-    if ctrl._gate.limit is not None:
-        _refuse("the innovation gate (set FallbackSettings(max_innovation=inf))")
     if ctrl._stuck.after and ctrl._skip_stuck:
         _refuse("on_stuck_sensor='skip'")
     if ctrl.fallback.init_samples != 1:
         _refuse(f"init_samples={ctrl.fallback.init_samples}")
+    if ctrl.fallback.partial_measurements:
+        _refuse("partial_measurements=True")
     if ctrl.backend_name not in ("daqp", "qpsolvers:daqp"):
         _refuse(f"the QP backend {ctrl.backend_name!r} (generated C solves with DAQP)")
     if ctrl.backend_name == "qpsolvers:daqp" and ctrl.backend_settings is not None:
@@ -78,8 +82,8 @@ def check_nmpc_scope(ctrl: Any) -> None:
         _refuse("an OCP without input constraint rows")
 
 
-def _ekf_functions(est: Any) -> tuple[ca.Function, ca.Function]:
-    """The EKF's time and measurement updates as CasADi functions (the Python equations)."""
+def _ekf_functions(est: Any) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """The EKF's time and measurement updates and its predicted output h(z) (CasADi)."""
     from mpc_casadi.estimation.ekf import StateFeedback
 
     nz = est.dynamics.nz
@@ -91,7 +95,7 @@ def _ekf_functions(est: Any) -> tuple[ca.Function, ca.Function]:
         pred = ca.Function("nmpc_ekf_predict", [z, P, u], [zf, P, ca.MX.zeros(0), ca.MX.zeros(0)])
         y = ca.MX.sym("y", nz)
         corr = ca.Function("nmpc_ekf_correct", [z, P, y], [y, P, ca.MX.zeros(0), ca.MX.zeros(0)])
-        return pred, corr
+        return pred, corr, ca.Function("nmpc_output", [z], [z])
     ny = est.dynamics.ny
     zf, A, _ = est._step(z, u)
     Pf = ca.mtimes(ca.mtimes(A, P), A.T) + ca.DM(est.Q)
@@ -109,10 +113,10 @@ def _ekf_functions(est: Any) -> tuple[ca.Function, ca.Function]:
     Pc = 0.5 * (Pc + Pc.T)
     yc, Cc = est._out(zc)
     corr = ca.Function("nmpc_ekf_correct", [z, P, y], [zc, Pc, yc, ca.vec(Cc)])
-    return pred, corr
+    return pred, corr, ca.Function("nmpc_output", [z], [est._out(z)[0]])
 
 
-def _c_array(name: str, values: Any, ctype: str = "double") -> str:
+def _c_array(name: str, values: Any, ctype: str = "nmpc_real") -> str:
     v = np.asarray(values, dtype=float).reshape(-1)
     if ctype == "int":
         body = ", ".join(str(int(x)) for x in v) or "0"
@@ -129,27 +133,37 @@ class NMPCBundle:
     folder: Path
     sources: tuple[Path, ...]
     dims: dict[str, int]
+    precision: str = "double"
+    #: Preprocessor flags every source of the bundle is compiled with (DAQP's precision).
+    cflags: tuple[str, ...] = ()
 
 
-def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBundle:
+def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
+                  precision: str = "double") -> NMPCBundle:
     """Write the C99 sources of ``ctrl``'s RTI step into ``folder``.
 
     ``nmpc_funcs.c`` (CasADi's code generator: the EKF updates, one shooting interval, the
     rollout and the condensed QP of :class:`~mpc_casadi.nmpc.condensing.CasadiCondensing`),
     ``nmpc_config.h`` (dimensions, weights, limits, the constant constraint matrix) and the
     fixed step ``nmpc_step.c`` (estimator, preparation, DAQP on static workspaces, acceptance,
-    fallback ladder, clamping). Double precision only. Raises a CodegenError outside
-    :data:`SCOPE`.
+    fallback ladder, clamping, the innovation gate with re-acquisition). ``precision``
+    (:data:`PRECISIONS`): the real type ``nmpc_real`` of the whole step — CasADi's functions
+    (``casadi_real``), DAQP (``c_float``, ``-DDAQP_SINGLE_PRECISION`` in
+    :attr:`NMPCBundle.cflags`) and the step's own arithmetic; the C API ``nmpc_init`` /
+    ``nmpc_step`` / ``nmpc_state`` takes doubles in either case (``nmpc_step_real`` takes
+    ``nmpc_real``). Raises a CodegenError outside :data:`SCOPE`.
     """
     from mpc_casadi.estimation.ekf import StateFeedback
     from mpc_casadi.nmpc.condensing import CasadiCondensing
 
     check_nmpc_scope(ctrl)
+    if precision not in PRECISIONS:
+        raise CodegenError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     ocp, est = ctrl.ocp, ctrl.estimator
     N, Nc, nz, nu, ny = ocp.N, ocp.Nc, ocp.nz, ocp.nu, ocp.ny
-    pred, corr = _ekf_functions(est)
+    pred, corr, hout = _ekf_functions(est)
     zs, us = ca.MX.sym("z", nz), ca.MX.sym("u", nu)
     prop = ca.Function("nmpc_propagate", [zs, us],
                        [ocp.step_fn(zs, us, ca.DM(ocp.P_nominal[0]))])
@@ -162,9 +176,9 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBu
     qp_fun = ca.Function("nmpc_condensed_qp", qp_fun.mx_in(), qp_fun.call(qp_fun.mx_in()))
     if expand:  # one SX graph: the interval functions inlined (no calls, no map loops)
         qp_fun = qp_fun.expand()
-    funs = [pred, corr, prop, sim, qp_fun]
+    funs = [pred, corr, prop, sim, qp_fun, hout]
     gen = ca.CodeGenerator("nmpc_funcs.c", {"with_header": True, "with_mem": False,
-                                            "casadi_real": "double", "casadi_int": "int"})
+                                            "casadi_real": precision, "casadi_int": "int"})
     for f in funs:
         gen.add(f)
     gen.generate(str(out) + "/")
@@ -189,8 +203,13 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBu
             "NPACKED": packed, "EKF": int(is_ekf), "YRANGE": int(is_ekf and yr is not None),
             "SZ_ARG": work["arg"], "SZ_RES": work["res"], "SZ_IW": work["iw"],
             "SZ_W": work["w"]}
+    gate = ctrl._gate
+    dims["GATE"] = int(gate.limit is not None)
+    dims["REACQUIRE"] = int(gate.reacquire_after)
+    dims["FLOAT"] = int(precision == "float")
     lines = ["/* Generated by mpc_casadi.codegen.nmpc_generator: the NMPC step's data. */\n",
-             "#ifndef NMPC_CONFIG_H\n#define NMPC_CONFIG_H\n"]
+             "#ifndef NMPC_CONFIG_H\n#define NMPC_CONFIG_H\n",
+             f"typedef {precision} nmpc_real; /* the step's real type (casadi_real, c_float) */\n"]
     lines += [f"#define NMPC_{k} {v}\n" for k, v in dims.items()]
     offs = np.cumsum([0, *sizes.values()])
     for (k, _), o in zip(sizes.items(), offs[:-1], strict=True):
@@ -209,6 +228,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBu
             lines.append(f"#define NMPC_DAQP_{k.upper()} {v!r}\n")
     else:
         lines.append("#define NMPC_DAQP_SET 0\n")
+    if gate.limit is not None:  # InnovationGate.limit: one value per measured output
+        lines.append(_c_array("nmpc_gate", np.broadcast_to(gate.limit, (nmeas,))))
     G = np.asarray(ocp._G_in_cond, dtype=float)  # row-major, as qpsolvers hands it to DAQP
     lines.append(_c_array("nmpc_G", G))
     lines.append(_c_array("nmpc_u_min", c.u_min))
@@ -235,7 +256,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBu
             shutil.copy(src, out / "daqp" / name)
     daqp_c = tuple(sorted((out / "daqp").glob("*.c")))
     sources = (out / "nmpc_funcs.c", out / "nmpc_step.c", *daqp_c)
-    return NMPCBundle(out, sources, dims)
+    cflags = ("-DDAQP_SINGLE_PRECISION",) if precision == "float" else ()
+    return NMPCBundle(out, sources, dims, precision, cflags)
 
 
-__all__ = ["FUNCTIONS", "SCOPE", "NMPCBundle", "check_nmpc_scope", "generate_nmpc"]
+__all__ = ["FUNCTIONS", "PRECISIONS", "SCOPE", "NMPCBundle", "check_nmpc_scope", "generate_nmpc"]

@@ -27,7 +27,7 @@ def build_nmpc(bundle: NMPCBundle, out: Path, *, cc: str = "gcc", shared: bool =
                opt: str = DEFAULT_OPT) -> Path:
     """Compile the bundle (a shared library, or an executable with ``extra_sources``' main)."""
     flags = [opt if f == DEFAULT_OPT else f for f in NMPC_FLAGS]
-    cmd = [cc, *flags, *extra_flags, "-I", str(bundle.folder), "-I",
+    cmd = [cc, *flags, *bundle.cflags, *extra_flags, "-I", str(bundle.folder), "-I",
            str(bundle.folder / "daqp")]
     if shared:
         cmd += ["-fPIC", "-shared"]
@@ -48,7 +48,8 @@ class CompiledNMPC:
     """
 
     def __init__(self, ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
-                 opt: str = DEFAULT_OPT, expand: bool = False) -> None:
+                 opt: str = DEFAULT_OPT, expand: bool = False,
+                 precision: str = "double") -> None:
         check_nmpc_scope(ctrl)
         if ctrl._pending is not None or ctrl.log:
             raise CodegenError("compile the NMPC controller before its first step (or reset it)")
@@ -57,7 +58,7 @@ class CompiledNMPC:
             self._tmp = tempfile.TemporaryDirectory(prefix="mpcg_nmpc_")
             work_dir = self._tmp.name
         self.folder = Path(work_dir)
-        self.bundle = generate_nmpc(ctrl, self.folder, expand)
+        self.bundle = generate_nmpc(ctrl, self.folder, expand, precision)
         self.library = build_nmpc(self.bundle, self.folder / "libnmpc.so", cc=cc, opt=opt)
         self._lib = ctypes.CDLL(str(self.library))
         d = self.bundle.dims
@@ -70,7 +71,7 @@ class CompiledNMPC:
         self._y = np.zeros(max(1, d["NMEAS"]))
         self._r = np.zeros(d["NY"])
         self._u = np.zeros(d["NU"])
-        self._info = np.zeros(6)
+        self._info = np.zeros(7)
         self._ptr = [a.ctypes.data_as(dp) for a in (self._y, self._r, self._u, self._info)]
         self.reset()
 
@@ -117,7 +118,7 @@ class CompiledNMPC:
         st[status.value] = st.get(status.value, 0) + 1
         self.last_info = {"source": source, "daqp_exitflag": flag, "iterations": int(info[2]),
                           "primal_residual": float(info[3]), "reseeds": int(info[4]),
-                          "accepted": bool(info[5])}
+                          "accepted": bool(info[5]), "gate": int(info[6])}
         return self._u.copy()
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,17 +133,19 @@ class CompiledNMPC:
 
 
 def compile_nmpc(ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
-                 opt: str = DEFAULT_OPT, expand: bool = False) -> CompiledNMPC:
+                 opt: str = DEFAULT_OPT, expand: bool = False,
+                 precision: str = "double") -> CompiledNMPC:
     """Generate, compile (gcc) and load ``ctrl``'s RTI step as C; see :class:`CompiledNMPC`.
 
     ``opt``: gcc's optimisation flag (no fast-math and no FMA contraction at any level, so
     the numbers do not depend on it). ``expand``: the condensed QP as one SX graph (see
     :func:`~mpc_casadi.codegen.nmpc_generator.generate_nmpc`; gcc -O3 then takes about 80 s).
+    ``precision``: ``"double"`` or ``"float"`` (the step's real type, see ``generate_nmpc``).
 
     Raises a :class:`~mpc_casadi.CodegenError` for a controller outside
     :data:`mpc_casadi.codegen.nmpc_generator.SCOPE`.
     """
-    return CompiledNMPC(ctrl, work_dir, cc, opt, expand)
+    return CompiledNMPC(ctrl, work_dir, cc, opt, expand, precision)
 
 
 __all__ = ["DEFAULT_OPT", "NMPC_FLAGS", "CompiledNMPC", "build_nmpc", "compile_nmpc"]

@@ -38,7 +38,7 @@ static int read_n(FILE* f, double* v, int n)
 int main(int argc, char** argv)
 {
     static double z0[NMPC_NZ], u0[NMPC_NU], Z0[(NMPC_N + 1) * NMPC_NZ], U0[NMPC_NC * NMPC_NU];
-    double *ys, *rs, *times, u[NMPC_NU], info[6];
+    double *ys, *rs, *times, u[NMPC_NU], info[NMPC_INFO_SIZE];
     int K, R, k, p, j;
     FILE* f;
     if (argc < 3 || (f = fopen(argv[1], "r")) == NULL) {

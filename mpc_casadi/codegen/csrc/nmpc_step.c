@@ -4,7 +4,7 @@
  * DAQP solve on static workspaces (the data qpsolvers hands to DAQP: H, f, A = G, bupper = h,
  * blower = -1e30), the acceptance rule (an answer, finite x, primal residual <= max_primal *
  * (1 + ||h||_inf)), the fallback ladder (plan, shifted plan, hold) and the clamp to the rate and
- * amplitude limits. Static memory only; double precision. */
+ * amplitude limits. Static memory only; nmpc_real precision. */
 #include <math.h>
 #include <string.h>
 
@@ -14,6 +14,23 @@
 #include "api.h"
 #include "daqp.h"
 #include "utils.h"
+
+#if NMPC_FLOAT
+#ifndef DAQP_SINGLE_PRECISION
+#error "a float NMPC step needs DAQP compiled with -DDAQP_SINGLE_PRECISION"
+#endif
+#define R_FABS fabsf
+#define R_FMIN fminf
+#define R_FMAX fmaxf
+#else
+#ifdef DAQP_SINGLE_PRECISION
+#error "a double NMPC step needs DAQP in double precision"
+#endif
+#define R_FABS fabs
+#define R_FMIN fmin
+#define R_FMAX fmax
+#endif
+#define R(x) ((nmpc_real)(x))
 
 #define N NMPC_N
 #define NC NMPC_NC
@@ -26,17 +43,21 @@
 #define NCOL (NQP + NZ + 1)
 
 /* CasADi work arrays (the largest of the generated functions) */
-static const double* c_arg[NMPC_SZ_ARG + 1];
-static double* c_res[NMPC_SZ_RES + 1];
+static const nmpc_real* c_arg[NMPC_SZ_ARG + 1];
+static nmpc_real* c_res[NMPC_SZ_RES + 1];
 static int c_iw[NMPC_SZ_IW + 1];
-static double c_w[NMPC_SZ_W + 1];
+static nmpc_real c_w[NMPC_SZ_W + 1];
 
 /* controller state */
-static double s_z[NZ], s_P[NZ * NZ], s_prior_z[NZ], s_prior_P[NZ * NZ];
+static nmpc_real s_z[NZ], s_P[NZ * NZ], s_prior_z[NZ], s_prior_P[NZ * NZ];
 static int s_has_prior, s_bad, s_has_pending, s_reseed, s_plan_len, s_reseeds;
-static double s_pending[NU], s_u[NU];
-static double s_Z[(N + 1) * NZ], s_U[NC * NU], s_plan[NC * NU];
-static double s_packed[NMPC_NPACKED];
+static nmpc_real s_pending[NU], s_u[NU];
+static nmpc_real s_Z[(N + 1) * NZ], s_U[NC * NU], s_plan[NC * NU];
+static nmpc_real s_packed[NMPC_NPACKED];
+#if NMPC_GATE
+static int s_gated_n;                     /* InnovationGate._gated: count and last sample */
+static nmpc_real s_gated[NMPC_NMEAS];
+#endif
 
 /* DAQP on static arrays (allocate_daqp_workspace + allocate_daqp_ldp would malloc these) */
 static DAQPWorkspace dq_work;
@@ -53,7 +74,7 @@ static c_float dq_Rinv[(NQP + 1) * NQP / 2], dq_v[NQP];
 static c_float dq_H[NQP * NQP], dq_f[NQP], dq_A[NM * NQP], dq_bupper[NM], dq_blower[NM];
 static c_float dq_x[NQP], dq_y[NM];
 
-static int finite(const double* v, int n)
+static int finite(const nmpc_real* v, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -142,13 +163,13 @@ static int qp_solve(int* iterations)
     return res.exitflag;
 }
 
-static void call(int (*f)(const double**, double**, int*, double*, int))
+static void call(int (*f)(const nmpc_real**, nmpc_real**, int*, nmpc_real*, int))
 {
     f(c_arg, c_res, c_iw, c_w, 0);
 }
 
 /* DisturbanceEKF._adopt: finite and (with a range) h(z) inside [y_lo, y_hi] with finite C */
-static int adopt(const double* z, const double* P, const double* yh, const double* Cv)
+static int adopt(const nmpc_real* z, const nmpc_real* P, const nmpc_real* yh, const nmpc_real* Cv)
 {
     int i;
     if (!finite(z, NZ) || !finite(P, NZ * NZ)) {
@@ -175,7 +196,7 @@ static int adopt(const double* z, const double* P, const double* yh, const doubl
 
 static void predict(void)
 {
-    static double zf[NZ], Pf[NZ * NZ], yf[NY], Cf[NY * NZ];
+    static nmpc_real zf[NZ], Pf[NZ * NZ], yf[NY], Cf[NY * NZ];
     c_arg[0] = s_z;
     c_arg[1] = s_P;
     c_arg[2] = s_pending;
@@ -198,11 +219,11 @@ static void predict(void)
 #endif
 }
 
-static void correct(const double* y)
+static void correct(const nmpc_real* y)
 {
-    static double zc[NZ], Pc[NZ * NZ], yc[NY], Cc[NY * NZ];
+    static nmpc_real zc[NZ], Pc[NZ * NZ], yc[NY], Cc[NY * NZ];
 #if NMPC_EKF
-    double pz[NZ], pP[NZ * NZ];
+    nmpc_real pz[NZ], pP[NZ * NZ];
     if (s_bad) {
         memcpy(s_P, nmpc_P0, sizeof(s_P));
         s_bad = 0;
@@ -235,7 +256,7 @@ static void correct(const double* y)
 static void reseed(void)
 {
     int i, j;
-    static double Zs[N * NZ];
+    static nmpc_real Zs[N * NZ];
     s_reseeds += 1;
     for (i = 0; i < NC; ++i) {
         for (j = 0; j < NU; ++j) {
@@ -261,16 +282,16 @@ static int prepare(void)
 {
     int attempt;
     if (s_has_pending) {
-        static double last[NZ];
+        static nmpc_real last[NZ];
         predict();
         s_has_pending = 0;
         c_arg[0] = s_Z + N * NZ;
         c_arg[1] = s_U + (NC - 1) * NU;
         c_res[0] = last;
         call(nmpc_propagate);
-        memmove(s_Z, s_Z + NZ, sizeof(double) * N * NZ);
+        memmove(s_Z, s_Z + NZ, sizeof(nmpc_real) * N * NZ);
         memcpy(s_Z + N * NZ, last, sizeof(last));
-        memmove(s_U, s_U + NU, sizeof(double) * (NC - 1) * NU);
+        memmove(s_U, s_U + NU, sizeof(nmpc_real) * (NC - 1) * NU);
     }
     if (s_reseed || !finite(s_Z, (N + 1) * NZ) || !finite(s_U, NC * NU)) {
         reseed();
@@ -293,7 +314,56 @@ static int prepare(void)
     return 0;
 }
 
-void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0)
+/* InnovationGate.check against the predicted output h(z_hat) (nmpc_output): pass when every
+ * |y - h| <= gate; else reject, and after NMPC_REACQUIRE consecutive rejected samples that each
+ * agree with the one before within the gate, re-acquire. */
+#if NMPC_GATE
+static int gate_check(const nmpc_real* y)
+{
+    static nmpc_real yh[NMPC_NMEAS];
+    int i, ok = 1;
+    c_arg[0] = s_z;
+    c_res[0] = yh;
+    call(nmpc_output);
+    for (i = 0; i < NMPC_NMEAS; ++i) {
+        if (!(R_FABS(y[i] - yh[i]) <= nmpc_gate[i])) {
+            ok = 0;
+        }
+    }
+    if (ok) {
+        s_gated_n = 0;
+        return NMPC_GATE_PASS;
+    }
+    for (i = 0; s_gated_n > 0 && i < NMPC_NMEAS; ++i) {
+        if (!(R_FABS(y[i] - s_gated[i]) <= nmpc_gate[i])) {
+            s_gated_n = 0;
+        }
+    }
+    memcpy(s_gated, y, sizeof(s_gated));
+    s_gated_n += 1;
+    if (s_gated_n >= NMPC_REACQUIRE) {
+        s_gated_n = 0;
+        return NMPC_GATE_REACQUIRE;
+    }
+    return NMPC_GATE_REJECT;
+}
+#endif
+
+/* the shell's re-acquisition: the ladder's plan dropped, the estimator re-initialised with y
+ * (DisturbanceEKF.reinitialize: P0, then the update; StateFeedback: z = y), a re-seed next */
+static void reacquire(const nmpc_real* y)
+{
+    s_plan_len = 0;
+#if NMPC_EKF
+    memcpy(s_P, nmpc_P0, sizeof(s_P));
+    s_bad = 0;
+#endif
+    correct(y);
+    s_reseed = 1;
+}
+
+void nmpc_init_real(const nmpc_real* z0, const nmpc_real* u0, const nmpc_real* Z0,
+                    const nmpc_real* U0)
 {
     memcpy(s_z, z0, sizeof(s_z));
 #if NMPC_EKF
@@ -305,15 +375,29 @@ void nmpc_init(const double* z0, const double* u0, const double* Z0, const doubl
     memcpy(s_Z, Z0, sizeof(s_Z));
     memcpy(s_U, U0, sizeof(s_U));
     s_has_prior = s_bad = s_has_pending = s_reseed = s_plan_len = s_reseeds = 0;
+#if NMPC_GATE
+    s_gated_n = 0;
+#endif
 }
 
-int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info)
+int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, nmpc_real* u,
+                   nmpc_info* info)
 {
-    int i, j, k, flag = 0, iters = 0, built, accepted = 0, source;
-    double dz0[NZ], primal = NAN, du[NU];
-    const double* p = s_packed;
+    int i, j, k, flag = 0, iters = 0, built, accepted = 0, source, gate = NMPC_GATE_PASS;
+    nmpc_real dz0[NZ], primal = NAN, du[NU];
+    const nmpc_real* p = s_packed;
     built = prepare();
+#if NMPC_GATE
     if (y_ok) {
+        gate = gate_check(y);
+        if (gate == NMPC_GATE_REJECT) {
+            y_ok = 0;
+        }
+    }
+#endif
+    if (gate == NMPC_GATE_REACQUIRE) {
+        reacquire(y);
+    } else if (y_ok) {
         correct(y);
     }
     if (solve && built) {
@@ -322,7 +406,7 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
             dz0[k] = s_z[k] - s_Z[k];
         }
         for (i = 0; i < NQP; ++i) {
-            double a = 0.0, b = 0.0;
+            nmpc_real a = R(0.0), b = R(0.0);
             for (k = 0; k < NY; ++k) {
                 a += p[NMPC_OFF_QR + k * NQP + i] * r[k];
             }
@@ -335,7 +419,7 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
             }
         }
         for (i = 0; i < NM; ++i) {
-            double h = p[NMPC_OFF_H0 + i];
+            nmpc_real h = p[NMPC_OFF_H0 + i];
             dq_bupper[i] = h < DAQP_INF ? h : DAQP_INF;
             for (j = 0; j < NQP; ++j) {
                 dq_A[i * NQP + j] = nmpc_G[i * NQP + j];
@@ -344,26 +428,26 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
         flag = qp_solve(&iters);
         if ((flag == 1 || flag == 2) && finite(dq_x, NQP)) {
             /* QPProblem.residuals primal: the largest violation of G x <= h; h_scale */
-            double worst = 0.0, hs = 0.0;
+            nmpc_real worst = R(0.0), hs = R(0.0);
             for (i = 0; i < NM; ++i) {
-                double g = 0.0, h = p[NMPC_OFF_H0 + i];
+                nmpc_real g = R(0.0), h = p[NMPC_OFF_H0 + i];
                 for (j = 0; j < NQP; ++j) {
                     g += nmpc_G[i * NQP + j] * dq_x[j];
                 }
                 if (g - h > worst) {
                     worst = g - h;
                 }
-                if (isfinite(h) && fabs(h) > hs) {
-                    hs = fabs(h);
+                if (isfinite(h) && R_FABS(h) > hs) {
+                    hs = R_FABS(h);
                 }
             }
             primal = worst;
-            accepted = NMPC_ACCEPT && isfinite(primal) && primal <= NMPC_MAX_PRIMAL * (1.0 + hs);
+            accepted = NMPC_ACCEPT && isfinite(primal) && primal <= R(NMPC_MAX_PRIMAL) * (R(1.0) + hs);
         }
     }
     if (accepted) {
         /* SubQP.step: U = U_lin + dU, Z = Z_lin + [dz0; Psi dz0 + Gam x + c] */
-        const double* W = p + NMPC_OFF_W;
+        const nmpc_real* W = p + NMPC_OFF_W;
         for (i = 0; i < NQP; ++i) {
             s_U[i] += dq_x[i];
         }
@@ -371,9 +455,9 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
             s_Z[k] += dz0[k];
         }
         for (i = 0; i < N; ++i) {
-            const double* Wi = W + i * NCOL * NZ; /* column-major nz x ncol */
+            const nmpc_real* Wi = W + i * NCOL * NZ; /* column-major nz x ncol */
             for (k = 0; k < NZ; ++k) {
-                double a = 0.0, b = 0.0;
+                nmpc_real a = R(0.0), b = R(0.0);
                 for (j = 0; j < NZ; ++j) {
                     a += Wi[(NQP + j) * NZ + k] * dz0[j];
                 }
@@ -389,7 +473,7 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
     } else {
         s_reseed = 1;
         if (s_plan_len > 1) {
-            memmove(s_plan, s_plan + NU, sizeof(double) * (s_plan_len - 1) * NU);
+            memmove(s_plan, s_plan + NU, sizeof(nmpc_real) * (s_plan_len - 1) * NU);
             s_plan_len -= 1;
             source = NMPC_SRC_SHIFTED;
         } else {
@@ -399,12 +483,12 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
     }
     for (j = 0; j < NU; ++j) {
         /* InputConstraints.clamp: rate, then amplitude (a non-finite move is no move) */
-        double d = source == NMPC_SRC_HOLD ? 0.0 : s_plan[j] - s_u[j];
+        nmpc_real d = source == NMPC_SRC_HOLD ? R(0.0) : s_plan[j] - s_u[j];
         if (!isfinite(d)) {
-            d = 0.0;
+            d = R(0.0);
         }
-        d = fmin(fmax(d, nmpc_du_min[j]), nmpc_du_max[j]);
-        du[j] = fmin(fmax(s_u[j] + d, nmpc_u_min[j]), nmpc_u_max[j]);
+        d = R_FMIN(R_FMAX(d, nmpc_du_min[j]), nmpc_du_max[j]);
+        du[j] = R_FMIN(R_FMAX(s_u[j] + d, nmpc_u_min[j]), nmpc_u_max[j]);
     }
     for (j = 0; j < NU; ++j) {
         s_u[j] = du[j];
@@ -412,18 +496,74 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
         u[j] = du[j];
     }
     s_has_pending = 1;
-    info[0] = source;
-    info[1] = flag;
-    info[2] = iters;
-    info[3] = primal;
-    info[4] = s_reseeds;
-    info[5] = accepted;
+    info->source = source;
+    info->exitflag = flag;
+    info->iterations = iters;
+    info->primal = primal;
+    info->reseeds = s_reseeds;
+    info->accepted = accepted;
+    info->gate = gate;
     return 0;
 }
 
-void nmpc_state(double* z_hat, double* Z, double* U)
+void nmpc_state_real(nmpc_real* z_hat, nmpc_real* Z, nmpc_real* U)
 {
     memcpy(z_hat, s_z, sizeof(s_z));
     memcpy(Z, s_Z, sizeof(s_Z));
     memcpy(U, s_U, sizeof(s_U));
+}
+
+/* the double API (the Python run time, the host harness): converted at the boundary */
+static void to_real(nmpc_real* dst, const double* src, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = (nmpc_real)src[i];
+    }
+}
+
+static void to_double(double* dst, const nmpc_real* src, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = (double)src[i];
+    }
+}
+
+void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0)
+{
+    static nmpc_real z[NZ], u[NU], Zr[(N + 1) * NZ], Ur[NC * NU];
+    to_real(z, z0, NZ);
+    to_real(u, u0, NU);
+    to_real(Zr, Z0, (N + 1) * NZ);
+    to_real(Ur, U0, NC * NU);
+    nmpc_init_real(z, u, Zr, Ur);
+}
+
+int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info)
+{
+    nmpc_real yr[NMPC_NMEAS], rr[NY], ur[NU];
+    nmpc_info in;
+    int rc;
+    to_real(yr, y, NMPC_NMEAS);
+    to_real(rr, r, NY);
+    rc = nmpc_step_real(yr, y_ok, rr, solve, ur, &in);
+    to_double(u, ur, NU);
+    info[0] = in.source;
+    info[1] = in.exitflag;
+    info[2] = in.iterations;
+    info[3] = (double)in.primal;
+    info[4] = in.reseeds;
+    info[5] = in.accepted;
+    info[6] = in.gate;
+    return rc;
+}
+
+void nmpc_state(double* z_hat, double* Z, double* U)
+{
+    static nmpc_real z[NZ], Zr[(N + 1) * NZ], Ur[NC * NU];
+    nmpc_state_real(z, Zr, Ur);
+    to_double(z_hat, z, NZ);
+    to_double(Z, Zr, (N + 1) * NZ);
+    to_double(U, Ur, NC * NU);
 }

@@ -1,4 +1,5 @@
-/* The NMPC real-time-iteration step in C (fixed source; dimensions in nmpc_config.h). */
+/* The NMPC real-time-iteration step in C (fixed source; dimensions and nmpc_real in
+ * nmpc_config.h, which is included first). */
 #ifndef NMPC_STEP_H
 #define NMPC_STEP_H
 
@@ -7,17 +8,43 @@
 #define NMPC_SRC_SHIFTED 1
 #define NMPC_SRC_HOLD 2
 
-/* Start from the state estimate z0 (NMPC_NZ), the input u0 (NMPC_NU), the covariance P0 (the
- * EKF's, column-major) and the trajectory guess Z0 ((N+1) x nz, node-major), U0 (Nc x nu). */
-void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0);
+/* innovation gate verdicts (shell.gate): 0 pass (or no gate / no measurement), 1 rejected,
+ * 2 re-acquired */
+#define NMPC_GATE_PASS 0
+#define NMPC_GATE_REJECT 1
+#define NMPC_GATE_REACQUIRE 2
+
+/* entries of the double info array of nmpc_step */
+#define NMPC_INFO_SIZE 7
+
+/* What one step did. */
+typedef struct {
+    int source;     /* NMPC_SRC_* */
+    int exitflag;   /* DAQP's exit flag (0: no solve) */
+    int iterations; /* DAQP's iterations */
+    int reseeds;    /* re-seeds of the trajectory guess so far */
+    int accepted;   /* the QP answer was accepted */
+    int gate;       /* NMPC_GATE_* */
+    nmpc_real primal; /* primal residual of the answer (NaN: none) */
+} nmpc_info;
+
+/* Start from the state estimate z0 (NMPC_NZ), the input u0 (NMPC_NU) and the trajectory guess
+ * Z0 ((N+1) x nz, node-major), U0 (Nc x nu); the covariance is the EKF's P0. */
+void nmpc_init_real(const nmpc_real* z0, const nmpc_real* u0, const nmpc_real* Z0,
+                    const nmpc_real* U0);
 
 /* One step: y (NMPC_NMEAS entries; y_ok = 0: no valid measurement), the set-point r (NMPC_NY;
- * solve = 0: no solve this step). Writes the applied input u (NMPC_NU) and info[6]: source,
- * DAQP exit flag (0: no solve), DAQP iterations, primal residual, reseeds so far, accepted.
- * Returns 0. */
-int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info);
+ * solve = 0: no solve this step). Writes the applied input u (NMPC_NU) and *info. Returns 0. */
+int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, nmpc_real* u,
+                   nmpc_info* info);
 
 /* The estimate used by the last step (NMPC_NZ) and the trajectory guess (nodes, moves). */
+void nmpc_state_real(nmpc_real* z_hat, nmpc_real* Z, nmpc_real* U);
+
+/* The same in double whatever nmpc_real is (converted at the boundary); info[NMPC_INFO_SIZE]:
+ * source, DAQP exit flag, iterations, primal residual, reseeds so far, accepted, gate. */
+void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0);
+int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info);
 void nmpc_state(double* z_hat, double* Z, double* U);
 
 #endif
