@@ -1,4 +1,4 @@
-"""The NMPC RTI step in generated C against the Python RTI (closed loops, fallbacks, refusals)."""
+"""The NMPC RTI step in generated C against the Python RTI (closed loops, gate, float, refusals)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,16 @@ pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not ins
 
 X0, U0 = [0, 0, 0, 0, 0.7, 0.7], [0.7, 0.7]
 NO_GATE = FallbackSettings(max_innovation=np.inf)
+GATED = FallbackSettings()  # the default: the derived innovation gate (1.16 m, 1.25 rad here)
+NAN = np.full(2, np.nan)
+#: NaN samples, two outliers the gate rejects, a 12-step jump to 3 m (re-acquired after 10
+#: samples; the true depth is then rejected until it is re-acquired 10 samples later).
+FAULTS = {40: NAN, 41: NAN, 90: NAN, 60: np.array([5.0, 0.0]), 61: np.array([5.0, 0.0]),
+          **{k: np.array([3.0, 0.0]) for k in range(100, 112)}}
+#: Float step against the double Python RTI: measured max |Δu| 5.7e-6-9.3e-6 N over 150-300
+#: step closed loops (experiments/nmpc_codegen/run_embedded.py); 1e-4 N is ~10x the largest
+#: and 1e-5 of the 0.7-10 N input range (float's relative rounding is 6e-8).
+FLOAT_TOL = 1e-4
 
 
 def _nmpc(backend: str = "daqp", fallback: FallbackSettings = NO_GATE, **kw) -> NMPCController:
@@ -27,37 +37,72 @@ def _nmpc(backend: str = "daqp", fallback: FallbackSettings = NO_GATE, **kw) -> 
                           fallback=fallback, **kw)
 
 
-def _loops(py: NMPCController, cc, steps: int, y_fault=None) -> tuple[float, np.ndarray]:
-    """Both controllers on their own tank simulator (same noise); worst |u_py − u_c|."""
+def _loops(py: NMPCController, cc, steps: int, y_fault=None, out=None):
+    """Both controllers on their own tank simulator (same noise); worst |u_py − u_c|.
+
+    ``y_fault``: step -> the measurement both controllers see instead; ``out``: a dict that
+    receives the C step's gate verdicts and both simulators' depths.
+    """
     sp, sc = tank_simulator(), tank_simulator()
     yp, yc = sp.measure(), sc.measure()
     r = np.array([1.0, 0.0])
-    worst, us = 0.0, []
+    worst, us, gates, depths = 0.0, [], [], []
     for k in range(steps):
         if y_fault is not None and k in y_fault:
-            yp = yc = np.full(2, np.nan)
+            yp = yc = np.array(y_fault[k], dtype=float)
         up, uc = py.make_step(yp, r), cc.make_step(yc, r)
         worst = max(worst, float(np.max(np.abs(up - uc))))
         us.append(uc)
+        gates.append(cc.last_info["gate"])
         yp, yc = sp.make_step(up), sc.make_step(uc)
+        depths.append((sp.x[0], sc.x[0]))
+    if out is not None:
+        out["gates"], out["depths"] = np.array(gates), np.array(depths)
     return worst, np.array(us)
 
 
 @pytest.fixture(scope="module")
 def pair():
-    return _nmpc(), compile_nmpc(_nmpc(), opt="-O1")
+    return _nmpc(fallback=GATED), compile_nmpc(_nmpc(fallback=GATED), opt="-O1")
 
 
 def test_closed_loop_agrees_with_python_rti(pair):
+    """The default controller (derived gate): NaN samples, rejected outliers, re-acquisitions."""
     py, cc = pair
-    worst, us = _loops(py, cc, 120, y_fault={40, 41, 90})
+    assert py._gate.limit is not None
+    rec: dict = {}
+    worst, us = _loops(py, cc, 135, y_fault=FAULTS, out=rec)
     assert worst <= 1e-9
-    assert cc.counters["qp"] == 120 and py.counters.qp == 120
+    g = rec["gates"]
+    assert np.all(g[[60, 61, *range(100, 109)]] == 1)  # outliers and the jump: rejected
+    assert np.nonzero(g == 2)[0].tolist() == [109, 121]  # the jump, then the true depth
+    assert np.all(g[[40, 41, 90]] == 0)  # a NaN sample never reaches the gate
+    assert py.counters.reacquired == 2
+    assert py.counters.invalid_measurement == 3 + int(np.sum(g == 1))
+    assert cc.counters["qp"] == 135 and py.counters.qp == 135
     assert np.all(us >= 0.7 - 1e-12) and np.all(us <= 10.0 + 1e-12)
     assert np.all(np.abs(np.diff(us, axis=0)) <= 2.0 + 1e-12)
     z, _, _ = cc.state()
     assert np.max(np.abs(z - py.estimator.z_hat)) <= 1e-9
     assert abs(us[-1].sum() - py.u.sum()) <= 1e-9
+
+
+def test_float_step_follows_python_rti():
+    """float (CasADi, DAQP and the step in single precision) against the double Python RTI."""
+    py = _nmpc(fallback=GATED)
+    cc = compile_nmpc(_nmpc(fallback=GATED), opt="-O1", precision="float")
+    assert cc.bundle.precision == "float" and "-DDAQP_SINGLE_PRECISION" in cc.bundle.cflags
+    rec: dict = {}
+    faults = {k: v for k, v in FAULTS.items() if k < 70}
+    worst, us = _loops(py, cc, 180, y_fault=faults, out=rec)
+    assert 0.0 < worst <= FLOAT_TOL  # not the double step: float rounding is visible
+    assert np.all(rec["gates"][[60, 61]] == 1) and not np.any(rec["gates"] == 2)
+    depth = rec["depths"]
+    assert np.max(np.abs(depth[:, 0] - depth[:, 1])) <= 1e-4
+    # surface -> 1 m settles in float too (within 5 cm after 13.8 s in double and float)
+    assert np.all(np.abs(depth[150:, 1] - 1.0) <= 0.05)
+    assert cc.counters["qp"] == 180
+    assert np.all(us >= 0.7) and np.all(us <= 10.0)
 
 
 def test_fallback_ladder_agrees_with_python():
@@ -89,7 +134,8 @@ def test_state_feedback_agrees():
 @pytest.mark.parametrize("make", [
     lambda: _nmpc(settings={"solver": "sqp"}),
     lambda: _nmpc(settings={"formulation": "structured"}),
-    lambda: _nmpc(fallback=FallbackSettings()),  # the derived innovation gate
+    lambda: _nmpc(fallback=FallbackSettings(partial_measurements=True)),
+    lambda: _nmpc(fallback=FallbackSettings(init_samples=3)),
     lambda: _nmpc(fallback=FallbackSettings(max_innovation=np.inf, accept=("solved",))),
     lambda: _nmpc(state_bounds=([-np.inf] * 6, [np.inf] * 6)),
     lambda: _nmpc(backend="proxqp"),
@@ -97,6 +143,11 @@ def test_state_feedback_agrees():
 def test_out_of_scope_is_refused(make):
     with pytest.raises(CodegenError, match="not supported in generated C yet"):
         compile_nmpc(make())
+
+
+def test_unknown_precision_is_refused():
+    with pytest.raises(CodegenError, match="precision"):
+        compile_nmpc(_nmpc(), precision="half")
 
 
 def test_refuses_a_stepped_controller():

@@ -27,30 +27,29 @@ M4_FLAGS = (*CORTEX_M4_FLAGS, "-std=c99", "-ffp-contract=off", "-ffunction-secti
 
 def _real_array(name: str, values: Any, precision: str) -> str:
     v = np.asarray(values, dtype=float).reshape(-1)
-    if precision == "float":
-        body = ", ".join(f"{float(np.float32(x))!r}f" for x in v)
-    else:
-        body = ", ".join(repr(float(x)) for x in v)
+    sfx = "f" if precision == "float" else ""
+    conv = np.float32 if precision == "float" else float
+    body = ", ".join(f"{float(conv(x))!r}{sfx}" if np.isfinite(x) else "NAN" for x in v)
     return f"const nmpc_real {name}[{max(1, v.size)}] = {{{body or '0'}}};\n"
 
 
 def write_nmpc_trace(bundle: NMPCBundle, ctrl: Any, y: Any, r: Any) -> Path:
     """Write ``nmpc_trace.c``: ``ctrl``'s initial state (as after ``reset()``) and a trace.
 
-    ``y`` (steps × measurements) and ``r`` (steps × outputs), finite (the harness passes every
-    row as a valid measurement and set-point), in the bundle's real type.
+    ``y`` (steps × measurements; NaN: no measurement that step) and ``r`` (steps × outputs,
+    finite), in the bundle's real type. The harness screens only for non-finite samples.
     """
     d = bundle.dims
     y = np.atleast_2d(np.asarray(y, dtype=float))
     r = np.atleast_2d(np.asarray(r, dtype=float))
     if y.shape[1] != d["NMEAS"] or r.shape[1] != d["NY"] or y.shape[0] != r.shape[0]:
         raise CodegenError(f"trace shapes y {y.shape}, r {r.shape} do not fit the step")
-    if not (np.isfinite(y).all() and np.isfinite(r).all()):
-        raise CodegenError("the embedded trace must be finite (screening is not on the target)")
+    if not (np.isfinite(r).all() and np.all(np.isfinite(y) | np.isnan(y))):
+        raise CodegenError("the embedded trace holds infinite samples or non-finite set-points")
     Z, U = ctrl.trajectory
     p = bundle.precision
     text = ["/* nmpc_trace.c: initial state and a measurement trace (generated). */\n",
-            '#include "nmpc_config.h"\n',
+            '#include <math.h>\n#include "nmpc_config.h"\n',
             f"const int nmpc_trace_steps = {y.shape[0]};\n",
             _real_array("nmpc_trace_z0", ctrl.estimator.z_hat, p),
             _real_array("nmpc_trace_u0", ctrl.u, p),
@@ -61,6 +60,28 @@ def write_nmpc_trace(bundle: NMPCBundle, ctrl: Any, y: Any, r: Any) -> Path:
     path = bundle.folder / "nmpc_trace.c"
     path.write_text("".join(text))
     return path
+
+
+def write_nmpc_trace_file(path: str | Path, ctrl: Any, y: Any, r: Any) -> Path:
+    """Write the text trace of the host harness ``nmpc_bench.c`` (same content as above)."""
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    r = np.atleast_2d(np.asarray(r, dtype=float))
+    Z, U = ctrl.trajectory
+    rows = [ctrl.estimator.z_hat, ctrl.u, Z.reshape(-1), U.reshape(-1)]
+    text = [" ".join(repr(float(v)) for v in row) for row in rows]
+    text.append(str(y.shape[0]))
+    text += [" ".join(repr(float(v)) for v in (*yk, *rk)) for yk, rk in zip(y, r, strict=True)]
+    Path(path).write_text("\n".join(text) + "\n")
+    return Path(path)
+
+
+def run_nmpc_bench(exe: str | Path, trace: str | Path, steps: int,
+                   repeats: int = 1) -> tuple[np.ndarray, dict[str, float]]:
+    """Run the host harness on a trace: the inputs of the first pass and its timing lines."""
+    out = _run([str(exe), str(trace), str(int(repeats))], timeout=600).split("\n")
+    u = np.array([[float(v) for v in line.split()] for line in out[:steps]])
+    stats = {k: float(v) for k, v in (ln.split() for ln in out[steps:] if ln.strip())}
+    return u, stats
 
 
 def build_nmpc_cortex_m4(bundle: NMPCBundle, trace: Path, out: str | Path,
@@ -127,5 +148,5 @@ def run_nmpc_qemu(elf: str | Path, nu: int, timeout: float = 300) -> M4Run:
                  real_bytes=int(stack[0][2]))
 
 
-__all__ = ["ICOUNT", "INSNS_PER_TICK", "M4Run", "build_nmpc_cortex_m4", "run_nmpc_qemu",
-           "write_nmpc_trace"]
+__all__ = ["ICOUNT", "INSNS_PER_TICK", "M4Run", "build_nmpc_cortex_m4", "run_nmpc_bench",
+           "run_nmpc_qemu", "write_nmpc_trace", "write_nmpc_trace_file"]

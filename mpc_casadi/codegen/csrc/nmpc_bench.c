@@ -1,9 +1,11 @@
 /* Timing harness of the NMPC step (fixed source): replays a measurement trace in a C loop.
  * Usage: nmpc_bench TRACE REPEATS. TRACE (whitespace-separated numbers): z0 (nz), u0 (nu),
- * Z0 ((N+1) nz), U0 (Nc nu), the step count K, then K rows of y (nmeas) and r (ny).
+ * Z0 ((N+1) nz), U0 (Nc nu), the step count K, then K rows of y (nmeas) and r (ny); a row of
+ * y with a non-finite entry is passed as no measurement (y_ok = 0, the run time's screening).
  * Prints the applied inputs of the first pass, then the median and minimum CPU time per step
  * (clock_gettime(CLOCK_PROCESS_CPUTIME_ID)) over every step of every pass. */
 #define _POSIX_C_SOURCE 199309L
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <time.h>
@@ -22,6 +24,17 @@ static double cpu_now(void)
     struct timespec t;
     clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
     return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+static int all_finite(const double* v, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        if (!isfinite(v[i])) {
+            return 0;
+        }
+    }
+    return 1;
 }
 
 static int read_n(FILE* f, double* v, int n)
@@ -66,7 +79,8 @@ int main(int argc, char** argv)
         nmpc_init(z0, u0, Z0, U0);
         for (k = 0; k < K; ++k) {
             double t0 = cpu_now();
-            nmpc_step(ys + k * NMPC_NMEAS, 1, rs + k * NMPC_NY, 1, u, info);
+            const double* y = ys + k * NMPC_NMEAS;
+            nmpc_step(y, all_finite(y, NMPC_NMEAS), rs + k * NMPC_NY, 1, u, info);
             times[p * K + k] = cpu_now() - t0;
             if (p == 0) {
                 for (j = 0; j < NMPC_NU; ++j) {

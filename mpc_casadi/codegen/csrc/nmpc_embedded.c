@@ -1,9 +1,11 @@
 /* Cortex-M4 (QEMU mps2-an386) replay of the NMPC step (fixed source): runs the trace embedded
- * as nmpc_trace.c through nmpc_step_real and prints through semihosting, per step,
+ * as nmpc_trace.c through nmpc_step_real (a row of y with a non-finite entry is no measurement,
+ * y_ok = 0, as the run time's screening) and prints through semihosting, per step,
  * "U k source gate exitflag iterations ticks u..." (ticks: SysTick counts, processor clock, around
  * the one nmpc_step_real call), then "STACK bytes" (the deepest stack use of the step calls: the
  * stack below main's frame is painted before each step and scanned right after it) and "END".
  * Returns 0. */
+#include <math.h>
 #include <stdio.h>
 
 #include "nmpc_config.h"
@@ -44,6 +46,17 @@ static unsigned long stack_used(void)
     return (unsigned long)(i + 64) * sizeof(unsigned long);
 }
 
+static int all_finite(const nmpc_real* v, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        if (!isfinite(v[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
 int main(void)
 {
     static nmpc_real u[NMPC_NU];
@@ -57,10 +70,11 @@ int main(void)
     printf("BEGIN %d %d\n", nmpc_trace_steps, (int)sizeof(nmpc_real));
     for (k = 0; k < nmpc_trace_steps; ++k) {
         unsigned long t0, t1, used;
+        const nmpc_real* y = nmpc_trace_y + (long)k * NMPC_NMEAS;
+        int y_ok = all_finite(y, NMPC_NMEAS);
         paint();
         t0 = SYST_CVR;
-        nmpc_step_real(nmpc_trace_y + (long)k * NMPC_NMEAS, 1, nmpc_trace_r + (long)k * NMPC_NY,
-                       1, u, &info);
+        nmpc_step_real(y, y_ok, nmpc_trace_r + (long)k * NMPC_NY, 1, u, &info);
         t1 = SYST_CVR;
         used = stack_used();
         deepest = used > deepest ? used : deepest;
