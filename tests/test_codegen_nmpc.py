@@ -102,7 +102,9 @@ def test_float_step_follows_python_rti():
     # surface -> 1 m settles in float too (within 5 cm after 13.8 s in double and float)
     assert np.all(np.abs(depth[150:, 1] - 1.0) <= 0.05)
     assert cc.counters["qp"] == 180
+    # the hard limits in double (float(0.7) < 0.7: the C step rounds toward the inside)
     assert np.all(us >= 0.7) and np.all(us <= 10.0)
+    assert np.all(np.abs(np.diff(us, axis=0)) <= 2.0)
 
 
 def test_fallback_ladder_agrees_with_python():
@@ -134,7 +136,6 @@ def test_state_feedback_agrees():
 @pytest.mark.parametrize("make", [
     lambda: _nmpc(settings={"solver": "sqp"}),
     lambda: _nmpc(settings={"formulation": "structured"}),
-    lambda: _nmpc(fallback=FallbackSettings(partial_measurements=True)),
     lambda: _nmpc(fallback=FallbackSettings(init_samples=3)),
     lambda: _nmpc(fallback=FallbackSettings(max_innovation=np.inf, accept=("solved",))),
     lambda: _nmpc(state_bounds=([-np.inf] * 6, [np.inf] * 6)),

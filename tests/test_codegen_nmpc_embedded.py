@@ -64,7 +64,7 @@ def python_trace():
     return np.array(ys), np.array(us)
 
 
-def _replay(tmp_path, precision: str, python_trace, opt: str):
+def _replay(tmp_path, precision: str, python_trace, opt: str, host: bool):
     ys, us = python_trace
     ctrl = _nmpc()
     bundle = generate_nmpc(ctrl, tmp_path / "b", precision=precision)
@@ -72,18 +72,20 @@ def _replay(tmp_path, precision: str, python_trace, opt: str):
     elf, objs = build_nmpc_cortex_m4(bundle, write_nmpc_trace(bundle, ctrl, ys, rs),
                                      tmp_path / "prog.elf", opt=opt)
     run = run_nmpc_qemu(elf, 2, timeout=600)
-    exe = build_nmpc(bundle, tmp_path / "bench", shared=False, opt=opt,
-                     extra_sources=(bundle.folder / "nmpc_bench.c",))
-    u_host, _ = run_nmpc_bench(exe, write_nmpc_trace_file(tmp_path / "t.txt", ctrl, ys, rs),
-                               len(ys))
+    u_host = None
+    if host:  # the same bundle built for the host, replayed by nmpc_bench.c
+        exe = build_nmpc(bundle, tmp_path / "bench", shared=False, opt=opt,
+                         extra_sources=(bundle.folder / "nmpc_bench.c",))
+        u_host, _ = run_nmpc_bench(
+            exe, write_nmpc_trace_file(tmp_path / "t.txt", ctrl, ys, rs), len(ys))
     return run, u_host, us, arm_size(elf), objs
 
 
 def _check(precision: str, run, u_host, us, size, objs) -> None:
     assert run.u.shape == (STEPS, 2) and run.real_bytes == (4 if precision == "float" else 8)
     assert np.max(np.abs(run.u - us)) <= TOL[precision]
-    # the same C on another ISA: equal here (no FMA, IEEE arithmetic, the same libm calls)
-    assert np.max(np.abs(run.u - u_host)) <= 1e-12 * (1 if precision == "double" else 1e6)
+    if u_host is not None:  # the same C on x86-64: measured equal or within 4e-15 (double)
+        assert np.max(np.abs(run.u - u_host)) <= (1e-12 if precision == "double" else 1e-6)
     assert np.all(run.source == 0) and np.all(run.gate[[15, 16]] == 1)
     assert np.all(run.gate[np.r_[0:15, 17:STEPS]] == 0)
     ins = run.instructions
@@ -98,7 +100,7 @@ def _check(precision: str, run, u_host, us, size, objs) -> None:
 
 
 def test_float_step_on_cortex_m4(tmp_path, python_trace):
-    run, u_host, us, size, objs = _replay(tmp_path, "float", python_trace, "-O1")
+    run, u_host, us, size, objs = _replay(tmp_path, "float", python_trace, "-O1", host=False)
     _check("float", run, u_host, us, size, objs)
     # float fits a typical M4 part (1 MiB flash, 192 KiB RAM) with this trace
     assert size["text"] + size["data"] < MIB
@@ -106,6 +108,7 @@ def test_float_step_on_cortex_m4(tmp_path, python_trace):
 
 
 @pytest.mark.slow
-def test_double_step_on_cortex_m4(tmp_path, python_trace):
-    run, u_host, us, size, objs = _replay(tmp_path, "double", python_trace, "-O1")
-    _check("double", run, u_host, us, size, objs)
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_cortex_m4_matches_host_build(tmp_path, python_trace, precision):
+    run, u_host, us, size, objs = _replay(tmp_path, precision, python_trace, "-O2", host=True)
+    _check(precision, run, u_host, us, size, objs)

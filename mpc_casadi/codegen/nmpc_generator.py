@@ -29,8 +29,7 @@ SCOPE = (
     "(DisturbanceEKF) or StateFeedback, no soft output constraints, no state bounds, no model "
     "parameters, no general costs/constraints/scaling/scenarios/Hessian settings, one shooting "
     "interval per control period, on_stuck_sensor='flag' (not counted), init_samples=1, "
-    "partial_measurements=False, the QP backend 'daqp' or 'qpsolvers:daqp' (solved in C by the "
-    "vendored DAQP)"
+    "the QP backend 'daqp' or 'qpsolvers:daqp' (solved in C by the vendored DAQP)"
 )
 
 
@@ -68,8 +67,6 @@ def check_nmpc_scope(ctrl: Any) -> None:
         _refuse("on_stuck_sensor='skip'")
     if ctrl.fallback.init_samples != 1:
         _refuse(f"init_samples={ctrl.fallback.init_samples}")
-    if ctrl.fallback.partial_measurements:
-        _refuse("partial_measurements=True")
     if ctrl.backend_name not in ("daqp", "qpsolvers:daqp"):
         _refuse(f"the QP backend {ctrl.backend_name!r} (generated C solves with DAQP)")
     if ctrl.backend_name == "qpsolvers:daqp" and ctrl.backend_settings is not None:
@@ -232,10 +229,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
         lines.append(_c_array("nmpc_gate", np.broadcast_to(gate.limit, (nmeas,))))
     G = np.asarray(ocp._G_in_cond, dtype=float)  # row-major, as qpsolvers hands it to DAQP
     lines.append(_c_array("nmpc_G", G))
-    lines.append(_c_array("nmpc_u_min", c.u_min))
-    lines.append(_c_array("nmpc_u_max", c.u_max))
-    lines.append(_c_array("nmpc_du_min", c.du_min))
-    lines.append(_c_array("nmpc_du_max", c.du_max))
+    for name in ("u_min", "u_max", "du_min", "du_max"):  # double: the clamp is in double
+        lines.append(_c_array(f"nmpc_{name}", getattr(c, name), "double"))
     if is_ekf:
         lines.append(_c_array("nmpc_P0", est.P0.T))
         lo, hi = yr if yr is not None else (np.zeros(ny), np.zeros(ny))

@@ -482,13 +482,26 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
         }
     }
     for (j = 0; j < NU; ++j) {
-        /* InputConstraints.clamp: rate, then amplitude (a non-finite move is no move) */
-        nmpc_real d = source == NMPC_SRC_HOLD ? R(0.0) : s_plan[j] - s_u[j];
+        /* InputConstraints.clamp in double (the limits are double): rate, then amplitude (a
+         * non-finite move is no move); a float result is rounded toward the inside of the
+         * limits (the nearest float of 0.7 is below 0.7) */
+        double prev = (double)s_u[j], x;
+        double d = source == NMPC_SRC_HOLD ? 0.0 : (double)s_plan[j] - prev;
         if (!isfinite(d)) {
-            d = R(0.0);
+            d = 0.0;
         }
-        d = R_FMIN(R_FMAX(d, nmpc_du_min[j]), nmpc_du_max[j]);
-        du[j] = R_FMIN(R_FMAX(s_u[j] + d, nmpc_u_min[j]), nmpc_u_max[j]);
+        d = fmin(fmax(d, nmpc_du_min[j]), nmpc_du_max[j]);
+        x = fmin(fmax(prev + d, nmpc_u_min[j]), nmpc_u_max[j]);
+        du[j] = (nmpc_real)x;
+#if NMPC_FLOAT
+        if ((double)du[j] > x && ((double)du[j] > nmpc_u_max[j]
+                                  || (double)du[j] - prev > nmpc_du_max[j])) {
+            du[j] = nextafterf(du[j], -INFINITY);
+        } else if ((double)du[j] < x && ((double)du[j] < nmpc_u_min[j]
+                                         || (double)du[j] - prev < nmpc_du_min[j])) {
+            du[j] = nextafterf(du[j], INFINITY);
+        }
+#endif
     }
     for (j = 0; j < NU; ++j) {
         s_u[j] = du[j];
