@@ -122,15 +122,23 @@ def test_qpsolvers_daqp_backend_agrees():
 
 
 def test_state_feedback_agrees():
-    py, cc = _nmpc(estimator="state"), compile_nmpc(_nmpc(estimator="state"), opt="-O1")
+    """State feedback with the derived gate (one limit per state): an outlier is rejected."""
+    py = _nmpc(estimator="state", fallback=GATED)
+    cc = compile_nmpc(_nmpc(estimator="state", fallback=GATED), opt="-O1")
     sp, sc = tank_simulator(), tank_simulator()
-    r, worst = np.array([1.0, 0.0]), 0.0
-    for _ in range(30):
-        up, uc = py.make_step(sp.x.copy(), r), cc.make_step(sc.x.copy(), r)
+    r, worst, gates = np.array([1.0, 0.0]), 0.0, []
+    for k in range(30):
+        xp, xc = sp.x.copy(), sc.x.copy()
+        if k in (12, 13):  # a depth 5 m off
+            xp[0] += 5.0
+            xc[0] += 5.0
+        up, uc = py.make_step(xp, r), cc.make_step(xc, r)
         worst = max(worst, float(np.max(np.abs(up - uc))))
+        gates.append(cc.last_info["gate"])
         sp.make_step(up)
         sc.make_step(uc)
     assert worst <= 1e-9
+    assert np.nonzero(gates)[0].tolist() == [12, 13] and py.counters.invalid_measurement == 2
 
 
 @pytest.mark.parametrize("make", [
