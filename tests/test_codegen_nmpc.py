@@ -24,7 +24,7 @@ NAN = np.full(2, np.nan)
 #: samples; the true depth is then rejected until it is re-acquired 10 samples later).
 FAULTS = {40: NAN, 41: NAN, 90: NAN, 60: np.array([5.0, 0.0]), 61: np.array([5.0, 0.0]),
           **{k: np.array([3.0, 0.0]) for k in range(100, 112)}}
-#: Float step against the double Python RTI: measured max |Δu| 5.7e-6-9.3e-6 N over 150-300
+#: Float step against the double Python RTI: measured max |Δu| 5.7e-6-1.05e-5 N over 150-300
 #: step closed loops (experiments/nmpc_codegen/run_embedded.py); 1e-4 N is ~10x the largest
 #: and 1e-5 of the 0.7-10 N input range (float's relative rounding is 6e-8).
 FLOAT_TOL = 1e-4

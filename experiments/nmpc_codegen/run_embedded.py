@@ -6,7 +6,8 @@ For each precision: (a) a clean closed loop surface → 1 m (the C step and the 
 its own tank simulator, same noise), (b) a closed loop with outliers (rejected by the gate) and a
 sustained jump (re-acquired), (c) the host C loop (``nmpc_bench.c``) and (d) the QEMU mps2-an386
 replay (``nmpc_embedded.c``) of the Python closed loop (b)'s measurements: inputs against the
-Python RTI and the host build, sizes, instructions per step, stack.
+Python RTI and the host build, sizes, instructions per step, stack; (e) the two host C loops
+interleaved in one run (CPU time, medians).
 """
 
 from __future__ import annotations
@@ -89,8 +90,10 @@ def main() -> None:
     ap.add_argument("--opt", default="-O2", help="arm-none-eabi-gcc optimisation")
     a = ap.parse_args()
     print("uptime:", os.popen("uptime").read().strip())
-    for prec in ("double", "float"):
-        with tempfile.TemporaryDirectory() as tmp:
+    benches = {}
+    with tempfile.TemporaryDirectory() as root:
+        for prec in ("double", "float"):
+            tmp = Path(root) / prec
             print(f"\n=== {prec}")
             t0 = time.perf_counter()
             cc = compile_nmpc(make(), Path(tmp) / "lib", precision=prec)
@@ -120,6 +123,7 @@ def main() -> None:
             exe = build_nmpc(bundle, Path(tmp) / "bench", shared=False,
                              extra_sources=(bundle.folder / "nmpc_bench.c",))
             u_host, st = run_nmpc_bench(exe, tf, len(ys), a.repeats)
+            benches[prec] = (exe, tf, len(ys))
             print(f"(c) host C loop: median {st['median_us']:.1f} µs, min {st['min_us']:.1f} µs "
                   f"CPU per step ({int(st['steps'])} steps); max |u_host - u_py| on the replayed "
                   f"Python trace: {np.max(np.abs(u_host - us)):.2e}")
@@ -146,6 +150,15 @@ def main() -> None:
             print(f"    instructions per step (QEMU -icount, ±40): median {np.median(ins):.0f}, "
                   f"min {ins.min()}, max {ins.max()}; DAQP iterations median "
                   f"{np.median(run.iterations):.0f}, max {run.iterations.max()}")
+        # (e) the two host C loops interleaved: 6 rounds, each round both, the order alternating
+        med = {p: [] for p in benches}
+        for k in range(6):
+            for prec in (("double", "float") if k % 2 == 0 else ("float", "double")):
+                exe, tf, n = benches[prec]
+                med[prec].append(run_nmpc_bench(exe, tf, n, 5)[1]["median_us"])
+        print("\n(e) host C loops interleaved (6 rounds x 5 passes): median of the medians "
+              + ", ".join(f"{p} {np.median(v):.1f} µs" for p, v in med.items())
+              + f"; float / double {np.median(med['float']) / np.median(med['double']):.2f}")
     print("\nuptime:", os.popen("uptime").read().strip())
 
 
