@@ -24,17 +24,19 @@ extern const nmpc_real nmpc_trace_y[], nmpc_trace_r[];
 
 static volatile unsigned long* paint_base;
 
-/* paint the stack below this function's frame (noinline: a frame of its own, then returns) */
+/* paint the stack from 256 bytes below the current stack pointer down (noinline: called from
+ * main, so the step's frames start above the painted words) */
 static __attribute__((noinline)) void paint(void)
 {
-    volatile unsigned long marker = 0;
-    volatile unsigned long* p = (volatile unsigned long*)&marker - 64;
+    unsigned long sp;
+    volatile unsigned long* p;
     int i;
+    __asm__ volatile("mov %0, sp" : "=r"(sp));
+    p = (volatile unsigned long*)(sp - 64 * sizeof(unsigned long));
     paint_base = p;
     for (i = 0; i < PAINT_WORDS; ++i) {
         p[-i] = PAINT;
     }
-    (void)marker;
 }
 
 static unsigned long stack_used(void)

@@ -4,7 +4,10 @@
  * DAQP solve on static workspaces (the data qpsolvers hands to DAQP: H, f, A = G, bupper = h,
  * blower = -1e30), the acceptance rule (an answer, finite x, primal residual <= max_primal *
  * (1 + ||h||_inf)), the fallback ladder (plan, shifted plan, hold) and the clamp to the rate and
- * amplitude limits. Static memory only; nmpc_real precision. */
+ * amplitude limits (in double); before the measurement update, the innovation gate with
+ * re-acquisition (InnovationGate.check). Static memory only; the real type nmpc_real
+ * (nmpc_config.h: double, or float with CasADi's functions in float and DAQP built with
+ * DAQP_SINGLE_PRECISION). */
 #include <math.h>
 #include <string.h>
 
@@ -20,15 +23,11 @@
 #error "a float NMPC step needs DAQP compiled with -DDAQP_SINGLE_PRECISION"
 #endif
 #define R_FABS fabsf
-#define R_FMIN fminf
-#define R_FMAX fmaxf
 #else
 #ifdef DAQP_SINGLE_PRECISION
 #error "a double NMPC step needs DAQP in double precision"
 #endif
 #define R_FABS fabs
-#define R_FMIN fmin
-#define R_FMAX fmax
 #endif
 #define R(x) ((nmpc_real)(x))
 
@@ -169,7 +168,8 @@ static void call(int (*f)(const nmpc_real**, nmpc_real**, int*, nmpc_real*, int)
 }
 
 /* DisturbanceEKF._adopt: finite and (with a range) h(z) inside [y_lo, y_hi] with finite C */
-static int adopt(const nmpc_real* z, const nmpc_real* P, const nmpc_real* yh, const nmpc_real* Cv)
+static int adopt(const nmpc_real* z, const nmpc_real* P, const nmpc_real* yh,
+                 const nmpc_real* Cv)
 {
     int i;
     if (!finite(z, NZ) || !finite(P, NZ * NZ)) {
