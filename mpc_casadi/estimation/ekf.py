@@ -339,16 +339,21 @@ def offset_free_kinds(
     The constant disturbance mode (eigenvalue 1) must be observable: ``rank [A_z − I; C_z] =
     nz`` for the one-period Jacobians of the augmented model. An output disturbance fails this
     on a plant with an integrating output (Delphin2's depth): a force error then makes a ramp,
-    not an offset, and only an input disturbance can explain it.
+    not an offset, and only an input disturbance can explain it. A kind whose Jacobians are not
+    finite at ``(x0, u0)`` (e.g. ``x0`` on the boundary of the model's domain, where ``√x`` has
+    an infinite slope) cannot be tested there and is not listed.
     """
     kinds = []
     for kind in ("output", "input"):
         dyn = AugmentedDynamics(model, kind)
         jac = with_jacobians(dyn.step_function(dt, substeps, integrator))
         z0 = np.concatenate([x0, np.zeros(dyn.nd)])
-        A = np.asarray(jac(z0, u0)[1])
-        C = np.asarray(dyn.output_jac(z0)[1])
+        with np.errstate(all="ignore"):
+            A = np.asarray(jac(z0, u0)[1])
+            C = np.asarray(dyn.output_jac(z0)[1])
         M = np.vstack([A - np.eye(dyn.nz), C])
+        if not np.isfinite(M).all():
+            continue
         if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, float(np.abs(M).max()))) == dyn.nz:
             kinds.append(kind)
     return kinds

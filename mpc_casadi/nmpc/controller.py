@@ -372,6 +372,7 @@ class NMPCController(ControllerShell):
             self._problems: list[QPProblem] = []
             self._pending: np.ndarray | None = None
             self._reseed = False
+            self._anchor: tuple[np.ndarray, np.ndarray] | None = None
             self.reseeds = 0
             # started from x0; with init_samples > 1 (and a gate) it waits for agreeing samples
             self._initialized = self.fallback.init_samples == 1 or self._gate.limit is None
@@ -402,17 +403,80 @@ class NMPCController(ControllerShell):
     def _reseed_guess(self, z: np.ndarray) -> None:
         """A new trajectory guess: the estimate under a held input (constant if that fails)."""
         self.reseeds += 1
-        self._U = np.tile(self._u, (self.settings.Nc, 1))
-        with np.errstate(all="ignore"):
-            try:
-                Z = self.ocp.simulate(z, self._U, self._P)
-            except Exception:  # a model evaluation error: the constant guess below
-                Z = np.full((self.ocp.N + 1, z.shape[0]), np.nan)
-        if not np.isfinite(Z).all():
-            Z = np.tile(z, (self.ocp.N + 1, 1))
-        self._Z = Z
+        self._Z, self._U = next(self._seed_candidates(z))
         self._eps = np.zeros(self.ocp.n_slack)
         self._reseed = False
+
+    def _seed_candidates(self, z: np.ndarray):  # type: ignore[no-untyped-def]
+        """Re-seeded guesses from the estimate ``z``, in order: a simulated hold, a constant one.
+
+        The simulated hold is skipped when it is not finite (it left the model's domain).
+        """
+        U = np.tile(self._u, (self.settings.Nc, 1))
+        with np.errstate(all="ignore"):
+            try:
+                Z = self.ocp.simulate(z, U, self._P)
+            except Exception:  # a model evaluation error: the constant guess below
+                Z = None
+        if Z is not None and np.isfinite(Z).all():
+            yield Z, U
+        yield np.tile(z, (self.ocp.N + 1, 1)), U.copy()
+
+    def _guess_candidates(self, z: np.ndarray):  # type: ignore[no-untyped-def]
+        """Trajectory guesses for the coming linearisation, best first, as ``(Z, U, reseed)``.
+
+        1. the shifted guess from ``z`` (unless a re-seed is due or it is not finite);
+        2. the shifted guess shortened towards the last point whose linearisation was finite
+           (half and a quarter of the way from that point), from ``z``: a QP step that
+           left the model's domain is cut back;
+        3. the estimate under a held input, simulated (when finite), then held constant;
+        4. the last point whose linearisation was finite, unchanged: its own first node, so
+           that the estimate enters the QP as the initial-state step ``δz_0 = z − z_0`` (an
+           estimate at which the model itself cannot be evaluated, e.g. on the boundary of
+           its domain).
+        """
+        Z, U = self._Z, self._U
+        shifted_ok = not self._reseed and all_finite(Z, U)
+        if shifted_ok:
+            Zc = Z.copy()
+            Zc[0] = z
+            yield Zc, U, False
+        anchor = self._anchor
+        if shifted_ok and anchor is not None and anchor[0].shape == Z.shape:
+            Za, Ua = anchor
+            for frac in (0.5, 0.25):
+                Zc = Za + frac * (Z - Za)
+                Zc[0] = z
+                yield Zc, Ua + frac * (U - Ua), False
+        for Zc, Uc in self._seed_candidates(z):
+            yield Zc, Uc, True
+        if anchor is not None:
+            yield anchor[0].copy(), anchor[1].copy(), True
+
+    def _build_from_candidates(self, z: np.ndarray) -> Any:
+        """Build the QP on the first guess whose linearisation is finite (None: none is).
+
+        Sets the guess to the candidate used; :attr:`reseeds` counts the re-seeded ones.
+        """
+        built: Any = None
+        for Zc, Uc, reseed in self._guess_candidates(z):
+            try:
+                built = self._build(Zc, Uc)
+            except Exception as exc:  # this guess has no finite linearisation: the next one
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                continue
+            self._Z, self._U = Zc, Uc
+            self._anchor = (built[0].lin.Z, built[0].lin.U)
+            if reseed:
+                self.reseeds += 1
+                self._eps = np.zeros(self.ocp.n_slack)
+            break
+        else:  # none: a re-seeded guess, and the step falls back
+            self.reseeds += 1
+            self._Z, self._U = next(self._seed_candidates(z))
+            self._eps = np.zeros(self.ocp.n_slack)
+        self._reseed = False
+        return built
 
     def prepare(self) -> None:
         """RTI preparation: linearise along the shifted guess from the predicted state.
@@ -438,22 +502,15 @@ class NMPCController(ControllerShell):
             self._pending = None
             self._shift_guess()
         z = self.estimator.z_hat
-        if self._reseed or not all_finite(self._Z, self._U):
-            self._reseed_guess(z)
-        self._Z[0] = z
-        if self._gate.limit is not None:
-            self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         built: Any = None
         if self.settings.solver != "ipopt" and self.general is None:
-            for attempt in range(2):
-                try:
-                    built = self._build(self._Z, self._U)
-                    break
-                except Exception as exc:  # re-seed once; else the step falls back
-                    self.last_error = f"{type(exc).__name__}: {exc}"
-                    built = None
-                    if attempt == 0:
-                        self._reseed_guess(z)
+            built = self._build_from_candidates(z)
+        else:
+            if self._reseed or not all_finite(self._Z, self._U):
+                self._reseed_guess(z)
+            self._Z[0] = z
+        if self._gate.limit is not None:
+            self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         self._prepared = (built, time.perf_counter() - t0)  # type: ignore[assignment]
 
     def make_step(self, y: Any, r: Any, p: Any = None, d: Any = None) -> np.ndarray:
