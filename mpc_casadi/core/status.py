@@ -43,4 +43,9 @@ IPOPT_STATUS = {
     "Maximum_WallTime_Exceeded": SolverStatus.TIME_LIMIT,
     "Infeasible_Problem_Detected": SolverStatus.PRIMAL_INFEASIBLE,
     "Diverging_Iterates": SolverStatus.DUAL_INFEASIBLE,
+    # a NaN or inf in the NLP's functions or derivatives at an iterate (e.g. outside the
+    # model's domain), and the failures of its step computation: no trustworthy point
+    "Invalid_Number_Detected": SolverStatus.NUMERICAL_ERROR,
+    "Error_In_Step_Computation": SolverStatus.NUMERICAL_ERROR,
+    "Restoration_Failed": SolverStatus.NUMERICAL_ERROR,
 }

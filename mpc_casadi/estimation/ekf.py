@@ -239,21 +239,44 @@ class DisturbanceEKF:
         """Time update over one period with the applied input ``u``; returns ẑ(k+1|k).
 
         ``p``: the parameter values over the period (None: those of :meth:`set_parameters`).
-        A non-finite or implausible prediction (e.g. outside the model's domain) is not
-        adopted: the estimate goes back to the one before this step's measurement update (the
-        update may have left the model's domain), see :meth:`correct`.
+        A non-finite or implausible prediction is not adopted. When the model itself evaluates
+        finitely at the estimate (``f(x̂, u)`` of a continuous model: only the integrator's
+        inner stages left the model's domain, as RK4 does near the boundary of ``ẋ = −√x + u``)
+        the estimate is held over the period with its covariance grown by ``Q``, so that the
+        next measurement keeps informing it. Otherwise the estimate goes back to the one
+        before this step's measurement update (the update left the model's domain), see
+        :meth:`correct`.
         """
+        pv = None
         if self._parametric:
             pv = self._p if p is None else parameter_vector(p, self.dynamics.n_p, "p")
             zf, A, _ = self._step_call(self._z, u, pv)
         else:
             zf, A, _ = self._step_call(self._z, u)
-        if not self._adopt(zf.copy(), A @ self._P @ A.T + self.Q) and self._prior is not None:
-            # the model is not defined at the corrected estimate: back to the one before
-            self._z, self._P = self._prior
-            self._cache = None
+        if not self._adopt(zf.copy(), A @ self._P @ A.T + self.Q):
+            if self._model_defined(self._z, u, pv):  # hold the estimate over the period
+                self._P = self._P + self.Q
+            elif self._prior is not None:  # back to the estimate before the update
+                self._z, self._P = self._prior
+                self._cache = None
         self._prior = None
         return self._z.copy()
+
+    def _model_defined(self, z: np.ndarray, u: np.ndarray, p: np.ndarray | None) -> bool:
+        """True when a continuous model's ``f(x, u)`` and the output are finite at ``z`` (ẑ)."""
+        dyn = self.dynamics
+        if dyn.discrete or not all_finite(z, u):
+            return False
+        x = z[: dyn.nx]
+        ue = u + z[dyn.nx :] if dyn.kind == "input" else u
+        with np.errstate(all="ignore"):
+            try:
+                xdot = dyn.model.f_p(x, ue, self._p if p is None else p)
+            except Exception:  # an evaluation error: not defined here
+                return False
+            if not all_finite(np.asarray(xdot, dtype=float)):
+                return False
+            return all_finite(*self._output())  # the estimate's output (cached for later)
 
 
 class StateFeedback:

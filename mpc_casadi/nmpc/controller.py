@@ -666,14 +666,13 @@ class NMPCController(ControllerShell):
             else:
                 Z[0] = z
                 try:
-                    qp, backend = self._build(Z, U)
-                except Exception as exc:  # keep the last accepted iterate
+                    qp, backend, Z, U = self._build_damped(Z, U, None if it == 0 else qp.lin)
+                except Exception as exc:  # stop at the last accepted iterate (unconverged)
                     if best is None:
                         raise
                     self.last_error = f"{type(exc).__name__}: {exc}"
-                    status = SolverStatus.NUMERICAL_ERROR
                     break
-                dz0 = np.zeros_like(z)
+                dz0 = z - Z[0]
             backend.update(**qp.vectors(dz0, r))
             sol = backend.solve()
             self._record_problem(backend.problem)
@@ -704,6 +703,33 @@ class NMPCController(ControllerShell):
             if not defect <= float(self.fallback.max_primal_residual):
                 return None, status
         return best, status
+
+    def _build_damped(
+        self, Z: np.ndarray, U: np.ndarray, lin: Any
+    ) -> tuple[SubQP, Any, np.ndarray, np.ndarray]:
+        """The QP at the SQP iterate ``(Z, U)``, else at a point shortened towards ``lin``.
+
+        A full step whose linearisation is not finite (it left the model's domain) is cut to
+        a half, a quarter, an eighth of the way from the last linearisation point ``lin``
+        (None: no shortening). Returns the QP, its backend and the point used; raises the
+        error of the shortest step when none has a finite linearisation.
+        """
+        try:
+            qp, backend = self._build(Z, U)
+            return qp, backend, Z, U
+        except Exception:
+            if lin is None:
+                raise
+        err: Exception | None = None
+        for frac in (0.5, 0.25, 0.125):
+            Zc = lin.Z + frac * (Z - lin.Z)
+            Uc = lin.U + frac * (U - lin.U)
+            try:
+                qp, backend = self._build(Zc, Uc)
+                return qp, backend, Zc, Uc
+            except Exception as exc:  # a shorter step
+                err = exc
+        raise err  # type: ignore[misc]
 
     def _defect(self, Z: np.ndarray, U: np.ndarray) -> float:
         """Largest shooting defect ‖F(z_i, u_i) − z_{i+1}‖∞ over ``1 + ‖Z‖∞`` (NaN → inf)."""
