@@ -484,7 +484,11 @@ class NMPCController(ControllerShell):
         Builds the QP (affine in the coming state correction and set-point) and sets up its
         backend, so that :meth:`feedback` only evaluates vectors and solves. A guess that is
         not finite or whose linearisation is not finite (e.g. outside the model's domain) is
-        replaced by the estimate under a held input (:attr:`reseeds` counts it).
+        replaced by the first of the candidates of :meth:`_guess_candidates` whose
+        linearisation is finite: the guess shortened towards the last finite linearisation
+        point, the estimate under a held input (simulated, then constant), and last that point
+        itself with the estimate as its initial-state step (:attr:`reseeds` counts the
+        re-seeded ones).
         """
         self._enter()
         try:

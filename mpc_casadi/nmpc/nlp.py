@@ -121,6 +121,9 @@ class IpoptOCP:
             # IPOPT relaxes every bound by 1e-8 relative by default (1e-7 N at the 10 N thrust
             # limit, measured); the accuracy reference keeps the limits exact
             "ipopt.bound_relax_factor": 0.0,
+            # a NaN at a trial point (outside the model's domain) is IPOPT's to handle by a
+            # shorter step; CasADi would print a warning line per evaluation
+            "show_eval_warnings": False,
         }
         opts.update(s.ipopt_options or {})
         opts.update(options or {})
