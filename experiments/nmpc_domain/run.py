@@ -55,6 +55,7 @@ def plant(x: float, u: float) -> float:
 def episode(solver: str, formulation: str, bounds, r: float, x0: float, noise: float) -> dict:
     """200 steps; counts of solver answers, the tail error and the statuses."""
     rng = np.random.default_rng(0)
+    lower = -np.inf if bounds is None else bounds[0]
     errors = 0
     try:
         ctrl = controller(solver, formulation, x0, bounds)
@@ -76,6 +77,8 @@ def episode(solver: str, formulation: str, bounds, r: float, x0: float, noise: f
         "solved": sum(s == "qp" for s in src),
         "tail": sum(s == "qp" for s in src[-TAIL:]),
         "err": float(np.max(np.abs(np.array(xs[-TAIL:]) - r))),
+        # the nearest admissible level: a state bound x ≥ 0.01 moves the target r = 0 there
+        "err_target": float(np.max(np.abs(np.array(xs[-TAIL:]) - max(r, lower)))),
         "statuses": dict(Counter(rec.status.value for rec in ctrl.log)),
         "reseeds": ctrl.reseeds,
         "exceptions": errors,
@@ -93,7 +96,8 @@ def main() -> None:
     t0 = time.perf_counter()
     lines = [
         "| configuration | r | x0 | solver steps /200 | solver steps last 50 | "
-        f"max abs(x − r) last 50 | met (50 and < {TOL}) | statuses | re-seeds | exceptions |",
+        f"max abs(x − r) last 50 | met (50, and < {TOL} from max(r, x_min)) | statuses | "
+        "re-seeds | exceptions |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, solver, form, bounds in CONFIGS:
@@ -102,7 +106,7 @@ def main() -> None:
             if "error" in res:
                 row = f"| {label} | {r} | {x0} | construction failed: {res['error']} |||||||"
             else:
-                met = "yes" if res["tail"] == TAIL and res["err"] < TOL else "no"
+                met = "yes" if res["tail"] == TAIL and res["err_target"] < TOL else "no"
                 st = ", ".join(f"{k} {v}" for k, v in sorted(res["statuses"].items()))
                 row = (f"| {label} | {r} | {x0} | {res['solved']} | {res['tail']} | "
                        f"{res['err']:.4f} | {met} | {st} | {res['reseeds']} | "

@@ -48,4 +48,5 @@ IPOPT_STATUS = {
     "Invalid_Number_Detected": SolverStatus.NUMERICAL_ERROR,
     "Error_In_Step_Computation": SolverStatus.NUMERICAL_ERROR,
     "Restoration_Failed": SolverStatus.NUMERICAL_ERROR,
+    "Search_Direction_Becomes_Too_Small": SolverStatus.NUMERICAL_ERROR,
 }
