@@ -136,3 +136,15 @@ def test_ekf_holds_an_estimate_where_only_the_integrator_leaves_the_domain():
     prior = ekf2.z_hat
     assert ekf2.correct(np.array([-0.5]))[0] < 0.0
     np.testing.assert_allclose(ekf2.predict(np.array([0.0])), prior)
+
+
+def test_general_ocp_rebuilds_its_warm_start_after_a_failure():
+    """The general OCP (here: scaling) re-seeds its own warm start too (before: 2 of 200).
+
+    Its QP takes the estimate as a parameter (no δz0 of another point), so at the boundary,
+    where the RK4 step is not defined at the estimate, it still falls back (measured: 30 of the
+    first 32 steps answered, none after step 40; experiments/nmpc_domain).
+    """
+    ctrl = _controller(scaling="auto")
+    _run(ctrl, 0.0, 1.0, 32)
+    assert sum(rec.source == "qp" for rec in ctrl.log) >= 28

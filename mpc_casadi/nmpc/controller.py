@@ -406,6 +406,8 @@ class NMPCController(ControllerShell):
         self._Z, self._U = next(self._seed_candidates(z))
         self._eps = np.zeros(self.ocp.n_slack)
         self._reseed = False
+        if self.general is not None:  # its warm start too (rebuilt from the new guess)
+            self.general.w = None
 
     def _seed_candidates(self, z: np.ndarray):  # type: ignore[no-untyped-def]
         """Re-seeded guesses from the estimate ``z``, in order: a simulated hold, a constant one.
@@ -773,7 +775,11 @@ class NMPCController(ControllerShell):
         g = self.general
         s = self.settings
         if g.w is None:
-            g.w = g.initial_guess(z, self._U, self._P)
+            with np.errstate(all="ignore"):
+                g.w = g.initial_guess(z, self._U, self._P)
+            if not np.isfinite(g.w).all():  # the simulation left the domain: constant nodes
+                Zc = np.tile(z, (self.ocp.N + 1, 1))
+                g.w = g.encode([Zc] * g.S, [self._U] * g.S, [self._eps] * g.S)
         if s.solver == "ipopt":
             res = g.solve_ipopt(z, r, self._u, self._P, g.w)
             ok = res.status.value in self.fallback.accept and np.isfinite(res.U).all()
