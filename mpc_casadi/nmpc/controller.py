@@ -372,6 +372,7 @@ class NMPCController(ControllerShell):
             self._problems: list[QPProblem] = []
             self._pending: np.ndarray | None = None
             self._reseed = False
+            self._anchor: tuple[np.ndarray, np.ndarray] | None = None
             self.reseeds = 0
             # started from x0; with init_samples > 1 (and a gate) it waits for agreeing samples
             self._initialized = self.fallback.init_samples == 1 or self._gate.limit is None
@@ -420,17 +421,82 @@ class NMPCController(ControllerShell):
     def _reseed_guess(self, z: np.ndarray) -> None:
         """A new trajectory guess: the estimate under a held input (constant if that fails)."""
         self.reseeds += 1
-        self._U = np.tile(self._u, (self.settings.Nc, 1))
-        with np.errstate(all="ignore"):
-            try:
-                Z = self.ocp.simulate(z, self._U, self._P)
-            except Exception:  # a model evaluation error: the constant guess below
-                Z = np.full((self.ocp.N + 1, z.shape[0]), np.nan)
-        if not np.isfinite(Z).all():
-            Z = np.tile(z, (self.ocp.N + 1, 1))
-        self._Z = Z
+        self._Z, self._U = next(self._seed_candidates(z))
         self._eps = np.zeros(self.ocp.n_slack)
         self._reseed = False
+        if self.general is not None:  # its warm start too (rebuilt from the new guess)
+            self.general.w = None
+
+    def _seed_candidates(self, z: np.ndarray):  # type: ignore[no-untyped-def]
+        """Re-seeded guesses from the estimate ``z``, in order: a simulated hold, a constant one.
+
+        The simulated hold is skipped when it is not finite (it left the model's domain).
+        """
+        U = np.tile(self._u, (self.settings.Nc, 1))
+        with np.errstate(all="ignore"):
+            try:
+                Z = self.ocp.simulate(z, U, self._P)
+            except Exception:  # a model evaluation error: the constant guess below
+                Z = None
+        if Z is not None and np.isfinite(Z).all():
+            yield Z, U
+        yield np.tile(z, (self.ocp.N + 1, 1)), U.copy()
+
+    def _guess_candidates(self, z: np.ndarray):  # type: ignore[no-untyped-def]
+        """Trajectory guesses for the coming linearisation, best first, as ``(Z, U, reseed)``.
+
+        1. the shifted guess from ``z`` (unless a re-seed is due or it is not finite);
+        2. the shifted guess shortened towards the last point whose linearisation was finite
+           (half and a quarter of the way from that point), from ``z``: a QP step that
+           left the model's domain is cut back;
+        3. the estimate under a held input, simulated (when finite), then held constant;
+        4. the last point whose linearisation was finite, unchanged: its own first node, so
+           that the estimate enters the QP as the initial-state step ``δz_0 = z − z_0`` (an
+           estimate at which the model itself cannot be evaluated, e.g. on the boundary of
+           its domain).
+        """
+        Z, U = self._Z, self._U
+        shifted_ok = not self._reseed and all_finite(Z, U)
+        if shifted_ok:
+            Zc = Z.copy()
+            Zc[0] = z
+            yield Zc, U, False
+        anchor = self._anchor
+        if shifted_ok and anchor is not None and anchor[0].shape == Z.shape:
+            Za, Ua = anchor
+            for frac in (0.5, 0.25):
+                Zc = Za + frac * (Z - Za)
+                Zc[0] = z
+                yield Zc, Ua + frac * (U - Ua), False
+        for Zc, Uc in self._seed_candidates(z):
+            yield Zc, Uc, True
+        if anchor is not None:
+            yield anchor[0].copy(), anchor[1].copy(), True
+
+    def _build_from_candidates(self, z: np.ndarray) -> Any:
+        """Build the QP on the first guess whose linearisation is finite (None: none is).
+
+        Sets the guess to the candidate used; :attr:`reseeds` counts the re-seeded ones.
+        """
+        built: Any = None
+        for Zc, Uc, reseed in self._guess_candidates(z):
+            try:
+                built = self._build(Zc, Uc)
+            except Exception as exc:  # this guess has no finite linearisation: the next one
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                continue
+            self._Z, self._U = Zc, Uc
+            self._anchor = (built[0].lin.Z, built[0].lin.U)
+            if reseed:
+                self.reseeds += 1
+                self._eps = np.zeros(self.ocp.n_slack)
+            break
+        else:  # none: a re-seeded guess, and the step falls back
+            self.reseeds += 1
+            self._Z, self._U = next(self._seed_candidates(z))
+            self._eps = np.zeros(self.ocp.n_slack)
+        self._reseed = False
+        return built
 
     def prepare(self) -> None:
         """RTI preparation: linearise along the shifted guess from the predicted state.
@@ -438,7 +504,11 @@ class NMPCController(ControllerShell):
         Builds the QP (affine in the coming state correction and set-point) and sets up its
         backend, so that :meth:`feedback` only evaluates vectors and solves. A guess that is
         not finite or whose linearisation is not finite (e.g. outside the model's domain) is
-        replaced by the estimate under a held input (:attr:`reseeds` counts it).
+        replaced by the first of the candidates of :meth:`_guess_candidates` whose
+        linearisation is finite: the guess shortened towards the last finite linearisation
+        point, the estimate under a held input (simulated, then constant), and last that point
+        itself with the estimate as its initial-state step (:attr:`reseeds` counts the
+        re-seeded ones).
         """
         self._enter()
         try:
@@ -456,22 +526,15 @@ class NMPCController(ControllerShell):
             self._pending = None
             self._shift_guess()
         z = self.estimator.z_hat
-        if self._reseed or not all_finite(self._Z, self._U):
-            self._reseed_guess(z)
-        self._Z[0] = z
-        if self._gate.limit is not None:
-            self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         built: Any = None
         if self.settings.solver != "ipopt" and self.general is None:
-            for attempt in range(2):
-                try:
-                    built = self._build(self._Z, self._U)
-                    break
-                except Exception as exc:  # re-seed once; else the step falls back
-                    self.last_error = f"{type(exc).__name__}: {exc}"
-                    built = None
-                    if attempt == 0:
-                        self._reseed_guess(z)
+            built = self._build_from_candidates(z)
+        else:
+            if self._reseed or not all_finite(self._Z, self._U):
+                self._reseed_guess(z)
+            self._Z[0] = z
+        if self._gate.limit is not None:
+            self.estimator.predicted_output()  # evaluated here, used by the feedback phase
         self._prepared = (built, time.perf_counter() - t0)  # type: ignore[assignment]
 
     def make_step(self, y: Any, r: Any, p: Any = None, d: Any = None) -> np.ndarray:
@@ -629,14 +692,13 @@ class NMPCController(ControllerShell):
             else:
                 Z[0] = z
                 try:
-                    qp, backend = self._build(Z, U)
-                except Exception as exc:  # keep the last accepted iterate
+                    qp, backend, Z, U = self._build_damped(Z, U, None if it == 0 else qp.lin)
+                except Exception as exc:  # stop at the last accepted iterate (unconverged)
                     if best is None:
                         raise
                     self.last_error = f"{type(exc).__name__}: {exc}"
-                    status = SolverStatus.NUMERICAL_ERROR
                     break
-                dz0 = np.zeros_like(z)
+                dz0 = z - Z[0]
             backend.update(**qp.vectors(dz0, r))
             sol = backend.solve()
             self._record_problem(backend.problem)
@@ -668,6 +730,33 @@ class NMPCController(ControllerShell):
             if not defect <= float(self.fallback.max_primal_residual):
                 return None, status
         return best, status
+
+    def _build_damped(
+        self, Z: np.ndarray, U: np.ndarray, lin: Any
+    ) -> tuple[SubQP, Any, np.ndarray, np.ndarray]:
+        """The QP at the SQP iterate ``(Z, U)``, else at a point shortened towards ``lin``.
+
+        A full step whose linearisation is not finite (it left the model's domain) is cut to
+        a half, a quarter, an eighth of the way from the last linearisation point ``lin``
+        (None: no shortening). Returns the QP, its backend and the point used; raises the
+        error of the shortest step when none has a finite linearisation.
+        """
+        try:
+            qp, backend = self._build(Z, U)
+            return qp, backend, Z, U
+        except Exception:
+            if lin is None:
+                raise
+        err: Exception | None = None
+        for frac in (0.5, 0.25, 0.125):
+            Zc = lin.Z + frac * (Z - lin.Z)
+            Uc = lin.U + frac * (U - lin.U)
+            try:
+                qp, backend = self._build(Zc, Uc)
+                return qp, backend, Zc, Uc
+            except Exception as exc:  # a shorter step
+                err = exc
+        raise err  # type: ignore[misc]
 
     def _defect(self, Z: np.ndarray, U: np.ndarray) -> float:
         """Largest shooting defect ‖F(z_i, u_i) − z_{i+1}‖∞ over ``1 + ‖Z‖∞`` (NaN → inf)."""
@@ -707,7 +796,11 @@ class NMPCController(ControllerShell):
         g = self.general
         s = self.settings
         if g.w is None:
-            g.w = g.initial_guess(z, self._U, self._P)
+            with np.errstate(all="ignore"):
+                g.w = g.initial_guess(z, self._U, self._P)
+            if not np.isfinite(g.w).all():  # the simulation left the domain: constant nodes
+                Zc = np.tile(z, (self.ocp.N + 1, 1))
+                g.w = g.encode([Zc] * g.S, [self._U] * g.S, [self._eps] * g.S)
         if s.solver == "ipopt":
             res = g.solve_ipopt(z, r, self._u, self._P, g.w)
             ok = res.status.value in self.fallback.accept and np.isfinite(res.U).all()
