@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from mpc_casadi.core.constraints import InputConstraints, SoftOutputConstraints
 from mpc_casadi.core.dynamics import DiscreteModel
@@ -48,6 +49,26 @@ class NMPCStepRecord(StepRecord):
 #: step's new QP in one call (set-up included), where the native ``"daqp"`` backend's set-up
 #: alone took 7–9 ms and Hildreth's 24 ms on the Delphin2 problem (N = 100, Nc = N).
 NMPC_BACKENDS = ("qpsolvers:daqp", "proxqp")
+
+
+#: A linearisation whose QP data (Hessian, gradient, constraint matrices) have an entry beyond
+#: this magnitude is treated like a non-finite one: the trajectory guess sits at a singularity of
+#: the model's domain (e.g. the infinite slope of ``√x`` at 0), where no QP solver in double
+#: precision gives a usable answer (measured: Hessian entries of 8e41 on ``ẋ = −√x + u`` near
+#: x = 4e-5 ended in ``numerical_error``); the next guess candidate is tried instead.
+QP_DATA_LIMIT = 1e20
+
+
+def _bounded_qp_data(prob: Any) -> bool:
+    """True when every entry of ``P``, ``q``, ``G`` and ``A`` of ``prob`` is ≤ QP_DATA_LIMIT."""
+    for name in ("P", "q", "G", "A"):
+        m = getattr(prob, name, None)
+        if m is None:
+            continue
+        v = m.data if sp.issparse(m) else np.asarray(m)
+        if v.size and not float(np.abs(v).max()) <= QP_DATA_LIMIT:
+            return False
+    return True
 
 
 def default_nmpc_backend() -> str:
@@ -412,6 +433,10 @@ class NMPCController(ControllerShell):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
         template = qp.template()
+        if not _bounded_qp_data(template):
+            raise ValidationError(
+                f"QP data beyond {QP_DATA_LIMIT:g} along the trajectory guess (a singularity "
+                "of the model's domain)")
         self.ocp.share_residual_kernel(template)
         backend = self._new_backend(template)
         if self.fallback.solve_time_periods > 0 and backend.bound_kind == "time":
