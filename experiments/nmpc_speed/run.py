@@ -68,7 +68,8 @@ def uptime() -> str:
         return "uptime unavailable"
 
 
-def toolkit_controller(name: str, N: int, Nc: int, test: Any) -> NMPCController:
+def toolkit_controller(name: str, N: int, Nc: int, test: Any,
+                       **kw: Any) -> NMPCController:
     overrides, backend = TOOLKIT[name]
     model = delphin2_model(thruster_lag=True)
     s = NMPCSettings(Np=N, dt=CONTROL_PERIOD, Nc=Nc, output_weight=1.0, du_weight=R,
@@ -77,7 +78,21 @@ def toolkit_controller(name: str, N: int, Nc: int, test: Any) -> NMPCController:
         warnings.simplefilter("ignore", RuntimeWarning)
         return NMPCController(model, s, constraints=ONBOARD_LIMITS, backend=backend,
                               x0=test.initial_state(), u0=test.initial_input(),
-                              estimator="input", record=True)
+                              estimator="input", record=True, **kw)
+
+
+def generated_c(N: int, Nc: int, test: Any) -> Any:
+    """``rti-c``: the default RTI's step as generated C (``compile_nmpc``), called from Python.
+
+    The same controller as ``rti`` (condensed, DAQP) but without the innovation gate, which
+    the generated C does not have (``FallbackSettings(max_innovation=inf)``).
+    """
+    from mpc_casadi.codegen import compile_nmpc
+    from mpc_casadi.shell.fallback import FallbackSettings
+
+    ctrl = toolkit_controller("rti", N, Nc, test,
+                              fallback=FallbackSettings(max_innovation=np.inf))
+    return compile_nmpc(ctrl)
 
 
 class PeerLoop:
@@ -111,6 +126,8 @@ def build(name: str, N: int, Nc: int, test: Any) -> Any:
     """A controller with ``make_step(y, r)``."""
     if name in TOOLKIT:
         return toolkit_controller(name, N, Nc, test)
+    if name == "rti-c":
+        return generated_c(N, Nc, test)
     if name == "hpipm-plugin":
         model = delphin2_model(thruster_lag=True)
         ekf = DisturbanceEKF(model, CONTROL_PERIOD, "input", x0=test.initial_state())
@@ -152,6 +169,8 @@ def lockstep(names: list[str], N: int, Nc: int, test: Any, warmup: int = 3) -> d
         stat: dict[str, int] = {}
         for rec in getattr(ctrl, "log", []):
             stat[rec.status.value] = stat.get(rec.status.value, 0) + 1
+        if not hasattr(ctrl, "log") and hasattr(ctrl, "counters"):  # rti-c: the C counters
+            stat = {k: v for k, v in ctrl.counters.items() if k != "statuses" and v}
         out[n] = {"cpu_ms": 1e3 * float(np.median(cpu[n])),
                   "wall_ms": 1e3 * float(np.median(wall[n])),
                   "build_s": build_s[n], "statuses": stat, "final_depth_m": depth[n][-1],
@@ -217,7 +236,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="short version (a few minutes)")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--parts", default="A,B,C")
+    ap.add_argument("--contenders", default=None,
+                    help="part A: only these contenders (comma-separated, e.g. rti-c,do-mpc)")
+    ap.add_argument("--cases", default=None,
+                    help="part A: only these N/Nc cases (comma-separated N:Nc, e.g. 50:50,50:8)")
     args = ap.parse_args(argv)
+    only = set(args.contenders.split(",")) if args.contenders else None
     parts = set(args.parts.split(","))
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -238,25 +262,31 @@ def main(argv: list[str] | None = None) -> int:
         test = replace(PAPER_TANK_TEST, duration=2.5 if quick else 6.0)
         lines += ["", "## A: every contender, interleaved (medians of per-step CPU / wall time)"]
         cases = [(50, 8), (50, 50)] if quick else [(50, 8), (50, 50), (200, 8), (200, 200)]
+        if args.cases:
+            cases = [tuple(int(v) for v in c.split(":")) for c in args.cases.split(",")]
         result["A"] = {}
         for N, Nc in cases:
             names = ["rti", "rti-structured", "rti-auto", "sqp", "ipopt", "hpipm-plugin"]
             if not quick or N == 50:
-                names[1:1] = ["rti-compiled", "rti-structured-compiled"]
+                names[1:1] = ["rti-compiled", "rti-structured-compiled", "rti-c"]
             names += [p for p in peers if p != "hpipm-plugin" and Nc == N]
+            if only is not None:
+                names = [n for n in names if n in only]
+            if not names:
+                continue
             res = lockstep(names, N, Nc, test)
             ctrls = res.pop("_controllers")
             rat = {base: ratios(res, base, names) for base in names if base.startswith("rti")}
             result["A"][f"N={N},Nc={Nc}"] = {"results": res, "ratios": rat, "uptime": uptime()}
             lines += ["", f"### N = {N}, Nc = {Nc} ({test.steps} steps; load: {uptime()})"]
             lines += fmt_table(res, names)
-            for base in ("rti", "rti-compiled", "rti-structured", "rti-auto"):
+            for base in ("rti", "rti-compiled", "rti-structured", "rti-auto", "rti-c"):
                 if base in rat:
                     lines.append(f"  ratios to {base} (CPU): " + ", ".join(
                         f"{k} {v:.1f}×" for k, v in rat[base].items()))
             if "C" in parts and N == 50:
                 for base in ("rti", "rti-structured", "rti-compiled"):
-                    if base in ctrls:
+                    if base in ctrls and ctrls[base].log:
                         b = breakdown(ctrls[base])
                         result.setdefault("C", {})[f"{base} N={N},Nc={Nc}"] = b
                         lines.append(f"  where a {base} step goes (wall ms): " + ", ".join(

@@ -135,14 +135,14 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBu
     """Write the C99 sources of ``ctrl``'s RTI step into ``folder``.
 
     ``nmpc_funcs.c`` (CasADi's code generator: the EKF updates, one shooting interval, the
-    rollout and the condensed QP of :class:`~mpc_casadi.nmpc.condensing.CasadiCondensing`),
+    rollout and the condensed QP of :func:`~mpc_casadi.nmpc.condensing.condensed_qp_function`),
     ``nmpc_config.h`` (dimensions, weights, limits, the constant constraint matrix) and the
     fixed step ``nmpc_step.c`` (estimator, preparation, DAQP on static workspaces, acceptance,
     fallback ladder, clamping). Double precision only. Raises a CodegenError outside
     :data:`SCOPE`.
     """
     from mpc_casadi.estimation.ekf import StateFeedback
-    from mpc_casadi.nmpc.condensing import CasadiCondensing
+    from mpc_casadi.nmpc.condensing import condensed_qp_function
 
     check_nmpc_scope(ctrl)
     out = Path(folder)
@@ -157,9 +157,7 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False) -> NMPCBu
     Uint = ca.horzcat(*[Us[:, int(j)] for j in ocp.cidx])
     sim = ca.Function("nmpc_simulate", [zs, Us],
                       [ocp.simulate_fn(zs, Uint, ca.DM(ocp.P_nominal[:N].T))])
-    cond = CasadiCondensing(ocp)
-    qp_fun = cond.prepare_fn
-    qp_fun = ca.Function("nmpc_condensed_qp", qp_fun.mx_in(), qp_fun.call(qp_fun.mx_in()))
+    qp_fun = condensed_qp_function(ocp)  # the size rule of nmpc.condensing.condensing_graph
     if expand:  # one SX graph: the interval functions inlined (no calls, no map loops)
         qp_fun = qp_fun.expand()
     funs = [pred, corr, prop, sim, qp_fun]

@@ -200,6 +200,18 @@ def interval_graph(ocp: MultipleShootingOCP) -> ca.Function:
                        ["Z", "U", "u_prev"], ["qp"])
 
 
+def condensed_qp_function(ocp: MultipleShootingOCP, graph: str | None = None) -> ca.Function:
+    """The uncompiled ``nmpc_condensed_qp`` function ``(Z, U, u_prev) -> qp`` of ``ocp``.
+
+    ``graph``: ``"interval"`` or ``"mx"``; None: :func:`condensing_graph`'s choice. The packed
+    layout is described in :class:`CasadiCondensing`; the generated C step emits this function.
+    """
+    graph = condensing_graph(ocp) if graph is None else graph
+    if graph not in GRAPHS:
+        raise ValidationError(f"graph must be one of {GRAPHS}, got {graph!r}")
+    return interval_graph(ocp) if graph == "interval" else mx_graph(ocp)
+
+
 class CasadiCondensing:
     """:meth:`MultipleShootingOCP.condensed` for OCPs without state bounds or soft constraints.
 
@@ -228,9 +240,7 @@ class CasadiCondensing:
         nU = ocp.n_du
         #: ``"interval"`` or ``"mx"`` (:func:`condensing_graph`)
         self.graph = condensing_graph(ocp) if graph is None else graph
-        if self.graph not in GRAPHS:
-            raise ValidationError(f"graph must be one of {GRAPHS}, got {self.graph!r}")
-        fun = interval_graph(ocp) if self.graph == "interval" else mx_graph(ocp)
+        fun = condensed_qp_function(ocp, self.graph)
         sizes = [nU * nU, nU, nU * nz, nU * ny, N * nz * (nU + nz + 1), int(ocp.G_in.shape[0])]
         if sum(sizes) != int(fun.size1_out(0)):
             raise DimensionError("the condensed QP function's packed output has an unexpected "
@@ -298,6 +308,7 @@ __all__ = [
     "SELF_CHECK_RTOL",
     "CasadiCondensing",
     "compiled_condensing_pays",
+    "condensed_qp_function",
     "condensing_graph",
     "interval_graph",
     "mx_graph",
