@@ -12,6 +12,7 @@ from mpc_casadi.nmpc import NMPCController, NMPCSettings
 from mpc_casadi.nmpc.condensing import (
     INTERVAL_MAX_MOVES,
     CasadiCondensing,
+    compiled_condensing_pays,
     condensing_graph,
 )
 
@@ -61,6 +62,8 @@ def test_the_size_rule_and_the_override():
     assert small.ocp.n_du <= INTERVAL_MAX_MOVES < large.ocp.n_du
     assert condensing_graph(small.ocp) == "interval"
     assert condensing_graph(large.ocp) == "mx"
+    # compile=True condenses in generated C with the interval graph, numpy above it (Delphin2)
+    assert compiled_condensing_pays(small.ocp) and not compiled_condensing_pays(large.ocp)
     assert CasadiCondensing(small.ocp).graph == "interval"
     assert CasadiCondensing(small.ocp, graph="mx").graph == "mx"
     with pytest.raises(ValidationError, match="'sparse'"):

@@ -19,12 +19,13 @@ from mpc_casadi.codegen.nmpc_runtime import NMPC_FLAGS
 from mpc_casadi.delphin2 import delphin2_model
 from mpc_casadi.delphin2.presets import ONBOARD_LIMITS, tank_simulator
 from mpc_casadi.nmpc import NMPCController, NMPCSettings
+from mpc_casadi.nmpc.condensing import condensing_graph
 from mpc_casadi.shell.fallback import FallbackSettings
 
 
-def make() -> NMPCController:
+def make(Nc: int = 8) -> NMPCController:
     """README's nonlinear block (Np = 50, Nc = 8, DAQP), without the innovation gate."""
-    s = NMPCSettings(Np=50, dt=0.1, Nc=8, output_weight=[20.0, 50.0], solver="rti")
+    s = NMPCSettings(Np=50, dt=0.1, Nc=Nc, output_weight=[20.0, 50.0], solver="rti")
     return NMPCController(delphin2_model(), s, ONBOARD_LIMITS, backend="daqp",
                           x0=[0, 0, 0, 0, 0.7, 0.7], u0=[0.7, 0.7],
                           fallback=FallbackSettings(max_innovation=np.inf))
@@ -37,11 +38,13 @@ def main() -> None:
     ap.add_argument("--expand", action="store_true",
                     help="the condensed QP as one SX graph (gcc -O3 takes about 80 s)")
     ap.add_argument("--keep", default=None, help="build in this folder and keep it")
+    ap.add_argument("--Nc", type=int, default=8, help="moves (default 8; N = 50)")
     a = ap.parse_args()
-    print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand)
+    print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand, "| Nc:", a.Nc,
+          "| condensing graph:", condensing_graph(make(a.Nc).ocp))
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = a.keep or tmp_dir
-        py, fresh = make(), make()
+        py, fresh = make(a.Nc), make(a.Nc)
         t0 = time.perf_counter()
         cc = compile_nmpc(fresh, Path(tmp) / "lib", expand=a.expand)
         print(f"generate + gcc -O3: {time.perf_counter() - t0:.1f} s wall")

@@ -13,15 +13,25 @@ from mpc_casadi.nmpc.transcription import Linearization, MultipleShootingOCP, Su
 #: Relative agreement with :meth:`MultipleShootingOCP.condensed` required by the self-check.
 SELF_CHECK_RTOL = 1e-9
 
-#: The generated-C condensing is used up to ``Nc·nu ≤ COMPILED_MAX_MOVES_PER_STATE·(nz + nu)``.
-#: Measured (Delphin2 RTI, nz + nu = 10, CPU per step against the numpy condensing): Nc = 8,
-#: 0.8× at N = 50 and 0.7× at N = 200; Nc = N = 50, 1.2×; Nc = N = 200, 4.3× (the dense
-#: products of the generated code grow with (Nc·nu)² per interval).
+#: With the MX graph, the generated-C condensing is used up to
+#: ``Nc·nu ≤ COMPILED_MAX_MOVES_PER_STATE·(nz + nu)``. Measured (Delphin2 RTI, nz + nu = 10,
+#: CPU per step against the numpy condensing): Nc = 8, 0.8× at N = 50 and 0.7× at N = 200;
+#: Nc = N = 50, 1.2×; Nc = N = 200, 4.3× (the dense products of the generated code grow with
+#: (Nc·nu)² per interval).
 COMPILED_MAX_MOVES_PER_STATE = 2.0
 
 
 def compiled_condensing_pays(ocp: MultipleShootingOCP) -> bool:
-    """Whether the generated-C condensing was measured faster than numpy for this size."""
+    """Whether the generated-C condensing was measured faster than numpy for this size.
+
+    Always with the interval graph (:func:`condensing_graph`); measured (Delphin2, N = 50,
+    the preparation alone, CPU median of 300 calls, load 11): Nc = 8, 0.10 ms against 0.44 ms
+    for the compiled linearisation and the numpy condensing (MX graph 0.25 ms); Nc = 16,
+    0.16 against 0.45 ms (MX graph 0.43 ms). With the MX graph up to
+    :data:`COMPILED_MAX_MOVES_PER_STATE`.
+    """
+    if condensing_graph(ocp) == "interval":
+        return True
     return ocp.n_du <= COMPILED_MAX_MOVES_PER_STATE * (ocp.nz + ocp.nu)
 
 
