@@ -1,0 +1,125 @@
+"""The condensed-QP function alone in generated C: interval graph against MX graph.
+
+Usage: ``python experiments/nmpc_codegen/condensing_bench.py [--Nc 8,50] [--graphs interval,mx]``.
+README's block (N = 50, Delphin2, DAQP limits) at a perturbed trajectory; for each graph of
+:mod:`mpc_casadi.nmpc.condensing`: the agreement with the numpy condensing, then the function
+emitted by ``casadi.CodeGenerator``, compiled with gcc -O3 -ffp-contract=off (as the C step)
+and called 2 000 times in a C loop (``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)`` around each
+call): median and minimum, work memory, text size of the benchmark binary, gcc wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from mpc_casadi.delphin2 import delphin2_model
+from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
+from mpc_casadi.nmpc import NMPCController, NMPCSettings
+from mpc_casadi.nmpc.condensing import CasadiCondensing, condensed_qp_function
+from mpc_casadi.shell.fallback import FallbackSettings
+
+MAIN = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "f.h"
+static int cmp(const void* a, const void* b)
+{
+    double x = *(const double*)a, y = *(const double*)b;
+    return x < y ? -1 : x > y;
+}
+int main(int argc, char** argv)
+{
+    int reps = atoi(argv[1]), i, k, r, n_in = nmpc_condensed_qp_n_in();
+    casadi_int sz_arg, sz_res, sz_iw, sz_w;
+    nmpc_condensed_qp_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+    const double** arg = malloc(sizeof(double*) * sz_arg);
+    double** res = malloc(sizeof(double*) * sz_res);
+    casadi_int* iw = malloc(sizeof(casadi_int) * (sz_iw + 1));
+    double* w = malloc(sizeof(double) * (sz_w + 1));
+    FILE* fp = fopen(argv[2], "r");
+    for (i = 0; i < n_in; ++i) {
+        const casadi_int* sp = nmpc_condensed_qp_sparsity_in(i);
+        double* v = malloc(sizeof(double) * sp[0] * sp[1]);
+        for (k = 0; k < sp[0] * sp[1]; ++k) {
+            if (fscanf(fp, "%lf", &v[k]) != 1) return 1;
+        }
+        arg[i] = v;
+    }
+    res[0] = malloc(sizeof(double) * nmpc_condensed_qp_sparsity_out(0)[0]);
+    double* t = malloc(sizeof(double) * reps);
+    for (r = 0; r < reps; ++r) {
+        struct timespec a, b;
+        clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &a);
+        nmpc_condensed_qp(arg, res, iw, w, 0);
+        clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &b);
+        t[r] = (b.tv_sec - a.tv_sec) * 1e6 + (b.tv_nsec - a.tv_nsec) * 1e-3;
+    }
+    qsort(t, reps, sizeof(double), cmp);
+    printf("%g %g %lld\n", t[reps / 2], t[0], (long long)sz_w);
+    return 0;
+}
+"""
+
+
+def c_loop(fun: ca.Function, args: list[np.ndarray], reps: int = 2000) -> dict[str, float]:
+    """Median and minimum CPU µs per call of ``fun`` in a C loop, work size, text, gcc time."""
+    d = Path(tempfile.mkdtemp(prefix="cond_bench_"))
+    gen = ca.CodeGenerator("f.c", {"with_header": True, "casadi_real": "double"})
+    gen.add(fun)
+    gen.generate(str(d) + "/")
+    (d / "main.c").write_text(MAIN)
+    vals = np.concatenate([np.asarray(a, dtype=float).reshape(-1) for a in args])
+    (d / "in.txt").write_text(" ".join(repr(float(v)) for v in vals))
+    t0 = time.perf_counter()
+    subprocess.run(["gcc", "-O3", "-std=c99", "-ffp-contract=off", "-o", str(d / "bench"),
+                    str(d / "f.c"), str(d / "main.c"), "-lm"], check=True, capture_output=True)
+    gcc_s = time.perf_counter() - t0
+    out = subprocess.run([str(d / "bench"), str(reps), str(d / "in.txt")], capture_output=True,
+                         text=True, check=True).stdout.split()
+    size = subprocess.run(["size", str(d / "bench")], capture_output=True, text=True).stdout
+    return {"median_us": float(out[0]), "min_us": float(out[1]), "work_doubles": int(out[2]),
+            "text_kB": int(size.split("\n")[1].split()[0]) / 1e3, "gcc_s": gcc_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--Nc", default="8")
+    ap.add_argument("--graphs", default="interval,mx")
+    a = ap.parse_args()
+    print("uptime:", os.popen("uptime").read().strip(), flush=True)
+    for Nc in (int(v) for v in a.Nc.split(",")):
+        s = NMPCSettings(Np=50, dt=0.1, Nc=Nc, output_weight=[20.0, 50.0], solver="rti")
+        ctrl = NMPCController(delphin2_model(), s, ONBOARD_LIMITS, backend="daqp",
+                              x0=[0, 0, 0, 0, 0.7, 0.7], u0=[0.7, 0.7],
+                              fallback=FallbackSettings(max_innovation=np.inf))
+        ocp = ctrl.ocp
+        Z, U = ctrl.trajectory
+        rng = np.random.default_rng(1)
+        U = U + 0.3 * rng.standard_normal(U.shape)
+        Z = Z + 0.01 * rng.standard_normal(Z.shape)
+        up = U[0] - 0.1
+        ref = ocp.condensed(ocp.linearize(Z, U), up)
+        for g in a.graphs.split(","):
+            new = CasadiCondensing(ocp, graph=g).subproblem(Z, U, up)
+            err = max(float(np.abs(getattr(new, n) - getattr(ref, n)).max()
+                            / max(1.0, float(np.abs(getattr(ref, n)).max())))
+                      for n in ("P", "q0", "Qz", "Qr", "h0"))
+            res = c_loop(condensed_qp_function(ocp, g), [Z, U, up])
+            print(f"N = 50, Nc = {Nc} (nU = {ocp.n_du}), {g} graph: relative difference to "
+                  f"numpy {err:.1e}; " + ", ".join(f"{k} {v:.4g}" for k, v in res.items()),
+                  flush=True)
+    print("uptime:", os.popen("uptime").read().strip())
+
+
+if __name__ == "__main__":
+    main()
