@@ -1,11 +1,15 @@
 """The condensed-QP function alone in generated C: interval graph against MX graph.
 
-Usage: ``python experiments/nmpc_codegen/condensing_bench.py [--Nc 8,50] [--graphs interval,mx]``.
+Usage: ``python experiments/nmpc_codegen/condensing_bench.py [--Nc 8,50] [--graphs interval,mx]
+[--python]``.
 README's block (N = 50, Delphin2, DAQP limits) at a perturbed trajectory; for each graph of
 :mod:`mpc_casadi.nmpc.condensing`: the agreement with the numpy condensing, then the function
 emitted by ``casadi.CodeGenerator``, compiled with gcc -O3 -ffp-contract=off (as the C step)
 and called 2 000 times in a C loop (``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)`` around each
 call): median and minimum, work memory, text size of the benchmark binary, gcc wall time.
+``--python``: instead, the Python ``compile=True`` preparation (``CasadiCondensing`` compiled,
+called through CasADi's ``external``) against the compiled linearisation + numpy condensing,
+300 interleaved calls each, CPU medians.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -91,14 +96,37 @@ def c_loop(fun: ca.Function, args: list[np.ndarray], reps: int = 2000) -> dict[s
             "text_kB": int(size.split("\n")[1].split()[0]) / 1e3, "gcc_s": gcc_s}
 
 
+def python_path(ocp: Any, Z: np.ndarray, U: np.ndarray, up: np.ndarray,
+                graphs: list[str]) -> None:
+    """CPU ms per preparation: each graph compiled (gcc -O2) against linearise + numpy."""
+    conds = {}
+    for g in graphs:
+        t0 = time.perf_counter()
+        conds[g] = CasadiCondensing(ocp, compile=True, graph=g)
+        print(f"  {g}: generate + gcc -O2 {time.perf_counter() - t0:.1f} s wall", flush=True)
+    t: dict[str, list[float]] = {g: [] for g in ["numpy", *graphs]}
+    for _ in range(300):
+        for g in t:
+            c0 = time.process_time()
+            if g == "numpy":
+                ocp.condensed(ocp.linearize(Z, U), up)
+            else:
+                conds[g].subproblem(Z, U, up)
+            t[g].append(time.process_time() - c0)
+    print(f"N = 50, Nc = {ocp.Nc}, compile=True preparation, CPU ms (median): " + ", ".join(
+        f"{g} {1e3 * float(np.median(v)):.3f}" for g, v in t.items()), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--Nc", default="8")
     ap.add_argument("--graphs", default="interval,mx")
+    ap.add_argument("--python", action="store_true", help="the compile=True preparation")
     a = ap.parse_args()
     print("uptime:", os.popen("uptime").read().strip(), flush=True)
     for Nc in (int(v) for v in a.Nc.split(",")):
-        s = NMPCSettings(Np=50, dt=0.1, Nc=Nc, output_weight=[20.0, 50.0], solver="rti")
+        s = NMPCSettings(Np=50, dt=0.1, Nc=Nc, output_weight=[20.0, 50.0], solver="rti",
+                         compile=a.python)
         ctrl = NMPCController(delphin2_model(), s, ONBOARD_LIMITS, backend="daqp",
                               x0=[0, 0, 0, 0, 0.7, 0.7], u0=[0.7, 0.7],
                               fallback=FallbackSettings(max_innovation=np.inf))
@@ -109,6 +137,9 @@ def main() -> None:
         Z = Z + 0.01 * rng.standard_normal(Z.shape)
         up = U[0] - 0.1
         ref = ocp.condensed(ocp.linearize(Z, U), up)
+        if a.python:
+            python_path(ocp, Z, U, up, a.graphs.split(","))
+            continue
         for g in a.graphs.split(","):
             new = CasadiCondensing(ocp, graph=g).subproblem(Z, U, up)
             err = max(float(np.abs(getattr(new, n) - getattr(ref, n)).max()
