@@ -48,7 +48,11 @@ INTERVAL_MAX_MOVES = 32
 
 
 def _on_sx(fun: ca.Function) -> bool:
-    """Whether ``fun`` evaluates on SX symbols (MX-only operations such as interpolants do not)."""
+    """Whether ``fun`` evaluates on SX symbols.
+
+    CasADi 3.8 embeds the functions it cannot expand (linear solvers, callbacks) as call nodes
+    of the SX graph, so this holds for every model tried; it guards CasADi builds without.
+    """
     try:
         fun(*(ca.SX.sym(f"a{j}", fun.sparsity_in(j)) for j in range(fun.n_in())))
     except RuntimeError:
