@@ -41,9 +41,9 @@ GRAPHS = ("interval", "mx")
 #: The interval graph is used up to ``Nc·nu ≤ INTERVAL_MAX_MOVES`` moves. Its per-interval SX
 #: function holds the rank-``ny`` Hessian update unrolled (``nU²/2`` scalar products), so its
 #: code and gcc time grow with ``nU²``. Measured (Delphin2, N = 50, nz = 8, nu = 2, ny = 2; the
-#: function alone in a C loop, gcc -O3; see experiments/nmpc_codegen/README.md): nU = 16,
-#: 3.4 s compile, 3× faster than the MX graph; nU = 100, 3× faster but 11 min of gcc and
-#: 1.1 MB of text.
+#: function alone in a C loop, gcc -O3; experiments/nmpc_codegen/condensing_bench.py): nU = 16,
+#: 58–82 µs against 185–229 µs for the MX graph, 10–30 s of gcc; nU = 100, 957 against
+#: 1 966 µs but 27 min of gcc (loaded machine) and 1 MB of text.
 INTERVAL_MAX_MOVES = 32
 
 
