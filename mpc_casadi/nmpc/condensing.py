@@ -25,9 +25,9 @@ def compiled_condensing_pays(ocp: MultipleShootingOCP) -> bool:
     """Whether the generated-C condensing was measured faster than numpy for this size.
 
     Always with the interval graph (:func:`condensing_graph`); measured (Delphin2, N = 50,
-    the preparation alone, CPU median of 300 calls, load 11): Nc = 8, 0.10 ms against 0.44 ms
-    for the compiled linearisation and the numpy condensing (MX graph 0.25 ms); Nc = 16,
-    0.16 against 0.45 ms (MX graph 0.43 ms). With the MX graph up to
+    the preparation alone, CPU median of 300 calls): Nc = 8, 0.10 ms against 0.42–0.44 ms
+    for the compiled linearisation and the numpy condensing (MX graph 0.24 ms); Nc = 16,
+    0.16–0.19 against 0.45–0.50 ms (MX graph 0.43–0.46 ms). With the MX graph up to
     :data:`COMPILED_MAX_MOVES_PER_STATE`.
     """
     if condensing_graph(ocp) == "interval":
