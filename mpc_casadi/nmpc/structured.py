@@ -122,7 +122,7 @@ class StagePoint:
 
 
 class StructuredSubQP:
-    """One structured QP subproblem, affine in ``δz_0`` (through ``b``) and ``r`` (through ``q``).
+    """One structured QP subproblem, affine in ``δz_0`` (through ``b`` and ``q``) and ``r``.
 
     Same interface as :class:`~mpc_casadi.nmpc.transcription.SubQP`: :meth:`vectors`,
     :meth:`template`, :meth:`problem`, :meth:`step`.
@@ -139,14 +139,13 @@ class StructuredSubQP:
         self.lin = StagePoint(Z.copy(), U.copy())
         self.n_du = o.n_du
         s = o._split
-        self.P = sp.csc_matrix((packed[s[0]].copy(), o.h_indices, o.h_indptr), shape=(o.n, o.n))
+        self.P = _csc(packed[s[0]], o.h_indices, o.h_indptr, (o.n, o.n))
         self.q0 = packed[s[1]].copy()
         self.Qr = packed[s[2]].reshape(o.n, o.ny).copy()
-        self.A = sp.csc_matrix((packed[s[3]].copy(), o.a_indices, o.a_indptr),
-                               shape=(o.m_eq, o.n))
+        self.A = _csc(packed[s[3]], o.a_indices, o.a_indptr, (o.m_eq, o.n))
         self.b0 = packed[s[4]].copy()
-        self.A0 = packed[s[5]].reshape(o.nz, o.nz).T.copy()  # ∂z_1/∂z_0
-        self.h = packed[s[6]].copy() if o.m_in else None
+        self.Bz = packed[s[5]].reshape(o.nz, o.m_eq).T.copy()  # ∂(−b)/∂δz_0
+        self.Qz = packed[s[6]].reshape(o.nz, o.n).T.copy()  # ∂q/∂δz_0
         lb, ub = o.lb_template.copy(), o.ub_template.copy()
         lb[o.lb_idx] = packed[s[7]]
         ub[o.ub_idx] = packed[s[8]]
@@ -154,42 +153,55 @@ class StructuredSubQP:
 
     def vectors(self, dz0: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
         """The QP vectors for an initial-state step ``dz0`` and a set-point ``r``."""
-        b = self.b0.copy()
-        b[: self._o.nz] -= self.A0 @ dz0
-        return {"q": self.q0 + self.Qr @ r, "b": b}
+        q = self.q0 + self.Qr @ r
+        q += self.Qz @ dz0
+        return {"q": q, "b": self.b0 - self.Bz @ dz0}
 
     def template(self) -> QPProblem:
         """The QP at ``δz_0 = 0``, r = 0 (a :class:`~mpc_casadi.qp.staged.StagedQP`)."""
         o = self._o
-        return staged_qp(o.stages, P=self.P, q=self.q0, G=o.G if o.m_in else None, h=self.h,
-                         A=self.A, b=self.b0, lb=self.lb, ub=self.ub)
+        return staged_qp(o.stages, P=self.P, q=self.q0, A=self.A, b=self.b0, lb=self.lb,
+                         ub=self.ub)
 
     def problem(self, dz0: np.ndarray, r: np.ndarray) -> QPProblem:
         """The full QP for ``dz0`` and ``r``."""
         return self.template().with_vectors(self.vectors(dz0, r))
 
     def step(self, x: np.ndarray, dz0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The solution as ``(δU (Nc, nu), δZ (N+1, nz), ε)``."""
+        """The solution as ``(δU (Nc, nu), δZ (N+1, nz), ε)``.
+
+        The disturbance part of every node moves to the corrected estimate:
+        ``δd_k = d̂ − d_k`` (the constant-disturbance dynamics, solved exactly).
+        """
         o = self._o
+        nx = o.nx
         dZ = np.empty((o.N + 1, o.nz))
         dZ[0] = dz0
-        dZ[1:] = x[o.dz_idx]
-        return x[o.v_idx], dZ, np.zeros(0)
+        dZ[1:, :nx] = x[o.dx_idx]
+        Zd = self.lin.Z[:, nx:]
+        dZ[1:, nx:] = (Zd[0] + dz0[nx:]) - Zd[1:]
+        return x[o.u_idx], dZ, np.zeros(0)
 
 
 class StructuredOCP:
     """The QP of a :class:`MultipleShootingOCP` in stage structure (HPIPM's form).
 
-    Stages k = 0…N with states ``x_k = [δz_k; s_k]`` (``s_k = δu_{k−1}``, the move applied on
-    interval k−1; ``x_0`` eliminated: δz_0 enters ``b``) and inputs ``v_k = δu_k`` for k < Nc
-    (none after: the state carries the held move), so Δu costs and rate limits are stage-wise.
-    Variables ``[v_0, x_1, v_1, …, x_N]``; dynamics ``A_k x_k + B_k v_k − x_{k+1} = −a_k``;
-    rate limits as rows of G, amplitude limits and state bounds as bounds. The QP has the same
-    minimisers in ``(δU, δZ)`` as the condensed and sparse forms.
+    Stages k = 0…N with states ``x_k = [δx_k; s_k]`` (model states and ``s_k = δu_{k−1}``,
+    the move applied on interval k−1; ``x_0`` eliminated: ``δz_0`` enters ``b``) and inputs
+    ``w_k = δu_k − δu_{k−1}`` (the change of the move, ``δu_{−1} = 0``) for k < Nc; after
+    Nc the state holds the last move. In these variables every cost term is stage-wise and
+    block-diagonal (Δu weight on ``w_k``, input weight on ``s_{k+1}``, output and state
+    weights on ``δx_k``) and every input limit is a bound (rate limits on ``w_k``, amplitude
+    limits on ``s_{k+1}``): the QP has no inequality rows. The disturbance states of the
+    augmented model (``d⁺ = d``) are not stage variables: ``δd_k = d̂ − d_k`` is known from
+    the estimate and enters ``b`` and ``q`` as data (affine in ``δz_0``). Variables
+    ``[w_0, x_1, w_1, …, x_N]``; dynamics ``A_k x_k + B_k w_k − x_{k+1} = b_k``. The QP has
+    the same minimisers in ``(δU, δZ)`` as the condensed and sparse forms.
 
     One CasADi function (``compile=True``: generated C) maps ``(Z, U, u_prev)`` to every number
     of the QP (integration, sensitivities, Hessian and constraint nonzeros in CSC order, the
-    gradient and its set-point map, bounds); the per-step Python work is slicing.
+    gradient and its set-point and initial-state maps, bounds); the per-step Python work is
+    slicing.
     """
 
     def __init__(self, ocp: MultipleShootingOCP, compile: bool = False) -> None:
@@ -208,7 +220,7 @@ class StructuredOCP:
         N, Nc, nz, nu, ny, nx = ocp.N, ocp.Nc, ocp.nz, ocp.nu, ocp.ny, ocp.nx
         self.N, self.Nc, self.nz, self.nu, self.ny, self.nx = N, Nc, nz, nu, ny, nx
         self.n_du = Nc * nu
-        ns = nz + nu
+        ns = nx + nu
         nxk = [0] + [ns] * N
         nuk = [nu if k < Nc else 0 for k in range(N)] + [0]
         xoff, uoff, off = [], [], 0
@@ -219,156 +231,122 @@ class StructuredOCP:
             off += nuk[k]
         n = off
         self.n = n
-        self.v_idx = np.array([[uoff[j] + i for i in range(nu)] for j in range(Nc)], dtype=int)
-        self.dz_idx = np.array([[xoff[k] + i for i in range(nz)] for k in range(1, N + 1)],
-                               dtype=int)
-        s_idx = {k: [xoff[k] + nz + i for i in range(nu)] for k in range(1, N + 1)}
+        dx = {k: [xoff[k] + i for i in range(nx)] for k in range(1, N + 1)}
+        sx = {k: [xoff[k] + nx + i for i in range(nu)] for k in range(1, N + 1)}
+        wv = {k: [uoff[k] + i for i in range(nuk[k])] for k in range(N + 1)}
+        #: δu_j = s_{j+1}; δx_k at nodes 1…N
+        self.u_idx = np.array([sx[j + 1] for j in range(Nc)], dtype=int)
+        self.dx_idx = np.array([dx[k] for k in range(1, N + 1)], dtype=int).reshape(N, nx)
         # ---- symbols and the linearisation (the existing mapped Jacobian functions)
         Zs, Us, up = ca.MX.sym("Z", nz, N + 1), ca.MX.sym("U", nu, Nc), ca.MX.sym("u_prev", nu)
         Uint = ca.horzcat(*[Us[:, int(j)] for j in ocp.cidx])
         zf, Ajac, Bjac = ocp.jac_map(Zs[:, :N], Uint, ca.DM(0, N))  # no model parameters here
         y, Cjac = ocp.out_map(Zs[:, 1:], ca.DM(0, N))
+        nd = nz - nx
+        # δd_k at δz_0 = 0: the disturbance of node 0 minus that of node k (zero on a guess
+        # with a constant disturbance, which the constant-disturbance dynamics keep)
+        dd0 = ca.repmat(Zs[nx:, 0], 1, N + 1) - Zs[nx:, :] if nd else ca.MX(0, N + 1)
         Rd, Wu, Wx = ocp.Rd, ocp.Wu, ocp.Wx
         Qw = ocp.Qw  # (N, ny)
         # ---- Hessian: blocks placed at (rows, cols); one permutation puts them in CSC order
-        rows: list[int] = []
-        cols: list[int] = []
-        vals: list = []
-
-        def put(r: list[int], c: list[int], block: ca.MX | np.ndarray) -> None:
-            for cj in c:  # column-major, as ca.vec(block)
-                for ri in r:
-                    rows.append(ri)
-                    cols.append(cj)
-            vals.append(ca.vec(block if isinstance(block, ca.MX) else ca.DM(block)))
-
+        hess = _Triplets()
         R, W = np.diag(Rd), np.diag(Wu)
-        Wxz = np.zeros(nz)
-        Wxz[:nx] = Wx
+        Cx = [Cjac[:, (k - 1) * nz : (k - 1) * nz + nx] for k in range(1, N + 1)]
+        Cd = [Cjac[:, (k - 1) * nz + nx : k * nz] for k in range(1, N + 1)]
         for k in range(N + 1):
-            v = [uoff[k] + i for i in range(nuk[k])]
             if k >= 1:
-                Ck = Cjac[:, (k - 1) * nz : k * nz]
+                Ck = Cx[k - 1]
                 blk = ca.mtimes(Ck.T, ca.mtimes(ca.diag(ca.DM(Qw[k - 1])), Ck))
-                blk += ca.diag(ca.DM(Wxz))
-                dz = list(self.dz_idx[k - 1])
-                put(dz, dz, blk)
-                sk = s_idx[k]
-                if k < Nc:
-                    put(sk, sk, R)
-                    put(sk, v, -R)
-                    put(v, sk, -R)
-                elif k < N:
-                    put(sk, sk, W)
-                else:
-                    put(sk, sk, np.zeros((nu, nu)))
-            if v:
-                put(v, v, R + W)
-        H = _sparse_matrix(n, n, rows, cols, vals)
-        # ---- gradient (at r = 0) and its set-point map
+                blk += ca.diag(ca.DM(Wx))
+                hess.put(dx[k], dx[k], blk)
+                hess.put(sx[k], sx[k], W)  # input weight on the move of interval k−1
+            if wv[k]:
+                hess.put(wv[k], wv[k], R)
+        H = hess.matrix(n, n)
+        # ---- gradient (at r = 0, δz_0 = 0), its set-point and initial-state maps
         d = Us - ca.horzcat(up, Us[:, : Nc - 1])  # (nu, Nc): U_j − U_{j−1}
         Rdm, Wum, uref = ca.DM(Rd), ca.DM(Wu), ca.DM(ocp.u_ref)
         parts, idx = [], []
+        grad_r, grad_z = _Triplets(), _Triplets()
         for k in range(N + 1):
             if k < Nc:
-                parts.append(Rdm * d[:, k] + Wum * (Us[:, k] - uref))
-                idx += [uoff[k] + i for i in range(nu)]
-            if 1 <= k < Nc:
-                parts.append(-Rdm * d[:, k])
-                idx += s_idx[k]
-            elif Nc <= k < N:
-                parts.append(Wum * (Us[:, Nc - 1] - uref))
-                idx += s_idx[k]
+                parts.append(Rdm * d[:, k])
+                idx += wv[k]
             if k >= 1:
-                Ck = Cjac[:, (k - 1) * nz : k * nz]
-                gz = ca.mtimes(Ck.T, ca.DM(Qw[k - 1]) * y[:, k - 1])
-                ex = ca.vertcat(Zs[:nx, k] - ca.DM(ocp.x_ref), ca.MX.zeros(nz - nx, 1))
-                gz += ca.DM(Wxz) * ex
+                j = int(ocp.cidx[k - 1])
+                parts.append(Wum * (Us[:, j] - uref))
+                idx += sx[k]
+                Qk = ca.DM(Qw[k - 1])
+                e = y[:, k - 1] + (ca.mtimes(Cd[k - 1], dd0[:, k]) if nd else 0)
+                gz = ca.mtimes(Cx[k - 1].T, Qk * e)
+                gz += ca.DM(Wx) * (Zs[:nx, k] - ca.DM(ocp.x_ref))
                 parts.append(gz)
-                idx += list(self.dz_idx[k - 1])
+                idx += dx[k]
+                grad_r.put(dx[k], list(range(ny)), -ca.mtimes(Cx[k - 1].T, ca.diag(Qk)))
+                if nd:
+                    grad_z.put(dx[k], list(range(nx, nz)),
+                               ca.mtimes(Cx[k - 1].T, ca.mtimes(ca.diag(Qk), Cd[k - 1])))
         g = _scatter(n, idx, ca.vertcat(*parts))
-        gr_rows, gr_cols, gr_vals = [], [], []
-        for k in range(1, N + 1):
-            Ck = Cjac[:, (k - 1) * nz : k * nz]
-            blk = -ca.mtimes(Ck.T, ca.diag(ca.DM(Qw[k - 1])))  # (nz, ny)
-            for b in range(ny):
-                for ri in self.dz_idx[k - 1]:
-                    gr_rows.append(int(ri))
-                    gr_cols.append(b)
-            gr_vals.append(ca.vec(blk))
-        Gr = ca.densify(_sparse_matrix(n, ny, gr_rows, gr_cols, gr_vals))
-        # ---- dynamics rows: stage k gives ns rows, A_k x_k + B_k v_k − x_{k+1} = −a_k
-        rows, cols, vals = [], [], []
+        Gr = ca.densify(grad_r.matrix(n, ny))
+        Gz = ca.densify(grad_z.matrix(n, nz))
+        # ---- dynamics rows: stage k gives ns rows, A_k x_k + B_k w_k − x_{k+1} = b_k
+        dyn, bz = _Triplets(), _Triplets()
         eye = np.eye(nu)
         b_parts = []
         for k in range(N):
             r0 = k * ns
-            rz = list(range(r0, r0 + nz))
-            ru = list(range(r0 + nz, r0 + ns))
-            Ak = Ajac[:, k * nz : (k + 1) * nz]
-            Bk = Bjac[:, k * nu : (k + 1) * nu]
+            rz = list(range(r0, r0 + nx))
+            ru = list(range(r0 + nx, r0 + ns))
+            Axx = Ajac[:nx, k * nz : k * nz + nx]
+            Axd = Ajac[:nx, k * nz + nx : (k + 1) * nz]
+            Bk = Bjac[:nx, k * nu : (k + 1) * nu]
             if k >= 1:
-                put(rz, list(self.dz_idx[k - 1]), Ak)
+                dyn.put(rz, dx[k], Axx)
+                dyn.put(rz, sx[k], Bk)
+                dyn.put(ru, sx[k], eye)
             if k < Nc:
-                v = [uoff[k] + i for i in range(nu)]
-                put(rz, v, Bk)
-                put(ru, v, eye)
-            else:
-                put(rz, s_idx[k], Bk)
-                put(ru, s_idx[k], eye)
-            nxt = list(self.dz_idx[k]) + s_idx[k + 1]
-            rows.extend(rz + ru)  # −I on x_{k+1}: diagonal entries only (HPIPM's form)
-            cols.extend(nxt)
-            vals.append(ca.DM(-np.ones(ns)))
-            b_parts += [-(zf[:, k] - Zs[:, k + 1]), ca.MX.zeros(nu, 1)]
+                dyn.put(rz, wv[k], Bk)
+                dyn.put(ru, wv[k], eye)
+            nxt = dx[k + 1] + sx[k + 1]
+            dyn.diagonal(rz + ru, nxt, -1.0)  # −I on x_{k+1}: diagonal only (HPIPM's form)
+            a = zf[:nx, k] - Zs[:nx, k + 1]
+            if nd:
+                a = a + ca.mtimes(Axd, dd0[:, k])
+                bz.put(rz, list(range(nx, nz)), Axd)
+            if k == 0:
+                bz.put(rz, list(range(nx)), Axx)
+            b_parts += [-a, ca.MX.zeros(nu, 1)]
         m_eq = N * ns
         self.m_eq = m_eq
-        Aeq = _sparse_matrix(m_eq, n, rows, cols, vals)
+        Aeq = dyn.matrix(m_eq, n)
         beq = ca.vertcat(*b_parts)
-        A0 = ca.densify(Ajac[:, :nz])
-        # ---- rate limits (rows of G, constant matrix) and bounds
+        Bz = ca.densify(bz.matrix(m_eq, nz))
+        # ---- bounds: rate limits on w_j, amplitude limits on s_{j+1}, state bounds on δx_k
         c = ocp.constraints
         m = s.steps_per_interval
-        g_rows, g_cols, g_vals, h_parts, h_stage = [], [], [], [], []
-        r_count = 0
+        lb_idx, ub_idx, lb_parts, ub_parts = [], [], [], []
         for j in range(s.n_constrained):
             scale = 1.0 if j == 0 else float(m)
             for i in range(nu):
-                for bound, sign in ((c.du_max[i] * scale, 1.0), (c.du_min[i] * scale, -1.0)):
-                    if not np.isfinite(bound):
-                        continue
-                    g_rows.append(r_count)
-                    g_cols.append(uoff[j] + i)
-                    g_vals.append(sign)
-                    if j >= 1:
-                        g_rows.append(r_count)
-                        g_cols.append(s_idx[j][i])
-                        g_vals.append(-sign)
-                    h_parts.append(sign * bound - sign * d[i, j])
-                    h_stage.append(j)
-                    r_count += 1
-        self.m_in = r_count
-        self.G = sp.csc_matrix((g_vals, (g_rows, g_cols)), shape=(r_count, n))
-        self.G.sort_indices()
-        h = ca.vertcat(*h_parts) if h_parts else ca.MX.zeros(0, 1)
-        lb_idx, ub_idx, lb_parts, ub_parts = [], [], [], []
-        for j in range(s.n_constrained):
-            for i in range(nu):
-                if np.isfinite(c.u_min[i]):
-                    lb_idx.append(uoff[j] + i)
-                    lb_parts.append(c.u_min[i] - Us[i, j])
-                if np.isfinite(c.u_max[i]):
-                    ub_idx.append(uoff[j] + i)
-                    ub_parts.append(c.u_max[i] - Us[i, j])
+                for lim, U_ref, var in ((c.du_min[i] * scale, d[i, j], wv[j][i]),
+                                        (c.u_min[i], Us[i, j], sx[j + 1][i])):
+                    if np.isfinite(lim):
+                        lb_idx.append(var)
+                        lb_parts.append(lim - U_ref)
+                for lim, U_ref, var in ((c.du_max[i] * scale, d[i, j], wv[j][i]),
+                                        (c.u_max[i], Us[i, j], sx[j + 1][i])):
+                    if np.isfinite(lim):
+                        ub_idx.append(var)
+                        ub_parts.append(lim - U_ref)
         sb = ocp.state_bounds
         if sb is not None:
             for k in range(1, N + 1):
                 for i in range(nx):
                     if np.isfinite(sb.x_min[i]):
-                        lb_idx.append(int(self.dz_idx[k - 1][i]))
+                        lb_idx.append(dx[k][i])
                         lb_parts.append(sb.x_min[i] - Zs[i, k])
                     if np.isfinite(sb.x_max[i]):
-                        ub_idx.append(int(self.dz_idx[k - 1][i]))
+                        ub_idx.append(dx[k][i])
                         ub_parts.append(sb.x_max[i] - Zs[i, k])
         self.lb_idx, self.ub_idx = np.array(lb_idx, int), np.array(ub_idx, int)
         self.lb_template = np.full(n, -np.inf)
@@ -377,7 +355,7 @@ class StructuredOCP:
         ubv = ca.vertcat(*ub_parts) if ub_parts else ca.MX.zeros(0, 1)
         # ---- one function, one packed output
         outs = [H.nz[:] if H.nnz() else ca.MX.zeros(0, 1), g, ca.vec(Gr.T),
-                Aeq.nz[:], beq, ca.vec(A0), h, lbv, ubv]
+                Aeq.nz[:], beq, ca.vec(Bz), ca.vec(Gz), lbv, ubv]
         outs = [ca.densify(ca.vec(o)) for o in outs]
         sizes = np.array([o.numel() for o in outs])
         bounds = np.concatenate([[0], np.cumsum(sizes)])
@@ -385,7 +363,10 @@ class StructuredOCP:
         packed = ca.vertcat(*outs)
         fun = ca.Function("nmpc_structured_qp", [Zs, Us, up], [packed],
                           ["Z", "U", "u_prev"], ["qp"])
-        self.prepare_fn = maybe_compile(fun, "nmpc_structured_qp", compile or s.compile)
+        if compile or s.compile:
+            self.prepare_fn = maybe_compile(fun, "nmpc_structured_qp", True)
+        else:
+            self.prepare_fn = _expanded(fun)
         self._call = BufferedCall(self.prepare_fn, ((N + 1, nz), (Nc, nu), (nu,)))
         Hs, As = H.sparsity(), Aeq.sparsity()
         self.h_indptr = np.array(Hs.colind(), dtype=np.int32)
@@ -393,19 +374,66 @@ class StructuredOCP:
         self.a_indptr = np.array(As.colind(), dtype=np.int32)
         self.a_indices = np.array(As.row(), dtype=np.int32)
         digest = hashlib.sha1()
-        for arr in (self.h_indptr, self.h_indices, self.a_indptr, self.a_indices,
-                    self.G.indptr, self.G.indices):
+        for arr in (self.h_indptr, self.h_indices, self.a_indptr, self.a_indices):
             digest.update(np.ascontiguousarray(arr).tobytes())
         eq_stage = np.repeat(np.arange(N), ns)
         self.stages = StageStructure(
-            tuple(nxk), tuple(nuk), eq_stage, np.array(h_stage, dtype=int), convex=True,
-            key=f"nmpc-{n}-{m_eq}-{r_count}-{digest.hexdigest()[:16]}",
+            tuple(nxk), tuple(nuk), eq_stage, np.zeros(0, dtype=int), convex=True,
+            key=f"nmpc-{n}-{m_eq}-0-{digest.hexdigest()[:16]}",
         )
 
     def subproblem(self, Z: np.ndarray, U: np.ndarray, u_prev: np.ndarray) -> StructuredSubQP:
         """The structured QP linearised along ``(Z, U)`` (one call of :attr:`prepare_fn`)."""
         packed = self._call(Z, U, u_prev)[0]
         return StructuredSubQP(self, packed, Z, U)
+
+
+class _Triplets:
+    """Blocks of a sparse MX matrix collected as (row, column, value) in column-major order."""
+
+    def __init__(self) -> None:
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+        self.vals: list = []
+
+    def put(self, r: list[int], c: list[int], block: ca.MX | np.ndarray) -> None:
+        """The block at rows ``r`` and columns ``c``."""
+        for cj in c:  # column-major, as ca.vec(block)
+            for ri in r:
+                self.rows.append(int(ri))
+                self.cols.append(int(cj))
+        self.vals.append(ca.vec(block if isinstance(block, ca.MX) else ca.DM(block)))
+
+    def diagonal(self, r: list[int], c: list[int], value: float) -> None:
+        """Entries ``(r[i], c[i]) = value``."""
+        self.rows.extend(int(i) for i in r)
+        self.cols.extend(int(j) for j in c)
+        self.vals.append(ca.DM(np.full(len(r), value)))
+
+    def matrix(self, nrow: int, ncol: int) -> ca.MX:
+        """The matrix with exactly these entries as structural nonzeros."""
+        return _sparse_matrix(nrow, ncol, self.rows, self.cols, self.vals)
+
+
+def _expanded(fun: ca.Function) -> ca.Function:
+    """``fun`` as one SX function when it expands, else ``fun`` (e.g. an integrator plugin).
+
+    CasADi's SX virtual machine evaluates it 1.5–1.9× faster than the MX graph (measured on
+    Delphin2: 0.38 → 0.25 ms at N = 50, Nc = 8; 2.45 → 1.29 ms at N = Nc = 200).
+    """
+    try:
+        return fun.expand()
+    except RuntimeError:
+        return fun
+
+
+def _csc(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray,
+         shape: tuple[int, int]) -> sp.csc_matrix:
+    """A CSC matrix on a copy of ``data`` and the shared, already-checked index arrays."""
+    M = sp.csc_matrix(shape)
+    M.data, M.indices, M.indptr = data.copy(), indices, indptr
+    M.has_sorted_indices = True
+    return M
 
 
 def _sparse_matrix(nrow: int, ncol: int, rows: list[int], cols: list[int],

@@ -114,6 +114,8 @@ class HpipmBackend(QPBackend):
             if cache_key is not None:
                 _WORKSPACES[cache_key] = ws
         self._solver, self._perm, self._inv, self._src, self._call, _ = ws
+        # rows already in HPIPM's order and no G (the structured NMPC QP): data passed as is
+        self._direct = p.G is None and bool(np.array_equal(self._perm, np.arange(p.m_eq)))
 
     def _workspace(self, p: StagedQP, st: Any) -> tuple[Any, ...]:
         n = p.n
@@ -156,19 +158,23 @@ class HpipmBackend(QPBackend):
         p = self.problem
         n = p.n
         P = p.P if sp.issparse(p.P) else sp.csc_matrix(p.P)
-        parts = [M.data if sp.issparse(M) else sp.csc_matrix(M).data
-                 for M in (p.A, p.G) if M is not None]
-        a_data = np.concatenate(parts)[self._src] if parts else np.zeros(0)
-        lo = np.concatenate([p.b if p.A is not None else np.zeros(0),
-                             np.full(p.m_ineq, -np.inf)])[self._perm]
-        up = np.concatenate([p.b if p.A is not None else np.zeros(0),
-                             p.h if p.G is not None else np.zeros(0)])[self._perm]
+        if self._direct and sp.issparse(p.A):
+            a_data, lo, up = p.A.data, p.b, p.b
+        else:
+            parts = [M.data if sp.issparse(M) else sp.csc_matrix(M).data
+                     for M in (p.A, p.G) if M is not None]
+            a_data = np.concatenate(parts)[self._src] if parts else np.zeros(0)
+            lo = np.concatenate([p.b if p.A is not None else np.zeros(0),
+                                 np.full(p.m_ineq, -np.inf)])[self._perm]
+            up = np.concatenate([p.b if p.A is not None else np.zeros(0),
+                                 p.h if p.G is not None else np.zeros(0)])[self._perm]
         lb, ub = box_vectors(p)
         x, lam, lam_x = self._call(h=P.data, g=p.q, a=a_data, lba=lo, uba=up, lbx=lb, ubx=ub)
         stats = self._call.stats()
         native = stats.get("return_status")
         status = map_status(STATUS_MAP, native)
-        lam = lam[self._inv]
+        if not self._direct:
+            lam = lam[self._inv]
         if not (status.has_iterate and np.all(np.isfinite(x))):
             x = np.full(n, np.nan)
         m_eq = p.m_eq
@@ -188,9 +194,11 @@ class _BufferCall:
     """The conic Function called through ``Function.buffer`` on preallocated nonzero arrays.
 
     Building CasADi matrices from numpy arrays for every call cost more than HPIPM's own solve
-    (measured 2.5 ms of 3.9 ms at N = 50, Nc = N); a buffer reads the arrays in place. A buffer
-    is made per call: evaluated a second time, the same buffer returned the first call's
-    solution for new data (CasADi 3.8.2, measured), a fresh one costs about 0.15 ms.
+    (measured 2.5 ms of 3.9 ms at N = 50, Nc = N); a buffer reads the arrays in place. One
+    buffer serves every call, with its result arrays bound again before each evaluation:
+    without that, a second evaluation left the first call's solution in the arrays although
+    HPIPM had solved the new data (CasADi 3.8.2, measured; binding again costs a few µs, a
+    new buffer per call cost 0.02–0.15 ms).
     """
 
     def __init__(self, fun: ca.Function) -> None:
@@ -198,26 +206,27 @@ class _BufferCall:
         self.args = {fun.name_in(i): np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())}
         self.outs = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
         self._out = {fun.name_out(i): i for i in range(fun.n_out())}
-        self._buf: Any = None
+        self._buf, self._eval = fun.buffer()
+        for i in range(fun.n_in()):
+            self._buf.set_arg(i, memoryview(self.args[fun.name_in(i)]))
+        self._res = [memoryview(arr) for arr in self.outs]
+        self._called = False
 
     def __call__(self, **values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        fun = self.fun
         for name, val in values.items():
             np.copyto(self.args[name], val)
-        buf, evaluate = fun.buffer()
-        for i in range(fun.n_in()):
-            buf.set_arg(i, memoryview(self.args[fun.name_in(i)]))
-        for i, arr in enumerate(self.outs):
-            buf.set_res(i, memoryview(arr))
-        evaluate()
-        self._buf = buf
+        buf = self._buf
+        for i, view in enumerate(self._res):
+            buf.set_res(i, view)
+        self._eval()
+        self._called = True
         o = self._out
         return (self.outs[o["x"]].copy(), self.outs[o["lam_a"]].copy(),
                 self.outs[o["lam_x"]].copy())
 
     def stats(self) -> dict[str, Any]:
         """The statistics of the last call (return status, iterations, times)."""
-        return dict(self._buf.stats()) if self._buf is not None else {}
+        return dict(self._buf.stats()) if self._called else {}
 
 
 def _pattern(p: StagedQP) -> tuple[np.ndarray, ...]:
