@@ -240,3 +240,75 @@ def test_compiled_rti_closed_loop_equals_the_default_rti():
         u_ref, u_new = ref.make_step(y, r), fast.make_step(y, r)
         np.testing.assert_allclose(u_new, u_ref, atol=1e-9)
         y = sim.make_step(u_ref)
+
+
+def _chain_qp(seed: int, diag: float) -> StagedQP:
+    """A random 3-stage QP ``[u_0, x_1, u_1, x_2, x_3]`` with a non-unit x_{k+1} diagonal."""
+    rng = np.random.default_rng(seed)
+    nx, nu = 2, 1
+    st = StageStructure((0, nx, nx, nx), (nu, nu, 0, 0), np.repeat(np.arange(3), nx),
+                        np.zeros(0, int), convex=True)
+    n = st.n
+    off = {"u0": 0, "x1": 1, "u1": 3, "x2": 4, "x3": 6}
+    A = np.zeros((3 * nx, n))
+    for k, (xs, us, xn) in enumerate(((None, "u0", "x1"), ("x1", "u1", "x2"), ("x2", None, "x3"))):
+        r = slice(k * nx, (k + 1) * nx)
+        if xs:
+            A[r, off[xs] : off[xs] + nx] = rng.standard_normal((nx, nx))
+        if us:
+            A[r, off[us] : off[us] + nu] = rng.standard_normal((nx, nu))
+        A[r, off[xn] : off[xn] + nx] = diag * np.eye(nx)
+    blocks = [rng.standard_normal((s, s)) for s in (nu, nx, nu, nx, nx)]
+    P = sp.block_diag([b @ b.T + 0.1 * np.eye(b.shape[0]) for b in blocks], format="csc")
+    lb = np.full(n, -np.inf)
+    ub = np.full(n, np.inf)
+    lb[0], ub[0] = -0.2, 0.3  # two-sided bound on u_0
+    ub[3] = 0.1  # one-sided bound on u_1
+    lb[5] = -1.0  # one-sided bound on a state
+    return StagedQP(P, rng.standard_normal(n), A=sp.csc_matrix(A),
+                    b=rng.standard_normal(3 * nx), lb=lb, ub=ub, stages=st)
+
+
+@pytest.mark.skipif("hpipm" not in structured_backends(), reason="needs CasADi's HPIPM")
+@pytest.mark.parametrize("diag", [-1.0, 2.5])
+def test_direct_hpipm_equals_the_plugin_and_quadprog_with_its_own_residuals(diag):
+    """HPIPM called directly: same x as the conic plugin and quadprog, duals that pass."""
+    from mpc_casadi.qp.solvers import _hpipm_kernel
+    from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
+
+    if _hpipm_kernel.library() is None:
+        pytest.skip("no C compiler or no HPIPM headers in the CasADi wheel")
+    solved = 0
+    for seed in range(5):
+        qp = _chain_qp(seed, diag)
+        ref = make_backend("qpsolvers:quadprog", qp).solve()
+        plug = make_backend("hpipm", qp, HpipmSettings(direct=False)).solve()
+        sol = make_backend("hpipm", qp, HpipmSettings(direct=True)).solve()
+        assert sol.info.get("hpipm_call") == "direct"
+        if ref.status.value != "solved":  # an infeasible draw is never called solved
+            assert not sol.status.has_iterate
+            continue
+        solved += 1
+        assert sol.status.value == plug.status.value == "solved"
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-8)
+        np.testing.assert_allclose(sol.x, plug.x, atol=1e-8)
+        # the C residuals equal the NumPy ones, also for other multipliers and a NaN
+        rng = np.random.default_rng(seed)
+        cases = [(sol.x, sol.y, sol.z_box), (sol.x, None, None),
+                 (sol.x + 0.1, rng.standard_normal(qp.m_eq), rng.standard_normal(qp.n)),
+                 (sol.x, sol.y, np.where(np.arange(qp.n) == 2, np.nan, sol.z_box))]
+        be = make_backend("hpipm", qp)
+        lb, ub = qp.lb, qp.ub
+        for x, y, z in cases:
+            mine = be._map.residuals(qp, lb, ub, x, np.zeros(qp.m_eq) if y is None else y, z)
+            ref_r = qp.residuals(x, None, y, z)
+            for name in ("primal", "dual", "gap", "objective", "complementarity", "sign",
+                         "primal_scale", "dual_scale", "gap_scale"):
+                a, b = getattr(mine, name), getattr(ref_r, name)
+                if np.isnan(b):
+                    assert np.isnan(a), name
+                else:
+                    assert a == pytest.approx(b, rel=1e-12, abs=1e-12), name
+        bad = be._map.residuals(qp, lb, ub, np.full(qp.n, np.nan), sol.y, sol.z_box)
+        assert bad.primal == np.inf and bad.dual == np.inf
+    assert solved >= 3

@@ -13,7 +13,8 @@ from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import one_of, positive_float, positive_int
 from mpc_casadi.qp.backend import QPBackend
-from mpc_casadi.qp.problem import QPSolution
+from mpc_casadi.qp.problem import QPSolution, Residuals
+from mpc_casadi.qp.solvers import _hpipm_kernel
 from mpc_casadi.qp.solvers._common import box_vectors, map_status
 from mpc_casadi.qp.staged import StagedQP
 
@@ -60,6 +61,7 @@ class HpipmSettings:
     tol: float = 1e-12
     comp_tol: float = 1e-11
     inf: float = 1e4
+    direct: bool = True
 
     def __post_init__(self) -> None:
         one_of(self.mode, "mode", HPIPM_MODES)
@@ -107,6 +109,11 @@ class HpipmBackend(QPBackend):
             raise ValidationError(
                 "backend 'hpipm' needs a stage-structured QP (mpc_casadi.qp.staged.StagedQP)"
             )
+        self._map = None
+        if self.settings.direct:
+            self._map = self._direct_map(p, st)
+            if self._map is not None:
+                return
         cache_key = (st.key, self.settings) if st.key else None
         ws = _WORKSPACES.get(cache_key) if cache_key is not None else None
         if ws is None or not _same_pattern(ws[-1], p):
@@ -115,7 +122,24 @@ class HpipmBackend(QPBackend):
                 _WORKSPACES[cache_key] = ws
         self._solver, self._perm, self._inv, self._src, self._call, _ = ws
         # rows already in HPIPM's order and no G (the structured NMPC QP): data passed as is
-        self._direct = p.G is None and bool(np.array_equal(self._perm, np.arange(p.m_eq)))
+        self._in_order = p.G is None and bool(np.array_equal(self._perm, np.arange(p.m_eq)))
+
+    def _direct_map(self, p: StagedQP, st: Any) -> _DirectMap | None:
+        """The direct workspace of this pattern (cached), or None when it does not apply."""
+        lib = _hpipm_kernel.library()
+        if lib is None or p.G is not None or p.A is None or not sp.issparse(p.P) \
+                or not sp.issparse(p.A):
+            return None
+        lb, ub = box_vectors(p)
+        fin_lb, fin_ub = np.isfinite(lb), np.isfinite(ub)
+        key = ("direct", st.key, self.settings, fin_lb.tobytes(), fin_ub.tobytes())
+        dm = _WORKSPACES.get(key) if st.key else None
+        if dm is not None and dm.same_pattern(p):
+            return dm
+        dm = _DirectMap.build(lib, p, st, fin_lb, fin_ub, self.settings)
+        if dm is not None and st.key:
+            _WORKSPACES[key] = dm
+        return dm
 
     def _workspace(self, p: StagedQP, st: Any) -> tuple[Any, ...]:
         n = p.n
@@ -155,10 +179,12 @@ class HpipmBackend(QPBackend):
         del changed  # the vectors are passed at every call
 
     def _solve(self) -> QPSolution:
+        if self._map is not None:
+            return self._solve_direct()
         p = self.problem
         n = p.n
         P = p.P if sp.issparse(p.P) else sp.csc_matrix(p.P)
-        if self._direct and sp.issparse(p.A):
+        if self._in_order and sp.issparse(p.A):
             a_data, lo, up = p.A.data, p.b, p.b
         else:
             parts = [M.data if sp.issparse(M) else sp.csc_matrix(M).data
@@ -173,7 +199,7 @@ class HpipmBackend(QPBackend):
         stats = self._call.stats()
         native = stats.get("return_status")
         status = map_status(STATUS_MAP, native)
-        if not self._direct:
+        if not self._in_order:
             lam = lam[self._inv]
         if not (status.has_iterate and np.all(np.isfinite(x))):
             x = np.full(n, np.nan)
@@ -188,6 +214,226 @@ class HpipmBackend(QPBackend):
             status=status, backend=self.name, native_status=str(native),
             iterations=max(int(stats.get("iter_count", 0)), 0), info=info,
         )
+
+
+    def _solve_direct(self) -> QPSolution:
+        p = self.problem
+        lb, ub = box_vectors(p)
+        dm = self._map
+        if not dm.bounds_match(lb, ub):  # a bound became (in)finite: a workspace for it
+            st = p.stages
+            dm = _DirectMap.build(dm.lib, p, st, np.isfinite(lb), np.isfinite(ub),
+                                  self.settings)
+            if dm is None:
+                raise ValidationError("backend 'hpipm': bounds HPIPM cannot take")
+            self._map = dm
+        x, y, z_box, native, iters = dm.solve(p, lb, ub)
+        status = map_status(STATUS_MAP, native)
+        if not (status.has_iterate and np.all(np.isfinite(x))):
+            x = np.full(p.n, np.nan)
+        z_box = z_box if p.lb is not None or p.ub is not None else None
+        info: dict[str, Any] = {"hpipm_call": "direct",
+                                "known_residuals": dm.residuals(p, lb, ub, x, y, z_box)}
+        return QPSolution(
+            x=x, z=None, y=y, z_box=z_box, status=status, backend=self.name,
+            native_status=str(native), iterations=iters, info=info,
+        )
+
+
+class _DirectMap:
+    """Where each number of a :class:`StagedQP` goes in HPIPM's stage-wise data, and back.
+
+    Built once per pattern of P and A and per set of finite bounds. P's blocks become the
+    stage blocks Q, S, R (its entries that couple two stages, if any, make the map
+    inapplicable); each dynamics row ``A_k x_k + B_k u_k + d·x_{k+1,i} = b`` (one entry on
+    ``x_{k+1}``, at the row's own index) becomes HPIPM's ``x_{k+1,i} = f(A_k x_k + B_k u_k)
+    − f·b`` with ``f = −1/d``; only finite bounds are passed (one-sided ones with HPIPM's
+    masks), so no artificial bound is added.
+    """
+
+    lib: Any
+
+    @classmethod
+    def build(cls, lib: Any, p: StagedQP, st: Any, fin_lb: np.ndarray, fin_ub: np.ndarray,
+              settings: HpipmSettings) -> _DirectMap | None:
+        N = st.N
+        nx = np.asarray(st.nx, dtype=int)
+        nu = np.asarray(st.nu, dtype=int)
+        n, m = p.n, p.m_eq
+        if nx.sum() + nu.sum() != n or m != nx[1:].sum():
+            return None
+        # our variables: [x_0 u_0 x_1 u_1 … x_N]
+        v_stage = np.empty(n, dtype=int)
+        v_kind = np.empty(n, dtype=int)  # 0 state, 1 input
+        v_loc = np.empty(n, dtype=int)
+        o = 0
+        for k in range(N + 1):
+            for kind, size in ((0, nx[k]), (1, nu[k])):
+                v_stage[o : o + size] = k
+                v_kind[o : o + size] = kind
+                v_loc[o : o + size] = np.arange(size)
+                o += size
+        bounded = fin_lb | fin_ub
+        nbx = np.array([int(np.sum(bounded[(v_stage == k) & (v_kind == 0)]))
+                        for k in range(N + 1)])
+        nbu = np.array([int(np.sum(bounded[(v_stage == k) & (v_kind == 1)]))
+                        for k in range(N + 1)])
+        # staging offsets: A B b Q S R q r lbx ubx lbu ubu and four masks per stage
+        sizes = np.zeros((N + 1, 16), dtype=int)
+        nx1 = np.append(nx[1:], 0)
+        sizes[:, 0] = nx1 * nx
+        sizes[:, 1] = nx1 * nu
+        sizes[:, 2] = nx1
+        sizes[:, 3] = nx * nx
+        sizes[:, 4] = nu * nx
+        sizes[:, 5] = nu * nu
+        sizes[:, 6] = nx
+        sizes[:, 7] = nu
+        sizes[:, 8] = sizes[:, 9] = sizes[:, 12] = sizes[:, 13] = nbx
+        sizes[:, 10] = sizes[:, 11] = sizes[:, 14] = sizes[:, 15] = nbu
+        flat = sizes.reshape(-1)
+        offsets = np.concatenate([[0], np.cumsum(flat)[:-1]]).reshape(N + 1, 16)
+        size = int(flat.sum()) + 1
+        # Hessian entries → Q (x, x), R (u, u), S (u row, x column); Sᵀ is implied
+        P = p.P.tocsc()
+        P.sort_indices()
+        prow = P.indices.astype(int)
+        pcol = np.repeat(np.arange(n), np.diff(P.indptr))
+        if np.any(v_stage[prow] != v_stage[pcol]):
+            return None
+        k_, rk, ck = v_stage[prow], v_kind[prow], v_kind[pcol]
+        rl, cl = v_loc[prow], v_loc[pcol]
+        h_dest = np.full(prow.size, -1, dtype=int)
+        xx, uu, ux = (rk == 0) & (ck == 0), (rk == 1) & (ck == 1), (rk == 1) & (ck == 0)
+        h_dest[xx] = offsets[k_[xx], 3] + rl[xx] + cl[xx] * nx[k_[xx]]
+        h_dest[uu] = offsets[k_[uu], 5] + rl[uu] + cl[uu] * nu[k_[uu]]
+        h_dest[ux] = offsets[k_[ux], 4] + rl[ux] + cl[ux] * nu[k_[ux]]
+        h_sel = np.flatnonzero(h_dest >= 0)
+        # dynamics rows in stage order; each needs its diagonal entry on x_{k+1}
+        eq_stage = np.asarray(st.eq_stage, dtype=int)
+        rows_stage_order = np.concatenate([np.flatnonzero(eq_stage == k) for k in range(N)]
+                                          + [np.zeros(0, dtype=int)])
+        r_pos = np.empty(m, dtype=int)  # our row → position in stage order
+        r_pos[rows_stage_order] = np.arange(m)
+        r_loc = r_pos - np.concatenate([[0], np.cumsum(nx[1:])])[eq_stage]
+        A = p.A.tocsc()
+        A.sort_indices()
+        arow = A.indices.astype(int)
+        acol = np.repeat(np.arange(n), np.diff(A.indptr))
+        ks, kc = eq_stage[arow], v_stage[acol]
+        diag = (kc == ks + 1) & (v_kind[acol] == 0) & (v_loc[acol] == r_loc[arow])
+        same = kc == ks
+        if not np.all(diag | same):
+            return None
+        if np.bincount(arow[diag], minlength=m).tolist() != [1] * m:
+            return None
+        diag_sel = np.empty(m, dtype=int)
+        diag_sel[r_pos[arow[diag]]] = np.flatnonzero(diag)
+        a_sel = np.flatnonzero(same)
+        ka, la, ca_, kind_a = ks[a_sel], r_loc[arow[a_sel]], v_loc[acol[a_sel]], \
+            v_kind[acol[a_sel]]
+        a_dest = np.where(kind_a == 0, offsets[ka, 0], offsets[ka, 1]) + la + ca_ * nx1[ka]
+        a_rowpos = r_pos[arow[a_sel]]
+        b_dest = offsets[eq_stage[rows_stage_order], 2] + r_loc[rows_stage_order]
+        q_dest = np.where(v_kind == 0, offsets[v_stage, 6], offsets[v_stage, 7]) + v_loc
+        # bounds: per stage the bounded states, then the bounded inputs (HPIPM's idxb)
+        idxbx, idxbu, lam_var = [], [], []
+        lb_dest, lb_var, ub_dest, ub_var, mask_dest = [], [], [], [], []
+        xoff = np.flatnonzero(np.r_[True, np.diff(v_stage) != 0])  # first variable of stage
+        for k in range(N + 1):
+            for kind, slot, idx in ((1, 10, idxbu), (0, 8, idxbx)):
+                vars_k = np.flatnonzero((v_stage == k) & (v_kind == kind) & bounded)
+                idx.extend(v_loc[vars_k].tolist())
+                lam_var.extend(vars_k.tolist())
+                for i, var in enumerate(vars_k):
+                    for has, dest, src, moff in ((fin_lb, lb_dest, lb_var, 4),
+                                                 (fin_ub, ub_dest, ub_var, 5)):
+                        if has[var]:
+                            dest.append(offsets[k, slot + (moff - 4)] + i)
+                            src.append(var)
+                            mask_dest.append(offsets[k, slot + moff - 4 + 4] + i)
+        del xoff
+        dm = cls()
+        dm.lib = lib
+        dm.n, dm.m = n, m
+        dm.ws = _hpipm_kernel.DirectWorkspace(
+            lib, nx, nu, nbx, nbu, np.array(idxbx, dtype=int), np.array(idxbu, dtype=int),
+            offsets, size, HPIPM_MODES.index(settings.mode), settings.iter_max,
+            (settings.tol, settings.tol, settings.tol, settings.comp_tol),
+        )
+        dm.ws.stage[np.array(mask_dest, dtype=int)] = 1.0
+        dm.h_sel, dm.h_dest = h_sel, h_dest[h_sel]
+        dm.a_sel, dm.a_dest, dm.a_rowpos = a_sel, a_dest, a_rowpos
+        dm.diag_sel, dm.rows_stage_order, dm.b_dest = diag_sel, rows_stage_order, b_dest
+        dm.q_dest = q_dest
+        dm.lb_dest, dm.lb_var = np.array(lb_dest, dtype=int), np.array(lb_var, dtype=int)
+        dm.ub_dest, dm.ub_var = np.array(ub_dest, dtype=int), np.array(ub_var, dtype=int)
+        dm.lam_var = np.array(lam_var, dtype=int)
+        dm.fin_lb, dm.fin_ub = fin_lb.copy(), fin_ub.copy()
+        dm.pattern = _pattern(p)
+        i32 = np.int32
+        dm.res_index = [np.ascontiguousarray(a, dtype=i32)
+                        for a in (P.indptr, P.indices, A.indptr, A.indices)]
+        dm.res_work = np.zeros(n + m)
+        dm.res_out = np.zeros(12)
+        return dm
+
+    def residuals(self, p: StagedQP, lb: np.ndarray, ub: np.ndarray, x: np.ndarray,
+                  y: np.ndarray, z_box: np.ndarray | None) -> Residuals:
+        """:meth:`QPProblem.residuals` of ``(x, y, z_box)``, computed in C on the CSC data.
+
+        The same definitions, tests and scales (this QP has no G); equal to the NumPy
+        computation up to the order of floating-point sums (tests/test_nmpc_structured.py).
+        """
+        pp, pi, ap, ai = self.res_index
+        data = [np.ascontiguousarray(v, dtype=float) for v in (p.P.data, p.q, p.A.data, p.b,
+                                                                 lb, ub, x, y)]
+        zb = None if z_box is None else np.ascontiguousarray(z_box, dtype=float)
+        has_box = int(p.lb is not None or p.ub is not None)
+        flag = self.lib.hp_residuals(
+            self.n, self.m, pp.ctypes.data, pi.ctypes.data, data[0].ctypes.data,
+            data[1].ctypes.data, ap.ctypes.data, ai.ctypes.data, data[2].ctypes.data,
+            data[3].ctypes.data, data[4].ctypes.data, data[5].ctypes.data, data[6].ctypes.data,
+            data[7].ctypes.data, None if zb is None else zb.ctypes.data, has_box,
+            self.res_work.ctypes.data, self.res_out.ctypes.data,
+        )
+        o = self.res_out.tolist()
+        if flag:
+            return Residuals(np.inf, np.inf, np.inf)
+        return Residuals(primal=o[0], dual=o[1], gap=o[2], objective=o[3], complementarity=o[4],
+                         sign=o[5], z_sign=o[6], primal_scale=o[7], dual_scale=o[8],
+                         gap_scale=o[9], data_norm=o[10], q_norm=o[11])
+
+    def same_pattern(self, p: StagedQP) -> bool:
+        """Whether ``p`` has the P and A patterns this map was built for."""
+        return _same_pattern(self.pattern, p)
+
+    def bounds_match(self, lb: np.ndarray, ub: np.ndarray) -> bool:
+        """Whether the finite bounds are those the workspace was built for."""
+        return bool(np.array_equal(np.isfinite(lb), self.fin_lb)
+                    and np.array_equal(np.isfinite(ub), self.fin_ub))
+
+    def solve(self, p: StagedQP, lb: np.ndarray, ub: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+        """Stage the data, solve; ``(x, y, z_box, HPIPM status, iterations)``."""
+        ws = self.ws
+        stage = ws.stage
+        stage[self.h_dest] = p.P.data[self.h_sel]
+        ad = p.A.data
+        d = ad[self.diag_sel]
+        f = -1.0 / d
+        stage[self.a_dest] = ad[self.a_sel] * f[self.a_rowpos]
+        stage[self.b_dest] = -f * p.b[self.rows_stage_order]
+        stage[self.q_dest] = p.q
+        stage[self.lb_dest] = lb[self.lb_var]
+        stage[self.ub_dest] = ub[self.ub_var]
+        native, iters = ws.solve()
+        x = ws.x.copy()
+        y = np.empty(self.m)
+        y[self.rows_stage_order] = -ws.pi / d  # HPIPM: +π on x_{k+1}; ours: d·y on it
+        z_box = np.zeros(self.n)
+        z_box[self.lam_var] = ws.lam
+        return x, y, z_box, native, iters
 
 
 class _BufferCall:
