@@ -312,3 +312,30 @@ def test_direct_hpipm_equals_the_plugin_and_quadprog_with_its_own_residuals(diag
         bad = be._map.residuals(qp, lb, ub, np.full(qp.n, np.nan), sol.y, sol.z_box)
         assert bad.primal == np.inf and bad.dual == np.inf
     assert solved >= 3
+
+
+@pytest.mark.skipif("hpipm" not in structured_backends(), reason="needs CasADi's HPIPM")
+def test_direct_hpipm_partial_condensing_gives_the_same_answer():
+    """HPIPM's partial condensing (block_size = 2: 3 stages → 2), two-sided bounds only."""
+    from mpc_casadi.qp.solvers import _hpipm_kernel
+    from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
+
+    if _hpipm_kernel.library() is None:
+        pytest.skip("no C compiler or no HPIPM headers in the CasADi wheel")
+    assert HpipmSettings(block_size=2).condensed_stages(3, True) == 2
+    assert HpipmSettings(block_size=2).condensed_stages(3, False) == 0
+    assert HpipmSettings().condensed_stages(50, True) == 0
+    done = 0
+    for seed in range(5):
+        qp = _chain_qp(seed, -1.0)
+        lb, ub = qp.lb.copy(), qp.ub.copy()
+        lb[3], ub[5] = -0.4, 2.0  # every bound two-sided
+        qp = StagedQP(qp.P, qp.q, A=qp.A, b=qp.b, lb=lb, ub=ub, stages=qp.stages)
+        ref = make_backend("qpsolvers:quadprog", qp).solve()
+        if ref.status.value != "solved":
+            continue
+        sol = make_backend("hpipm", qp, HpipmSettings(block_size=2)).solve()
+        assert sol.status.value == "solved"
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-8)
+        done += 1
+    assert done >= 3

@@ -28,6 +28,7 @@ SOURCE = r"""
 #include "hpipm_d_ocp_qp.h"
 #include "hpipm_d_ocp_qp_sol.h"
 #include "hpipm_d_ocp_qp_ipm.h"
+#include "hpipm_d_part_cond.h"
 
 #define NOFF 16
 
@@ -45,12 +46,25 @@ typedef struct {
     struct d_ocp_qp_ipm_arg arg;
     struct d_ocp_qp_ipm_ws ws;
     void *mem_dim, *mem_qp, *mem_sol, *mem_arg, *mem_ws;
+    /* partial condensing (N2 > 0): the condensed QP and its own IPM */
+    int N2;
+    int *block;
+    struct d_ocp_qp_dim dim2;
+    struct d_ocp_qp qp2;
+    struct d_ocp_qp_sol sol2;
+    struct d_ocp_qp_ipm_arg arg2;
+    struct d_ocp_qp_ipm_ws ws2;
+    struct d_part_cond_qp_arg pc_arg;
+    struct d_part_cond_qp_ws pc_ws;
+    void *mem2[7];
 } hp_t;
 
 void hp_free(void *h) {
     hp_t *s = (hp_t *) h;
     if (!s) return;
     free(s->mem_dim); free(s->mem_qp); free(s->mem_sol); free(s->mem_arg); free(s->mem_ws);
+    { int i; for (i = 0; i < 7; ++i) free(s->mem2[i]); }
+    free(s->block);
     free(s->nx); free(s->idxbx); free(s->idxbu); free(s->off); free(s->p);
     free(s->hidxbx); free(s->hidxbu); free(s->hidxs); free(s->hidxs_rev); free(s->hnull);
     free(s);
@@ -59,7 +73,7 @@ void hp_free(void *h) {
 /* off per stage: A B b Q S R q r lbx ubx lbu ubu lbx_mask ubx_mask lbu_mask ubu_mask */
 void *hp_create(int N, const int *nx, const int *nu, const int *nbx, const int *nbu,
                 const int *idxbx, const int *idxbu, const long *off, int mode, int iter_max,
-                double tol_stat, double tol_eq, double tol_ineq, double tol_comp) {
+                double tol_stat, double tol_eq, double tol_ineq, double tol_comp, int N2) {
     int k, i, nbx_t = 0, nbu_t = 0;
     hp_t *s = (hp_t *) calloc(1, sizeof(hp_t));
     if (!s) return NULL;
@@ -112,6 +126,41 @@ void *hp_create(int N, const int *nx, const int *nu, const int *nbx, const int *
     s->mem_ws = malloc(d_ocp_qp_ipm_ws_memsize(&s->dim, &s->arg));
     if (!s->mem_ws) { hp_free(s); return NULL; }
     d_ocp_qp_ipm_ws_create(&s->dim, &s->arg, &s->ws, s->mem_ws);
+    s->N2 = (N2 > 0 && N2 < N) ? N2 : 0;
+    if (s->N2) {
+        void **m2 = s->mem2;
+        s->block = (int *) calloc(s->N2 + 1, sizeof(int));
+        m2[0] = malloc(d_ocp_qp_dim_memsize(s->N2));
+        if (!s->block || !m2[0]) { hp_free(s); return NULL; }
+        d_part_cond_qp_compute_block_size(N, s->N2, s->block);
+        d_ocp_qp_dim_create(s->N2, &s->dim2, m2[0]);
+        d_part_cond_qp_compute_dim(&s->dim, s->block, &s->dim2);
+        m2[1] = malloc(d_part_cond_qp_arg_memsize(s->N2));
+        if (!m2[1]) { hp_free(s); return NULL; }
+        d_part_cond_qp_arg_create(s->N2, &s->pc_arg, m2[1]);
+        d_part_cond_qp_arg_set_default(&s->pc_arg);
+        d_part_cond_qp_arg_set_comp_prim_sol(1, &s->pc_arg);
+        d_part_cond_qp_arg_set_comp_dual_sol_eq(1, &s->pc_arg);
+        d_part_cond_qp_arg_set_comp_dual_sol_ineq(1, &s->pc_arg);
+        m2[2] = malloc(d_part_cond_qp_ws_memsize(&s->dim, s->block, &s->dim2, &s->pc_arg));
+        m2[3] = malloc(d_ocp_qp_memsize(&s->dim2));
+        m2[4] = malloc(d_ocp_qp_sol_memsize(&s->dim2));
+        m2[5] = malloc(d_ocp_qp_ipm_arg_memsize(&s->dim2));
+        if (!m2[2] || !m2[3] || !m2[4] || !m2[5]) { hp_free(s); return NULL; }
+        d_part_cond_qp_ws_create(&s->dim, s->block, &s->dim2, &s->pc_arg, &s->pc_ws, m2[2]);
+        d_ocp_qp_create(&s->dim2, &s->qp2, m2[3]);
+        d_ocp_qp_sol_create(&s->dim2, &s->sol2, m2[4]);
+        d_ocp_qp_ipm_arg_create(&s->dim2, &s->arg2, m2[5]);
+        d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) mode, &s->arg2);
+        d_ocp_qp_ipm_arg_set_iter_max(&iter_max, &s->arg2);
+        d_ocp_qp_ipm_arg_set_tol_stat(&tol_stat, &s->arg2);
+        d_ocp_qp_ipm_arg_set_tol_eq(&tol_eq, &s->arg2);
+        d_ocp_qp_ipm_arg_set_tol_ineq(&tol_ineq, &s->arg2);
+        d_ocp_qp_ipm_arg_set_tol_comp(&tol_comp, &s->arg2);
+        m2[6] = malloc(d_ocp_qp_ipm_ws_memsize(&s->dim2, &s->arg2));
+        if (!m2[6]) { hp_free(s); return NULL; }
+        d_ocp_qp_ipm_ws_create(&s->dim2, &s->arg2, &s->ws2, m2[6]);
+    }
     for (k = 0; k <= N; ++k) {
         s->hidxs[k] = NULL;
         s->hidxs_rev[k] = NULL;
@@ -152,9 +201,17 @@ int hp_solve(void *h, double *stage, double *x, double *pi, double *lam, int *it
             d_ocp_qp_set_ubu_mask(k, stage + o[15], &s->qp);
         }
     }
-    d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
-    d_ocp_qp_ipm_get_status(&s->ws, &status);
-    d_ocp_qp_ipm_get_iter(&s->ws, iter);
+    if (s->N2) {
+        d_part_cond_qp_cond(&s->qp, &s->qp2, &s->pc_arg, &s->pc_ws);
+        d_ocp_qp_ipm_solve(&s->qp2, &s->sol2, &s->arg2, &s->ws2);
+        d_ocp_qp_ipm_get_status(&s->ws2, &status);
+        d_ocp_qp_ipm_get_iter(&s->ws2, iter);
+        d_part_cond_qp_expand_sol(&s->qp, &s->sol2, &s->sol, &s->pc_arg, &s->pc_ws);
+    } else {
+        d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
+        d_ocp_qp_ipm_get_status(&s->ws, &status);
+        d_ocp_qp_ipm_get_iter(&s->ws, iter);
+    }
     for (k = 0; k <= N; ++k) {
         d_ocp_qp_sol_get_x(k, &s->sol, x + ox); ox += s->nx[k];
         d_ocp_qp_sol_get_u(k, &s->sol, x + ox); ox += s->nu[k];
@@ -344,7 +401,7 @@ def load() -> ctypes.CDLL | None:
         return None
     vp, ip, dp = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
     lib.hp_create.restype = vp
-    lib.hp_create.argtypes = [ip, vp, vp, vp, vp, vp, vp, vp, ip, ip, dp, dp, dp, dp]
+    lib.hp_create.argtypes = [ip, vp, vp, vp, vp, vp, vp, vp, ip, ip, dp, dp, dp, dp, ip]
     lib.hp_solve.restype = ip
     lib.hp_solve.argtypes = [vp, vp, vp, vp, vp, vp]
     lib.hp_residuals.restype = ip
@@ -384,12 +441,15 @@ class DirectWorkspace:
     mode, iter_max, tols
         HPIPM's preset (0 speed_abs … 3 robust), iteration cap and the stationarity,
         equality, inequality and complementarity tolerances.
+    n2
+        HPIPM's partial condensing to ``n2`` stages before the solve (0: none).
 
     """
 
     def __init__(self, lib: ctypes.CDLL, nx: np.ndarray, nu: np.ndarray, nbx: np.ndarray,
                  nbu: np.ndarray, idxbx: np.ndarray, idxbu: np.ndarray, offsets: np.ndarray,
-                 size: int, mode: int, iter_max: int, tols: tuple[float, ...]) -> None:
+                 size: int, mode: int, iter_max: int, tols: tuple[float, ...],
+                 n2: int = 0) -> None:
         self._lib = lib
         i32 = np.int32
         self._keep = [np.ascontiguousarray(a, dtype=i32) for a in (nx, nu, nbx, nbu)]
@@ -399,7 +459,7 @@ class DirectWorkspace:
         self._keep.append(off)
         ptrs = [a.ctypes.data for a in self._keep]
         N = len(nx) - 1
-        handle = lib.hp_create(N, *ptrs, int(mode), int(iter_max), *map(float, tols))
+        handle = lib.hp_create(N, *ptrs, int(mode), int(iter_max), *map(float, tols), int(n2))
         if not handle:
             raise MemoryError("HPIPM workspace allocation failed")
         self._handle = handle

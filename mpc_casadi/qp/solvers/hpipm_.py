@@ -62,6 +62,7 @@ class HpipmSettings:
     comp_tol: float = 1e-11
     inf: float = 1e4
     direct: bool = True
+    block_size: int = 1
 
     def __post_init__(self) -> None:
         one_of(self.mode, "mode", HPIPM_MODES)
@@ -69,6 +70,18 @@ class HpipmSettings:
         positive_float(self.tol, "tol")
         positive_float(self.comp_tol, "comp_tol")
         positive_float(self.inf, "inf")
+        positive_int(self.block_size, "block_size")
+
+    def condensed_stages(self, N: int, two_sided: bool) -> int:
+        """HPIPM's ``N2`` for ``block_size`` (0: no partial condensing).
+
+        Only when every bound is two-sided: the condensed QP turns bounds of the eliminated
+        states into general rows, and a one-sided bound would need HPIPM's masks there.
+        """
+        if self.block_size <= 1 or not two_sided:
+            return 0
+        n2 = -(-N // self.block_size)
+        return n2 if n2 < N else 0
 
     def conic_options(self, nx: list[int], nu: list[int], ng: list[int]) -> dict[str, Any]:
         """The ``ca.conic`` options for these stages."""
@@ -360,6 +373,7 @@ class _DirectMap:
             lib, nx, nu, nbx, nbu, np.array(idxbx, dtype=int), np.array(idxbu, dtype=int),
             offsets, size, HPIPM_MODES.index(settings.mode), settings.iter_max,
             (settings.tol, settings.tol, settings.tol, settings.comp_tol),
+            settings.condensed_stages(N, bool(np.all(fin_lb[bounded] & fin_ub[bounded]))),
         )
         dm.ws.stage[np.array(mask_dest, dtype=int)] = 1.0
         dm.h_sel, dm.h_dest = h_sel, h_dest[h_sel]
