@@ -139,13 +139,14 @@ class StructuredSubQP:
         self.lin = StagePoint(Z.copy(), U.copy())
         self.n_du = o.n_du
         s = o._split
-        self.P = _csc(packed[s[0]], o.h_indices, o.h_indptr, (o.n, o.n))
-        self.q0 = packed[s[1]].copy()
-        self.Qr = packed[s[2]].reshape(o.n, o.ny).copy()
-        self.A = _csc(packed[s[3]], o.a_indices, o.a_indptr, (o.m_eq, o.n))
-        self.b0 = packed[s[4]].copy()
-        self.Bz = packed[s[5]].reshape(o.nz, o.m_eq).T.copy()  # ∂(−b)/∂δz_0
-        self.Qz = packed[s[6]].reshape(o.nz, o.n).T.copy()  # ∂q/∂δz_0
+        packed = packed.copy()  # one copy; the blocks below are views of it
+        self.P = o._P_proto.with_data(packed[s[0]])
+        self.q0 = packed[s[1]]
+        self.Qr = packed[s[2]].reshape(o.n, o.ny)
+        self.A = o._A_proto.with_data(packed[s[3]])
+        self.b0 = packed[s[4]]
+        self.Bz = packed[s[5]].reshape(o.nz, o.m_eq).T  # ∂(−b)/∂δz_0
+        self.Qz = packed[s[6]].reshape(o.nz, o.n).T  # ∂q/∂δz_0
         lb, ub = o.lb_template.copy(), o.ub_template.copy()
         lb[o.lb_idx] = packed[s[7]]
         ub[o.ub_idx] = packed[s[8]]
@@ -373,6 +374,8 @@ class StructuredOCP:
         self.h_indices = np.array(Hs.row(), dtype=np.int32)
         self.a_indptr = np.array(As.colind(), dtype=np.int32)
         self.a_indices = np.array(As.row(), dtype=np.int32)
+        self._P_proto = _CscPattern(self.h_indices, self.h_indptr, (n, n))
+        self._A_proto = _CscPattern(self.a_indices, self.a_indptr, (m_eq, n))
         digest = hashlib.sha1()
         for arr in (self.h_indptr, self.h_indices, self.a_indptr, self.a_indices):
             digest.update(np.ascontiguousarray(arr).tobytes())
@@ -427,13 +430,24 @@ def _expanded(fun: ca.Function) -> ca.Function:
         return fun
 
 
-def _csc(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray,
-         shape: tuple[int, int]) -> sp.csc_matrix:
-    """A CSC matrix on a copy of ``data`` and the shared, already-checked index arrays."""
-    M = sp.csc_matrix(shape)
-    M.data, M.indices, M.indptr = data.copy(), indices, indptr
-    M.has_sorted_indices = True
-    return M
+class _CscPattern:
+    """A CSC pattern checked once; :meth:`with_data` makes matrices of it without checks.
+
+    ``scipy.sparse.csc_matrix`` validates its index arrays at every construction (measured
+    32 µs for a 250 × 250 pattern); the NMPC builds two matrices of a fixed pattern per step.
+    """
+
+    def __init__(self, indices: np.ndarray, indptr: np.ndarray, shape: tuple[int, int]) -> None:
+        M = sp.csc_matrix((np.zeros(indices.size), indices, indptr), shape=shape)
+        M.sort_indices()
+        self._cls = type(M)
+        self._state = dict(M.__dict__)
+
+    def with_data(self, data: np.ndarray) -> sp.csc_matrix:
+        """The matrix of this pattern with nonzeros ``data`` (kept, not copied)."""
+        M = object.__new__(self._cls)
+        M.__dict__ = {**self._state, "data": data}
+        return M
 
 
 def _sparse_matrix(nrow: int, ncol: int, rows: list[int], cols: list[int],
