@@ -339,3 +339,45 @@ def test_direct_hpipm_partial_condensing_gives_the_same_answer():
         np.testing.assert_allclose(sol.x, ref.x, atol=1e-8)
         done += 1
     assert done >= 3
+
+
+@pytest.mark.parametrize("estimator", ["output", "input"])
+def test_structured_qp_step_equals_the_sparse_qp_step_with_every_term(estimator):
+    """Input, state and Δu weights, state bounds, a guess whose disturbance is not constant,
+    δz_0 ≠ 0: the structured QP (disturbance as data, rate variables) has the sparse QP's
+    minimiser in (δU, δZ)."""
+    model = delphin2_model()
+    c = InputConstraints(u_min=-10.0, u_max=10.0, du_min=-0.3, du_max=0.3)
+    kw = dict(Np=12, dt=DT, Nc=5, du_weight=[1.25, 0.5], output_weight=[200.0, 150.0],
+              input_weight=[0.3, 0.1], input_ref=[0.2, -0.1], state_weight=0.5)
+    bounds = (np.full(model.nx, -np.inf), np.full(model.nx, 0.35))
+    ctrls = {}
+    for form in ("structured", "sparse"):
+        s = NMPCSettings(formulation=form, **kw)
+        ctrls[form] = NMPCController(model, s, c, backend="qpsolvers:quadprog",
+                                     x0=np.zeros(model.nx), estimator=estimator,
+                                     state_bounds=bounds)
+    st, sq = ctrls["structured"], ctrls["sparse"]
+    rng = np.random.default_rng(7)
+    Z, U = st.trajectory
+    U = U + rng.uniform(-0.2, 0.2, U.shape)
+    Z = st.ocp.simulate(Z[0] + 0.05 * rng.standard_normal(Z.shape[1]), U)
+    Z[:, model.nx:] += 0.02 * rng.standard_normal((Z.shape[0], Z.shape[1] - model.nx))
+    u_prev = U[0] - 0.1
+    dz0, r = 0.03 * rng.standard_normal(Z.shape[1]), np.array([3.0, -0.5])
+    new = st.structured.subproblem(Z, U, u_prev)
+    ref = sq.ocp.subproblem(sq.ocp.linearize(Z, U), u_prev)
+    active = 0
+    for backend in ("qpsolvers:quadprog", "hpipm"):
+        if backend == "hpipm" and "hpipm" not in structured_backends():
+            continue
+        a = make_backend(backend, new.problem(dz0, r)).solve()
+        # the sparse QP's disturbance block has no curvature with an input disturbance
+        # (quadprog needs P ≻ 0): PIQP, an interior point for PSD problems, solves it
+        b = make_backend("qpsolvers:piqp", ref.problem(dz0, r), settings_for("qpsolvers:piqp")
+                         ).solve()
+        assert a.status.value == b.status.value == "solved"
+        for x, y in zip(new.step(a.x, dz0), ref.step(b.x, dz0), strict=True):
+            np.testing.assert_allclose(x, y, atol=1e-6)
+        active += int(np.sum(np.abs(a.z_box) > 1e-8))
+    assert active >= 2  # some rate, amplitude or state bound shaped the answer

@@ -44,6 +44,7 @@ sys.path.insert(0, str(HERE.parent / "nmpc_delphin2"))
 import dompc_peer  # the do-mpc peer of experiments/nmpc_delphin2
 import hpipm_peer  # this experiment's plain RTI on CasADi's HPIPM plugin
 import rockit_peer  # rockit + FATROP, when installed
+from before import hpipm_v0, structured_v0  # the structured path before the speed work
 
 R = 1.25
 #: The toolkit's contenders: NMPCSettings overrides and the QP backend.
@@ -53,6 +54,8 @@ TOOLKIT = {
     "rti-structured": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-structured-compiled": ({"solver": "rti", "formulation": "structured",
                                  "compile": True}, "hpipm"),
+    "rti-structured-plugin": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
+    "rti-structured-before": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-auto": ({"solver": "rti", "formulation": "auto"}, None),
     "sqp": ({"solver": "sqp"}, "qpsolvers:daqp"),
     "ipopt": ({"solver": "ipopt"}, None),
@@ -68,16 +71,34 @@ def uptime() -> str:
         return "uptime unavailable"
 
 
+class BeforeController(NMPCController):
+    """The structured RTI as it was before the speed work (frozen copies in ``before/``)."""
+
+    def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[Any, Any]:
+        qp = self.structured.subproblem(Z, U, self._u)
+        return qp, hpipm_v0.HpipmBackend(qp.template())
+
+
 def toolkit_controller(name: str, N: int, Nc: int, test: Any) -> NMPCController:
     overrides, backend = TOOLKIT[name]
     model = delphin2_model(thruster_lag=True)
     s = NMPCSettings(Np=N, dt=CONTROL_PERIOD, Nc=Nc, output_weight=1.0, du_weight=R,
                      **overrides)
+    backend_settings = None
+    if name == "rti-structured-plugin":  # the new QP through CasADi's conic plugin
+        from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
+
+        backend_settings = HpipmSettings(direct=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return NMPCController(model, s, constraints=ONBOARD_LIMITS, backend=backend,
-                              x0=test.initial_state(), u0=test.initial_input(),
-                              estimator="input", record=True)
+        ctrl = NMPCController(model, s, constraints=ONBOARD_LIMITS, backend=backend,
+                              backend_settings=backend_settings, x0=test.initial_state(),
+                              u0=test.initial_input(), estimator="input", record=True)
+    if name == "rti-structured-before":
+        ctrl.__class__ = BeforeController
+        ctrl.structured = structured_v0.StructuredOCP(ctrl.ocp)
+        ctrl.reset()
+    return ctrl
 
 
 class PeerLoop:
@@ -217,6 +238,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="short version (a few minutes)")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--parts", default="A,B,C")
+    ap.add_argument("--contenders", default="rti,rti-structured,hpipm-plugin,ipopt",
+                    help="contenders of part B (comma-separated)")
+    ap.add_argument("--Ns", default=None, help="horizons of part B (comma-separated)")
+    ap.add_argument("--modes", default="Nc=8,Nc=N", help="move modes of part B")
     args = ap.parse_args(argv)
     parts = set(args.parts.split(","))
     out = args.out
@@ -264,10 +289,12 @@ def main(argv: list[str] | None = None) -> int:
     if "B" in parts:
         test = replace(PAPER_TANK_TEST, duration=1.5 if quick else 3.0)
         Ns = [25, 50, 100] if quick else [25, 50, 100, 200, 400]
+        if args.Ns:
+            Ns = [int(v) for v in args.Ns.split(",")]
         lines += ["", "## B: growth with N (CPU ms per step, medians)"]
-        names = ["rti", "rti-structured", "hpipm-plugin", "ipopt"]
+        names = args.contenders.split(",")
         result["B"] = {}
-        for mode in ("Nc=8", "Nc=N"):
+        for mode in args.modes.split(","):
             lines.append(f"  {mode}: " + " ".join(f"{n:>15s}" for n in names))
             for N in Ns:
                 Nc = 8 if mode == "Nc=8" else N
