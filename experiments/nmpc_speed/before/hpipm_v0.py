@@ -1,4 +1,4 @@
-"""Frozen copy (main at 0855a81) of mpc_casadi/qp/solvers/hpipm_.py: the HPIPM plugin backend before the speed work."""
+"""Frozen copy of mpc_casadi/qp/solvers/hpipm_.py at 0855a81 (before the speed work)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Frozen copy (main at 0855a81) of mpc_casadi/nmpc/structured.py: the structured QP before the speed work."""
+"""Frozen copy of mpc_casadi/nmpc/structured.py at 0855a81 (before the speed work)."""
 
 from __future__ import annotations
 
