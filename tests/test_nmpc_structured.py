@@ -322,9 +322,13 @@ def test_direct_hpipm_partial_condensing_gives_the_same_answer():
 
     if _hpipm_kernel.library() is None:
         pytest.skip("no C compiler or no HPIPM headers in the CasADi wheel")
-    assert HpipmSettings(block_size=2).condensed_stages(3, True) == 2
-    assert HpipmSettings(block_size=2).condensed_stages(3, False) == 0
-    assert HpipmSettings().condensed_stages(50, True) == 0
+    nu = np.array([1, 1, 0, 0])
+    assert HpipmSettings(block_size=2).blocks(nu, True).tolist() == [2, 1]
+    assert HpipmSettings(block_size=2).blocks(nu, False) is None
+    assert HpipmSettings(condense_tail=True).blocks(nu, True) is None  # 3 blocks of 1
+    assert HpipmSettings(condense_tail=True).blocks(np.array([1, 0, 0, 0, 0]), True
+                                                    ).tolist() == [1, 3]
+    assert HpipmSettings().blocks(np.r_[np.ones(50), 0], True) is None
     done = 0
     for seed in range(5):
         qp = _chain_qp(seed, -1.0)

@@ -37,6 +37,8 @@ CONFIGS = {
     "balance, block 2": HpipmSettings(block_size=2),
     "balance, block 4": HpipmSettings(block_size=4),
     "balance, block 8": HpipmSettings(block_size=8),
+    "balance, tail condensed": HpipmSettings(condense_tail=True),
+    "balance, block 2 + tail": HpipmSettings(block_size=2, condense_tail=True),
 }
 
 

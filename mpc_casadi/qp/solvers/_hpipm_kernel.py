@@ -73,7 +73,8 @@ void hp_free(void *h) {
 /* off per stage: A B b Q S R q r lbx ubx lbu ubu lbx_mask ubx_mask lbu_mask ubu_mask */
 void *hp_create(int N, const int *nx, const int *nu, const int *nbx, const int *nbu,
                 const int *idxbx, const int *idxbu, const long *off, int mode, int iter_max,
-                double tol_stat, double tol_eq, double tol_ineq, double tol_comp, int N2) {
+                double tol_stat, double tol_eq, double tol_ineq, double tol_comp, int N2,
+                const int *blocks) {
     int k, i, nbx_t = 0, nbu_t = 0;
     hp_t *s = (hp_t *) calloc(1, sizeof(hp_t));
     if (!s) return NULL;
@@ -132,7 +133,12 @@ void *hp_create(int N, const int *nx, const int *nu, const int *nbx, const int *
         s->block = (int *) calloc(s->N2 + 1, sizeof(int));
         m2[0] = malloc(d_ocp_qp_dim_memsize(s->N2));
         if (!s->block || !m2[0]) { hp_free(s); return NULL; }
-        d_part_cond_qp_compute_block_size(N, s->N2, s->block);
+        if (blocks) {
+            for (k = 0; k < s->N2; ++k) s->block[k] = blocks[k];
+            s->block[s->N2] = 0;
+        } else {
+            d_part_cond_qp_compute_block_size(N, s->N2, s->block);
+        }
         d_ocp_qp_dim_create(s->N2, &s->dim2, m2[0]);
         d_part_cond_qp_compute_dim(&s->dim, s->block, &s->dim2);
         m2[1] = malloc(d_part_cond_qp_arg_memsize(s->N2));
@@ -401,7 +407,7 @@ def load() -> ctypes.CDLL | None:
         return None
     vp, ip, dp = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
     lib.hp_create.restype = vp
-    lib.hp_create.argtypes = [ip, vp, vp, vp, vp, vp, vp, vp, ip, ip, dp, dp, dp, dp, ip]
+    lib.hp_create.argtypes = [ip, vp, vp, vp, vp, vp, vp, vp, ip, ip, dp, dp, dp, dp, ip, vp]
     lib.hp_solve.restype = ip
     lib.hp_solve.argtypes = [vp, vp, vp, vp, vp, vp]
     lib.hp_residuals.restype = ip
@@ -441,15 +447,16 @@ class DirectWorkspace:
     mode, iter_max, tols
         HPIPM's preset (0 speed_abs … 3 robust), iteration cap and the stationarity,
         equality, inequality and complementarity tolerances.
-    n2
-        HPIPM's partial condensing to ``n2`` stages before the solve (0: none).
+    blocks
+        HPIPM's partial condensing: the number of stages in each block (summing to N; None:
+        none).
 
     """
 
     def __init__(self, lib: ctypes.CDLL, nx: np.ndarray, nu: np.ndarray, nbx: np.ndarray,
                  nbu: np.ndarray, idxbx: np.ndarray, idxbu: np.ndarray, offsets: np.ndarray,
                  size: int, mode: int, iter_max: int, tols: tuple[float, ...],
-                 n2: int = 0) -> None:
+                 blocks: np.ndarray | None = None) -> None:
         self._lib = lib
         i32 = np.int32
         self._keep = [np.ascontiguousarray(a, dtype=i32) for a in (nx, nu, nbx, nbu)]
@@ -459,7 +466,13 @@ class DirectWorkspace:
         self._keep.append(off)
         ptrs = [a.ctypes.data for a in self._keep]
         N = len(nx) - 1
-        handle = lib.hp_create(N, *ptrs, int(mode), int(iter_max), *map(float, tols), int(n2))
+        n2 = 0
+        bptr = None
+        if blocks is not None and 1 < len(blocks) + 1 <= N:
+            blk = np.ascontiguousarray(blocks, dtype=i32)
+            self._keep.append(blk)
+            n2, bptr = int(blk.size), blk.ctypes.data
+        handle = lib.hp_create(N, *ptrs, int(mode), int(iter_max), *map(float, tols), n2, bptr)
         if not handle:
             raise MemoryError("HPIPM workspace allocation failed")
         self._handle = handle

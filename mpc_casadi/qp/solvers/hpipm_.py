@@ -52,7 +52,23 @@ class HpipmSettings:
         Delphin2 NMPC QPs tried (iteration cap every time); with 1e4 it solved them in 4–7
         iterations. An answer that reaches this artificial bound fails the toolkit's residual
         check (a multiplier on a bound the problem does not have): it is never passed off as
-        solved. Scale the problem (or raise ``inf``) if a variable can exceed it.
+        solved. Scale the problem (or raise ``inf``) if a variable can exceed it. Used by the
+        plugin path only: the direct path passes only the finite bounds.
+    direct
+        Call HPIPM directly (the library and headers the CasADi wheel ships, through a small
+        C layer built once; :mod:`mpc_casadi.qp.solvers._hpipm_kernel`): the workspace is
+        kept between solves and no artificial bound is added. Falls back to the ``conic``
+        plugin without a C compiler or for a pattern the direct path does not map (rows of
+        G, Hessian entries coupling two stages).
+    block_size
+        Direct path: HPIPM's partial condensing, this many stages with inputs per block
+        (1: none). Measured on the Delphin2 RTI (``experiments/nmpc_speed/hpipm_options.py``):
+        block 2 saved 7–18 % per step with the same statuses; blocks 4 and 8 saved 14–28 %
+        but 10–33 % of their answers failed the toolkit's residual check.
+    condense_tail
+        Direct path: the stages without inputs at the end (the moves held after Nc) condensed
+        into one block. Measured: 2.79 → 2.14 ms per step at N = 50, Nc = 8 and 5.85 → 4.12
+        ms at N = 200, Nc = 8, every answer solved, inputs equal to 1e-11.
 
     """
 
@@ -63,6 +79,7 @@ class HpipmSettings:
     inf: float = 1e4
     direct: bool = True
     block_size: int = 1
+    condense_tail: bool = True
 
     def __post_init__(self) -> None:
         one_of(self.mode, "mode", HPIPM_MODES)
@@ -71,17 +88,30 @@ class HpipmSettings:
         positive_float(self.comp_tol, "comp_tol")
         positive_float(self.inf, "inf")
         positive_int(self.block_size, "block_size")
+        if not isinstance(self.condense_tail, (bool, np.bool_)):
+            raise ValidationError(
+                f"condense_tail must be True or False, got {self.condense_tail!r}"
+            )
 
-    def condensed_stages(self, N: int, two_sided: bool) -> int:
-        """HPIPM's ``N2`` for ``block_size`` (0: no partial condensing).
+    def blocks(self, nu: np.ndarray, two_sided: bool) -> np.ndarray | None:
+        """HPIPM's partial-condensing blocks (stages per block) for stages with inputs ``nu``.
 
-        Only when every bound is two-sided: the condensed QP turns bounds of the eliminated
-        states into general rows, and a one-sided bound would need HPIPM's masks there.
+        ``block_size`` stages per block where the stages have inputs; with
+        ``condense_tail`` the stages without inputs at the end (moves held after Nc) form
+        one block. None: no partial condensing (also when a bound is one-sided: the
+        condensed QP turns bounds of the eliminated states into general rows, and a
+        one-sided one would need HPIPM's masks there).
         """
-        if self.block_size <= 1 or not two_sided:
-            return 0
-        n2 = -(-N // self.block_size)
-        return n2 if n2 < N else 0
+        N = len(nu) - 1
+        if not two_sided or (self.block_size <= 1 and not self.condense_tail):
+            return None
+        with_u = int(np.max(np.flatnonzero(np.asarray(nu[:N]) > 0), initial=-1)) + 1
+        tail = N - with_u if self.condense_tail else 0
+        head = N - tail
+        out = [min(self.block_size, head - i) for i in range(0, head, self.block_size)]
+        if tail:
+            out.append(tail)
+        return np.array(out, dtype=int) if len(out) < N else None
 
     def conic_options(self, nx: list[int], nu: list[int], ng: list[int]) -> dict[str, Any]:
         """The ``ca.conic`` options for these stages."""
@@ -373,7 +403,7 @@ class _DirectMap:
             lib, nx, nu, nbx, nbu, np.array(idxbx, dtype=int), np.array(idxbu, dtype=int),
             offsets, size, HPIPM_MODES.index(settings.mode), settings.iter_max,
             (settings.tol, settings.tol, settings.tol, settings.comp_tol),
-            settings.condensed_stages(N, bool(np.all(fin_lb[bounded] & fin_ub[bounded]))),
+            settings.blocks(nu, bool(np.all(fin_lb[bounded] & fin_ub[bounded]))),
         )
         dm.ws.stage[np.array(mask_dest, dtype=int)] = 1.0
         dm.h_sel, dm.h_dest = h_sel, h_dest[h_sel]
