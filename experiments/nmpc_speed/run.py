@@ -188,8 +188,9 @@ def lockstep(names: list[str], N: int, Nc: int, test: Any, warmup: int = 3) -> d
 def auto_choice(N: int, Nc: int) -> str:
     """What ``formulation="auto"`` picks for this problem (Delphin2: nz = 8, nu = 2)."""
     from mpc_casadi.nmpc.structured import auto_formulation
+    from mpc_casadi.qp.solvers.hpipm_ import hpipm_direct_available
 
-    return auto_formulation(N, Nc, 8, 2, False)
+    return auto_formulation(N, Nc, 8, 2, False, hpipm_direct_available())
 
 
 def ratios(res: dict[str, Any], base: str, names: list[str]) -> dict[str, float]:

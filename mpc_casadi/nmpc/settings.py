@@ -74,7 +74,8 @@ class NMPCSettings:
         Riccati solver, ``backend="hpipm"``, or any backend with sparse data; see
         :mod:`mpc_casadi.nmpc.structured`) or ``"auto"`` (structured when
         :func:`~mpc_casadi.nmpc.structured.auto_formulation` says so and the backend is HPIPM,
-        not given, or takes sparse data; condensed otherwise).
+        not given, or takes sparse data; condensed otherwise: with HPIPM's direct path
+        structured at every size, else by the number of free moves).
     max_iter, tol
         SQP iteration limit and step tolerance ``‖Δw‖∞ ≤ tol`` (also IPOPT's ``tol``).
     constrained_moves

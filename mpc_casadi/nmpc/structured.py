@@ -16,31 +16,39 @@ from mpc_casadi.nmpc.transcription import MultipleShootingOCP
 from mpc_casadi.qp.problem import QPProblem
 from mpc_casadi.qp.staged import StageStructure, staged_qp
 
-#: ``formulation="auto"`` picks the structured QP when ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)``
+#: ``formulation="auto"`` without HPIPM's direct path (CasADi's ``conic`` plugin, or another
+#: sparse backend) picks the structured QP when ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)``
 #: (see :func:`auto_formulation`). Measured on the Delphin2 RTI (nz + nu = 10; CPU ms per step,
-#: condensed with DAQP against structured with HPIPM, loaded 2-core machine): Nc = N = 100,
-#: 5.0 against 7.2; Nc = N = 200, 59 against 14; Nc = 8, condensed cheaper at every N ≤ 400.
-AUTO_MOVES_PER_STATE = 25.0
+#: condensed with DAQP against the structured QP through the plugin, experiments/nmpc_speed
+#: part B, loaded 2-core machine): Nc = N = 50, 4.9 against 5.1; Nc = N = 100, 6.7 against
+#: 5.8; Nc = N = 200, 110 against 13; Nc = 8, condensed cheaper at every N ≤ 400.
+AUTO_MOVES_PER_STATE = 15.0
 
 
 class FormulationNotSupportedError(ValidationError):
     """A feature of the OCP that a QP formulation does not handle yet."""
 
 
-def auto_formulation(N: int, Nc: int, nz: int, nu: int, has_soft: bool) -> str:
+def auto_formulation(N: int, Nc: int, nz: int, nu: int, has_soft: bool,
+                     direct_hpipm: bool = False) -> str:
     """The formulation ``"auto"`` resolves to: ``"structured"`` or ``"condensed"``.
 
     The condensed QP has ``Nc·nu`` variables and a dense Hessian: its solve grows with
     ``(Nc·nu)³`` and its condensing with ``N·nz²·Nc·nu``; the structured QP's Riccati solve
-    grows with ``N·(nz + 2nu)³`` and pays a fixed overhead per call (CasADi's HPIPM plugin
-    builds its workspace in every call). The rule: structured when
-    ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)`` (many free moves), condensed otherwise
-    (Delphin2, nz + nu = 10: condensed up to Nc = 125, structured beyond). Soft output
-    constraints are not supported by the structured form yet: always condensed then.
+    grows with ``N·(nx + nu)³`` plus a fixed cost per call. With HPIPM's direct path
+    (``direct_hpipm``: the C layer over the HPIPM library CasADi ships) the structured QP
+    was the cheaper one at every size measured on Delphin2 (N = 12…400, Nc = 4, 8 and N;
+    experiments/nmpc_speed, section "structured path after the speed work"): structured.
+    Without it (CasADi's plugin, which builds HPIPM's workspace in every call, or another
+    sparse backend): structured when ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)`` (many free
+    moves; Delphin2, nz + nu = 10: structured beyond Nc = 75), condensed otherwise. Soft
+    output constraints are not supported by the structured form yet: always condensed then.
     """
     del N
     if has_soft:
         return "condensed"
+    if direct_hpipm:
+        return "structured"
     return "structured" if Nc * nu > AUTO_MOVES_PER_STATE * (nz + nu) else "condensed"
 
 
@@ -49,17 +57,21 @@ def resolve_formulation(formulation: str, ocp: MultipleShootingOCP, backend: str
 
     ``"auto"`` becomes ``"structured"`` only when :func:`auto_formulation` says so and the
     backend can use it (None: HPIPM is chosen, ``"hpipm"``, or a backend that takes sparse
-    data); otherwise ``"condensed"``.
+    data); otherwise ``"condensed"``. HPIPM's direct path counts when HPIPM would be used
+    (backend None or ``"hpipm"``) and its C layer loads here.
     """
     from mpc_casadi.qp.solvers import get_backend, structured_backends
+    from mpc_casadi.qp.solvers.hpipm_ import hpipm_direct_available
 
     choice = formulation
     if formulation == "auto":
+        has_hpipm = "hpipm" in structured_backends()
         if backend is None:
             usable = bool(structured_backends())
         else:
             usable = backend in structured_backends() or get_backend(backend).accepts_sparse
-        choice = auto_formulation(ocp.N, ocp.Nc, ocp.nz, ocp.nu, bool(ocp.n_slack))
+        direct = has_hpipm and backend in (None, "hpipm") and hpipm_direct_available()
+        choice = auto_formulation(ocp.N, ocp.Nc, ocp.nz, ocp.nu, bool(ocp.n_slack), direct)
         # the structured form does not take model parameters yet
         choice = choice if usable and not getattr(ocp, "n_p", 0) else "condensed"
     if backend in structured_backends() and choice != "structured":

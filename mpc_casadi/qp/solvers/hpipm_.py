@@ -535,6 +535,11 @@ def _same_pattern(cached: tuple[np.ndarray, ...], p: StagedQP) -> bool:
     return all(np.array_equal(a, b) for a, b in zip(cached, _pattern(p), strict=True))
 
 
+def hpipm_direct_available() -> bool:
+    """Whether HPIPM's direct path (the C layer over CasADi's HPIPM library) loads here."""
+    return _hpipm_kernel.library() is not None
+
+
 def hpipm_available() -> bool:
     """Whether CasADi's ``hpipm`` conic plugin loads here."""
     try:
@@ -543,4 +548,5 @@ def hpipm_available() -> bool:
         return False
 
 
-__all__ = ["STATUS_MAP", "HpipmBackend", "HpipmSettings", "hpipm_available"]
+__all__ = ["STATUS_MAP", "HpipmBackend", "HpipmSettings", "hpipm_available",
+           "hpipm_direct_available"]
