@@ -32,13 +32,13 @@ from mpc_casadi.delphin2.presets import CONTROL_PERIOD
 from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
 
 CONFIGS = {
-    "balance (default)": HpipmSettings(),
+    "default": HpipmSettings(),  # balance, tail after Nc condensed
+    "no tail condensing": HpipmSettings(condense_tail=False),
     "speed": HpipmSettings(mode="speed"),
-    "balance, block 2": HpipmSettings(block_size=2),
-    "balance, block 4": HpipmSettings(block_size=4),
-    "balance, block 8": HpipmSettings(block_size=8),
-    "balance, tail condensed": HpipmSettings(condense_tail=True),
-    "balance, block 2 + tail": HpipmSettings(block_size=2, condense_tail=True),
+    "block 2": HpipmSettings(block_size=2),
+    "block 4": HpipmSettings(block_size=4),
+    "block 8": HpipmSettings(block_size=8),
+    "plugin": HpipmSettings(direct=False),
 }
 
 
