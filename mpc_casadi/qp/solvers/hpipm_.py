@@ -1,4 +1,4 @@
-"""HPIPM (Riccati interior point, through CasADi's ``conic`` plugin) on stage-structured QPs."""
+"""HPIPM (Riccati interior point, the library CasADi ships) on stage-structured QPs."""
 
 from __future__ import annotations
 
@@ -130,9 +130,12 @@ _WORKSPACES: dict[tuple[str, HpipmSettings], tuple[Any, ...]] = {}
 
 
 class HpipmBackend(QPBackend):
-    """HPIPM on a :class:`~mpc_casadi.qp.staged.StagedQP` through ``ca.conic("hpipm")``.
+    """HPIPM on a :class:`~mpc_casadi.qp.staged.StagedQP`: directly, or by ``ca.conic``.
 
-    The constraint rows are reordered into HPIPM's stage order (dynamics rows of stage k, then
+    Direct path (``HpipmSettings.direct``, a QP without G; see :class:`_DirectMap`): the
+    data go into HPIPM's stage blocks of a workspace kept per pattern; the answer's
+    residuals are the toolkit's, computed in C. Plugin path: the constraint rows are
+    reordered into HPIPM's stage order (dynamics rows of stage k, then
     the rows of G of stage k), ``Gx ≤ h`` becomes ``−inf ≤ Gx ≤ h`` and ``Ax = b`` two equal
     bounds; the multipliers are mapped back (CasADi's: positive at an active upper bound, so
     ``z``, ``y`` and ``z_box`` follow qpsolvers' convention). Not in
