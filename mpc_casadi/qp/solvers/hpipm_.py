@@ -63,8 +63,8 @@ class HpipmSettings:
     block_size
         Direct path: HPIPM's partial condensing, this many stages with inputs per block
         (1: none). Measured on the Delphin2 RTI (``experiments/nmpc_speed/hpipm_options.py``):
-        block 2 saved 7–18 % per step with the same statuses; blocks 4 and 8 saved 14–28 %
-        but 10–33 % of their answers failed the toolkit's residual check.
+        block 2 saved 4–18 % per step with the same statuses; blocks 4 and 8 saved 3–28 %
+        but 2–25 % of their answers failed the toolkit's residual check.
     condense_tail
         Direct path: the stages without inputs at the end (the moves held after Nc) condensed
         into one block. Measured: 2.79 → 2.14 ms per step at N = 50, Nc = 8 and 5.85 → 4.12
