@@ -373,8 +373,8 @@ def load() -> ctypes.CDLL | None:
     """Build the C layer once (cached by hash) and load it; None when it cannot be built.
 
     Needs a C compiler and CasADi's ``include/hpipm_*.h``, ``libhpipm.so`` and
-    ``libblasfeo.so``; ``MPC_CASADI_PURE_PYTHON`` disables it (the backend then calls
-    CasADi's ``conic`` plugin).
+    ``libblasfeo.so``; ``MPC_CASADI_PURE_PYTHON`` or ``MPC_CASADI_HPIPM_PLUGIN`` disables it
+    (the backend then calls CasADi's ``conic`` plugin).
     """
     if os.environ.get("MPC_CASADI_PURE_PYTHON") or os.environ.get("MPC_CASADI_HPIPM_PLUGIN"):
         return None
