@@ -119,10 +119,15 @@ def test_structured_rti_closed_loop_equals_condensed_on_delphin2(Nc):
 
 
 def test_auto_rule_and_refusals():
+    from mpc_casadi.qp.solvers.hpipm_ import hpipm_direct_available
+
     assert auto_formulation(400, 8, 8, 2, False) == "condensed"
-    assert auto_formulation(100, 100, 8, 2, False) == "condensed"
-    assert auto_formulation(200, 200, 8, 2, False) == "structured"
+    assert auto_formulation(50, 50, 8, 2, False) == "condensed"
+    assert auto_formulation(100, 100, 8, 2, False) == "structured"
     assert auto_formulation(200, 200, 8, 2, True) == "condensed"
+    assert auto_formulation(25, 4, 8, 2, False, True) == "structured"  # HPIPM direct
+    assert auto_formulation(25, 4, 8, 2, True, True) == "condensed"
+    direct = "hpipm" in structured_backends() and hpipm_direct_available()
     model = delphin2_model()
     nz_nu = model.nx + model.ny + model.nu  # output-disturbance augmentation
     Nc = int(AUTO_MOVES_PER_STATE * nz_nu / model.nu) + 1
@@ -132,7 +137,8 @@ def test_auto_rule_and_refusals():
     s = NMPCSettings(Np=Nc, dt=DT, Nc=Nc, formulation="auto")
     ctrl = NMPCController(model, s, x0=np.zeros(model.nx), backend="qpsolvers:quadprog")
     assert ctrl.formulation == "condensed"
-    assert _delphin2("auto", None, 25).formulation == "condensed"
+    assert _delphin2("auto", None, 25).formulation == ("structured" if direct else "condensed")
+    assert _delphin2("auto", "osqp", 25).formulation == "condensed"  # the size rule
     soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
     s = NMPCSettings(Np=10, dt=DT, Nc=10, formulation="structured")
     with pytest.raises(FormulationNotSupportedError, match="not supported by formulation"):
@@ -240,3 +246,148 @@ def test_compiled_rti_closed_loop_equals_the_default_rti():
         u_ref, u_new = ref.make_step(y, r), fast.make_step(y, r)
         np.testing.assert_allclose(u_new, u_ref, atol=1e-9)
         y = sim.make_step(u_ref)
+
+
+def _chain_qp(seed: int, diag: float) -> StagedQP:
+    """A random 3-stage QP ``[u_0, x_1, u_1, x_2, x_3]`` with a non-unit x_{k+1} diagonal."""
+    rng = np.random.default_rng(seed)
+    nx, nu = 2, 1
+    st = StageStructure((0, nx, nx, nx), (nu, nu, 0, 0), np.repeat(np.arange(3), nx),
+                        np.zeros(0, int), convex=True)
+    n = st.n
+    off = {"u0": 0, "x1": 1, "u1": 3, "x2": 4, "x3": 6}
+    A = np.zeros((3 * nx, n))
+    for k, (xs, us, xn) in enumerate(((None, "u0", "x1"), ("x1", "u1", "x2"), ("x2", None, "x3"))):
+        r = slice(k * nx, (k + 1) * nx)
+        if xs:
+            A[r, off[xs] : off[xs] + nx] = rng.standard_normal((nx, nx))
+        if us:
+            A[r, off[us] : off[us] + nu] = rng.standard_normal((nx, nu))
+        A[r, off[xn] : off[xn] + nx] = diag * np.eye(nx)
+    blocks = [rng.standard_normal((s, s)) for s in (nu, nx, nu, nx, nx)]
+    P = sp.block_diag([b @ b.T + 0.1 * np.eye(b.shape[0]) for b in blocks], format="csc")
+    lb = np.full(n, -np.inf)
+    ub = np.full(n, np.inf)
+    lb[0], ub[0] = -0.2, 0.3  # two-sided bound on u_0
+    ub[3] = 0.1  # one-sided bound on u_1
+    lb[5] = -1.0  # one-sided bound on a state
+    return StagedQP(P, rng.standard_normal(n), A=sp.csc_matrix(A),
+                    b=rng.standard_normal(3 * nx), lb=lb, ub=ub, stages=st)
+
+
+@pytest.mark.skipif("hpipm" not in structured_backends(), reason="needs CasADi's HPIPM")
+@pytest.mark.parametrize("diag", [-1.0, 2.5])
+def test_direct_hpipm_equals_the_plugin_and_quadprog_with_its_own_residuals(diag):
+    """HPIPM called directly: same x as the conic plugin and quadprog, duals that pass."""
+    from mpc_casadi.qp.solvers import _hpipm_kernel
+    from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
+
+    if _hpipm_kernel.library() is None:
+        pytest.skip("no C compiler or no HPIPM headers in the CasADi wheel")
+    solved = 0
+    for seed in range(5):
+        qp = _chain_qp(seed, diag)
+        ref = make_backend("qpsolvers:quadprog", qp).solve()
+        plug = make_backend("hpipm", qp, HpipmSettings(direct=False)).solve()
+        sol = make_backend("hpipm", qp, HpipmSettings(direct=True)).solve()
+        assert sol.info.get("hpipm_call") == "direct"
+        if ref.status.value != "solved":  # an infeasible draw is never called solved
+            assert not sol.status.has_iterate
+            continue
+        solved += 1
+        assert sol.status.value == plug.status.value == "solved"
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-8)
+        np.testing.assert_allclose(sol.x, plug.x, atol=1e-8)
+        # the C residuals equal the NumPy ones, also for other multipliers and a NaN
+        rng = np.random.default_rng(seed)
+        cases = [(sol.x, sol.y, sol.z_box), (sol.x, None, None),
+                 (sol.x + 0.1, rng.standard_normal(qp.m_eq), rng.standard_normal(qp.n)),
+                 (sol.x, sol.y, np.where(np.arange(qp.n) == 2, np.nan, sol.z_box))]
+        be = make_backend("hpipm", qp)
+        lb, ub = qp.lb, qp.ub
+        for x, y, z in cases:
+            mine = be._map.residuals(qp, lb, ub, x, np.zeros(qp.m_eq) if y is None else y, z)
+            ref_r = qp.residuals(x, None, y, z)
+            for name in ("primal", "dual", "gap", "objective", "complementarity", "sign",
+                         "primal_scale", "dual_scale", "gap_scale"):
+                a, b = getattr(mine, name), getattr(ref_r, name)
+                if np.isnan(b):
+                    assert np.isnan(a), name
+                else:
+                    assert a == pytest.approx(b, rel=1e-12, abs=1e-12), name
+        bad = be._map.residuals(qp, lb, ub, np.full(qp.n, np.nan), sol.y, sol.z_box)
+        assert bad.primal == np.inf and bad.dual == np.inf
+    assert solved >= 3
+
+
+@pytest.mark.skipif("hpipm" not in structured_backends(), reason="needs CasADi's HPIPM")
+def test_direct_hpipm_partial_condensing_gives_the_same_answer():
+    """HPIPM's partial condensing (block_size = 2: 3 stages → 2), two-sided bounds only."""
+    from mpc_casadi.qp.solvers import _hpipm_kernel
+    from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
+
+    if _hpipm_kernel.library() is None:
+        pytest.skip("no C compiler or no HPIPM headers in the CasADi wheel")
+    nu = np.array([1, 1, 0, 0])
+    assert HpipmSettings(block_size=2).blocks(nu, True).tolist() == [2, 1]
+    assert HpipmSettings(block_size=2).blocks(nu, False) is None
+    assert HpipmSettings(condense_tail=True).blocks(nu, True) is None  # 3 blocks of 1
+    assert HpipmSettings(condense_tail=True).blocks(np.array([1, 0, 0, 0, 0]), True
+                                                    ).tolist() == [1, 3]
+    assert HpipmSettings().blocks(np.r_[np.ones(50), 0], True) is None
+    done = 0
+    for seed in range(5):
+        qp = _chain_qp(seed, -1.0)
+        lb, ub = qp.lb.copy(), qp.ub.copy()
+        lb[3], ub[5] = -0.4, 2.0  # every bound two-sided
+        qp = StagedQP(qp.P, qp.q, A=qp.A, b=qp.b, lb=lb, ub=ub, stages=qp.stages)
+        ref = make_backend("qpsolvers:quadprog", qp).solve()
+        if ref.status.value != "solved":
+            continue
+        sol = make_backend("hpipm", qp, HpipmSettings(block_size=2)).solve()
+        assert sol.status.value == "solved"
+        np.testing.assert_allclose(sol.x, ref.x, atol=1e-8)
+        done += 1
+    assert done >= 3
+
+
+@pytest.mark.parametrize("estimator", ["output", "input"])
+def test_structured_qp_step_equals_the_sparse_qp_step_with_every_term(estimator):
+    """Input, state and Δu weights, state bounds, a guess whose disturbance is not constant,
+    δz_0 ≠ 0: the structured QP (disturbance as data, rate variables) has the sparse QP's
+    minimiser in (δU, δZ)."""
+    model = delphin2_model()
+    c = InputConstraints(u_min=-10.0, u_max=10.0, du_min=-0.3, du_max=0.3)
+    kw = dict(Np=12, dt=DT, Nc=5, du_weight=[1.25, 0.5], output_weight=[200.0, 150.0],
+              input_weight=[0.3, 0.1], input_ref=[0.2, -0.1], state_weight=0.5)
+    bounds = (np.full(model.nx, -np.inf), np.full(model.nx, 0.35))
+    ctrls = {}
+    for form in ("structured", "sparse"):
+        s = NMPCSettings(formulation=form, **kw)
+        ctrls[form] = NMPCController(model, s, c, backend="qpsolvers:quadprog",
+                                     x0=np.zeros(model.nx), estimator=estimator,
+                                     state_bounds=bounds)
+    st, sq = ctrls["structured"], ctrls["sparse"]
+    rng = np.random.default_rng(7)
+    Z, U = st.trajectory
+    U = U + rng.uniform(-0.2, 0.2, U.shape)
+    Z = st.ocp.simulate(Z[0] + 0.05 * rng.standard_normal(Z.shape[1]), U)
+    Z[:, model.nx:] += 0.02 * rng.standard_normal((Z.shape[0], Z.shape[1] - model.nx))
+    u_prev = U[0] - 0.1
+    dz0, r = 0.03 * rng.standard_normal(Z.shape[1]), np.array([3.0, -0.5])
+    new = st.structured.subproblem(Z, U, u_prev)
+    ref = sq.ocp.subproblem(sq.ocp.linearize(Z, U), u_prev)
+    active = 0
+    for backend in ("qpsolvers:quadprog", "hpipm"):
+        if backend == "hpipm" and "hpipm" not in structured_backends():
+            continue
+        a = make_backend(backend, new.problem(dz0, r)).solve()
+        # the sparse QP's disturbance block has no curvature with an input disturbance
+        # (quadprog needs P ≻ 0): PIQP, an interior point for PSD problems, solves it
+        b = make_backend("qpsolvers:piqp", ref.problem(dz0, r), settings_for("qpsolvers:piqp")
+                         ).solve()
+        assert a.status.value == b.status.value == "solved"
+        for x, y in zip(new.step(a.x, dz0), ref.step(b.x, dz0), strict=True):
+            np.testing.assert_allclose(x, y, atol=1e-6)
+        active += int(np.sum(np.abs(a.z_box) > 1e-8))
+    assert active >= 2  # some rate, amplitude or state bound shaped the answer

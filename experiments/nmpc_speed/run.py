@@ -44,6 +44,7 @@ sys.path.insert(0, str(HERE.parent / "nmpc_delphin2"))
 import dompc_peer  # the do-mpc peer of experiments/nmpc_delphin2
 import hpipm_peer  # this experiment's plain RTI on CasADi's HPIPM plugin
 import rockit_peer  # rockit + FATROP, when installed
+from before import hpipm_v0, structured_v0  # the structured path before the speed work
 
 R = 1.25
 #: The toolkit's contenders: NMPCSettings overrides and the QP backend.
@@ -53,6 +54,8 @@ TOOLKIT = {
     "rti-structured": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-structured-compiled": ({"solver": "rti", "formulation": "structured",
                                  "compile": True}, "hpipm"),
+    "rti-structured-plugin": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
+    "rti-structured-before": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-auto": ({"solver": "rti", "formulation": "auto"}, None),
     "sqp": ({"solver": "sqp"}, "qpsolvers:daqp"),
     "ipopt": ({"solver": "ipopt"}, None),
@@ -68,24 +71,42 @@ def uptime() -> str:
         return "uptime unavailable"
 
 
+class BeforeController(NMPCController):
+    """The structured RTI as it was before the speed work (frozen copies in ``before/``)."""
+
+    def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[Any, Any]:
+        qp = self.structured.subproblem(Z, U, self._u)
+        return qp, hpipm_v0.HpipmBackend(qp.template())
+
+
 def toolkit_controller(name: str, N: int, Nc: int, test: Any,
                        **kw: Any) -> NMPCController:
     overrides, backend = TOOLKIT[name]
     model = delphin2_model(thruster_lag=True)
     s = NMPCSettings(Np=N, dt=CONTROL_PERIOD, Nc=Nc, output_weight=1.0, du_weight=R,
                      **overrides)
+    backend_settings = None
+    if name == "rti-structured-plugin":  # the new QP through CasADi's conic plugin
+        from mpc_casadi.qp.solvers.hpipm_ import HpipmSettings
+
+        backend_settings = HpipmSettings(direct=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return NMPCController(model, s, constraints=ONBOARD_LIMITS, backend=backend,
-                              x0=test.initial_state(), u0=test.initial_input(),
-                              estimator="input", record=True, **kw)
+        ctrl = NMPCController(model, s, constraints=ONBOARD_LIMITS, backend=backend,
+                              backend_settings=backend_settings, x0=test.initial_state(),
+                              u0=test.initial_input(), estimator="input", record=True, **kw)
+    if name == "rti-structured-before":
+        ctrl.__class__ = BeforeController
+        ctrl.structured = structured_v0.StructuredOCP(ctrl.ocp)
+        ctrl.reset()
+    return ctrl
 
 
 def generated_c(N: int, Nc: int, test: Any) -> Any:
     """``rti-c``: the default RTI's step as generated C (``compile_nmpc``), called from Python.
 
-    The same controller as ``rti`` (condensed, DAQP) but without the innovation gate, which
-    the generated C does not have (``FallbackSettings(max_innovation=inf)``).
+    The same controller as ``rti`` (condensed, DAQP) but without the innovation gate
+    (``FallbackSettings(max_innovation=inf)``), as it was first measured.
     """
     from mpc_casadi.codegen import compile_nmpc
     from mpc_casadi.shell.fallback import FallbackSettings
@@ -186,8 +207,9 @@ def lockstep(names: list[str], N: int, Nc: int, test: Any, warmup: int = 3) -> d
 def auto_choice(N: int, Nc: int) -> str:
     """What ``formulation="auto"`` picks for this problem (Delphin2: nz = 8, nu = 2)."""
     from mpc_casadi.nmpc.structured import auto_formulation
+    from mpc_casadi.qp.solvers.hpipm_ import hpipm_direct_available
 
-    return auto_formulation(N, Nc, 8, 2, False)
+    return auto_formulation(N, Nc, 8, 2, False, hpipm_direct_available())
 
 
 def ratios(res: dict[str, Any], base: str, names: list[str]) -> dict[str, float]:
@@ -237,9 +259,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--parts", default="A,B,C")
     ap.add_argument("--contenders", default=None,
-                    help="part A: only these contenders (comma-separated, e.g. rti-c,do-mpc)")
+                    help="only these contenders (comma-separated, e.g. rti-c,do-mpc); part B's "
+                    "default: rti,rti-structured,hpipm-plugin,ipopt")
     ap.add_argument("--cases", default=None,
                     help="part A: only these N/Nc cases (comma-separated N:Nc, e.g. 50:50,50:8)")
+    ap.add_argument("--Ns", default=None, help="horizons of part B (comma-separated)")
+    ap.add_argument("--modes", default="Nc=8,Nc=N", help="move modes of part B")
     args = ap.parse_args(argv)
     only = set(args.contenders.split(",")) if args.contenders else None
     parts = set(args.parts.split(","))
@@ -294,10 +319,12 @@ def main(argv: list[str] | None = None) -> int:
     if "B" in parts:
         test = replace(PAPER_TANK_TEST, duration=1.5 if quick else 3.0)
         Ns = [25, 50, 100] if quick else [25, 50, 100, 200, 400]
+        if args.Ns:
+            Ns = [int(v) for v in args.Ns.split(",")]
         lines += ["", "## B: growth with N (CPU ms per step, medians)"]
-        names = ["rti", "rti-structured", "hpipm-plugin", "ipopt"]
+        names = (args.contenders or "rti,rti-structured,hpipm-plugin,ipopt").split(",")
         result["B"] = {}
-        for mode in ("Nc=8", "Nc=N"):
+        for mode in args.modes.split(","):
             lines.append(f"  {mode}: " + " ".join(f"{n:>15s}" for n in names))
             for N in Ns:
                 Nc = 8 if mode == "Nc=8" else N
