@@ -52,7 +52,7 @@ def test_closed_loop_agrees_with_python_rti(pair):
     py, cc = pair
     worst, us = _loops(py, cc, 120, y_fault={40, 41, 90})
     assert worst <= 1e-9
-    assert cc.counters["qp"] == 120 and py.counters.qp == 120
+    assert cc.counters.qp == 120 and py.counters.qp == 120
     assert np.all(us >= 0.7 - 1e-12) and np.all(us <= 10.0 + 1e-12)
     assert np.all(np.abs(np.diff(us, axis=0)) <= 2.0 + 1e-12)
     z, _, _ = cc.state()
@@ -65,7 +65,7 @@ def test_fallback_ladder_agrees_with_python():
     py, cc = _nmpc(fallback=fb), compile_nmpc(_nmpc(fallback=fb), opt="-O1")
     worst, _ = _loops(py, cc, 12)
     assert worst <= 1e-12
-    assert cc.counters["hold"] == 12 and py.counters.hold == 12
+    assert cc.counters.hold == 12 and py.counters.hold == 12
 
 
 def test_qpsolvers_daqp_backend_agrees():

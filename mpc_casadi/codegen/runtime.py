@@ -14,6 +14,7 @@ import numpy as np
 from mpc_casadi.codegen.build import build_shared
 from mpc_casadi.codegen.compiled import CompiledController
 from mpc_casadi.codegen.generator import generate
+from mpc_casadi.codegen.nmpc_runtime import CompiledNMPC, compile_nmpc
 from mpc_casadi.core.errors import (
     CodegenError,
     ConcurrentUseError,
@@ -23,6 +24,7 @@ from mpc_casadi.core.errors import (
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import to_float_array
 from mpc_casadi.linear.controller import MPCController
+from mpc_casadi.nmpc.controller import NMPCController
 from mpc_casadi.shell.fallback import STEP_SOURCES
 from mpc_casadi.shell.records import DEFAULT_LOG_SIZE, StepCounters, StepRecord
 from mpc_casadi.shell.stuck import StuckSensorDetector
@@ -304,20 +306,24 @@ def runtime_variant(controller: MPCController) -> str:
     return "daqp"
 
 
-def compile_controller(controller: MPCController, **kwargs: Any) -> CompiledRuntime:
+def compile_controller(controller: Any, **kwargs: Any) -> CompiledRuntime | CompiledNMPC:
     """Return ``controller`` as generated C behind the same ``make_step``, log and counters.
 
     Parameters
     ----------
     controller
         A linear :class:`~mpc_casadi.MPCController` (condensed formulation; the Hildreth backend
-        with any settings but a ``time_limit``, or the native ``daqp`` backend without one).
+        with any settings but a ``time_limit``, or the native ``daqp`` backend without one), or
+        an :class:`~mpc_casadi.nmpc.NMPCController` (handed to
+        :func:`~mpc_casadi.codegen.nmpc_runtime.compile_nmpc`: the RTI step in C).
     **kwargs
-        Passed on to :class:`CompiledRuntime` (``record``, ``work_dir``, ``cc``).
+        Passed on to :class:`CompiledRuntime` (``record``, ``work_dir``, ``cc``) or to
+        :func:`~mpc_casadi.codegen.nmpc_runtime.compile_nmpc` (``record``, ``work_dir``, ``cc``,
+        ``opt``, ``expand``).
 
     Returns
     -------
-    CompiledRuntime
+    CompiledRuntime or CompiledNMPC
         The compiled controller.
 
     Raises
@@ -326,4 +332,6 @@ def compile_controller(controller: MPCController, **kwargs: Any) -> CompiledRunt
         When the controller uses a feature the generated step lacks, or the build fails.
 
     """
+    if isinstance(controller, NMPCController):
+        return compile_nmpc(controller, **kwargs)
     return CompiledRuntime(controller, **kwargs)
