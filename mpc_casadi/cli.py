@@ -158,10 +158,12 @@ def load_controller(spec: str) -> Any:
     ------
     UsageError
         If the spec is malformed, the module or function does not exist, the call fails, or it
-        does not return an :class:`~mpc_casadi.MPCController`.
+        returns neither an :class:`~mpc_casadi.MPCController` nor an
+        :class:`~mpc_casadi.nmpc.NMPCController`.
 
     """
     from mpc_casadi.linear.controller import MPCController
+    from mpc_casadi.nmpc.controller import NMPCController
 
     if not isinstance(spec, str) or not _SPEC.match(spec):
         raise UsageError(
@@ -186,10 +188,10 @@ def load_controller(spec: str) -> Any:
         raise UsageError(
             f"--controller {spec!r}: calling {func_name}() failed: {type(exc).__name__}: {exc}"
         ) from None
-    if not isinstance(ctrl, MPCController):
+    if not isinstance(ctrl, (MPCController, NMPCController)):
         raise UsageError(
-            f"--controller {spec!r}: {func_name}() must return an MPCController, "
-            f"got {type(ctrl).__name__}"
+            f"--controller {spec!r}: {func_name}() must return an MPCController or an "
+            f"NMPCController, got {type(ctrl).__name__}"
         )
     return ctrl
 
@@ -221,15 +223,68 @@ def _osqp_settings(args: argparse.Namespace, ctrl: Any) -> Any:
         raise UsageError(f"--osqp-*: {exc}") from None
 
 
+def _nmpc_codegen(args: argparse.Namespace, ctrl: Any, label: str, r: Any) -> int:
+    """``codegen`` of an NMPCController: the RTI step's bundle (DAQP in C, double precision)."""
+    import subprocess
+
+    from mpc_casadi.codegen.nmpc_bundle import write_nmpc_bundle
+    from mpc_casadi.codegen.nmpc_generator import check_nmpc_scope
+
+    wrong = [
+        (args.precision != "double", "--precision float (the NMPC step is double precision)"),
+        (args.variant not in ("hildreth", "daqp"),
+         f"--variant {args.variant} (the NMPC step solves its QP with DAQP)"),
+        (args.prefix != "mpc", "--prefix (the NMPC step's symbols are nmpc_*)"),
+        (args.with_model, "--with-model (the NMPC bundle has the model already)"),
+        (any(v is not None for v in (args.osqp_rho, args.osqp_max_iter, args.osqp_eps_abs,
+                                     args.osqp_eps_rel)), "--osqp-* options"),
+    ]
+    bad = [what for cond, what in wrong if cond]
+    if bad:
+        raise UsageError(f"not available for an NMPC controller: {'; '.join(bad)}")
+    check_nmpc_scope(ctrl)  # a CodegenError (one line, exit 1) before anything is written
+    out = _checked_out(args.out)
+    bundle, files = write_nmpc_bundle(ctrl, out, label=label, expand=args.expand, r=r)
+    print(f"generated {len(files)} files in {out} ({label}, NMPC RTI, daqp, double"
+          f"{', expanded SX' if args.expand else ''})")
+    print("dims: " + ", ".join(f"{k}={v}" for k, v in bundle.dims.items()
+                               if not k.startswith("SZ_")))
+    if args.build:
+        proc = subprocess.run(["make", "-C", str(out)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(proc.stdout + proc.stderr)
+            return proc.returncode
+        example = out / "nmpc_example"
+        run = subprocess.run([str(example)], capture_output=True, text=True, timeout=60)
+        print(f"built and ran {example}:")
+        print(run.stdout.strip())
+        return run.returncode
+    return 0
+
+
 def _codegen(args: argparse.Namespace) -> int:
     import subprocess
 
     from mpc_casadi.codegen import generate
+    from mpc_casadi.nmpc.controller import NMPCController
 
     if args.controller and args.with_model:
         raise UsageError("--with-model adds the Delphin2 model: use --tuning, not --controller")
+    if args.expand and not args.nmpc and not args.controller:
+        raise UsageError("--expand is for an NMPC controller (--nmpc or --controller)")
+    if args.nmpc:
+        from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, delphin2_nmpc
+        from mpc_casadi.shell.fallback import FallbackSettings
+
+        # the generated C step has no innovation gate: the preset's NMPC without one
+        ctrl = delphin2_nmpc(NMPC_FIG2, fallback=FallbackSettings(max_innovation=math.inf))
+        return _nmpc_codegen(args, ctrl, "Delphin2 NMPC, Np=50, Nc=8", [1.0, 0.0])
     if args.controller:
         ctrl = load_controller(args.controller)
+        if isinstance(ctrl, NMPCController):
+            return _nmpc_codegen(args, ctrl, args.controller, None)
+        if args.expand:
+            raise UsageError("--expand is for an NMPC controller")
         model = None
         label = args.controller
     else:
@@ -411,7 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="20 s scenario, Np ∈ {25, 50} timing")
     _add_no_progress(p)
     p.set_defaults(func=_compare)
-    p = sub.add_parser("codegen", help="generate the controller step as a C99 library")
+    p = sub.add_parser(
+        "codegen", help="generate the controller step (linear MPC or NMPC) as a C99 library"
+    )
     _add_out(p, "results/codegen", "bundle folder")
     which = p.add_mutually_exclusive_group()
     which.add_argument(
@@ -425,7 +482,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--controller",
         metavar="MODULE:FUNCTION",
         help="your own controller: a callable (e.g. mypkg.tuning:make_controller) that takes no "
-        "arguments and returns an MPCController; the module is imported from sys.path",
+        "arguments and returns an MPCController or an NMPCController (RTI, in the scope of "
+        "the generated NMPC step); the module is imported from sys.path",
+    )
+    which.add_argument(
+        "--nmpc",
+        action="store_true",
+        help="the Delphin2 NMPC (RTI, Np=50, Nc=8, the Fig. 2 weights, DAQP, no innovation "
+        "gate): its whole step in C (sources, Makefile, CMakeLists.txt, README, example)",
     )
     p.add_argument(
         "--precision",
@@ -462,6 +526,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--with-model",
         action="store_true",
         help="add CasADi-generated C of the nonlinear Delphin2 model for on-board prediction",
+    )
+    p.add_argument(
+        "--expand",
+        action="store_true",
+        help="NMPC only: the condensed QP as one SX graph (faster step, ~5x the code, slow gcc)",
     )
     p.add_argument(
         "--build",

@@ -1,4 +1,4 @@
-"""The generated NMPC C step under AddressSanitizer/UBSan with garbage measurements and set-points."""
+"""The generated NMPC C step under ASan/UBSan with garbage measurements and set-points."""
 
 from __future__ import annotations
 

@@ -28,7 +28,7 @@ int main(int argc, char** argv)
         printf("step %ld source %d flag %d iterations %d accepted %d u", k, (int)info[0],
                (int)info[1], (int)info[2], (int)info[5]);
         for (i = 0; i < NMPC_NU; ++i) {
-            printf(" %.9g", u[i]);
+            printf(" %.17g", u[i]);
             bad |= !isfinite(u[i]);
         }
         printf("\n");
