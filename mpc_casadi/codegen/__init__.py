@@ -19,6 +19,7 @@ from mpc_casadi.codegen.build import (
 from mpc_casadi.codegen.casadi_export import casadi_step
 from mpc_casadi.codegen.compiled import CompiledController
 from mpc_casadi.codegen.generator import PRECISIONS, VARIANTS, CodegenResult, generate
+from mpc_casadi.codegen.nmpc_bundle import build_nmpc_harness, write_nmpc_bundle
 from mpc_casadi.codegen.nmpc_runtime import CompiledNMPC, compile_nmpc
 from mpc_casadi.codegen.runtime import CompiledRuntime, compile_controller
 
@@ -37,6 +38,7 @@ __all__ = [
     "arm_toolchain_available",
     "build_cortex_m4",
     "build_executable",
+    "build_nmpc_harness",
     "build_shared",
     "casadi_step",
     "compile_controller",
@@ -45,6 +47,7 @@ __all__ = [
     "generate",
     "parse_trace_output",
     "run_qemu",
+    "write_nmpc_bundle",
     "write_trace_file",
     "write_trace_source",
 ]
