@@ -142,3 +142,17 @@ def test_raise_on_invalid_input_and_thread_guard():
         cc._lock.release()
     u = cc.make_step(np.zeros(2), np.array([1.0, 0.0]))
     assert np.all(np.isfinite(u)) and cc.counters.qp == 1 and cc.log == []
+
+
+def test_wild_measurements_give_the_python_statuses(compiled):
+    """y and r drawn in ±1 every step: one step where DAQP reports NONCONVEX, recorded as
+    NUMERICAL_ERROR by both (the toolkit's rule when its own convexity check passed)."""
+    py, cc = _nmpc(), compiled
+    cc.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        y, r = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
+        assert np.max(np.abs(py.make_step(y, r) - cc.make_step(y, r))) <= 1e-9
+    assert cc.counters == py.counters
+    assert cc.counters.statuses.get("numerical_error", 0) >= 1 and cc.counters.shifted_plan >= 1
+    assert [b.status for b in cc.log] == [a.status for a in py.log]

@@ -45,16 +45,26 @@ def build_nmpc(bundle: NMPCBundle, out: Path, *, cc: str = "gcc", shared: bool =
     return out
 
 
-def qp_status(solved: bool, exitflag: int) -> SolverStatus:
-    """The step's :class:`SolverStatus` from the C step's DAQP exit flag.
+def qp_status(solved: bool, exitflag: int, native: bool = False) -> SolverStatus:
+    """The step's :class:`SolverStatus` from the C step's DAQP exit flag, as Python records it.
 
     ``solved``: a set-point was available, so the step tried a QP (else INVALID_INPUT, as the
     shell records a step without a solve). Exit flag 0 (the QP data were not finite after a
-    re-seed: no solve) is NUMERICAL_ERROR, as the Python step's failed build.
+    re-seed: no solve) is NUMERICAL_ERROR, as the Python step's failed build. ``native``: the
+    controller's backend is ``"daqp"`` (its exit-flag map,
+    :data:`mpc_casadi.qp.solvers.daqp_.STATUS_MAP`), else ``"qpsolvers:daqp"``'s. DAQP's
+    NONCONVEX becomes NUMERICAL_ERROR, as :meth:`QPBackend.solve` does when the toolkit's own
+    convexity check passed (the RTI's Gauss-Newton Hessian is positive semi-definite).
     """
     if not solved:
         return SolverStatus.INVALID_INPUT
-    return DAQP_STATUS_MAP.get(int(exitflag), SolverStatus.NUMERICAL_ERROR)
+    table = DAQP_STATUS_MAP
+    if native:  # the native backend (daqp installed: the controller was built with it)
+        from mpc_casadi.qp.solvers import daqp_
+
+        table = daqp_.STATUS_MAP
+    status = table.get(int(exitflag), SolverStatus.NUMERICAL_ERROR)
+    return SolverStatus.NUMERICAL_ERROR if status is SolverStatus.NONCONVEX else status
 
 
 class CompiledNMPC:
@@ -93,6 +103,7 @@ class CompiledNMPC:
         d = self.bundle.dims
         self._dims = d
         self.controller = ctrl
+        self._native = ctrl.backend_name == "daqp"
         self.nu, self.ny = int(d["NU"]), int(d["NY"])
         self._nx = int(ctrl.model.nx)
         dp = ctypes.POINTER(ctypes.c_double)
@@ -233,7 +244,7 @@ class CompiledNMPC:
         info = self._info
         source = SOURCES[int(info[0])]
         flag = int(info[1])
-        status = qp_status(solve, flag)
+        status = qp_status(solve, flag, self._native)
         u_prev = self._u
         u = self._u_out.copy()  # never modified in place: shared by the record and self._u
         self._u = u
