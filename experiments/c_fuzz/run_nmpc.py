@@ -37,13 +37,49 @@ def controller(estimator: str) -> NMPCController:
                           fallback=FallbackSettings(max_innovation=np.inf), **kw)
 
 
+def screened(steps: int, seed: int) -> None:
+    """The same kind of input through the screened API: compiled step against the Python RTI.
+
+    y and r drawn in ±1 every step, each entry NaN / ±5e11 / +inf with 1 % probability each;
+    ``CompiledNMPC.make_step`` and ``NMPCController.make_step`` side by side.
+    """
+    from mpc_casadi.codegen import compile_controller
+
+    cc, py = compile_controller(controller("ekf")), controller("ekf")
+    rng = np.random.default_rng(seed)
+
+    def draw() -> float:
+        p = rng.uniform()
+        if p < 0.01:
+            return float("nan")
+        if p < 0.02:
+            return 1e12 * (rng.uniform() - 0.5)
+        if p < 0.03:
+            return float("inf")
+        return rng.uniform(-1.0, 1.0)
+
+    worst = 0.0
+    for _ in range(steps):
+        y, r = np.array([draw(), draw()]), np.array([draw(), draw()])
+        worst = max(worst, float(np.max(np.abs(py.make_step(y, r) - cc.make_step(y, r)))))
+    print(f"screened, {steps} steps: max |u_py - u_C| = {worst:.3g}; counters equal: "
+          f"{cc.counters == py.counters}; C: {cc.counters}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=60_000)
     ap.add_argument("--seed", type=int, default=12345)
     ap.add_argument("--reset-every", type=int, default=2000)
     ap.add_argument("--spreads", default="0.1,1.0", help="measurement spreads (comma-separated)")
+    ap.add_argument("--screened-steps", type=int, default=0,
+                    help="also compare the compiled and Python steps through make_step")
+    ap.add_argument("--only-screened", action="store_true")
     args = ap.parse_args()
+    if args.screened_steps:
+        screened(args.screened_steps, 3)
+        if args.only_screened:
+            return 0
     failed = 0
     with tempfile.TemporaryDirectory() as d:
         for est in ("ekf", "state"):
