@@ -79,7 +79,9 @@ def test_closed_loop_agrees_with_python_rti(pair):
     assert np.all(g[[40, 41, 90]] == 0)  # a NaN sample never reaches the gate
     assert py.counters.reacquired == 2
     assert py.counters.invalid_measurement == 3 + int(np.sum(g == 1))
-    assert cc.counters["qp"] == 135 and py.counters.qp == 135
+    assert cc.counters.qp == 135 and py.counters.qp == 135
+    assert cc.counters.reacquired == py.counters.reacquired
+    assert cc.counters.invalid_measurement == py.counters.invalid_measurement
     assert np.all(us >= 0.7 - 1e-12) and np.all(us <= 10.0 + 1e-12)
     assert np.all(np.abs(np.diff(us, axis=0)) <= 2.0 + 1e-12)
     z, _, _ = cc.state()
@@ -101,7 +103,7 @@ def test_float_step_follows_python_rti():
     assert np.max(np.abs(depth[:, 0] - depth[:, 1])) <= 1e-4
     # surface -> 1 m settles in float too (within 5 cm after 13.8 s in double and float)
     assert np.all(np.abs(depth[150:, 1] - 1.0) <= 0.05)
-    assert cc.counters["qp"] == 180
+    assert cc.counters.qp == 180
     # the hard limits in double (float(0.7) < 0.7: the C step rounds toward the inside)
     assert np.all(us >= 0.7) and np.all(us <= 10.0)
     assert np.all(np.abs(np.diff(us, axis=0)) <= 2.0)
@@ -112,7 +114,7 @@ def test_fallback_ladder_agrees_with_python():
     py, cc = _nmpc(fallback=fb), compile_nmpc(_nmpc(fallback=fb), opt="-O1")
     worst, _ = _loops(py, cc, 12)
     assert worst <= 1e-12
-    assert cc.counters["hold"] == 12 and py.counters.hold == 12
+    assert cc.counters.hold == 12 and py.counters.hold == 12
 
 
 def test_qpsolvers_daqp_backend_agrees():
