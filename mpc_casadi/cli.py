@@ -274,10 +274,8 @@ def _codegen(args: argparse.Namespace) -> int:
         raise UsageError("--expand is for an NMPC controller (--nmpc or --controller)")
     if args.nmpc:
         from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, delphin2_nmpc
-        from mpc_casadi.shell.fallback import FallbackSettings
 
-        # the generated C step has no innovation gate: the preset's NMPC without one
-        ctrl = delphin2_nmpc(NMPC_FIG2, fallback=FallbackSettings(max_innovation=math.inf))
+        ctrl = delphin2_nmpc(NMPC_FIG2)  # the preset with its derived innovation gate
         return _nmpc_codegen(args, ctrl, "Delphin2 NMPC, Np=50, Nc=8", [1.0, 0.0])
     if args.controller:
         ctrl = load_controller(args.controller)
@@ -488,8 +486,9 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument(
         "--nmpc",
         action="store_true",
-        help="the Delphin2 NMPC (RTI, Np=50, Nc=8, the Fig. 2 weights, DAQP, no innovation "
-        "gate): its whole step in C (sources, Makefile, CMakeLists.txt, README, example)",
+        help="the Delphin2 NMPC (RTI, Np=50, Nc=8, the Fig. 2 weights, DAQP, the derived "
+        "innovation gate): its whole step in C (sources, Makefile, CMakeLists.txt, README, "
+        "example)",
     )
     p.add_argument(
         "--precision",

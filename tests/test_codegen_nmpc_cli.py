@@ -23,10 +23,6 @@ from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, delphin2_nmpc
 from mpc_casadi.shell.fallback import FallbackSettings
 
 
-def gated():
-    return delphin2_nmpc(NMPC_FIG2)  # the default innovation gate: not in the C scope
-
-
 def sqp():
     from dataclasses import replace
 
@@ -38,9 +34,8 @@ def sqp():
 def _python_first_steps(steps: int) -> np.ndarray:
     """The Python RTI of the ``--nmpc`` preset at the example's constant measurement and r."""
     from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, delphin2_nmpc
-    from mpc_casadi.shell.fallback import FallbackSettings
 
-    ctrl = delphin2_nmpc(NMPC_FIG2, fallback=FallbackSettings(max_innovation=np.inf))
+    ctrl = delphin2_nmpc(NMPC_FIG2)  # the preset with its derived innovation gate
     y0 = ctrl.estimator.predicted_output()
     return np.array([ctrl.make_step(y0, np.array([1.0, 0.0])) for _ in range(steps)])
 
@@ -108,7 +103,6 @@ def test_expand_needs_an_nmpc(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("factory, message", [
-    ("gated", "the innovation gate"),
     ("sqp", "solver 'sqp'"),
 ])
 def test_nmpc_outside_the_c_scope_is_a_one_line_error(tmp_path, monkeypatch, capsys, factory,

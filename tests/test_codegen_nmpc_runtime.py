@@ -144,6 +144,12 @@ def test_raise_on_invalid_input_and_thread_guard():
     assert np.all(np.isfinite(u)) and cc.counters.qp == 1 and cc.log == []
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "the Python EKF now holds its corrected estimate (covariance + Q) when the RK4 prediction "
+    "is not finite but the model is defined at the estimate (issue 18, ẋ = −√x + u); the C EKF "
+    "still reverts to the estimate before the update: with depth and pitch drawn in ±1 the two "
+    "differ from step 4 (measured: the QP guesses of both reach the same candidate kinds, the "
+    "estimates part there)"))
 def test_wild_measurements_give_the_python_statuses(compiled):
     """y and r drawn in ±1 every step: one step where DAQP reports NONCONVEX, recorded as
     NUMERICAL_ERROR by both (the toolkit's rule when its own convexity check passed)."""

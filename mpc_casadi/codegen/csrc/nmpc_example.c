@@ -13,7 +13,7 @@
 
 int main(int argc, char** argv)
 {
-    double y[NMPC_NMEAS > 0 ? NMPC_NMEAS : 1], r[NMPC_NY], u[NMPC_NU], info[6];
+    double y[NMPC_NMEAS > 0 ? NMPC_NMEAS : 1], r[NMPC_NY], u[NMPC_NU], info[NMPC_INFO_SIZE];
     long steps = argc > 1 ? atol(argv[1]) : 10, k;
     int i, bad = 0;
     for (i = 0; i < NMPC_NMEAS; ++i) {

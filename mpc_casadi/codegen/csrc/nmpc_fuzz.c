@@ -77,7 +77,7 @@ int main(int argc, char** argv)
     static const double levels[3] = {0.1, 1.0 / 3.0, 1.0};
     double g;
     int i, lv;
-    double y[NMPC_NMEAS > 0 ? NMPC_NMEAS : 1], r[NMPC_NY], u[NMPC_NU], u_prev[NMPC_NU], info[6];
+    double y[NMPC_NMEAS > 0 ? NMPC_NMEAS : 1], r[NMPC_NY], u[NMPC_NU], u_prev[NMPC_NU], info[NMPC_INFO_SIZE];
     rng_state = argc > 2 ? strtoull(argv[2], 0, 10) * 0x9E3779B97F4A7C15ULL + 1ULL : 1ULL;
     nmpc_init(nmpc_init_z, nmpc_init_u, nmpc_init_Z, nmpc_init_U);
     for (i = 0; i < NMPC_NU; ++i) {

@@ -277,10 +277,59 @@ static void reseed(void)
     s_reseed = 0;
 }
 
-/* preparation: returns 1 when the condensed QP is built (finite) */
+/* NMPCController's QP_DATA_LIMIT: a condensed QP whose Hessian or gradient (at dz0 = 0, r = 0)
+ * has an entry beyond it counts as a failed linearisation (a singularity of the model's domain) */
+#define NMPC_QP_DATA_LIMIT 1e20
+
+static nmpc_real s_aZ[(N + 1) * NZ], s_aU[NC * NU]; /* the last guess whose QP was built */
+static nmpc_real s_cZ[(N + 1) * NZ], s_cU[NC * NU]; /* a candidate guess */
+static int s_has_anchor;
+
+static int bounded(const nmpc_real* v, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        if (!(R_FABS(v[i]) <= R(NMPC_QP_DATA_LIMIT))) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* the condensed QP along the guess (Z, U): 1 when its data are finite and bounded */
+static int build(const nmpc_real* Z, const nmpc_real* U)
+{
+    c_arg[0] = Z;
+    c_arg[1] = U;
+    c_arg[2] = s_u;
+    c_res[0] = s_packed;
+    call(nmpc_condensed_qp);
+    return finite(s_packed, NMPC_NPACKED) && bounded(s_packed + NMPC_OFF_H, NQP * NQP)
+           && bounded(s_packed + NMPC_OFF_Q0, NQP);
+}
+
+/* the guess (Z, U) adopted: the trajectory guess and the anchor of later shortened guesses */
+static int adopt_guess(const nmpc_real* Z, const nmpc_real* U)
+{
+    if (Z != s_Z) {
+        memcpy(s_Z, Z, sizeof(s_aZ));
+        memcpy(s_U, U, sizeof(s_aU));
+    }
+    memcpy(s_aZ, s_Z, sizeof(s_aZ));
+    memcpy(s_aU, s_U, sizeof(s_aU));
+    s_has_anchor = 1;
+    s_reseed = 0;
+    return 1;
+}
+
+/* preparation (NMPCController._guess_candidates, the first four kinds): the shifted guess from
+ * the estimate; it shortened to 1/2 and 1/4 of the way from the anchor; the estimate under a
+ * held input (simulated, then constant). Returns 1 when a condensed QP is built. The fifth
+ * Python candidate (the anchor itself, its own first node) is not in C. */
 static int prepare(void)
 {
-    int attempt;
+    int i, k, shifted_ok;
+    static const nmpc_real fracs[2] = {R(0.5), R(0.25)};
     if (s_has_pending) {
         static nmpc_real last[NZ];
         predict();
@@ -293,24 +342,39 @@ static int prepare(void)
         memcpy(s_Z + N * NZ, last, sizeof(last));
         memmove(s_U, s_U + NU, sizeof(nmpc_real) * (NC - 1) * NU);
     }
-    if (s_reseed || !finite(s_Z, (N + 1) * NZ) || !finite(s_U, NC * NU)) {
-        reseed();
-    }
-    memcpy(s_Z, s_z, sizeof(s_z));
-    for (attempt = 0; attempt < 2; ++attempt) {
-        c_arg[0] = s_Z;
-        c_arg[1] = s_U;
-        c_arg[2] = s_u;
-        c_res[0] = s_packed;
-        call(nmpc_condensed_qp);
-        if (finite(s_packed, NMPC_NPACKED)) {
-            return 1;
+    shifted_ok = !s_reseed && finite(s_Z, (N + 1) * NZ) && finite(s_U, NC * NU);
+    if (shifted_ok) {
+        memcpy(s_Z, s_z, sizeof(s_z));
+        if (build(s_Z, s_U)) {
+            return adopt_guess(s_Z, s_U);
         }
-        if (attempt == 0) {
-            reseed();
-            memcpy(s_Z, s_z, sizeof(s_z));
+        if (s_has_anchor) {
+            for (k = 0; k < 2; ++k) {
+                for (i = 0; i < (N + 1) * NZ; ++i) {
+                    s_cZ[i] = s_aZ[i] + fracs[k] * (s_Z[i] - s_aZ[i]);
+                }
+                for (i = 0; i < NC * NU; ++i) {
+                    s_cU[i] = s_aU[i] + fracs[k] * (s_U[i] - s_aU[i]);
+                }
+                memcpy(s_cZ, s_z, sizeof(s_z));
+                if (build(s_cZ, s_cU)) {
+                    return adopt_guess(s_cZ, s_cU);
+                }
+            }
         }
     }
+    reseed(); /* the simulated hold (the constant guess when the hold is not finite) */
+    if (build(s_Z, s_U)) {
+        return adopt_guess(s_Z, s_U);
+    }
+    for (i = 0; i <= N; ++i) { /* the constant guess */
+        memcpy(s_Z + i * NZ, s_z, sizeof(s_z));
+    }
+    if (build(s_Z, s_U)) {
+        return adopt_guess(s_Z, s_U);
+    }
+    reseed(); /* none: a re-seeded guess, and the step falls back (counted once) */
+    s_reseeds -= 1;
     return 0;
 }
 
@@ -375,6 +439,7 @@ void nmpc_init_real(const nmpc_real* z0, const nmpc_real* u0, const nmpc_real* Z
     memcpy(s_Z, Z0, sizeof(s_Z));
     memcpy(s_U, U0, sizeof(s_U));
     s_has_prior = s_bad = s_has_pending = s_reseed = s_plan_len = s_reseeds = 0;
+    s_has_anchor = 0;
 #if NMPC_GATE
     s_gated_n = 0;
 #endif
