@@ -204,6 +204,7 @@ class QPBackend(ABC):
         self.problem = problem if self.accepts_sparse else problem.densified()
         self.convex = problem.is_convex()
         self.time_limit: float | None = None
+        self._native_margin = 0.0
         self._warm: dict[str, np.ndarray] | None = None
         self._dirty = False
         self._stale = False
@@ -229,8 +230,8 @@ class QPBackend(ABC):
         self._scales = _data_scales(self.problem)
         try:
             self._setup()
-            if self.time_limit is not None:
-                self._apply_time_limit(self.time_limit)
+            if self.native_time_limit is not None:
+                self._apply_time_limit(self.native_time_limit)
         except MpcCasadiError:
             raise
         except Exception as exc:
@@ -258,6 +259,19 @@ class QPBackend(ABC):
         """Apply a per-solve bound to the workspace (default: nothing can be set)."""
         del seconds
 
+    @property
+    def native_time_limit(self) -> float | None:
+        """The limit given to the library: :attr:`time_limit` minus the backend's margin.
+
+        The margin leaves time for what follows the library's return within the budget (the
+        toolkit's residual check, a last iteration past the library's own clock test): it is
+        :func:`native_margin` of the limit, raised by the overrun of any solve that still ended
+        late (at most half the limit).
+        """
+        if self.time_limit is None:
+            return None
+        return self.time_limit - self._native_margin
+
     # -- public API -----------------------------------------------------------------------------
     def set_time_limit(self, seconds: float | None) -> None:
         """Bound every later solve to ``seconds`` of wall-clock time (``None``: no bound).
@@ -272,11 +286,12 @@ class QPBackend(ABC):
         if seconds is not None:
             seconds = positive_float(seconds, "time_limit")
         self.time_limit = seconds
+        self._native_margin = 0.0 if seconds is None else native_margin(seconds)
         if not (self.convex and self.problem.n):
             return
         if self.bound_kind == "time":
             if seconds is not None:
-                self._apply_time_limit(seconds)
+                self._apply_time_limit(seconds - self._native_margin)
             return
         if seconds is None:
             if self._guard is not None:
@@ -395,7 +410,7 @@ class QPBackend(ABC):
             sol = _solve_empty(self.problem)
         elif self._guard is not None and self.time_limit is not None:
             self._dirty = True
-            sol = self._guard.solve(self.problem, self.time_limit, self.name)
+            sol = self._guard.solve(self.problem, self.time_limit, self.name, t0)
         else:
             sol = self.raw_solve()
         elapsed = time.perf_counter() - t0
@@ -411,12 +426,22 @@ class QPBackend(ABC):
                 sol.status = SolverStatus.TIME_LIMIT
         sol.setup_time = self.setup_time
         sol.backend = self.name
-        sol = self._verified(sol)
+        sol = self._verified(sol, t0)
         if self.rebuild_on_reset and sol.status in _REBUILD_AFTER:
             self.reset_warm_start()
+        if self.time_limit is not None:
+            total = time.perf_counter() - t0
+            sol.info["call_time"] = total  # the whole call: solve, check, certificate
+            if total > self.time_limit:
+                sol.info["over_time_limit"] = total
+                if self.bound_kind == "time":  # leave more room next time (measured overrun)
+                    self._native_margin = min(
+                        self._native_margin + (total - self.time_limit), 0.5 * self.time_limit
+                    )
+                    self._apply_time_limit(self.time_limit - self._native_margin)
         return sol
 
-    def _verified(self, sol: QPSolution) -> QPSolution:
+    def _verified(self, sol: QPSolution, t0: float | None = None) -> QPSolution:
         p = self.problem
         try:
             x = np.asarray(sol.x, dtype=float).reshape(-1)
@@ -447,13 +472,23 @@ class QPBackend(ABC):
                     f"native status {sol.native_status!r} but {', '.join(failed)}"
                 )
         elif sol.status in (SolverStatus.PRIMAL_INFEASIBLE, SolverStatus.DUAL_INFEASIBLE):
-            self._certify(sol)
+            limit = self.verify.cert_time_limit
+            if self.time_limit is not None and t0 is not None:  # the LP shares the budget
+                limit = min(limit, t0 + self.time_limit - native_margin(self.time_limit)
+                            - time.perf_counter())
+            self._certify(sol, limit)
         if not sol.status.has_iterate:
             self.reset_warm_start()
         return sol
 
-    def _certify(self, sol: QPSolution) -> None:
-        """Keep an infeasibility claim only with a checked certificate; else make it UNKNOWN."""
+    def _certify(self, sol: QPSolution, lp_time: float | None = None) -> None:
+        """Keep an infeasibility claim only with a checked certificate; else make it UNKNOWN.
+
+        ``lp_time``: seconds allowed to the toolkit's LP (default ``cert_time_limit``; none is
+        run when less than a millisecond is left of the solve's budget).
+        """
+        lp_time = self.verify.cert_time_limit if lp_time is None else lp_time
+        certify = self.verify.certify and lp_time > 1e-3
         p = self.problem.densified()
         primal = sol.status is SolverStatus.PRIMAL_INFEASIBLE
         cert = sol.info.get("certificate")
@@ -469,8 +504,8 @@ class QPBackend(ABC):
                     sol.info["certificate"] = (z, y, zb)
                     break
             else:
-                if self.verify.certify:
-                    found = find_primal_certificate(p, self.verify.cert_time_limit)
+                if certify:
+                    found = find_primal_certificate(p, lp_time)
                     if found is not None:
                         checks.append(("toolkit LP", check_primal_certificate(p, *found)))
                         if checks[-1][1].valid:
@@ -478,8 +513,8 @@ class QPBackend(ABC):
         else:
             if cert is not None and not isinstance(cert, tuple):
                 checks.append(("backend certificate", check_dual_certificate(p, cert)))
-            if (not checks or not checks[-1][1].valid) and self.verify.certify:
-                found_d = find_dual_certificate(p, self.verify.cert_time_limit)
+            if (not checks or not checks[-1][1].valid) and certify:
+                found_d = find_dual_certificate(p, lp_time)
                 if found_d is not None:
                     checks.append(("toolkit LP", check_dual_certificate(p, found_d)))
                     if checks[-1][1].valid:
@@ -493,6 +528,17 @@ class QPBackend(ABC):
             "no certificate"
         )
         sol.status = SolverStatus.UNKNOWN
+
+
+#: Least seconds, and fraction of the limit, that a backend with a native time limit keeps
+#: between the library's limit and the caller's (see :attr:`QPBackend.native_time_limit`).
+NATIVE_MARGIN = 0.005
+NATIVE_MARGIN_FRACTION = 0.1
+
+
+def native_margin(seconds: float) -> float:
+    """Seconds of a budget of ``seconds`` kept for the work after the library returns."""
+    return min(max(NATIVE_MARGIN, NATIVE_MARGIN_FRACTION * seconds), 0.25 * seconds)
 
 
 #: Factor by which the scale of q or of the bounds may move before a workspace tuned to the old

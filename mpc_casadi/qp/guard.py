@@ -6,12 +6,13 @@ import atexit
 import contextlib
 import importlib
 import os
+import queue
 import subprocess
 import sys
 import threading
 import time
 import weakref
-from multiprocessing.connection import Connection, Pipe
+from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
@@ -28,9 +29,28 @@ PRELOAD = (
 )
 
 _VECTORS = ("q", "h", "b", "lb", "ub")
-#: Seconds before the limit at which an unfinished solve is killed (the kill and the hand-over
-#: to the spare worker take about 1–5 ms), so that the whole call ends within the limit.
+#: Least seconds before the limit at which an unfinished solve is killed, so that the whole
+#: call (kill, hand-over, the toolkit's status) ends within the limit. The margin actually used
+#: is :func:`kill_margin`: this floor or 1.5 × the worst kill latency measured in this process
+#: (deadline → the guard's return) over the last :data:`LATENCY_WINDOW` kills, whichever is
+#: larger, at most a quarter of the limit.
 KILL_MARGIN = 0.02
+#: Kills whose measured latency :func:`kill_margin` remembers.
+LATENCY_WINDOW = 20
+_latencies: list[float] = []
+
+
+def kill_margin(seconds: float) -> float:
+    """Seconds before a limit of ``seconds`` at which the guard kills an unfinished solve."""
+    measured = 1.5 * max(_latencies, default=0.0)
+    return min(max(KILL_MARGIN, measured), 0.25 * seconds)
+
+
+def _record_latency(seconds: float) -> None:
+    _latencies.append(seconds)
+    del _latencies[:-LATENCY_WINDOW]
+
+
 #: Idle workers kept imported and ready (two: a second kill in a row still finds one ready).
 SPARES = 2
 #: Most idle workers kept (workers of closed guards return to the pool up to this number).
@@ -87,36 +107,129 @@ def worker_main(fd: int) -> None:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-#: The worker's program: the package root is registered without running its ``__init__``
-#: (which imports every layer, ~1 s), so that a worker imports only the QP layer it needs.
-_WORKER_CODE = """
+#: The zygote's program: the package root is registered without running its ``__init__``
+#: (which imports every layer, ~1 s), so that the zygote imports only the QP layer it needs.
+_ZYGOTE_CODE = """
 import importlib.util, sys, types
 spec = importlib.util.find_spec("mpc_casadi")
 root = types.ModuleType("mpc_casadi")
 root.__path__ = list(spec.submodule_search_locations)
 root.__spec__ = spec
 sys.modules["mpc_casadi"] = root
-from mpc_casadi.qp.guard import worker_main
-worker_main({fd})
+from mpc_casadi.qp.guard import zygote_main
+zygote_main({fd})
 """
 
 
-class _Worker:
-    """One worker process and its end of the socket pair."""
+def zygote_main(fd: int) -> None:
+    """The zygote: import :data:`PRELOAD` once, then fork one ready worker per request.
+
+    A worker forked from the zygote starts in about a millisecond with every library already
+    imported: a new worker (after a kill) never competes for the CPU with a solve the way a
+    fresh interpreter importing casadi and proxsuite (1 s of CPU, 1–25 s of wall-clock on a
+    loaded machine) did. The zygote stays single-threaded (a fork copies only the calling
+    thread), reaps its children, and ends when the parent closes the control socket.
+    """
+    import select
+    import socket
+
+    ctl = socket.socket(fileno=fd)
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional library that is not installed
+            pass
+    ctl.sendall(b"R")
+    while True:
+        with contextlib.suppress(ChildProcessError):
+            while os.waitpid(-1, os.WNOHANG)[0]:
+                pass
+        if not select.select([ctl], [], [], 1.0)[0]:
+            continue
+        if not ctl.recv(1):
+            return  # the parent closed the socket (or exited)
+        mine, theirs = socket.socketpair()
+        pid = os.fork()
+        if pid == 0:  # the worker
+            ctl.close()
+            mine.close()
+            try:
+                worker_main(theirs.detach())
+            finally:
+                os._exit(0)
+        theirs.close()
+        socket.send_fds(ctl, [pid.to_bytes(8, "little")], [mine.fileno()])
+        mine.close()
+
+
+class _Zygote:
+    """The parent's handle on the zygote process (one per parent process, started lazily)."""
 
     def __init__(self) -> None:
-        parent, child = Pipe(duplex=True)
-        fd = child.fileno()
+        import socket
+
+        parent, child = socket.socketpair()
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
-        code = _WORKER_CODE.format(fd=fd)
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", code],
-            pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env, close_fds=True,
+            [sys.executable, "-c", _ZYGOTE_CODE.format(fd=child.fileno())],
+            pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, env=env, close_fds=True,
         )
         child.close()
-        self.conn = parent
+        self.sock = parent
+        self.ready = False
+        self.lock = threading.Lock()
+
+    def fork(self, timeout: float) -> tuple[int, int]:
+        """``(pid, fd)`` of a new worker; waits (at most ``timeout`` s) for the zygote's imports."""
+        import select
+        import socket
+
+        with self.lock:
+            if not self.ready:
+                if not select.select([self.sock], [], [], timeout)[0]:
+                    raise SolverError(f"the process guard's zygote did not start in {timeout:g} s")
+                if self.sock.recv(1) != b"R":
+                    raise SolverError("the process guard's zygote failed to start")
+                self.ready = True
+            self.sock.sendall(b"F")
+            msg, fds, _, _ = socket.recv_fds(self.sock, 8, 1)
+            if len(msg) != 8 or len(fds) != 1:
+                raise SolverError("the process guard's zygote failed to fork a worker")
+            return int.from_bytes(msg, "little"), fds[0]
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.close()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=1.0)
+        if self.proc.poll() is None:
+            self.proc.kill()
+
+
+_zygote: _Zygote | None = None
+_zygote_lock = threading.Lock()
+
+
+def _get_zygote() -> _Zygote:
+    global _zygote
+    with _zygote_lock:
+        if _zygote is None or not _zygote.alive():
+            _zygote = _Zygote()
+        return _zygote
+
+
+class _Worker:
+    """One worker process (forked by the zygote) and the parent's end of its socket."""
+
+    def __init__(self) -> None:
+        self.pid, fd = _get_zygote().fork(STARTUP_TIMEOUT)
+        self.conn = Connection(fd)
         self.imported = False
+        self.dead = False
         self._lock = threading.Lock()
 
     def wait_imported(self, timeout: float) -> bool:
@@ -137,34 +250,26 @@ class _Worker:
         return self.imported
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        if self.dead:
+            return False
+        try:
+            os.kill(self.pid, 0)  # a dead worker is reaped by the zygote within 1 s
+        except OSError:
+            self.dead = True
+        return not self.dead
+
+    def kill(self) -> None:
+        """SIGKILL now (one system call: the only part of a kill on the time-critical path)."""
+        if not self.dead:
+            self.dead = True
+            with contextlib.suppress(OSError):
+                os.kill(self.pid, 9)
 
     def stop(self) -> None:
-        """Kill the process at once; it is reaped later (off the time-critical path)."""
-        try:
+        """Kill the process and close the socket (the zygote reaps it)."""
+        self.kill()
+        with contextlib.suppress(OSError):
             self.conn.close()
-        except OSError:
-            pass
-        if self.proc.poll() is None:
-            self.proc.kill()
-        try:
-            self.proc.wait(timeout=0.002)  # usually reaped at once; else later
-        except subprocess.TimeoutExpired:
-            _zombies.append(self.proc)
-
-
-#: Killed workers not yet reaped (reaped when the next spare starts).
-_zombies: list[subprocess.Popen] = []
-
-
-def _reap() -> None:
-    for proc in list(_zombies):
-        try:
-            proc.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
-            continue
-        with contextlib.suppress(ValueError):  # another thread reaped it first
-            _zombies.remove(proc)
 
 
 # re-entrant: a guard collected by the GC inside a locked section gives its worker back here
@@ -176,11 +281,7 @@ _fill_lock = threading.Lock()
 
 
 def _fill_spares(first: _Worker | None = None) -> None:
-    """Start spares one at a time, each after the previous one (and ``first``) has imported.
-
-    Starting them together made every import compete for the CPU: on a loaded machine the
-    worker a guard waits for took 25 s instead of 2 s.
-    """
+    """Fork spares from the zygote until :data:`SPARES` are idle (each ready in milliseconds)."""
     if not _fill_lock.acquire(blocking=False):
         return  # another thread is filling the pool
     try:
@@ -197,7 +298,6 @@ def _fill_spares(first: _Worker | None = None) -> None:
                 w.wait_imported(STARTUP_TIMEOUT)
     finally:
         _fill_lock.release()
-    _reap()
 
 
 def _give_back(worker: _Worker) -> None:
@@ -238,19 +338,43 @@ _guards: weakref.WeakSet[ProcessGuard] = weakref.WeakSet()
 
 @atexit.register
 def _stop_all() -> None:
-    """At exit: end the spares and every guard's worker, and reap them."""
+    """At exit: end the spares, every guard's worker and the zygote."""
     for guard in list(_guards):
         guard.close()
     with _spare_lock:
         for w in _spares:
             w.stop()
         _spares.clear()
-    for proc in list(_zombies):
-        try:
-            proc.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
-            pass
-    _zombies.clear()
+    if _zygote is not None:
+        _zygote.stop()
+
+
+_jobs: queue.SimpleQueue | None = None
+_jobs_lock = threading.Lock()
+
+
+def _replacer() -> queue.SimpleQueue:
+    """The queue of the one thread that replaces killed workers (started once, not at a kill).
+
+    Starting a thread at each kill put ``Thread.start`` (it waits until the new thread runs)
+    and the new thread's hold on the interpreter lock on the solve's critical path: 15–40 ms
+    past the deadline at load 6.
+    """
+    global _jobs
+    with _jobs_lock:
+        if _jobs is None:
+            _jobs = queue.SimpleQueue()
+            threading.Thread(target=_replace_loop, args=(_jobs,), daemon=True).start()
+        return _jobs
+
+
+def _replace_loop(jobs: queue.SimpleQueue) -> None:
+    while True:
+        guard, old, done = jobs.get()
+        time.sleep(0.002)  # let the killed solve's caller return first
+        with contextlib.suppress(Exception):  # reported by the next solve ("not ready")
+            guard._replace(old, done)
+        done.set()
 
 
 class _Slot:
@@ -291,12 +415,13 @@ class ProcessGuard:
         self.restarts = 0
         self._pending_reset = False
         self._slot = _Slot()
-        self._starting: threading.Thread | None = None
+        self._starting: threading.Event | None = None
         # a new worker is always set up on this (the data the guard was made with): the data
         # of the solve that had to be killed may be what stalls the library, even in its setup;
         # every solve sends its own vectors anyway
         self._template = problem
         self._finalizer = weakref.finalize(self, _Slot.release, self._slot)
+        _replacer()  # started now, so that a kill never starts a thread
         self._start(problem)
         _guards.add(self)
 
@@ -317,8 +442,7 @@ class ProcessGuard:
 
     def _join_start(self, timeout: float) -> bool:
         if self._starting is not None:
-            self._starting.join(timeout)
-            if self._starting.is_alive():
+            if not self._starting.wait(timeout):
                 return False
             self._starting = None
         return True
@@ -344,28 +468,47 @@ class ProcessGuard:
         """Kill the worker now; hand over to a new one from a thread (off the caller's time)."""
         w, self._slot.worker, self._slot.ready = self._slot.worker, None, False
         if w is not None:
-            w.stop()
+            w.kill()  # the socket is closed by the thread, off the time-critical path
         self.restarts += 1
         self._pending_reset = False
-        self._starting = threading.Thread(target=self._start, args=(self._template,), daemon=True)
-        self._starting.start()
+        done = self._starting = threading.Event()
+        _replacer().put((self, w, done))
 
-    def solve(self, problem: QPProblem, seconds: float, name: str) -> QPSolution:
-        """Solve ``problem`` (its current vectors) in the worker within ``seconds``."""
-        t0 = time.perf_counter()
+    def _replace(self, old: _Worker | None, done: threading.Event) -> None:
+        try:
+            if old is not None:
+                old.stop()
+            self._start(self._template)
+        finally:
+            done.set()
+
+    def solve(
+        self, problem: QPProblem, seconds: float, name: str, t0: float | None = None
+    ) -> QPSolution:
+        """Solve ``problem`` (its current vectors) in the worker within ``seconds`` of ``t0``.
+
+        ``t0`` (default: now) is the :func:`time.perf_counter` at which the caller's solve
+        began. A solve issued while a new worker is still being set up waits for it within the
+        budget; when it is not ready in time the answer is ``TIME_LIMIT`` with
+        ``info["guard_not_ready"]`` (no solve was sent: the data did not overrun anything).
+        """
+        t0 = time.perf_counter() if t0 is None else t0
         n = problem.n
-        deadline = t0 + seconds - min(KILL_MARGIN, 0.1 * seconds)
+        deadline = t0 + seconds - kill_margin(seconds)
 
         def left() -> float:
             return max(deadline - time.perf_counter(), 0.0)
 
-        def failed(status: SolverStatus, why: str) -> QPSolution:
+        def failed(status: SolverStatus, why: str, **info: Any) -> QPSolution:
             return QPSolution(
                 x=np.full(n, np.nan), status=status, backend=name, native_status=why,
-                info={"guard_restarts": self.restarts},
+                info={"guard_restarts": self.restarts, **info},
             )
 
-        not_ready = failed(SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s")
+        not_ready = failed(
+            SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s",
+            guard_not_ready=True,
+        )
         try:
             if not self._join_start(left()) or self._slot.worker is None:
                 return not_ready
@@ -375,13 +518,14 @@ class ProcessGuard:
                 if not self._slot.worker.wait_imported(left()) or not conn.poll(left()):
                     return not_ready
                 self._check_ready()
-                if left() < 0.5 * seconds:  # ready now: the next solve gets its whole budget
+                if left() < 0.5 * seconds:  # ready now, too late to risk a kill: next solve
                     return not_ready
             vectors = {k: getattr(problem, k) for k in _VECTORS if getattr(problem, k) is not None}
             conn.send(("solve", vectors, self._pending_reset))
             self._pending_reset = False
             if not conn.poll(left()):
                 self._restart()
+                _record_latency(time.perf_counter() - deadline)
                 return failed(
                     SolverStatus.TIME_LIMIT,
                     f"killed by the toolkit's process guard after {seconds:g} s "

@@ -16,6 +16,8 @@ INVALID_INPUT_POLICIES = ("hold", "raise")
 STUCK_POLICIES = ("flag", "skip")
 STEP_SOURCES = ("qp", "shifted_plan", "hold")
 _BUDGET_STATUSES = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
+DEFAULT_SOLVE_TIME_PERIODS = 5.0
+"""Default per-solve wall-clock budget in control periods (0.5 s at 10 Hz)."""
 DEFAULT_PLAUSIBLE_MAGNITUDE = 1e6
 """Default plausibility range ±1e6 (output units) of measurements and set-points."""
 #: Statuses not retried cold: verified properties of the QP (retrying cannot change them) and
@@ -85,16 +87,15 @@ class FallbackSettings:
     and the step record's ``cold_retry``).
 
     ``solve_time_periods``: every solve gets a wall-clock limit of this many control periods
-    ``dt`` (:meth:`QPBackend.set_time_limit`): the library's own limit where it has one,
-    otherwise a worker process killed at the limit (:func:`mpc_casadi.qp.solvers.backend_info`
-    says which, ``bound``); ``0`` disables it. The default, 30 periods (3 s at 10 Hz), ends the
-    measured stalls (26–163 s on absurd data; worst measured stop 0.532 s on a 0.5 s limit)
-    without cutting a normal solve short on a loaded machine: at 5 periods (0.5 s) a ProxQP solve
-    of the sparse Delphin2 QP at eps 1e-10, run in its worker process, timed out in the test
-    suite and the controller fell back. A real-time deployment sets 1.0 or less. A
-    time-out is not retried. The nonlinear controller builds a backend per step and bounds only
-    backends with a native limit (its default DAQP has one); others keep their iteration caps.
-
+    ``dt`` (:meth:`QPBackend.set_time_limit`): the library's own limit where it has one (set a
+    margin below it, :func:`mpc_casadi.qp.backend.native_margin`), otherwise a worker process
+    killed before the limit (:mod:`mpc_casadi.qp.guard`);
+    :func:`mpc_casadi.qp.solvers.backend_info` says which, ``bound``. ``0`` disables it. The
+    default, :data:`DEFAULT_SOLVE_TIME_PERIODS` = 5 periods (0.5 s at 10 Hz), ends the measured
+    stalls (26–163 s on absurd data) within the step's budget; the whole solve call, kill and
+    status included, returns within it (worst measured in experiments/bounded_solves). A
+    time-out is not retried. The nonlinear controller bounds every backend the same way, and
+    its SQP iterations and IPOPT share one step budget of this many periods.
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
     set-point is replaced by the last valid one; both are flagged in the step record) or
@@ -123,7 +124,7 @@ class FallbackSettings:
     setpoint_valid_min: Any = None
     setpoint_valid_max: Any = None
     cold_retry: bool = True
-    solve_time_periods: float = 30.0
+    solve_time_periods: float = DEFAULT_SOLVE_TIME_PERIODS
     stuck_after: int = 5
     on_stuck_sensor: str = "flag"
 

@@ -221,8 +221,8 @@ class CasadiConicBackend(QPBackend):
         blocks = [M for M in (p.G, p.A) if M is not None]
         self._a = np.vstack(blocks) if blocks else np.zeros((0, n))
         opts = {**PLUGIN_QUIET_OPTIONS.get(self.plugin, {}), "error_on_fail": False}
-        if self.time_limit is not None and self.plugin in TIME_LIMIT_OPTIONS:
-            opts = _merge(opts, TIME_LIMIT_OPTIONS[self.plugin](self.time_limit))
+        if self.native_time_limit is not None and self.plugin in TIME_LIMIT_OPTIONS:
+            opts = _merge(opts, TIME_LIMIT_OPTIONS[self.plugin](self.native_time_limit))
         opts = _merge(opts, self.settings.options)
         self._solver = quiet_conic(
             "qp", self.plugin,

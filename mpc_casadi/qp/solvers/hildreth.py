@@ -404,8 +404,9 @@ class HildrethBackend(QPBackend):
         it = 0
         tol = s.tol
         budget = s.time_limit
-        if self.time_limit is not None:  # set_time_limit: the shorter of the two
-            budget = min(budget, self.time_limit) if budget > 0 else self.time_limit
+        native = self.native_time_limit
+        if native is not None:  # set_time_limit: the shorter of the two
+            budget = min(budget, native) if budget > 0 else native
         deadline = time.perf_counter() + budget if budget > 0 else 0.0
         while True:
             left = max(deadline - time.perf_counter(), 1e-9) if deadline else 0.0

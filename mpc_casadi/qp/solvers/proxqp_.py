@@ -123,6 +123,7 @@ class ProxQPBackend(QPBackend):
     def _solve(self) -> QPSolution:
         p = self.problem
         if self.settings.warm_start and self._warm is not None:
+            # already set after the previous solve (below), before the update of this one
             self._qp.settings.initial_guess = _pq.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         else:
             if self._used:
@@ -142,6 +143,14 @@ class ProxQPBackend(QPBackend):
         z_box = z_all[p.m_ineq :] if self._box else None
         if status.has_iterate:
             self._warm = {"x": x}
+            if self.settings.warm_start:
+                # proxsuite's update() under NO_INITIAL_GUESS clears the previous result and
+                # the proximal parameters; the warm start set after such an update then starts
+                # from that cleared state: 1524 inner iterations (1.7-6.4 s) instead of 5
+                # (0.02 s) on the sparse Delphin2 QP at eps 1e-10. Set it before the update.
+                self._qp.settings.initial_guess = (
+                    _pq.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                )
         else:
             x = np.full(p.n, np.nan)
         return QPSolution(

@@ -215,8 +215,8 @@ class QpsolversBackend(QPBackend):
         s = self.settings
         initvals = self._warm["x"] if s.warm_start and self._warm is not None else None
         options = dict(s.options)
-        if self.time_limit is not None and self.solver in TIME_LIMIT_KEYWORDS:
-            options.setdefault(TIME_LIMIT_KEYWORDS[self.solver], self.time_limit)
+        if self.native_time_limit is not None and self.solver in TIME_LIMIT_KEYWORDS:
+            options.setdefault(TIME_LIMIT_KEYWORDS[self.solver], self.native_time_limit)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
