@@ -232,11 +232,22 @@ class NMPCController(ControllerShell):
         self.formulation = form.formulation
         self.structured, self.condensing = form.structured, form.condensing
         self.backend_name = form.backend or self.backend_name
+        self._bounded: Any = None  # the last time-bounded QP backend (its guard is reused)
+        if self.fallback.solve_time_periods > 0 and settings.solver != "ipopt":
+            from mpc_casadi.qp.guard import prestart
+            from mpc_casadi.qp.solvers import get_backend
+
+            if get_backend(self.backend_name).bound_kind == "process":
+                prestart()  # the guard's zygote now, so that no control step waits for it
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
 
-            self.nlp = IpoptOCP(self.ocp)
+            budget = self.fallback.solve_time_periods * settings.dt
+            own = settings.ipopt_options or {}
+            wall = {"ipopt.max_wall_time": budget} if budget and not (
+                "ipopt.max_wall_time" in own or "max_wall_time" in own) else None
+            self.nlp = IpoptOCP(self.ocp, wall)  # the step budget bounds IPOPT too
         if self.fallback.partial_measurements:
             raise ValidationError(
                 "partial_measurements is not supported by the NMPC yet (its EKF corrects with "
@@ -382,7 +393,9 @@ class NMPCController(ControllerShell):
         finally:
             self._exit()
 
-    def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
+    def _build(
+        self, Z: np.ndarray, U: np.ndarray, seconds: float | None = None
+    ) -> tuple[SubQP, Any]:
         from mpc_casadi.qp.solvers import make_backend
 
         if self.structured is not None:
@@ -395,8 +408,10 @@ class NMPCController(ControllerShell):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
         backend = make_backend(self.backend_name, qp.template(), self.backend_settings)
-        if self.fallback.solve_time_periods > 0 and backend.bound_kind == "time":
-            backend.set_time_limit(self.fallback.solve_time_periods * self.settings.dt)
+        budget = self.fallback.solve_time_periods * self.settings.dt if seconds is None else seconds
+        if budget > 0:  # every backend; a guarded one takes over the last QP's worker
+            backend.set_time_limit(budget, reuse=self._bounded)
+            self._bounded = backend
         return qp, backend
 
     def _reseed_guess(self, z: np.ndarray) -> None:
@@ -602,14 +617,20 @@ class NMPCController(ControllerShell):
         best = None
         eps_prev = self._eps
         status = SolverStatus.NUMERICAL_ERROR
+        budget = self.fallback.solve_time_periods * s.dt  # shared by the step's QPs
+        t_start = time.perf_counter()
         for it in range(max_qps):
+            left = budget - (time.perf_counter() - t_start)
+            if budget > 0 and it > 0 and left <= 1e-3:
+                status = SolverStatus.TIME_LIMIT  # the step budget is used up
+                break
             if it == 0 and built is not None:
                 qp, backend = built
                 dz0 = z - Z[0]
             else:
                 Z[0] = z
                 try:
-                    qp, backend = self._build(Z, U)
+                    qp, backend = self._build(Z, U, left if budget > 0 else None)
                 except Exception as exc:  # keep the last accepted iterate
                     if best is None:
                         raise

@@ -273,7 +273,7 @@ class QPBackend(ABC):
         return self.time_limit - self._native_margin
 
     # -- public API -----------------------------------------------------------------------------
-    def set_time_limit(self, seconds: float | None) -> None:
+    def set_time_limit(self, seconds: float | None, *, reuse: QPBackend | None = None) -> None:
         """Bound every later solve to ``seconds`` of wall-clock time (``None``: no bound).
 
         Backends with ``bound_kind == "time"`` apply the library's own limit; "process"
@@ -282,6 +282,11 @@ class QPBackend(ABC):
         0.1–0.5 ms of overhead per solve). A solve stopped by the limit, or that ends without a
         verified answer after using it up, has the status ``TIME_LIMIT``; one that returns a
         verified answer late keeps it and is flagged with ``info["over_time_limit"]``.
+
+        ``reuse``: a bounded backend of the same class and settings that is done with (e.g. the
+        previous step's QP of a nonlinear controller): its process guard and worker are taken
+        over and set up on this problem (a message to a running worker, no process start);
+        ``reuse`` is left unbounded and must not be solved again.
         """
         if seconds is not None:
             seconds = positive_float(seconds, "time_limit")
@@ -301,8 +306,18 @@ class QPBackend(ABC):
         elif self._guard is None:
             from mpc_casadi.qp.guard import ProcessGuard
 
-            self._guard = ProcessGuard(self.worker_spec(), self.problem, self.settings)
-            self._guard.wait_ready()
+            old = None if reuse is None else reuse._guard
+            if (
+                old is not None and old.spec == self.worker_spec()
+                and reuse.settings == self.settings
+            ):
+                reuse._guard, reuse.time_limit = None, None
+                reuse._stale = True
+                old.rebuild(self.problem)  # the solve waits for it within its budget
+                self._guard = old
+            else:
+                self._guard = ProcessGuard(self.worker_spec(), self.problem, self.settings)
+                self._guard.wait_ready()
 
     def update(
         self,

@@ -59,6 +59,20 @@ MAX_POOL = 4
 STARTUP_TIMEOUT = 60.0
 
 
+def shipped(problem: QPProblem) -> QPProblem:
+    """``problem`` as a plain :class:`QPProblem` (its fields and cached convexity only).
+
+    A subclass (e.g. the nonlinear controller's prepared QP) would make the worker import its
+    module, and that module's layer, while unpickling: 0.45–0.6 s before the first set-up of
+    every new worker, measured.
+    """
+    if type(problem) is QPProblem:
+        return problem
+    plain = object.__new__(QPProblem)
+    plain.__dict__.update(problem.__getstate__())
+    return plain
+
+
 def backend_class(spec: tuple[str, str, Any]) -> type:
     """Resolve a backend class from ``(module, attribute, argument)`` (see ``worker_spec``)."""
     module, attr, arg = spec
@@ -220,6 +234,24 @@ def _get_zygote() -> _Zygote:
         if _zygote is None or not _zygote.alive():
             _zygote = _Zygote()
         return _zygote
+
+
+def prestart(timeout: float = STARTUP_TIMEOUT) -> None:
+    """Start the zygote and wait for its imports (a controller calls it at construction).
+
+    A guard made later then gets a worker in milliseconds: the 1–25 s of the first start is
+    never charged to a control step.
+    """
+    z = _get_zygote()
+    with z.lock:
+        if not z.ready and _wait_readable(z.sock, timeout):
+            z.ready = z.sock.recv(1) == b"R"
+
+
+def _wait_readable(sock: Any, timeout: float) -> bool:
+    import select
+
+    return bool(select.select([sock], [], [], timeout)[0])
 
 
 class _Worker:
@@ -427,7 +459,7 @@ class ProcessGuard:
 
     def _start(self, problem: QPProblem) -> None:
         w = _take_worker()
-        w.conn.send(("setup", self.spec, problem, self.settings))
+        w.conn.send(("setup", self.spec, shipped(problem), self.settings))
         self._slot.worker, self._slot.ready = w, False
 
     def wait_ready(self, timeout: float = STARTUP_TIMEOUT) -> None:
@@ -454,6 +486,29 @@ class ProcessGuard:
         if kind != "ready":
             raise SolverError(f"the process guard's worker could not set up the backend: {detail}")
         self._slot.ready = True
+
+    def rebuild(self, problem: QPProblem) -> None:
+        """Set the worker up on a new problem (same backend class and settings).
+
+        The request is sent to the running worker (no new process); a worker still being
+        replaced gets it when ready. The next solve waits for the set-up within its budget.
+        """
+        self._join_start(STARTUP_TIMEOUT)
+        self._template = problem
+        self._pending_reset = False
+        w = self._slot.worker
+        if w is None:
+            self._start(problem)
+            return
+        try:
+            if not self._slot.ready:  # drain the pending "ready" of the previous set-up first
+                if w.wait_imported(STARTUP_TIMEOUT) and w.conn.poll(STARTUP_TIMEOUT):
+                    w.conn.recv()
+            w.conn.send(("setup", self.spec, shipped(problem), self.settings))
+            self._slot.ready = False
+        except (EOFError, OSError, SolverError):  # a dead worker: a new one on this problem
+            w.stop()
+            self._start(problem)
 
     def close(self) -> None:
         """Give the worker back to the pool (or end it if it is not ready)."""
