@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import settings_for
 
-from mpc_casadi import InputConstraints, MPCController, MPCSettings
+from mpc_casadi import FallbackSettings, InputConstraints, MPCController, MPCSettings
 from mpc_casadi.core.quiet import c_stdout_silenced
 from mpc_casadi.delphin2 import delphin2_linear
 from mpc_casadi.nmpc import DiscreteModel, NMPCController, NMPCSettings
@@ -131,11 +131,15 @@ def test_every_backend_gives_the_linear_answer(linear_plant, name, formulation):
     )
     settings = NMPCSettings(Np=8, dt=DT, Nc=3, du_weight=WEIGHTS["du"],
                             output_weight=WEIGHTS["y"], formulation=formulation)
+    # casadi:osqp needs 1.3 s (measured, in process, quiet machine: its iteration cap, "solved
+    # inaccurate") on the third sparse QP here: more than the default 0.5 s budget, which the
+    # NMPC now applies to every backend; this accuracy anchor runs it without a time limit
+    slow = formulation == "sparse" and name == "casadi:osqp"
     with c_stdout_silenced():
         ctrl = NMPCController(
             DiscreteModel.from_linear(linear_plant), settings, TIGHT, backend=name,
             backend_settings=settings_for(name), x0=np.zeros(linear_plant.nx),
-            estimator="state",
+            estimator="state", fallback=FallbackSettings(solve_time_periods=0) if slow else None,
         )
         tol = DU_TOL.get(name, EXACT_TOL)
         if formulation == "sparse":

@@ -177,6 +177,9 @@ class QPBackend(ABC):
     #: every solve runs in a worker process that is killed when the limit is reached,
     #: :class:`mpc_casadi.qp.guard.ProcessGuard`).
     bound_kind: ClassVar[str] = "process"
+    #: Whether :meth:`_apply_time_limit` rebuilds the workspace (then a margin raised after a
+    #: late solve waits for the next rebuild instead of costing one at once).
+    time_limit_rebuilds: ClassVar[bool] = False
     #: Whether :meth:`reset_warm_start` builds a new workspace (libraries with hidden state).
     rebuild_on_reset: ClassVar[bool] = False
     #: Whether the backend takes scipy.sparse P, G, A as they are (else it gets dense copies).
@@ -313,7 +316,7 @@ class QPBackend(ABC):
             ):
                 reuse._guard, reuse.time_limit = None, None
                 reuse._stale = True
-                old.rebuild(self.problem)  # the solve waits for it within its budget
+                old.rebuild(self.problem)
                 self._guard = old
             else:
                 self._guard = ProcessGuard(self.worker_spec(), self.problem, self.settings)
@@ -453,7 +456,8 @@ class QPBackend(ABC):
                     self._native_margin = min(
                         self._native_margin + (total - self.time_limit), 0.5 * self.time_limit
                     )
-                    self._apply_time_limit(self.time_limit - self._native_margin)
+                    if not self.time_limit_rebuilds:  # else applied at the next rebuild
+                        self._apply_time_limit(self.time_limit - self._native_margin)
         return sol
 
     def _verified(self, sol: QPSolution, t0: float | None = None) -> QPSolution:

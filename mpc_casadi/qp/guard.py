@@ -60,13 +60,14 @@ STARTUP_TIMEOUT = 60.0
 
 
 def shipped(problem: QPProblem) -> QPProblem:
-    """``problem`` as a plain :class:`QPProblem` (its fields and cached convexity only).
+    """``problem`` as a plain :class:`QPProblem` unless its class belongs to the QP layer.
 
-    A subclass (e.g. the nonlinear controller's prepared QP) would make the worker import its
-    module, and that module's layer, while unpickling: 0.45–0.6 s before the first set-up of
-    every new worker, measured.
+    A subclass of a higher layer (e.g. the nonlinear controller's prepared QP) would make the
+    worker import its module, and that module's layer, while unpickling: 0.45–0.6 s before the
+    first set-up of every new worker, measured. Classes of the QP layer (the stage-structured
+    QP that HPIPM needs) are kept: the worker has that layer imported.
     """
-    if type(problem) is QPProblem:
+    if type(problem).__module__.startswith("mpc_casadi.qp."):
         return problem
     plain = object.__new__(QPProblem)
     plain.__dict__.update(problem.__getstate__())
@@ -491,7 +492,9 @@ class ProcessGuard:
         """Set the worker up on a new problem (same backend class and settings).
 
         The request is sent to the running worker (no new process); a worker still being
-        replaced gets it when ready. The next solve waits for the set-up within its budget.
+        replaced gets it when ready. Like a new guard it waits for the set-up (the caller has
+        just set the same backend up in its own process: the set-up is not part of a solve's
+        budget, in the worker or not).
         """
         self._join_start(STARTUP_TIMEOUT)
         self._template = problem
@@ -499,6 +502,7 @@ class ProcessGuard:
         w = self._slot.worker
         if w is None:
             self._start(problem)
+            self.wait_ready()
             return
         try:
             if not self._slot.ready:  # drain the pending "ready" of the previous set-up first
@@ -509,6 +513,7 @@ class ProcessGuard:
         except (EOFError, OSError, SolverError):  # a dead worker: a new one on this problem
             w.stop()
             self._start(problem)
+        self.wait_ready()
 
     def close(self) -> None:
         """Give the worker back to the pool (or end it if it is not ready)."""

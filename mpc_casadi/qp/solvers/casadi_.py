@@ -204,6 +204,7 @@ class CasadiConicBackend(QPBackend):
     # qpOASES keeps its hot-start active set inside the Function: after one QP with absurd data
     # it fails every later one ("Unable to perform homotopy") until the Function is rebuilt.
     rebuild_on_reset: ClassVar[bool] = True
+    time_limit_rebuilds: ClassVar[bool] = True  # the limit is an option of the conic Function
 
     @classmethod
     def worker_spec(cls) -> tuple[str, str, Any]:
