@@ -1,4 +1,4 @@
-"""Issue 18: the per-solve wall-clock budget (default, strict bound, linear and NMPC controllers)."""
+"""Issue 18: the per-solve wall-clock budget (default, strict bound, linear and NMPC)."""
 
 from __future__ import annotations
 
