@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 
@@ -127,6 +128,7 @@ def main() -> None:
         cases += [f"mm:{p.stem}" for p in sorted(MAROS_MESZAROS_DIR.glob("*.mat"))]
     elif args.mm:
         cases += [f"mm:{m}" for m in args.mm.split(",")]
+    print("load average at start:", " ".join(f"{x:.1f}" for x in os.getloadavg()), flush=True)
     worst: dict[str, float] = {}
     for name in names:
         for r in run_backend(name, cases, args.budget, args.timeout):
@@ -140,6 +142,7 @@ def main() -> None:
             print(f"{name:20s} {r['case']:14s} {r['status']:22s} {w} s {extra or ''}", flush=True)
     rounded = {k: round(v, 3) for k, v in worst.items()}
     print("worst wall-clock per backend [s]:", json.dumps(rounded))
+    print("load average at end:", " ".join(f"{x:.1f}" for x in os.getloadavg()), flush=True)
 
 
 if __name__ == "__main__":

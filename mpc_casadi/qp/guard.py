@@ -31,10 +31,14 @@ PRELOAD = (
 _VECTORS = ("q", "h", "b", "lb", "ub")
 #: Least seconds before the limit at which an unfinished solve is killed, so that the whole
 #: call (kill, hand-over, the toolkit's status) ends within the limit. The margin actually used
-#: is :func:`kill_margin`: this floor or 1.5 × the worst kill latency measured in this process
+#: is :func:`kill_margin`: this floor, :data:`KILL_MARGIN_FRACTION` of the limit or 1.5 × the
+#: worst kill latency measured in this process
 #: (deadline → the guard's return) over the last :data:`LATENCY_WINDOW` kills, whichever is
 #: larger, at most a quarter of the limit.
 KILL_MARGIN = 0.02
+#: Least fraction of the limit kept as the kill margin (40 ms of 0.5 s): the latency from the
+#: deadline to the guard's return measured 12–44 ms at load 12 on the shared 2-core machine.
+KILL_MARGIN_FRACTION = 0.08
 #: Kills whose measured latency :func:`kill_margin` remembers.
 LATENCY_WINDOW = 20
 _latencies: list[float] = []
@@ -43,7 +47,7 @@ _latencies: list[float] = []
 def kill_margin(seconds: float) -> float:
     """Seconds before a limit of ``seconds`` at which the guard kills an unfinished solve."""
     measured = 1.5 * max(_latencies, default=0.0)
-    return min(max(KILL_MARGIN, measured), 0.25 * seconds)
+    return min(max(KILL_MARGIN, KILL_MARGIN_FRACTION * seconds, measured), 0.25 * seconds)
 
 
 def _record_latency(seconds: float) -> None:
@@ -362,8 +366,20 @@ def _take_worker() -> _Worker:
     cold = w is None
     if w is None:
         w = _Worker()
-    threading.Thread(target=_fill_spares, args=(w if cold else None,), daemon=True).start()
+    global _filling
+    _filling = threading.Thread(target=_fill_spares, args=(w if cold else None,), daemon=True)
+    _filling.start()
     return w
+
+
+_filling: threading.Thread | None = None
+
+
+def _wait_filled(timeout: float) -> None:
+    """Wait for the spares being forked (so that their start never competes with a solve)."""
+    t = _filling
+    if t is not None:
+        t.join(timeout)
 
 
 _guards: weakref.WeakSet[ProcessGuard] = weakref.WeakSet()
@@ -434,12 +450,14 @@ class ProcessGuard:
 
     The worker holds its own instance of the backend (same class, problem and settings), gets
     the current vectors with each solve request and sends back the raw, unverified answer; the
-    caller verifies it. When no answer arrives within the time left, the worker is killed (the
-    library cannot be interrupted from inside), the solve returns ``TIME_LIMIT`` and a new
-    worker (an idle one of the pool, already imported) is set up on the guard's first data from
-    a thread, so the next solve finds it ready. A worker that dies (a crash of the library)
-    gives ``NUMERICAL_ERROR`` and is replaced the same way. A closed (or collected) guard gives
-    its worker back to the pool.
+    caller verifies it. When no answer arrives :func:`kill_margin` before the limit, the worker
+    is killed (the library cannot be interrupted from inside), the solve returns ``TIME_LIMIT``
+    and a new worker (an idle one of the pool, forked from the zygote with every library
+    imported) is set up on the guard's first data by the one replacer thread, so the next solve
+    finds it ready. :meth:`rebuild` moves the guard's worker to a new problem (the nonlinear
+    controller's QP of each step): no process is started per step. A worker that dies (a crash
+    of the library) gives ``NUMERICAL_ERROR`` and is replaced the same way. A closed (or
+    collected) guard gives its worker back to the pool.
     """
 
     def __init__(self, spec: tuple[str, str, Any], problem: QPProblem, settings: Any) -> None:
@@ -464,8 +482,9 @@ class ProcessGuard:
         self._slot.worker, self._slot.ready = w, False
 
     def wait_ready(self, timeout: float = STARTUP_TIMEOUT) -> None:
-        """Block until the worker has imported the libraries and built its workspace."""
+        """Block until the worker has built its workspace and the pool's spares are forked."""
         self._join_start(timeout)
+        _wait_filled(timeout)
         w = self._slot.worker
         if (
             not self._slot.ready and w is not None and w.wait_imported(timeout)

@@ -119,14 +119,16 @@ def backend_info(name: str | None = None) -> dict[str, dict[str, Any]]:
 #: What each ``bound`` of :func:`backend_info` guarantees.
 BOUND_DETAILS: dict[str, str] = {
     "time": (
-        "the library's own wall-clock limit, checked between its iterations (one iteration, "
-        "or a rebuild of the workspace, can overrun it); an unverified answer after the limit "
-        "is TIME_LIMIT"
+        "the library's own wall-clock limit, set a margin below s (max(5 ms, 10 %), raised by "
+        "any measured overrun) so that the toolkit's check fits in s; checked between the "
+        "library's iterations (one iteration, or a rebuild of the workspace, can overrun it); "
+        "an unverified answer after the limit is TIME_LIMIT"
     ),
     "process": (
         "no limit in the library: with set_time_limit(s) every solve runs in a worker process "
-        "(about 0.1-0.5 ms of overhead) that is killed after s seconds; the solve then returns "
-        "TIME_LIMIT and a new worker is built on the current data"
+        "(about 0.1-0.5 ms of overhead) that is killed before s (a margin of at least 20 ms, "
+        "from the measured kill latency); the solve then returns TIME_LIMIT and a worker "
+        "forked from a pre-imported zygote is set up on the guard's first data"
     ),
 }
 

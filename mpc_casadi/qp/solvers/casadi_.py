@@ -174,8 +174,10 @@ WARM_START_DEFAULT: dict[str, bool] = {"qrqp": False}
 #: 3.8.2's osqp interface rejects OSQP's ``time_limit`` ("Not recognised") and its daqp one
 #: ``time_limit`` ("Unknown option"); qrqp and proxqp have iteration caps only (qrqp 40 s and
 #: proxqp 24 s measured on Maros–Meszaros problems): those are bounded by the process guard.
+#: qpOASES is not listed: through CasADi 3.8.2 its ``CPUtime`` did not bound a solve (QSHARE1B:
+#: 2.4–4.1 s with CPUtime 0.5 or 0.1, 500 working-set changes, "Successful return"), so it is
+#: bounded by the process guard too.
 TIME_LIMIT_OPTIONS: dict[str, Any] = {
-    "qpoases": lambda t: {"CPUtime": t},
     "highs": lambda t: {"highs": {"time_limit": t}},
 }
 
