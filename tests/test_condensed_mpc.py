@@ -158,11 +158,17 @@ def test_condensed_and_sparse_first_moves_agree(backend):
 def test_sparse_controller_matches_condensed_controller_closed_loop():
     from mpc_casadi.delphin2.presets import tank_simulator
     from mpc_casadi.qp.solvers.proxqp_ import ProxQPSettings
+    from mpc_casadi.shell.fallback import FallbackSettings
     from mpc_casadi.sim.closed_loop import run_closed_loop
 
     # The sparse problem is ill-conditioned (singular state cost, integrators): at ProxQP's 1e-7
     # a verified "solved" still differs by ~1e-3 N after 140 steps, so it is run tight here.
     tight = ProxQPSettings(eps_abs=1e-10, eps_duality_gap_abs=1e-10)
+    # An explicit budget (3 s) for this accuracy comparison: the first, cold ProxQP solve of
+    # the sparse QP at eps 1e-10 needs 0.12-0.16 s of CPU (18 iterations), measured 0.7-1.1 s of
+    # wall-clock at load 12-14 on the shared 2-core machine: more than the default 0.5 s. (The
+    # later, warm-started solves take 2-30 ms since the ProxQP warm start was fixed.)
+    budget = FallbackSettings(solve_time_periods=30.0)
     results = {}
     for form, backend, settings in (
         ("condensed", "hildreth", HildrethSettings.accurate()),
@@ -170,7 +176,8 @@ def test_sparse_controller_matches_condensed_controller_closed_loop():
     ):
         s = MPCSettings(Np=40, Nc=5, du_weight=2.0, constrained_moves=None, formulation=form)
         ctrl = MPCController(
-            plant(), s, LIMITS, backend=backend, backend_settings=settings, u0=[0.7, 0.7]
+            plant(), s, LIMITS, backend=backend, backend_settings=settings, u0=[0.7, 0.7],
+            fallback=budget,
         )
         results[form] = run_closed_loop(ctrl, tank_simulator(seed=3), [1.0, 0.0], 150)
         assert set(results[form].sources) == {"qp"}

@@ -181,6 +181,13 @@ def zygote_main(fd: int) -> None:
         mine.close()
 
 
+#: Environment of the zygote and its workers: one BLAS/OpenMP thread. OpenBLAS's thread pool in
+#: a forked worker made LAPACK 5-100x slower at load 14 (eigvalsh of a 330x330 P: 0.9 s against
+#: 0.04 s single-threaded; the set-up of the sparse Delphin2 QP 12.5 s against 0.27 s), and a
+#: bounded solve should not compete with itself for the cores.
+SINGLE_THREADED = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 class _Zygote:
     """The parent's handle on the zygote process (one per parent process, started lazily)."""
 
@@ -190,6 +197,7 @@ class _Zygote:
         parent, child = socket.socketpair()
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        env.update(SINGLE_THREADED)
         self.proc = subprocess.Popen(
             [sys.executable, "-c", _ZYGOTE_CODE.format(fd=child.fileno())],
             pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, env=env, close_fds=True,
