@@ -165,8 +165,8 @@ def zygote_main(fd: int) -> None:
                 pass
         if not select.select([ctl], [], [], 1.0)[0]:
             continue
-        if not ctl.recv(1):
-            return  # the parent closed the socket (or exited)
+        if not ctl.recv(1):  # the parent closed the socket (or exited)
+            os._exit(0)  # no interpreter teardown: nothing of the zygote's needs it
         mine, theirs = socket.socketpair()
         pid = os.fork()
         if pid == 0:  # the worker
@@ -235,6 +235,8 @@ class _Zygote:
             self.proc.wait(timeout=1.0)
         if self.proc.poll() is None:
             self.proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=1.0)
 
 
 _zygote: _Zygote | None = None
