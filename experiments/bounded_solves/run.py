@@ -11,6 +11,9 @@ on ``PYTHONPATH`` can be measured whatever it does, e.g. the version before the 
                    not ready", while a killed worker's successor starts, are counted and retried)
 ``zero_rows``      a QP with 0-row G and A blocks (quadprog failed it)
 ``mm:<NAME>``      a Maros–Meszaros problem of :func:`load_maros_meszaros`
+``nmpc:<solver>``  the NMPC (rti / sqp) on Delphin2: 5 normal steps, 3 with a set-point of 1e130
+                   (q absurd), 5 normal: statuses of the bad steps, worst solve time ("wall"),
+                   worst step time after the first ("step_max"), whether it recovered
 """
 
 from __future__ import annotations
@@ -89,6 +92,30 @@ for case in cases:
                    restored=[a.status.value for a in again],
                    x_ok=all(a.status.has_iterate and np.allclose(a.x, [-1.0, 1.0], atol=1e-4)
                             for a in again))
+    elif case.startswith("nmpc:"):
+        # the RTI/SQP controller on Delphin2 with this backend: 5 normal steps, 3 steps whose
+        # set-point (1e130, let through by wide-open ranges) makes q absurd, 5 normal steps
+        from mpc_casadi.delphin2 import ONBOARD_LIMITS, delphin2_model
+        from mpc_casadi.nmpc import NMPCController, NMPCSettings
+        from mpc_casadi.shell.fallback import FallbackSettings
+        x_rest = np.array([0.0, 0.0, 0.0, 0.0, 0.7, 0.7])
+        fb = FallbackSettings(setpoint_valid_min=-np.inf, setpoint_valid_max=np.inf,
+                              output_min=-np.inf, output_max=np.inf, max_innovation=np.inf,
+                              solve_time_periods=budget / 0.1)
+        t = time.perf_counter()
+        ctrl = NMPCController(delphin2_model(), NMPCSettings(Np=10, dt=0.1, Nc=3,
+                              solver=case.split(":")[1], max_iter=5), ONBOARD_LIMITS,
+                              backend=name, x0=x_rest, estimator="state", fallback=fb)
+        START["construct"] = time.perf_counter() - t
+        steps = []
+        for r in [1.0] * 5 + [1e130] * 3 + [1.0] * 5:
+            t = time.perf_counter()
+            ctrl.make_step(x_rest, [r, 0.0])
+            rec = ctrl.log[-1]
+            steps.append((time.perf_counter() - t, rec.solve_time, rec.status.value, rec.source))
+        out.update(status="/".join(sorted({s[2] for s in steps[5:8]})),
+                   wall=max(s[1] for s in steps), step_max=max(s[0] for s in steps[1:]),
+                   recovered=all(s[3] == "qp" for s in steps[-3:]))
     out.update(START)
     print(json.dumps(out), flush=True)
 '''
@@ -136,7 +163,8 @@ def main() -> None:
             worst[name] = max(worst.get(name, 0.0), wall or 0.0)
             extra = {
                 k: (round(r[k], 2) if isinstance(r[k], float) else r[k])
-                for k in ("restored", "x_ok", "not_ready_answers", "set_time_limit") if k in r
+                for k in ("restored", "x_ok", "not_ready_answers", "set_time_limit", "construct",
+                          "step_max", "recovered") if k in r
             }
             w = "   crash" if wall is None else f"{wall:8.3f}"
             print(f"{name:20s} {r['case']:14s} {r['status']:22s} {w} s {extra or ''}", flush=True)

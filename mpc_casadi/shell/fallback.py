@@ -94,8 +94,10 @@ class FallbackSettings:
     default, :data:`DEFAULT_SOLVE_TIME_PERIODS` = 5 periods (0.5 s at 10 Hz), ends the measured
     stalls (26–163 s on absurd data) within the step's budget; the whole solve call, kill and
     status included, returns within it (worst measured in experiments/bounded_solves). A
-    time-out is not retried. The nonlinear controller bounds every backend the same way, and
-    its SQP iterations and IPOPT share one step budget of this many periods.
+    time-out is not retried. The nonlinear controller bounds every backend the same way (one
+    guard worker serves all its per-step QPs), its SQP iterations share one step budget of this
+    many periods and IPOPT gets it as ``max_wall_time``; the general OCP (nonlinear costs or
+    constraints, scenario trees), which builds its own QPs, is not bounded yet.
     ``on_invalid_input``: what a NaN/infinite measurement or set-point does — ``"hold"`` (the
     default: a bad measurement is skipped by the observer, which predicts open-loop; a bad
     set-point is replaced by the last valid one; both are flagged in the step record) or
