@@ -297,6 +297,10 @@ class QPBackend(ABC):
         self._native_margin = 0.0 if seconds is None else native_margin(seconds)
         if not (self.convex and self.problem.n):
             return
+        if seconds is not None:
+            # the check's compiled kernel, loaded now: its first load in a process (20-33 ms,
+            # measured) once made a killed solve's call end 25 ms past its limit
+            self.problem._kernel()
         if self.bound_kind == "time":
             if seconds is not None:
                 self._apply_time_limit(seconds - self._native_margin)
