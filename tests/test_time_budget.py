@@ -94,17 +94,21 @@ def test_nmpc_with_a_stalling_backend_times_out_within_the_step_budget(solver):
         assert ctrl.log[-1].source == "qp"
     assert ctrl._bounded._guard is guard and guard._slot.worker.pid == pid  # no new process
     assert guard.restarts == 0
-    t0 = time.perf_counter()
-    ctrl.make_step(X_REST, [1e130, 0.0])
-    step = time.perf_counter() - t0
-    rec = ctrl.log[-1]
-    assert rec.status is S.TIME_LIMIT and rec.source != "qp"
-    assert rec.solve_time <= BUDGET + TOLERANCE, rec.solve_time
-    assert step <= BUDGET + 0.15, step
+    statuses = set()
+    for _ in range(3):  # ProxQP stalls on these QPs (SQP: some end at once as unverified claims)
+        t0 = time.perf_counter()
+        ctrl.make_step(X_REST, [1e130, 0.0])
+        step = time.perf_counter() - t0
+        rec = ctrl.log[-1]
+        statuses.add(rec.status)
+        assert rec.source != "qp" and rec.status in (S.TIME_LIMIT, S.UNKNOWN), rec.status
+        assert rec.solve_time <= BUDGET + TOLERANCE, rec.solve_time
+        assert step <= BUDGET + 0.15, step
+    assert S.TIME_LIMIT in statuses
     for _ in range(3):
         ctrl.make_step(X_REST, [1.0, 0.0])
     assert ctrl.log[-1].source == "qp"
-    assert ctrl._bounded._guard is guard and guard.restarts == 1
+    assert ctrl._bounded._guard is guard and 1 <= guard.restarts <= 3
 
 
 def test_nmpc_ipopt_is_bounded_by_the_step_budget():
