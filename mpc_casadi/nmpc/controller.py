@@ -253,11 +253,22 @@ class NMPCController(ControllerShell):
         self.formulation = form.formulation
         self.structured, self.condensing = form.structured, form.condensing
         self.backend_name = form.backend or self.backend_name
+        self._bounded: Any = None  # the last time-bounded QP backend (its guard is reused)
+        if self.fallback.solve_time_periods > 0 and settings.solver != "ipopt":
+            from mpc_casadi.qp.guard import prestart
+            from mpc_casadi.qp.solvers import get_backend
+
+            if get_backend(self.backend_name).bound_kind == "process":
+                prestart()  # the guard's zygote now, so that no control step waits for it
         self.nlp = None
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
 
-            self.nlp = IpoptOCP(self.ocp)
+            budget = self.fallback.solve_time_periods * settings.dt
+            own = settings.ipopt_options or {}
+            wall = {"ipopt.max_wall_time": budget} if budget and not (
+                "ipopt.max_wall_time" in own or "max_wall_time" in own) else None
+            self.nlp = IpoptOCP(self.ocp, wall)  # the step budget bounds IPOPT too
         if self.fallback.partial_measurements:
             raise ValidationError(
                 "partial_measurements is not supported by the NMPC yet (its EKF corrects with "
@@ -422,7 +433,9 @@ class NMPCController(ControllerShell):
             self._backend_kit = kit
         return kit[2](problem, kit[3], kit[4])
 
-    def _build(self, Z: np.ndarray, U: np.ndarray) -> tuple[SubQP, Any]:
+    def _build(
+        self, Z: np.ndarray, U: np.ndarray, seconds: float | None = None
+    ) -> tuple[SubQP, Any]:
         if self.structured is not None:
             qp = self.structured.subproblem(Z, U, self._u)
         elif self.condensing is not None:
@@ -439,8 +452,10 @@ class NMPCController(ControllerShell):
                 "of the model's domain)")
         self.ocp.share_residual_kernel(template)
         backend = self._new_backend(template)
-        if self.fallback.solve_time_periods > 0 and backend.bound_kind == "time":
-            backend.set_time_limit(self.fallback.solve_time_periods * self.settings.dt)
+        budget = self.fallback.solve_time_periods * self.settings.dt if seconds is None else seconds
+        if budget > 0:  # every backend; a guarded one takes over the last QP's worker
+            backend.set_time_limit(budget, reuse=self._bounded)
+            self._bounded = backend
         return qp, backend
 
     def _reseed_guess(self, z: np.ndarray) -> None:
@@ -710,14 +725,21 @@ class NMPCController(ControllerShell):
         best = None
         eps_prev = self._eps
         status = SolverStatus.NUMERICAL_ERROR
+        budget = self.fallback.solve_time_periods * s.dt  # shared by the step's QPs
+        t_start = time.perf_counter()
         for it in range(max_qps):
+            left = budget - (time.perf_counter() - t_start)
+            if budget > 0 and it > 0 and left <= 1e-3:
+                status = SolverStatus.TIME_LIMIT  # the step budget is used up
+                break
             if it == 0 and built is not None:
                 qp, backend = built
                 dz0 = z - Z[0]
             else:
                 Z[0] = z
                 try:
-                    qp, backend, Z, U = self._build_damped(Z, U, None if it == 0 else qp.lin)
+                    qp, backend, Z, U = self._build_damped(
+                        Z, U, None if it == 0 else qp.lin, left if budget > 0 else None)
                 except Exception as exc:  # stop at the last accepted iterate (unconverged)
                     if best is None:
                         raise
@@ -757,17 +779,18 @@ class NMPCController(ControllerShell):
         return best, status
 
     def _build_damped(
-        self, Z: np.ndarray, U: np.ndarray, lin: Any
+        self, Z: np.ndarray, U: np.ndarray, lin: Any, seconds: float | None = None
     ) -> tuple[SubQP, Any, np.ndarray, np.ndarray]:
         """The QP at the SQP iterate ``(Z, U)``, else at a point shortened towards ``lin``.
 
         A full step whose linearisation is not finite (it left the model's domain) is cut to
         a half, a quarter, an eighth of the way from the last linearisation point ``lin``
-        (None: no shortening). Returns the QP, its backend and the point used; raises the
-        error of the shortest step when none has a finite linearisation.
+        (None: no shortening). ``seconds``: the solve's time limit (None: the step budget).
+        Returns the QP, its backend and the point used; raises the error of the shortest step
+        when none has a finite linearisation.
         """
         try:
-            qp, backend = self._build(Z, U)
+            qp, backend = self._build(Z, U, seconds)
             return qp, backend, Z, U
         except Exception:
             if lin is None:
@@ -777,7 +800,7 @@ class NMPCController(ControllerShell):
             Zc = lin.Z + frac * (Z - lin.Z)
             Uc = lin.U + frac * (U - lin.U)
             try:
-                qp, backend = self._build(Zc, Uc)
+                qp, backend = self._build(Zc, Uc, seconds)
                 return qp, backend, Zc, Uc
             except Exception as exc:  # a shorter step
                 err = exc

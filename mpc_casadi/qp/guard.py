@@ -6,12 +6,13 @@ import atexit
 import contextlib
 import importlib
 import os
+import queue
 import subprocess
 import sys
 import threading
 import time
 import weakref
-from multiprocessing.connection import Connection, Pipe
+from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
@@ -28,15 +29,53 @@ PRELOAD = (
 )
 
 _VECTORS = ("q", "h", "b", "lb", "ub")
-#: Seconds before the limit at which an unfinished solve is killed (the kill and the hand-over
-#: to the spare worker take about 1–5 ms), so that the whole call ends within the limit.
+#: Least seconds before the limit at which an unfinished solve is killed, so that the whole
+#: call (kill, hand-over, the toolkit's status) ends within the limit. The margin actually used
+#: is :func:`kill_margin`: this floor, :data:`KILL_MARGIN_FRACTION` of the limit or 1.5 × the
+#: worst kill latency measured in this process
+#: (deadline → the guard's return) over the last :data:`LATENCY_WINDOW` kills, whichever is
+#: larger, at most a quarter of the limit.
 KILL_MARGIN = 0.02
+#: Least fraction of the limit kept as the kill margin (40 ms of 0.5 s): the latency from the
+#: deadline to the guard's return measured 12–44 ms at load 12 on the shared 2-core machine.
+KILL_MARGIN_FRACTION = 0.08
+#: Kills whose measured latency :func:`kill_margin` remembers.
+LATENCY_WINDOW = 20
+_latencies: list[float] = []
+
+
+def kill_margin(seconds: float) -> float:
+    """Seconds before a limit of ``seconds`` at which the guard kills an unfinished solve."""
+    measured = 1.5 * max(_latencies, default=0.0)
+    return min(max(KILL_MARGIN, KILL_MARGIN_FRACTION * seconds, measured), 0.25 * seconds)
+
+
+def _record_latency(seconds: float) -> None:
+    _latencies.append(seconds)
+    del _latencies[:-LATENCY_WINDOW]
+
+
 #: Idle workers kept imported and ready (two: a second kill in a row still finds one ready).
 SPARES = 2
 #: Most idle workers kept (workers of closed guards return to the pool up to this number).
 MAX_POOL = 4
 #: Seconds :meth:`ProcessGuard.wait_ready` waits for a new worker (imports and setup).
 STARTUP_TIMEOUT = 60.0
+
+
+def shipped(problem: QPProblem) -> QPProblem:
+    """``problem`` as a plain :class:`QPProblem` unless its class belongs to the QP layer.
+
+    A subclass of a higher layer (e.g. the nonlinear controller's prepared QP) would make the
+    worker import its module, and that module's layer, while unpickling: 0.45–0.6 s before the
+    first set-up of every new worker, measured. Classes of the QP layer (the stage-structured
+    QP that HPIPM needs) are kept: the worker has that layer imported.
+    """
+    if type(problem).__module__.startswith("mpc_casadi.qp."):
+        return problem
+    plain = object.__new__(QPProblem)
+    plain.__dict__.update(problem.__getstate__())
+    return plain
 
 
 def backend_class(spec: tuple[str, str, Any]) -> type:
@@ -87,36 +126,157 @@ def worker_main(fd: int) -> None:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-#: The worker's program: the package root is registered without running its ``__init__``
-#: (which imports every layer, ~1 s), so that a worker imports only the QP layer it needs.
-_WORKER_CODE = """
+#: The zygote's program: the package root is registered without running its ``__init__``
+#: (which imports every layer, ~1 s), so that the zygote imports only the QP layer it needs.
+_ZYGOTE_CODE = """
 import importlib.util, sys, types
 spec = importlib.util.find_spec("mpc_casadi")
 root = types.ModuleType("mpc_casadi")
 root.__path__ = list(spec.submodule_search_locations)
 root.__spec__ = spec
 sys.modules["mpc_casadi"] = root
-from mpc_casadi.qp.guard import worker_main
-worker_main({fd})
+from mpc_casadi.qp.guard import zygote_main
+zygote_main({fd})
 """
 
 
-class _Worker:
-    """One worker process and its end of the socket pair."""
+def zygote_main(fd: int) -> None:
+    """The zygote: import :data:`PRELOAD` once, then fork one ready worker per request.
+
+    A worker forked from the zygote starts in about a millisecond with every library already
+    imported: a new worker (after a kill) never competes for the CPU with a solve the way a
+    fresh interpreter importing casadi and proxsuite (1 s of CPU, 1–25 s of wall-clock on a
+    loaded machine) did. The zygote stays single-threaded (a fork copies only the calling
+    thread), reaps its children, and ends when the parent closes the control socket.
+    """
+    import select
+    import socket
+
+    ctl = socket.socket(fileno=fd)
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional library that is not installed
+            pass
+    ctl.sendall(b"R")
+    while True:
+        with contextlib.suppress(ChildProcessError):
+            while os.waitpid(-1, os.WNOHANG)[0]:
+                pass
+        if not select.select([ctl], [], [], 1.0)[0]:
+            continue
+        if not ctl.recv(1):  # the parent closed the socket (or exited)
+            os._exit(0)  # no interpreter teardown: nothing of the zygote's needs it
+        mine, theirs = socket.socketpair()
+        pid = os.fork()
+        if pid == 0:  # the worker
+            ctl.close()
+            mine.close()
+            try:
+                worker_main(theirs.detach())
+            finally:
+                os._exit(0)
+        theirs.close()
+        socket.send_fds(ctl, [pid.to_bytes(8, "little")], [mine.fileno()])
+        mine.close()
+
+
+#: Environment of the zygote and its workers: one BLAS/OpenMP thread. OpenBLAS's thread pool in
+#: a forked worker made LAPACK 5-100x slower at load 14 (eigvalsh of a 330x330 P: 0.9 s against
+#: 0.04 s single-threaded; the set-up of the sparse Delphin2 QP 12.5 s against 0.27 s), and a
+#: bounded solve should not compete with itself for the cores.
+SINGLE_THREADED = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+class _Zygote:
+    """The parent's handle on the zygote process (one per parent process, started lazily)."""
 
     def __init__(self) -> None:
-        parent, child = Pipe(duplex=True)
-        fd = child.fileno()
+        import socket
+
+        parent, child = socket.socketpair()
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
-        code = _WORKER_CODE.format(fd=fd)
+        env.update(SINGLE_THREADED)
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", code],
-            pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env, close_fds=True,
+            [sys.executable, "-c", _ZYGOTE_CODE.format(fd=child.fileno())],
+            pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, env=env, close_fds=True,
         )
         child.close()
-        self.conn = parent
+        self.sock = parent
+        self.ready = False
+        self.lock = threading.Lock()
+
+    def fork(self, timeout: float) -> tuple[int, int]:
+        """``(pid, fd)`` of a new worker; waits (at most ``timeout`` s) for the zygote's imports."""
+        import select
+        import socket
+
+        with self.lock:
+            if not self.ready:
+                if not select.select([self.sock], [], [], timeout)[0]:
+                    raise SolverError(f"the process guard's zygote did not start in {timeout:g} s")
+                if self.sock.recv(1) != b"R":
+                    raise SolverError("the process guard's zygote failed to start")
+                self.ready = True
+            self.sock.sendall(b"F")
+            msg, fds, _, _ = socket.recv_fds(self.sock, 8, 1)
+            if len(msg) != 8 or len(fds) != 1:
+                raise SolverError("the process guard's zygote failed to fork a worker")
+            return int.from_bytes(msg, "little"), fds[0]
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.close()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=1.0)
+        if self.proc.poll() is None:
+            self.proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=1.0)
+
+
+_zygote: _Zygote | None = None
+_zygote_lock = threading.Lock()
+
+
+def _get_zygote() -> _Zygote:
+    global _zygote
+    with _zygote_lock:
+        if _zygote is None or not _zygote.alive():
+            _zygote = _Zygote()
+        return _zygote
+
+
+def prestart(timeout: float = STARTUP_TIMEOUT) -> None:
+    """Start the zygote and wait for its imports (a controller calls it at construction).
+
+    A guard made later then gets a worker in milliseconds: the 1–25 s of the first start is
+    never charged to a control step.
+    """
+    z = _get_zygote()
+    with z.lock:
+        if not z.ready and _wait_readable(z.sock, timeout):
+            z.ready = z.sock.recv(1) == b"R"
+
+
+def _wait_readable(sock: Any, timeout: float) -> bool:
+    import select
+
+    return bool(select.select([sock], [], [], timeout)[0])
+
+
+class _Worker:
+    """One worker process (forked by the zygote) and the parent's end of its socket."""
+
+    def __init__(self) -> None:
+        self.pid, fd = _get_zygote().fork(STARTUP_TIMEOUT)
+        self.conn = Connection(fd)
         self.imported = False
+        self.dead = False
         self._lock = threading.Lock()
 
     def wait_imported(self, timeout: float) -> bool:
@@ -137,34 +297,26 @@ class _Worker:
         return self.imported
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        if self.dead:
+            return False
+        try:
+            os.kill(self.pid, 0)  # a dead worker is reaped by the zygote within 1 s
+        except OSError:
+            self.dead = True
+        return not self.dead
+
+    def kill(self) -> None:
+        """SIGKILL now (one system call: the only part of a kill on the time-critical path)."""
+        if not self.dead:
+            self.dead = True
+            with contextlib.suppress(OSError):
+                os.kill(self.pid, 9)
 
     def stop(self) -> None:
-        """Kill the process at once; it is reaped later (off the time-critical path)."""
-        try:
+        """Kill the process and close the socket (the zygote reaps it)."""
+        self.kill()
+        with contextlib.suppress(OSError):
             self.conn.close()
-        except OSError:
-            pass
-        if self.proc.poll() is None:
-            self.proc.kill()
-        try:
-            self.proc.wait(timeout=0.002)  # usually reaped at once; else later
-        except subprocess.TimeoutExpired:
-            _zombies.append(self.proc)
-
-
-#: Killed workers not yet reaped (reaped when the next spare starts).
-_zombies: list[subprocess.Popen] = []
-
-
-def _reap() -> None:
-    for proc in list(_zombies):
-        try:
-            proc.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
-            continue
-        with contextlib.suppress(ValueError):  # another thread reaped it first
-            _zombies.remove(proc)
 
 
 # re-entrant: a guard collected by the GC inside a locked section gives its worker back here
@@ -176,11 +328,7 @@ _fill_lock = threading.Lock()
 
 
 def _fill_spares(first: _Worker | None = None) -> None:
-    """Start spares one at a time, each after the previous one (and ``first``) has imported.
-
-    Starting them together made every import compete for the CPU: on a loaded machine the
-    worker a guard waits for took 25 s instead of 2 s.
-    """
+    """Fork spares from the zygote until :data:`SPARES` are idle (each ready in milliseconds)."""
     if not _fill_lock.acquire(blocking=False):
         return  # another thread is filling the pool
     try:
@@ -197,7 +345,6 @@ def _fill_spares(first: _Worker | None = None) -> None:
                 w.wait_imported(STARTUP_TIMEOUT)
     finally:
         _fill_lock.release()
-    _reap()
 
 
 def _give_back(worker: _Worker) -> None:
@@ -229,8 +376,20 @@ def _take_worker() -> _Worker:
     cold = w is None
     if w is None:
         w = _Worker()
-    threading.Thread(target=_fill_spares, args=(w if cold else None,), daemon=True).start()
+    global _filling
+    _filling = threading.Thread(target=_fill_spares, args=(w if cold else None,), daemon=True)
+    _filling.start()
     return w
+
+
+_filling: threading.Thread | None = None
+
+
+def _wait_filled(timeout: float) -> None:
+    """Wait for the spares being forked (so that their start never competes with a solve)."""
+    t = _filling
+    if t is not None:
+        t.join(timeout)
 
 
 _guards: weakref.WeakSet[ProcessGuard] = weakref.WeakSet()
@@ -238,19 +397,43 @@ _guards: weakref.WeakSet[ProcessGuard] = weakref.WeakSet()
 
 @atexit.register
 def _stop_all() -> None:
-    """At exit: end the spares and every guard's worker, and reap them."""
+    """At exit: end the spares, every guard's worker and the zygote."""
     for guard in list(_guards):
         guard.close()
     with _spare_lock:
         for w in _spares:
             w.stop()
         _spares.clear()
-    for proc in list(_zombies):
-        try:
-            proc.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
-            pass
-    _zombies.clear()
+    if _zygote is not None:
+        _zygote.stop()
+
+
+_jobs: queue.SimpleQueue | None = None
+_jobs_lock = threading.Lock()
+
+
+def _replacer() -> queue.SimpleQueue:
+    """The queue of the one thread that replaces killed workers (started once, not at a kill).
+
+    Starting a thread at each kill put ``Thread.start`` (it waits until the new thread runs)
+    and the new thread's hold on the interpreter lock on the solve's critical path: 15–40 ms
+    past the deadline at load 6.
+    """
+    global _jobs
+    with _jobs_lock:
+        if _jobs is None:
+            _jobs = queue.SimpleQueue()
+            threading.Thread(target=_replace_loop, args=(_jobs,), daemon=True).start()
+        return _jobs
+
+
+def _replace_loop(jobs: queue.SimpleQueue) -> None:
+    while True:
+        guard, old, done = jobs.get()
+        time.sleep(0.002)  # let the killed solve's caller return first
+        with contextlib.suppress(Exception):  # reported by the next solve ("not ready")
+            guard._replace(old, done)
+        done.set()
 
 
 class _Slot:
@@ -277,12 +460,14 @@ class ProcessGuard:
 
     The worker holds its own instance of the backend (same class, problem and settings), gets
     the current vectors with each solve request and sends back the raw, unverified answer; the
-    caller verifies it. When no answer arrives within the time left, the worker is killed (the
-    library cannot be interrupted from inside), the solve returns ``TIME_LIMIT`` and a new
-    worker (an idle one of the pool, already imported) is set up on the guard's first data from
-    a thread, so the next solve finds it ready. A worker that dies (a crash of the library)
-    gives ``NUMERICAL_ERROR`` and is replaced the same way. A closed (or collected) guard gives
-    its worker back to the pool.
+    caller verifies it. When no answer arrives :func:`kill_margin` before the limit, the worker
+    is killed (the library cannot be interrupted from inside), the solve returns ``TIME_LIMIT``
+    and a new worker (an idle one of the pool, forked from the zygote with every library
+    imported) is set up on the guard's first data by the one replacer thread, so the next solve
+    finds it ready. :meth:`rebuild` moves the guard's worker to a new problem (the nonlinear
+    controller's QP of each step): no process is started per step. A worker that dies (a crash
+    of the library) gives ``NUMERICAL_ERROR`` and is replaced the same way. A closed (or
+    collected) guard gives its worker back to the pool.
     """
 
     def __init__(self, spec: tuple[str, str, Any], problem: QPProblem, settings: Any) -> None:
@@ -291,23 +476,25 @@ class ProcessGuard:
         self.restarts = 0
         self._pending_reset = False
         self._slot = _Slot()
-        self._starting: threading.Thread | None = None
+        self._starting: threading.Event | None = None
         # a new worker is always set up on this (the data the guard was made with): the data
         # of the solve that had to be killed may be what stalls the library, even in its setup;
         # every solve sends its own vectors anyway
         self._template = problem
         self._finalizer = weakref.finalize(self, _Slot.release, self._slot)
+        _replacer()  # started now, so that a kill never starts a thread
         self._start(problem)
         _guards.add(self)
 
     def _start(self, problem: QPProblem) -> None:
         w = _take_worker()
-        w.conn.send(("setup", self.spec, problem, self.settings))
+        w.conn.send(("setup", self.spec, shipped(problem), self.settings))
         self._slot.worker, self._slot.ready = w, False
 
     def wait_ready(self, timeout: float = STARTUP_TIMEOUT) -> None:
-        """Block until the worker has imported the libraries and built its workspace."""
+        """Block until the worker has built its workspace and the pool's spares are forked."""
         self._join_start(timeout)
+        _wait_filled(timeout)
         w = self._slot.worker
         if (
             not self._slot.ready and w is not None and w.wait_imported(timeout)
@@ -317,8 +504,7 @@ class ProcessGuard:
 
     def _join_start(self, timeout: float) -> bool:
         if self._starting is not None:
-            self._starting.join(timeout)
-            if self._starting.is_alive():
+            if not self._starting.wait(timeout):
                 return False
             self._starting = None
         return True
@@ -330,6 +516,33 @@ class ProcessGuard:
         if kind != "ready":
             raise SolverError(f"the process guard's worker could not set up the backend: {detail}")
         self._slot.ready = True
+
+    def rebuild(self, problem: QPProblem) -> None:
+        """Set the worker up on a new problem (same backend class and settings).
+
+        The request is sent to the running worker (no new process); a worker still being
+        replaced gets it when ready. Like a new guard it waits for the set-up (the caller has
+        just set the same backend up in its own process: the set-up is not part of a solve's
+        budget, in the worker or not).
+        """
+        self._join_start(STARTUP_TIMEOUT)
+        self._template = problem
+        self._pending_reset = False
+        w = self._slot.worker
+        if w is None:
+            self._start(problem)
+            self.wait_ready()
+            return
+        try:
+            if not self._slot.ready:  # drain the pending "ready" of the previous set-up first
+                if w.wait_imported(STARTUP_TIMEOUT) and w.conn.poll(STARTUP_TIMEOUT):
+                    w.conn.recv()
+            w.conn.send(("setup", self.spec, shipped(problem), self.settings))
+            self._slot.ready = False
+        except (EOFError, OSError, SolverError):  # a dead worker: a new one on this problem
+            w.stop()
+            self._start(problem)
+        self.wait_ready()
 
     def close(self) -> None:
         """Give the worker back to the pool (or end it if it is not ready)."""
@@ -344,28 +557,47 @@ class ProcessGuard:
         """Kill the worker now; hand over to a new one from a thread (off the caller's time)."""
         w, self._slot.worker, self._slot.ready = self._slot.worker, None, False
         if w is not None:
-            w.stop()
+            w.kill()  # the socket is closed by the thread, off the time-critical path
         self.restarts += 1
         self._pending_reset = False
-        self._starting = threading.Thread(target=self._start, args=(self._template,), daemon=True)
-        self._starting.start()
+        done = self._starting = threading.Event()
+        _replacer().put((self, w, done))
 
-    def solve(self, problem: QPProblem, seconds: float, name: str) -> QPSolution:
-        """Solve ``problem`` (its current vectors) in the worker within ``seconds``."""
-        t0 = time.perf_counter()
+    def _replace(self, old: _Worker | None, done: threading.Event) -> None:
+        try:
+            if old is not None:
+                old.stop()
+            self._start(self._template)
+        finally:
+            done.set()
+
+    def solve(
+        self, problem: QPProblem, seconds: float, name: str, t0: float | None = None
+    ) -> QPSolution:
+        """Solve ``problem`` (its current vectors) in the worker within ``seconds`` of ``t0``.
+
+        ``t0`` (default: now) is the :func:`time.perf_counter` at which the caller's solve
+        began. A solve issued while a new worker is still being set up waits for it within the
+        budget; when it is not ready in time the answer is ``TIME_LIMIT`` with
+        ``info["guard_not_ready"]`` (no solve was sent: the data did not overrun anything).
+        """
+        t0 = time.perf_counter() if t0 is None else t0
         n = problem.n
-        deadline = t0 + seconds - min(KILL_MARGIN, 0.1 * seconds)
+        deadline = t0 + seconds - kill_margin(seconds)
 
         def left() -> float:
             return max(deadline - time.perf_counter(), 0.0)
 
-        def failed(status: SolverStatus, why: str) -> QPSolution:
+        def failed(status: SolverStatus, why: str, **info: Any) -> QPSolution:
             return QPSolution(
                 x=np.full(n, np.nan), status=status, backend=name, native_status=why,
-                info={"guard_restarts": self.restarts},
+                info={"guard_restarts": self.restarts, **info},
             )
 
-        not_ready = failed(SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s")
+        not_ready = failed(
+            SolverStatus.TIME_LIMIT, f"guard worker not ready within {seconds:g} s",
+            guard_not_ready=True,
+        )
         try:
             if not self._join_start(left()) or self._slot.worker is None:
                 return not_ready
@@ -375,13 +607,14 @@ class ProcessGuard:
                 if not self._slot.worker.wait_imported(left()) or not conn.poll(left()):
                     return not_ready
                 self._check_ready()
-                if left() < 0.5 * seconds:  # ready now: the next solve gets its whole budget
+                if left() < 0.5 * seconds:  # ready now, too late to risk a kill: next solve
                     return not_ready
             vectors = {k: getattr(problem, k) for k in _VECTORS if getattr(problem, k) is not None}
             conn.send(("solve", vectors, self._pending_reset))
             self._pending_reset = False
             if not conn.poll(left()):
                 self._restart()
+                _record_latency(time.perf_counter() - deadline)
                 return failed(
                     SolverStatus.TIME_LIMIT,
                     f"killed by the toolkit's process guard after {seconds:g} s "

@@ -174,8 +174,10 @@ WARM_START_DEFAULT: dict[str, bool] = {"qrqp": False}
 #: 3.8.2's osqp interface rejects OSQP's ``time_limit`` ("Not recognised") and its daqp one
 #: ``time_limit`` ("Unknown option"); qrqp and proxqp have iteration caps only (qrqp 40 s and
 #: proxqp 24 s measured on Maros–Meszaros problems): those are bounded by the process guard.
+#: qpOASES is not listed: through CasADi 3.8.2 its ``CPUtime`` did not bound a solve (QSHARE1B:
+#: 2.4–4.1 s with CPUtime 0.5 or 0.1, 500 working-set changes, "Successful return"), so it is
+#: bounded by the process guard too.
 TIME_LIMIT_OPTIONS: dict[str, Any] = {
-    "qpoases": lambda t: {"CPUtime": t},
     "highs": lambda t: {"highs": {"time_limit": t}},
 }
 
@@ -204,6 +206,7 @@ class CasadiConicBackend(QPBackend):
     # qpOASES keeps its hot-start active set inside the Function: after one QP with absurd data
     # it fails every later one ("Unable to perform homotopy") until the Function is rebuilt.
     rebuild_on_reset: ClassVar[bool] = True
+    time_limit_rebuilds: ClassVar[bool] = True  # the limit is an option of the conic Function
 
     @classmethod
     def worker_spec(cls) -> tuple[str, str, Any]:
@@ -221,8 +224,8 @@ class CasadiConicBackend(QPBackend):
         blocks = [M for M in (p.G, p.A) if M is not None]
         self._a = np.vstack(blocks) if blocks else np.zeros((0, n))
         opts = {**PLUGIN_QUIET_OPTIONS.get(self.plugin, {}), "error_on_fail": False}
-        if self.time_limit is not None and self.plugin in TIME_LIMIT_OPTIONS:
-            opts = _merge(opts, TIME_LIMIT_OPTIONS[self.plugin](self.time_limit))
+        if self.native_time_limit is not None and self.plugin in TIME_LIMIT_OPTIONS:
+            opts = _merge(opts, TIME_LIMIT_OPTIONS[self.plugin](self.native_time_limit))
         opts = _merge(opts, self.settings.options)
         self._solver = quiet_conic(
             "qp", self.plugin,
