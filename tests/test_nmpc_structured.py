@@ -119,15 +119,15 @@ def test_structured_rti_closed_loop_equals_condensed_on_delphin2(Nc):
 
 
 def test_auto_rule_and_refusals():
-    from mpc_casadi.qp.solvers.hpipm_ import hpipm_direct_available
 
     assert auto_formulation(400, 8, 8, 2, False) == "condensed"
     assert auto_formulation(50, 50, 8, 2, False) == "condensed"
     assert auto_formulation(100, 100, 8, 2, False) == "structured"
     assert auto_formulation(200, 200, 8, 2, True) == "condensed"
-    assert auto_formulation(25, 4, 8, 2, False, True) == "structured"  # HPIPM direct
-    assert auto_formulation(25, 4, 8, 2, True, True) == "condensed"
-    direct = "hpipm" in structured_backends() and hpipm_direct_available()
+    assert auto_formulation(25, 4, 8, 2, False, True) == "condensed"  # HPIPM direct
+    assert auto_formulation(50, 50, 8, 2, False, True) == "condensed"
+    assert auto_formulation(200, 200, 8, 2, False, True) == "structured"
+    assert auto_formulation(200, 200, 8, 2, True, True) == "condensed"
     model = delphin2_model()
     nz_nu = model.nx + model.ny + model.nu  # output-disturbance augmentation
     Nc = int(AUTO_MOVES_PER_STATE * nz_nu / model.nu) + 1
@@ -137,7 +137,7 @@ def test_auto_rule_and_refusals():
     s = NMPCSettings(Np=Nc, dt=DT, Nc=Nc, formulation="auto")
     ctrl = NMPCController(model, s, x0=np.zeros(model.nx), backend="qpsolvers:quadprog")
     assert ctrl.formulation == "condensed"
-    assert _delphin2("auto", None, 25).formulation == ("structured" if direct else "condensed")
+    assert _delphin2("auto", None, 25).formulation == "condensed"  # the size rule, direct or not
     assert _delphin2("auto", "osqp", 25).formulation == "condensed"  # the size rule
     soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
     s = NMPCSettings(Np=10, dt=DT, Nc=10, formulation="structured")

@@ -23,6 +23,12 @@ from mpc_casadi.qp.staged import StageStructure, staged_qp
 #: part B, loaded 2-core machine): Nc = N = 50, 4.9 against 5.1; Nc = N = 100, 6.7 against
 #: 5.8; Nc = N = 200, 110 against 13; Nc = 8, condensed cheaper at every N ≤ 400.
 AUTO_MOVES_PER_STATE = 15.0
+#: The same threshold with HPIPM's direct path. Measured after the condensed path's speed work
+#: (Delphin2 RTI, CPU ms per step, ``experiments/nmpc_speed/run.py --parts B --contenders
+#: rti,rti-structured,rti-auto,ipopt --Ns 25,50,200``, load 3–5): condensed / structured at
+#: Nc = 8: 1.08 / 1.27 (N = 25), 1.31 / 1.66 (N = 50), 2.14 / 3.25 (N = 200); at Nc = N:
+#: 1.21 / 1.45 (25), 3.26 / 3.78 (50), 91.1 / 9.7 (200). Structured beyond 100 moves here.
+AUTO_MOVES_PER_STATE_DIRECT = 10.0
 
 
 class FormulationNotSupportedError(ValidationError):
@@ -35,21 +41,19 @@ def auto_formulation(N: int, Nc: int, nz: int, nu: int, has_soft: bool,
 
     The condensed QP has ``Nc·nu`` variables and a dense Hessian: its solve grows with
     ``(Nc·nu)³`` and its condensing with ``N·nz²·Nc·nu``; the structured QP's Riccati solve
-    grows with ``N·(nx + nu)³`` plus a fixed cost per call. With HPIPM's direct path
-    (``direct_hpipm``: the C layer over the HPIPM library CasADi ships) the structured QP
-    was the cheaper one at every size measured on Delphin2 (N = 12…400, Nc = 4, 8 and N;
-    experiments/nmpc_speed, section "structured path after the speed work"): structured.
-    Without it (CasADi's plugin, which builds HPIPM's workspace in every call, or another
-    sparse backend): structured when ``Nc·nu > AUTO_MOVES_PER_STATE·(nz + nu)`` (many free
-    moves; Delphin2, nz + nu = 10: structured beyond Nc = 75), condensed otherwise. Soft
-    output constraints are not supported by the structured form yet: always condensed then.
+    grows with ``N·(nx + nu)³`` plus a fixed cost per call. Structured when
+    ``Nc·nu > k·(nz + nu)`` (many free moves), condensed otherwise, with
+    ``k = AUTO_MOVES_PER_STATE_DIRECT`` when HPIPM's direct path is used (``direct_hpipm``:
+    the C layer over the HPIPM library CasADi ships) and ``k = AUTO_MOVES_PER_STATE`` without
+    it (CasADi's plugin, which builds HPIPM's workspace in every call, or another sparse
+    backend); both measured on Delphin2 (see the constants). Soft output constraints are not
+    supported by the structured form yet: always condensed then.
     """
     del N
     if has_soft:
         return "condensed"
-    if direct_hpipm:
-        return "structured"
-    return "structured" if Nc * nu > AUTO_MOVES_PER_STATE * (nz + nu) else "condensed"
+    per_state = AUTO_MOVES_PER_STATE_DIRECT if direct_hpipm else AUTO_MOVES_PER_STATE
+    return "structured" if Nc * nu > per_state * (nz + nu) else "condensed"
 
 
 def resolve_formulation(formulation: str, ocp: MultipleShootingOCP, backend: str | None) -> str:
@@ -490,6 +494,7 @@ def _scatter(n: int, idx: list[int], values: ca.MX) -> ca.MX:
 
 __all__ = [
     "AUTO_MOVES_PER_STATE",
+    "AUTO_MOVES_PER_STATE_DIRECT",
     "FormulationNotSupportedError",
     "QPForm",
     "StagePoint",
