@@ -119,7 +119,6 @@ def test_structured_rti_closed_loop_equals_condensed_on_delphin2(Nc):
 
 
 def test_auto_rule_and_refusals():
-
     assert auto_formulation(400, 8, 8, 2, False) == "condensed"
     assert auto_formulation(50, 50, 8, 2, False) == "condensed"
     assert auto_formulation(100, 100, 8, 2, False) == "structured"
