@@ -164,3 +164,37 @@ def test_guard_ships_a_plain_problem_and_kills_before_the_limit():
     assert guard.shipped(plain) is plain
     assert guard.kill_margin(0.5) >= guard.KILL_MARGIN
     assert guard.kill_margin(0.04) <= 0.01  # at most a quarter of the limit
+
+
+@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+def test_general_ocp_is_bounded_by_the_step_budget(solver):
+    """The general OCP path (here: scaling) builds its own QPs and IPOPT: both get the budget."""
+    from mpc_casadi.delphin2 import ONBOARD_LIMITS, delphin2_model
+    from mpc_casadi.nmpc import NMPCController, NMPCSettings
+
+    kw = {"backend": "proxqp", "fallback": wide_open()} if solver == "sqp" else {
+        "fallback": FallbackSettings(solve_time_periods=1e-4)}
+    ctrl = NMPCController(
+        delphin2_model(), NMPCSettings(Np=10, dt=0.1, Nc=3, solver=solver, max_iter=5),
+        ONBOARD_LIMITS, x0=X_REST, estimator="state", scaling="auto", **kw,
+    )
+    assert ctrl.general is not None
+    if solver == "ipopt":  # 10 µs: IPOPT stops at its first wall-clock check
+        ctrl.make_step(X_REST, [1.0, 0.0])
+        assert ctrl.log[-1].status is S.TIME_LIMIT and ctrl.log[-1].source != "qp"
+        return
+    ctrl.make_step(X_REST, [1.0, 0.0])
+    assert ctrl.log[-1].source == "qp"
+    statuses = set()
+    for _ in range(2):  # ProxQP stalls on these QPs
+        t0 = time.perf_counter()
+        ctrl.make_step(X_REST, [1e130, 0.0])
+        step = time.perf_counter() - t0
+        rec = ctrl.log[-1]
+        statuses.add(rec.status)
+        assert rec.source != "qp" and rec.status in (S.TIME_LIMIT, S.UNKNOWN), rec.status
+        assert step <= BUDGET + 0.15, step
+    assert S.TIME_LIMIT in statuses
+    ctrl.make_step(X_REST, [1.0, 0.0])
+    ctrl.make_step(X_REST, [1.0, 0.0])
+    assert ctrl.log[-1].source == "qp"

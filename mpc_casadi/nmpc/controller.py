@@ -231,9 +231,13 @@ class NMPCController(ControllerShell):
         self.general = None
         if any(v is not None for v in (cost, path_constraints, terminal_constraints, scaling,
                                        scenarios, hessian)):
+            budget = self.fallback.solve_time_periods * settings.dt
+            own = settings.ipopt_options or {}
+            wall = {"ipopt.max_wall_time": budget} if budget and not (
+                "ipopt.max_wall_time" in own or "max_wall_time" in own) else None
             self.general = _general_ocp(self.ocp, model, x0, self.constraints, sb, self._P,
                                         cost, path_constraints, terminal_constraints, scaling,
-                                        scenarios, hessian)
+                                        scenarios, hessian, wall)  # the step budget bounds it
         from mpc_casadi.nmpc.structured import (
             FormulationNotSupportedError,
             QPForm,
@@ -856,7 +860,8 @@ class NMPCController(ControllerShell):
             max_qps = 1 if s.solver == "rti" else s.max_iter
             res = g.solve_sqp(z, r, self._u, self._P, g.w, self.backend_name,
                               self.backend_settings, self.fallback, max_qps, s.tol,
-                              self._record_problem)
+                              self._record_problem,
+                              self.fallback.solve_time_periods * s.dt)
             ok = res.U.size > 0
         info["qps"] = res.qps
         info["iterations"] = res.iterations
@@ -901,7 +906,7 @@ class NMPCController(ControllerShell):
 def _general_ocp(
     ocp: MultipleShootingOCP, model: Any, x0: np.ndarray, c: InputConstraints, sb: Any,
     P: np.ndarray, cost: Any, path: Any, terminal: Any, scaling: Any, scenarios: Any,
-    hessian: Any,
+    hessian: Any, ipopt_options: dict[str, Any] | None = None,
 ) -> Any:
     """The :class:`~mpc_casadi.nmpc.general.GeneralOCP` of the new constructor arguments."""
     from mpc_casadi.core.scaling import Scaling
@@ -932,4 +937,5 @@ def _general_ocp(
     return GeneralOCP(
         ocp, model, cost_terms(cost), constraint_terms(path, PathConstraints),
         constraint_terms(terminal, TerminalConstraints), scaling, scenarios, hessian,
+        ipopt_options,
     )

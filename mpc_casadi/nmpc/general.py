@@ -307,6 +307,7 @@ class GeneralOCP:
         self._qp_call = BufferedCall(qp_fn)
         self._nlp_call = BufferedCall(self.nlp_fn)
         self._ipopt_options = ipopt_options
+        self._bounded: Any = None  # the last time-bounded QP backend (its guard is reused)
         self._ipopt = None
         self.lam = np.zeros(self.n_eq + self.n_in)
         self.w: np.ndarray | None = None
@@ -578,10 +579,17 @@ class GeneralOCP:
 
     def solve_sqp(self, z0: np.ndarray, r: np.ndarray, u_prev: np.ndarray, P: np.ndarray,
                   guess: np.ndarray, backend_name: str, backend_settings: Any, fallback: Any,
-                  max_qps: int, tol: float, record: Any = None) -> GeneralResult:
-        """RTI (``max_qps = 1``) or SQP from ``guess``, full steps; the last accepted iterate."""
+                  max_qps: int, tol: float, record: Any = None,
+                  budget: float = 0.0) -> GeneralResult:
+        """RTI (``max_qps = 1``) or SQP from ``guess``, full steps; the last accepted iterate.
+
+        ``budget``: the wall-clock seconds the QPs of this call share (0: unbounded); each QP
+        gets the time left (every backend, see ``QPBackend.set_time_limit``), and the SQP
+        stops at its last accepted iterate (``max_iter``) when less than 1 ms is left.
+        """
         from mpc_casadi.qp.solvers import make_backend
 
+        t_start = time.perf_counter()
         theta = self.theta(z0, r, u_prev, P)
         w = guess.copy()
         best = None
@@ -591,9 +599,15 @@ class GeneralOCP:
         residual = float("nan")
         step = float("nan")
         converged = False
-        for _ in range(max_qps):
+        for it in range(max_qps):
+            left = budget - (time.perf_counter() - t_start)
+            if budget > 0 and it > 0 and left <= 1e-3:
+                break  # the step budget is spent: the last accepted iterate
             qp, info = self.qp(w, theta)
             backend = make_backend(backend_name, qp, backend_settings)
+            if budget > 0:  # a guarded backend takes over the last QP's worker
+                backend.set_time_limit(max(left, 1e-3), reuse=self._bounded)
+                self._bounded = backend
             sol = backend.solve()
             if record is not None:
                 record(backend.problem)
