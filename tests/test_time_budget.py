@@ -54,11 +54,15 @@ def test_linear_controller_with_a_stalling_backend_times_out_within_the_budget()
     from mpc_casadi.linear.controller import MPCController
     from mpc_casadi.linear.settings import MPCSettings
 
+    # one period (0.1 s): since its warm-start fix ProxQP ends this QP on its own with an
+    # unverified infeasibility claim after about 0.28 s on a quiet machine (measured), which
+    # raced the 0.3 s budget of the other tests
     ctrl = MPCController(
         linear_plant(), MPCSettings(Np=10, Nc=3, du_weight=2.0), LIMITS, backend="proxqp",
-        u0=[0.7, 0.7], fallback=wide_open(),
+        u0=[0.7, 0.7], fallback=wide_open(1.0),
     )
-    assert ctrl.backend.time_limit == pytest.approx(BUDGET)
+    budget = 0.1
+    assert ctrl.backend.time_limit == pytest.approx(budget)
     y = np.zeros(2)
     ctrl.make_step(y, [1.0, 0.0])
     assert ctrl.log[-1].source == "qp"
@@ -67,8 +71,8 @@ def test_linear_controller_with_a_stalling_backend_times_out_within_the_budget()
     step = time.perf_counter() - t0
     rec = ctrl.log[-1]
     assert rec.status is S.TIME_LIMIT and rec.source != "qp"
-    assert rec.solve_time <= BUDGET + TOLERANCE, rec.solve_time
-    assert step <= BUDGET + 0.1, step  # the rest of the step (observer, records) is small
+    assert rec.solve_time <= budget + TOLERANCE, rec.solve_time
+    assert step <= budget + 0.1, step  # the rest of the step (observer, records) is small
     assert np.all((u >= LIMITS.u_min) & (u <= LIMITS.u_max))
     for _ in range(3):  # the killed worker's successor is ready: normal data is solved again
         ctrl.make_step(y, [1.0, 0.0])
@@ -172,7 +176,7 @@ def test_general_ocp_is_bounded_by_the_step_budget(solver):
     from mpc_casadi.delphin2 import ONBOARD_LIMITS, delphin2_model
     from mpc_casadi.nmpc import NMPCController, NMPCSettings
 
-    kw = {"backend": "proxqp", "fallback": wide_open()} if solver == "sqp" else {
+    kw = {"backend": "proxqp", "fallback": wide_open(1.0)} if solver == "sqp" else {
         "fallback": FallbackSettings(solve_time_periods=1e-4)}
     ctrl = NMPCController(
         delphin2_model(), NMPCSettings(Np=10, dt=0.1, Nc=3, solver=solver, max_iter=5),
@@ -193,7 +197,7 @@ def test_general_ocp_is_bounded_by_the_step_budget(solver):
         rec = ctrl.log[-1]
         statuses.add(rec.status)
         assert rec.source != "qp" and rec.status in (S.TIME_LIMIT, S.UNKNOWN), rec.status
-        assert step <= BUDGET + 0.15, step
+        assert step <= 0.1 + 0.15, step  # one period (see the linear test)
     assert S.TIME_LIMIT in statuses
     ctrl.make_step(X_REST, [1.0, 0.0])
     ctrl.make_step(X_REST, [1.0, 0.0])
