@@ -71,6 +71,14 @@ def _bounded_qp_data(prob: Any) -> bool:
     return True
 
 
+def _ipopt_wall_time(budget: float, own: dict[str, Any] | None) -> dict[str, Any] | None:
+    """IPOPT's ``max_wall_time`` option for the step ``budget`` (None: no budget or user-set)."""
+    own = own or {}
+    if not budget or "ipopt.max_wall_time" in own or "max_wall_time" in own:
+        return None
+    return {"ipopt.max_wall_time": budget}
+
+
 def default_nmpc_backend() -> str:
     """The first of :data:`NMPC_BACKENDS` installed here."""
     from mpc_casadi.qp.solvers import available_backends
@@ -231,10 +239,8 @@ class NMPCController(ControllerShell):
         self.general = None
         if any(v is not None for v in (cost, path_constraints, terminal_constraints, scaling,
                                        scenarios, hessian)):
-            budget = self.fallback.solve_time_periods * settings.dt
-            own = settings.ipopt_options or {}
-            wall = {"ipopt.max_wall_time": budget} if budget and not (
-                "ipopt.max_wall_time" in own or "max_wall_time" in own) else None
+            wall = _ipopt_wall_time(self.fallback.solve_time_periods * settings.dt,
+                                    settings.ipopt_options)
             self.general = _general_ocp(self.ocp, model, x0, self.constraints, sb, self._P,
                                         cost, path_constraints, terminal_constraints, scaling,
                                         scenarios, hessian, wall)  # the step budget bounds it
@@ -268,10 +274,8 @@ class NMPCController(ControllerShell):
         if settings.solver == "ipopt":
             from mpc_casadi.nmpc.nlp import IpoptOCP
 
-            budget = self.fallback.solve_time_periods * settings.dt
-            own = settings.ipopt_options or {}
-            wall = {"ipopt.max_wall_time": budget} if budget and not (
-                "ipopt.max_wall_time" in own or "max_wall_time" in own) else None
+            wall = _ipopt_wall_time(self.fallback.solve_time_periods * settings.dt,
+                                    settings.ipopt_options)
             self.nlp = IpoptOCP(self.ocp, wall)  # the step budget bounds IPOPT too
         if self.fallback.partial_measurements:
             raise ValidationError(
