@@ -21,6 +21,8 @@ from mpc_casadi.core.c_kernel import cache_dir
 #: the caller), solves, and writes the primal solution, the dynamics multipliers and the bound
 #: multipliers (upper minus lower) into flat arrays.
 SOURCE = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <time.h>
 #include <stdlib.h>
 #include <string.h>
 #include <math.h>
@@ -176,10 +178,21 @@ void *hp_create(int N, const int *nx, const int *nu, const int *nbx, const int *
     return s;
 }
 
-int hp_solve(void *h, double *stage, double *x, double *pi, double *lam, int *iter) {
+static double hp_now(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (double) t.tv_sec + 1e-9 * (double) t.tv_nsec;
+}
+
+/* iter_max: this solve's iteration cap (the caller's time bound; <= the workspace's own);
+   times: out, seconds of the whole call and of HPIPM's interior-point loop alone. */
+int hp_solve(void *h, double *stage, double *x, double *pi, double *lam, int *iter,
+             int iter_max, double *times) {
     hp_t *s = (hp_t *) h;
     int N = s->N, k, i, status = -1, ox = 0, op = 0, ol = 0;
-    double tmp_l[1024], tmp_u[1024];
+    double tmp_l[1024], tmp_u[1024], t0 = hp_now(), t1, t2;
+    d_ocp_qp_ipm_arg_set_iter_max(&iter_max, &s->arg);
+    if (s->N2) d_ocp_qp_ipm_arg_set_iter_max(&iter_max, &s->arg2);
     for (k = 0; k <= N; ++k) {
         const long *o = s->off + NOFF * k;
         if (k < N) {
@@ -209,12 +222,16 @@ int hp_solve(void *h, double *stage, double *x, double *pi, double *lam, int *it
     }
     if (s->N2) {
         d_part_cond_qp_cond(&s->qp, &s->qp2, &s->pc_arg, &s->pc_ws);
+        t1 = hp_now();
         d_ocp_qp_ipm_solve(&s->qp2, &s->sol2, &s->arg2, &s->ws2);
+        t2 = hp_now();
         d_ocp_qp_ipm_get_status(&s->ws2, &status);
         d_ocp_qp_ipm_get_iter(&s->ws2, iter);
         d_part_cond_qp_expand_sol(&s->qp, &s->sol2, &s->sol, &s->pc_arg, &s->pc_ws);
     } else {
+        t1 = hp_now();
         d_ocp_qp_ipm_solve(&s->qp, &s->sol, &s->arg, &s->ws);
+        t2 = hp_now();
         d_ocp_qp_ipm_get_status(&s->ws, &status);
         d_ocp_qp_ipm_get_iter(&s->ws, iter);
     }
@@ -235,6 +252,8 @@ int hp_solve(void *h, double *stage, double *x, double *pi, double *lam, int *it
             for (i = 0; i < s->nbx[k]; ++i) lam[ol++] = tmp_u[i] - tmp_l[i];
         }
     }
+    times[0] = hp_now() - t0;
+    times[1] = t2 - t1;
     return status;
 }
 
@@ -409,7 +428,7 @@ def load() -> ctypes.CDLL | None:
     lib.hp_create.restype = vp
     lib.hp_create.argtypes = [ip, vp, vp, vp, vp, vp, vp, vp, ip, ip, dp, dp, dp, dp, ip, vp]
     lib.hp_solve.restype = ip
-    lib.hp_solve.argtypes = [vp, vp, vp, vp, vp, vp]
+    lib.hp_solve.argtypes = [vp, vp, vp, vp, vp, vp, ip, vp]
     lib.hp_residuals.restype = ip
     lib.hp_residuals.argtypes = [ip, ip] + [vp] * 13 + [ip, vp, vp]
     lib.hp_free.restype = None
@@ -482,12 +501,21 @@ class DirectWorkspace:
         self.pi = np.zeros(int(np.sum(nx[1:])))
         self.lam = np.zeros(int(np.sum(nbx) + np.sum(nbu)))
         self._iter = ctypes.c_int(0)
+        self.iter_max = int(iter_max)
+        #: Seconds of the last :meth:`solve`: the whole C call, HPIPM's interior-point loop.
+        self.times = np.zeros(2)
         self._args = (handle, self.stage.ctypes.data, self.x.ctypes.data, self.pi.ctypes.data,
                       self.lam.ctypes.data, ctypes.addressof(self._iter))
+        self._times_ptr = self.times.ctypes.data
 
-    def solve(self) -> tuple[int, int]:
-        """Solve the QP in :attr:`stage`; returns ``(HPIPM status, iterations)``."""
-        status = self._lib.hp_solve(*self._args)
+    def solve(self, iter_max: int | None = None) -> tuple[int, int]:
+        """Solve the QP in :attr:`stage`; returns ``(HPIPM status, iterations)``.
+
+        ``iter_max``: this solve's iteration cap (None: the workspace's own; a larger value is
+        cut to it). :attr:`times` holds the seconds the call and its interior point took.
+        """
+        cap = self.iter_max if iter_max is None else min(int(iter_max), self.iter_max)
+        status = self._lib.hp_solve(*self._args, cap, self._times_ptr)
         return int(status), int(self._iter.value)
 
     def __del__(self) -> None:

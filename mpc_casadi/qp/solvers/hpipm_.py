@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -12,7 +15,7 @@ import scipy.sparse as sp
 from mpc_casadi.core.errors import ValidationError
 from mpc_casadi.core.status import SolverStatus
 from mpc_casadi.core.validation import one_of, positive_float, positive_int
-from mpc_casadi.qp.backend import QPBackend
+from mpc_casadi.qp.backend import QPBackend, VerifySettings
 from mpc_casadi.qp.problem import QPSolution, Residuals
 from mpc_casadi.qp.solvers import _hpipm_kernel
 from mpc_casadi.qp.solvers._common import box_vectors, map_status
@@ -28,6 +31,13 @@ STATUS_MAP: dict[int, SolverStatus] = {
     3: SolverStatus.NUMERICAL_ERROR,  # NaN in the computations
     4: SolverStatus.PRIMAL_INFEASIBLE,  # inconsistent equality constraints
 }
+
+#: Direct path under a time limit: solves whose measured costs the iteration cap remembers.
+COST_WINDOW = 20
+#: Direct path under a time limit: the factor on the worst remembered cost per iteration and
+#: per call (the interior point's conditional corrector, iterative refinement and LQ
+#: re-factorisation make an iteration cost up to about twice another of the same QP).
+COST_SAFETY = 2.0
 
 
 @dataclass(frozen=True)
@@ -147,6 +157,36 @@ class HpipmBackend(QPBackend):
     install_hint: ClassVar[str] = "pip install casadi (the wheel ships the hpipm plugin)"
     settings_type: ClassVar[type] = HpipmSettings
     accepts_sparse: ClassVar[bool] = True
+    #: The direct path is bounded in process (an iteration cap from the measured cost, see
+    #: :class:`_IterationClock`); a backend on the plugin path sets "process" for itself.
+    bound_kind: ClassVar[str] = "time"
+
+    def __init__(self, problem: Any, settings: Any | None = None,
+                 verify: VerifySettings | None = None) -> None:
+        """Set up HPIPM for ``problem`` (see :class:`QPBackend`).
+
+        A QP of the stage structure (the same :class:`~mpc_casadi.qp.staged.StageStructure`
+        object, patterns and finite bounds), settings and verification settings as the last
+        backend set up on the direct path takes over that backend's fresh state and
+        workspace without repeating the checks and the map look-up: the nonlinear
+        controller builds one backend per step (0.14 ms measured at N = 50, Nc = 8, now a
+        few µs).
+        """
+        st = getattr(problem, "stages", None)
+        seed = _SEEDS.get(st.key) if type(problem) is StagedQP and st is not None \
+            and st.key else None
+        if seed is not None and _seed_fits(seed, problem, settings, verify):
+            t0 = time.perf_counter()
+            self.__dict__.update(seed)
+            self.problem = problem
+            # the data scales serve only backends that rebuild on reset (not this one)
+            self._scales = None
+            self.setup_time = time.perf_counter() - t0
+            return
+        super().__init__(problem, settings, verify)
+        if st is not None and st.key and getattr(self, "_map", None) is not None \
+                and self.convex and type(problem) is StagedQP:
+            _SEEDS[st.key] = dict(self.__dict__)
 
     def _setup(self) -> None:
         p = self.problem
@@ -156,10 +196,13 @@ class HpipmBackend(QPBackend):
                 "backend 'hpipm' needs a stage-structured QP (mpc_casadi.qp.staged.StagedQP)"
             )
         self._map = None
+        self.bound_kind = "time"  # type: ignore[misc]  # this instance's bound (see class)
         if self.settings.direct:
             self._map = self._direct_map(p, st)
             if self._map is not None:
                 return
+        # the plugin has no limit of its own: with a limit set, solves run in the guard
+        self.bound_kind = "process"  # type: ignore[misc]
         cache_key = (st.key, self.settings) if st.key else None
         ws = _WORKSPACES.get(cache_key) if cache_key is not None else None
         if ws is None or not _same_pattern(ws[-1], p):
@@ -224,6 +267,22 @@ class HpipmBackend(QPBackend):
     def _update(self, changed: dict[str, np.ndarray]) -> None:
         del changed  # the vectors are passed at every call
 
+    def _apply_time_limit(self, seconds: float) -> None:
+        """Direct path: make sure the iteration cap has a measured cost to work from.
+
+        The cap itself is computed at every solve from :attr:`native_time_limit` (see
+        :class:`_IterationClock`). When this workspace has not solved yet, one solve of the
+        current problem is run now and timed (set-up, not part of any solve's budget; once
+        per pattern and process). Plugin path: nothing (its solves run in the guard).
+        """
+        del seconds
+        dm = self._map
+        if dm is None or dm.clock.measured:
+            return
+        lb, ub = box_vectors(self.problem)
+        if dm.bounds_match(lb, ub):
+            dm.solve(self.problem, lb, ub)
+
     def _solve(self) -> QPSolution:
         if self._map is not None:
             return self._solve_direct()
@@ -263,26 +322,43 @@ class HpipmBackend(QPBackend):
 
 
     def _solve_direct(self) -> QPSolution:
+        t0 = time.perf_counter()
         p = self.problem
         lb, ub = box_vectors(p)
         dm = self._map
         if not dm.bounds_match(lb, ub):  # a bound became (in)finite: a workspace for it
             st = p.stages
             dm = _DirectMap.build(dm.lib, p, st, np.isfinite(lb), np.isfinite(ub),
-                                  self.settings)
+                                  self.settings, clock=dm.clock)
             if dm is None:
                 raise ValidationError("backend 'hpipm': bounds HPIPM cannot take")
             self._map = dm
-        x, y, z_box, native, iters = dm.solve(p, lb, ub)
+        iter_max = self.settings.iter_max
+        cap = iter_max
+        limit = self.native_time_limit
+        info: dict[str, Any] = {"hpipm_call": "direct"}
+        if limit is not None:
+            cap = dm.clock.cap(limit - (time.perf_counter() - t0), iter_max)
+            info["hpipm_iteration_cap"] = cap
+            if cap == 0:  # not one iteration fits in what is left: no call
+                return QPSolution(
+                    x=np.full(p.n, np.nan), status=SolverStatus.TIME_LIMIT, backend=self.name,
+                    native_status="no HPIPM iteration fits in the time left", info=info,
+                )
+        x, y, z_box, native, iters = dm.solve(p, lb, ub, cap)
         status = map_status(STATUS_MAP, native)
+        native_status = str(native)
+        if cap < iter_max and native == 1:  # stopped by the time limit's iteration cap
+            status = SolverStatus.TIME_LIMIT
+            native_status = f"1 (iteration cap {cap} of the time limit)"
         if not (status.has_iterate and np.all(np.isfinite(x))):
             x = np.full(p.n, np.nan)
         z_box = z_box if p.lb is not None or p.ub is not None else None
-        info: dict[str, Any] = {"hpipm_call": "direct",
-                                "known_residuals": dm.residuals(p, lb, ub, x, y, z_box)}
+        info["hpipm_time"] = float(dm.ws.times[0])
+        info["known_residuals"] = dm.residuals(p, lb, ub, x, y, z_box)
         return QPSolution(
             x=x, z=None, y=y, z_box=z_box, status=status, backend=self.name,
-            native_status=str(native), iterations=iters, info=info,
+            native_status=native_status, iterations=iters, info=info,
         )
 
 
@@ -301,7 +377,13 @@ class _DirectMap:
 
     @classmethod
     def build(cls, lib: Any, p: StagedQP, st: Any, fin_lb: np.ndarray, fin_ub: np.ndarray,
-              settings: HpipmSettings) -> _DirectMap | None:
+              settings: HpipmSettings, clock: _IterationClock | None = None
+              ) -> _DirectMap | None:
+        """The map of this pattern (None: HPIPM's stage form does not apply).
+
+        ``clock``: the measured costs to keep (a workspace rebuilt for other finite bounds
+        of the same stages); default a new :class:`_IterationClock`.
+        """
         N = st.N
         nx = np.asarray(st.nx, dtype=int)
         nu = np.asarray(st.nu, dtype=int)
@@ -401,6 +483,7 @@ class _DirectMap:
         del xoff
         dm = cls()
         dm.lib = lib
+        dm.clock = _IterationClock() if clock is None else clock
         dm.n, dm.m = n, m
         dm.ws = _hpipm_kernel.DirectWorkspace(
             lib, nx, nu, nbx, nbu, np.array(idxbx, dtype=int), np.array(idxbu, dtype=int),
@@ -417,6 +500,7 @@ class _DirectMap:
         dm.ub_dest, dm.ub_var = np.array(ub_dest, dtype=int), np.array(ub_var, dtype=int)
         dm.lam_var = np.array(lam_var, dtype=int)
         dm.fin_lb, dm.fin_ub = fin_lb.copy(), fin_ub.copy()
+        dm.fin_bytes = (dm.fin_lb.astype(bool).tobytes(), dm.fin_ub.astype(bool).tobytes())
         dm.pattern = _pattern(p)
         i32 = np.int32
         dm.res_index = [np.ascontiguousarray(a, dtype=i32)
@@ -453,16 +537,25 @@ class _DirectMap:
 
     def same_pattern(self, p: StagedQP) -> bool:
         """Whether ``p`` has the P and A patterns this map was built for."""
-        return _same_pattern(self.pattern, p)
+        pat = self.pattern
+        P, A = p.P, p.A
+        if p.G is None and sp.issparse(P) and sp.issparse(A) and P.indptr is pat[0] \
+                and P.indices is pat[1] and A.indptr is pat[2] and A.indices is pat[3]:
+            return True  # the very index arrays (the NMPC's QPs share them)
+        return _same_pattern(pat, p)
 
     def bounds_match(self, lb: np.ndarray, ub: np.ndarray) -> bool:
         """Whether the finite bounds are those the workspace was built for."""
-        return bool(np.array_equal(np.isfinite(lb), self.fin_lb)
-                    and np.array_equal(np.isfinite(ub), self.fin_ub))
+        return (np.isfinite(lb).tobytes() == self.fin_bytes[0]
+                and np.isfinite(ub).tobytes() == self.fin_bytes[1])
 
-    def solve(self, p: StagedQP, lb: np.ndarray, ub: np.ndarray
+    def solve(self, p: StagedQP, lb: np.ndarray, ub: np.ndarray, iter_max: int | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-        """Stage the data, solve; ``(x, y, z_box, HPIPM status, iterations)``."""
+        """Stage the data, solve; ``(x, y, z_box, HPIPM status, iterations)``.
+
+        ``iter_max``: this solve's iteration cap (None: the settings'). Every solve's costs
+        go to :attr:`clock`.
+        """
         ws = self.ws
         stage = ws.stage
         stage[self.h_dest] = p.P.data[self.h_sel]
@@ -474,7 +567,8 @@ class _DirectMap:
         stage[self.q_dest] = p.q
         stage[self.lb_dest] = lb[self.lb_var]
         stage[self.ub_dest] = ub[self.ub_var]
-        native, iters = ws.solve()
+        native, iters = ws.solve(iter_max)
+        self.clock.record(float(ws.times[0]), float(ws.times[1]), iters)
         x = ws.x.copy()
         y = np.empty(self.m)
         y[self.rows_stage_order] = -ws.pi / d  # HPIPM: +π on x_{k+1}; ours: d·y on it
@@ -535,7 +629,80 @@ def _pattern(p: StagedQP) -> tuple[np.ndarray, ...]:
 
 
 def _same_pattern(cached: tuple[np.ndarray, ...], p: StagedQP) -> bool:
-    return all(np.array_equal(a, b) for a, b in zip(cached, _pattern(p), strict=True))
+    return all(a is b or np.array_equal(a, b)
+               for a, b in zip(cached, _pattern(p), strict=True))
+
+
+class _IterationClock:
+    """The measured cost of a direct workspace's solves, and the iteration cap of a limit.
+
+    HPIPM has no time limit, but for fixed dimensions its interior-point iteration has a
+    nearly fixed cost (one Riccati factorisation and one to three back-substitutions), and
+    its iteration count is capped by ``iter_max``, which the C layer sets before each call.
+    Every solve is timed in C (``clock_gettime``): the whole call and the interior point
+    alone. The cap for a solve with ``s`` seconds left is
+    ``min(iter_max, floor((s − f) / c))`` where ``c`` and ``f`` are :data:`COST_SAFETY` times
+    the worst cost per iteration (interior point ÷ iterations) and the worst rest of the call
+    (staging, condensing, copies) over the last :data:`COST_WINDOW` solves. A solve stopped
+    by the cap is ``TIME_LIMIT``; ``0`` iterations left: no call at all.
+
+    Limits: the bound is as good as the last solves' costs predict the next one's. An
+    iteration slowed beyond the factor (the process descheduled on a loaded machine, a cache
+    flushed) can still end past the limit; the backend's after-call check then flags it
+    (``over_time_limit``; an unverified answer becomes ``TIME_LIMIT``) and the native margin
+    grows by the overrun, as for every backend with a limit of its own.
+    """
+
+    def __init__(self) -> None:
+        self.per_iteration: deque[float] = deque(maxlen=COST_WINDOW)
+        self.fixed: deque[float] = deque(maxlen=COST_WINDOW)
+
+    @property
+    def measured(self) -> bool:
+        """Whether a solve with at least one iteration was timed."""
+        return bool(self.per_iteration)
+
+    def record(self, call: float, ipm: float, iterations: int) -> None:
+        """One solve's seconds: the whole C call, its interior point, and its iterations."""
+        if iterations > 0:
+            self.per_iteration.append(ipm / iterations)
+            self.fixed.append(max(call - ipm, 0.0))
+        else:
+            self.fixed.append(call)
+
+    def cap(self, seconds: float, iter_max: int) -> int:
+        """Iterations allowed in ``seconds`` (``iter_max`` when nothing was measured yet)."""
+        if not self.per_iteration:
+            return iter_max
+        per = COST_SAFETY * max(self.per_iteration)
+        rest = COST_SAFETY * max(self.fixed, default=0.0)
+        room = (seconds - rest) / per if per > 0 else math.inf
+        return int(min(iter_max, max(math.floor(room), 0))) if room == room else 0
+
+
+#: The fresh state of the last direct-path backend per stage-structure key (a new backend of
+#: the same structure starts from it, see :meth:`HpipmBackend.__init__`).
+_SEEDS: dict[str, dict[str, Any]] = {}
+
+
+def _seed_fits(seed: dict[str, Any], p: StagedQP, settings: Any, verify: Any) -> bool:
+    """Whether a backend for ``p`` may start from ``seed`` (same structure, data finite)."""
+    if seed["problem"].stages is not p.stages:
+        return False
+    mine = seed["settings"]
+    if not (settings is mine or (settings is None and mine == HpipmSettings())
+            or settings == mine):
+        return False
+    theirs = seed["verify"]
+    if not (verify is theirs or (verify is None and theirs == VerifySettings())
+            or verify == theirs):
+        return False
+    if p.stages.convex is not True or p.G is not None or not sp.issparse(p.P) \
+            or not sp.issparse(p.A):
+        return False
+    dm = seed["_map"]
+    lb, ub = box_vectors(p)
+    return dm.same_pattern(p) and dm.bounds_match(lb, ub)
 
 
 def hpipm_direct_available() -> bool:
