@@ -35,8 +35,10 @@ STATUS_MAP: dict[int, SolverStatus] = {
 #: Direct path under a time limit: solves whose measured costs the iteration cap remembers.
 COST_WINDOW = 20
 #: Direct path under a time limit: the factor on the worst remembered cost per iteration and
-#: per call (the interior point's conditional corrector, iterative refinement and LQ
-#: re-factorisation make an iteration cost up to about twice another of the same QP).
+#: per call. Measured on the Delphin2 structured RTI (60 steps each, load 2-3.5): the worst
+#: over the median cost per iteration was 1.09 at N = Nc = 200, 3.3 at N = Nc = 50 and 22 at
+#: N = 50, Nc = 8 (single solves descheduled by the loaded machine); the worst of the window
+#: already holds such outliers, the factor covers what the window has not seen yet.
 COST_SAFETY = 2.0
 
 
@@ -507,6 +509,14 @@ class _DirectMap:
                         for a in (P.indptr, P.indices, A.indptr, A.indices)]
         dm.res_work = np.zeros(n + m)
         dm.res_out = np.zeros(12)
+        # the residual check's inputs copied into buffers whose addresses are taken once
+        # (``ndarray.ctypes.data`` costs microseconds per access: 14 of them per check were
+        # most of its 0.08 ms at N = 50, Nc = 8)
+        dm.res_in = [np.zeros(k) for k in (P.nnz, n, A.nnz, m, n, n, n, m, n)]
+        ptr = [a.ctypes.data for a in dm.res_index + dm.res_in + [dm.res_work, dm.res_out]]
+        pp, pi, ap, ai = ptr[:4]
+        pd, q, ad, b, lo, up, x, y, z = ptr[4:13]
+        dm.res_args = (n, m, pp, pi, pd, q, ap, ai, ad, b, lo, up, x, y, z, 0, ptr[13], ptr[14])
         return dm
 
     def residuals(self, p: StagedQP, lb: np.ndarray, ub: np.ndarray, x: np.ndarray,
@@ -516,18 +526,16 @@ class _DirectMap:
         The same definitions, tests and scales (this QP has no G); equal to the NumPy
         computation up to the order of floating-point sums (tests/test_nmpc_structured.py).
         """
-        pp, pi, ap, ai = self.res_index
-        data = [np.ascontiguousarray(v, dtype=float) for v in (p.P.data, p.q, p.A.data, p.b,
-                                                                 lb, ub, x, y)]
-        zb = None if z_box is None else np.ascontiguousarray(z_box, dtype=float)
-        has_box = int(p.lb is not None or p.ub is not None)
-        flag = self.lib.hp_residuals(
-            self.n, self.m, pp.ctypes.data, pi.ctypes.data, data[0].ctypes.data,
-            data[1].ctypes.data, ap.ctypes.data, ai.ctypes.data, data[2].ctypes.data,
-            data[3].ctypes.data, data[4].ctypes.data, data[5].ctypes.data, data[6].ctypes.data,
-            data[7].ctypes.data, None if zb is None else zb.ctypes.data, has_box,
-            self.res_work.ctypes.data, self.res_out.ctypes.data,
-        )
+        bufs = self.res_in
+        for buf, v in zip(bufs, (p.P.data, p.q, p.A.data, p.b, lb, ub, x, y), strict=False):
+            np.copyto(buf, v)
+        args = list(self.res_args)
+        if z_box is None:
+            args[14] = None
+        else:
+            np.copyto(bufs[8], z_box)
+        args[15] = int(p.lb is not None or p.ub is not None)
+        flag = self.lib.hp_residuals(*args)
         o = self.res_out.tolist()
         if flag:
             return Residuals(np.inf, np.inf, np.inf)
