@@ -51,7 +51,8 @@ class HpipmSettings:
     mode
         HPIPM's preset (``"speed_abs"``, ``"speed"``, ``"balance"``, ``"robust"``).
     iter_max
-        Interior-point iteration cap.
+        Interior-point iteration cap. Under a time limit (direct path) a solve's cap is the
+        smaller of this and what the measured cost allows (see :class:`HpipmBackend`).
     tol
         HPIPM's stationarity, equality and inequality tolerances.
     comp_tol
@@ -153,6 +154,28 @@ class HpipmBackend(QPBackend):
     ``z``, ``y`` and ``z_box`` follow qpsolvers' convention). Not in
     :func:`~mpc_casadi.qp.solvers.available_backends` (it needs the stages); listed by
     :func:`~mpc_casadi.qp.solvers.structured_backends`.
+
+    Time limit (:meth:`~mpc_casadi.qp.backend.QPBackend.set_time_limit`). HPIPM has no clock
+    of its own. On the direct path the solve stays in process, bounded by an iteration cap:
+    for fixed dimensions one interior-point iteration (a Riccati factorisation and its
+    solves) has a nearly fixed cost, which the C layer measures at every solve; the cap is
+    ``min(iter_max, floor((s − f) / c))`` for the ``s`` seconds left of
+    :attr:`native_time_limit`, with ``c`` and ``f`` :data:`COST_SAFETY` × the worst cost per
+    iteration and per call (the rest: staging, condensing, copies) of the last
+    :data:`COST_WINDOW` solves (:class:`_IterationClock`; a workspace that has not solved yet
+    is timed on one solve when the limit is set). A solve stopped by the cap, or with no
+    iteration left, is ``TIME_LIMIT`` (no answer passed on); as for every backend with a
+    limit of its own, a solve that still ends past the limit is flagged
+    (``over_time_limit``; a verified answer is kept, an unfinished one becomes
+    ``TIME_LIMIT``), widens this backend's margin, and its measured cost lowers the caps of
+    the next :data:`COST_WINDOW` solves of the workspace. Limits: the cap is a
+    prediction from the last solves; a process descheduled in the middle of an iteration,
+    or data that make an iteration much slower than those measured (HPIPM's LQ
+    re-factorisation on an ill-conditioned step, denormal arithmetic), can end past the
+    limit — the after-call check reports it, nothing interrupts the library. The plugin
+    path (``direct=False``, or a pattern the direct path does not map) cannot set a cap per
+    call: it is bounded by the process guard (:attr:`bound_kind` ``"process"`` on that
+    instance).
     """
 
     name: ClassVar[str] = "hpipm"
