@@ -257,6 +257,40 @@ int hp_solve(void *h, double *stage, double *x, double *pi, double *lam, int *it
     return status;
 }
 
+/* One QP's data into the staging array and HPIPM's answer back into the toolkit's order
+   (the index maps of the Python _DirectMap; the inputs copied into fixed buffers first).
+   Dynamics row r (stage order) with diagonal d on x_{k+1}: f = -1/d scales its A and B
+   entries, b becomes -f*b, the multiplier y = -pi/d. */
+typedef struct {
+    long n, m, n_h, n_a, n_lb, n_ub, n_lam;
+    const long *h_sel, *h_dest, *a_sel, *a_dest, *a_rowpos, *diag_sel, *rows, *b_dest,
+        *q_dest, *lb_var, *lb_dest, *ub_var, *ub_dest, *lam_var;
+    const double *P, *A, *b, *q, *lb, *ub;
+    double *stage, *d;
+    const double *pi, *lam;
+    double *y, *z;
+} hp_map_t;
+
+void hp_stage(const hp_map_t *s) {
+    long i;
+    for (i = 0; i < s->n_h; ++i) s->stage[s->h_dest[i]] = s->P[s->h_sel[i]];
+    for (i = 0; i < s->m; ++i) s->d[i] = s->A[s->diag_sel[i]];
+    for (i = 0; i < s->n_a; ++i)
+        s->stage[s->a_dest[i]] = s->A[s->a_sel[i]] * (-1.0 / s->d[s->a_rowpos[i]]);
+    for (i = 0; i < s->m; ++i)
+        s->stage[s->b_dest[i]] = -(-1.0 / s->d[i]) * s->b[s->rows[i]];
+    for (i = 0; i < s->n; ++i) s->stage[s->q_dest[i]] = s->q[i];
+    for (i = 0; i < s->n_lb; ++i) s->stage[s->lb_dest[i]] = s->lb[s->lb_var[i]];
+    for (i = 0; i < s->n_ub; ++i) s->stage[s->ub_dest[i]] = s->ub[s->ub_var[i]];
+}
+
+void hp_unstage(const hp_map_t *s) {
+    long i;
+    for (i = 0; i < s->m; ++i) s->y[s->rows[i]] = -s->pi[i] / s->d[i];
+    for (i = 0; i < s->n; ++i) s->z[i] = 0.0;
+    for (i = 0; i < s->n_lam; ++i) s->z[s->lam_var[i]] = s->lam[i];
+}
+
 /* numpy's max of an array propagates NaN (nmax); Python's max(a, b) keeps a unless b > a
    (pmax): the residuals below combine them exactly as QPProblem._residuals_numpy does. */
 static double nmax(double m, double v) { return (v > m || v != v) ? v : m; }
@@ -433,7 +467,22 @@ def load() -> ctypes.CDLL | None:
     lib.hp_residuals.argtypes = [ip, ip] + [vp] * 13 + [ip, vp, vp]
     lib.hp_free.restype = None
     lib.hp_free.argtypes = [vp]
+    for name in ("hp_stage", "hp_unstage"):
+        getattr(lib, name).restype = None
+        getattr(lib, name).argtypes = [vp]
     return lib
+
+
+class StageMap(ctypes.Structure):
+    """The C layer's ``hp_map_t``: counts, index maps and buffers of :func:`hp_stage`."""
+
+    _fields_ = (
+        [(k, ctypes.c_long) for k in ("n", "m", "n_h", "n_a", "n_lb", "n_ub", "n_lam")]
+        + [(k, ctypes.c_void_p) for k in (
+            "h_sel", "h_dest", "a_sel", "a_dest", "a_rowpos", "diag_sel", "rows", "b_dest",
+            "q_dest", "lb_var", "lb_dest", "ub_var", "ub_dest", "lam_var", "P", "A", "b", "q",
+            "lb", "ub", "stage", "d", "pi", "lam", "y", "z")]
+    )
 
 
 _LIB: Any = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 from collections import deque
@@ -540,7 +541,30 @@ class _DirectMap:
         pp, pi, ap, ai = ptr[:4]
         pd, q, ad, b, lo, up, x, y, z = ptr[4:13]
         dm.res_args = (n, m, pp, pi, pd, q, ap, ai, ad, b, lo, up, x, y, z, 0, ptr[13], ptr[14])
+        dm._stage_map(P.nnz, A.nnz)
         return dm
+
+    def _stage_map(self, nnz_p: int, nnz_a: int) -> None:
+        """The C layer's staging map (:class:`_hpipm_kernel.StageMap`) and its buffers."""
+        i64 = np.int64
+        ws = self.ws
+        self.in_bufs = [np.zeros(k) for k in (nnz_p, nnz_a, self.m, self.n, self.n, self.n)]
+        self.d_buf, self.y_buf, self.z_buf = np.zeros(self.m), np.zeros(self.m), np.zeros(self.n)
+        index = {k: np.ascontiguousarray(getattr(self, k), dtype=i64) for k in (
+            "h_sel", "h_dest", "a_sel", "a_dest", "a_rowpos", "diag_sel", "lb_var", "lb_dest",
+            "ub_var", "ub_dest", "lam_var", "b_dest", "q_dest")}
+        index["rows"] = np.ascontiguousarray(self.rows_stage_order, dtype=i64)
+        self._index = index  # kept alive: the map holds their addresses
+        arrays = dict(zip(("P", "A", "b", "q", "lb", "ub"), self.in_bufs, strict=True))
+        arrays.update(stage=ws.stage, d=self.d_buf, pi=ws.pi, lam=ws.lam, y=self.y_buf,
+                      z=self.z_buf)
+        smap = _hpipm_kernel.StageMap(
+            n=self.n, m=self.m, n_h=index["h_sel"].size, n_a=index["a_sel"].size,
+            n_lb=index["lb_var"].size, n_ub=index["ub_var"].size, n_lam=index["lam_var"].size,
+            **{k: v.ctypes.data for k, v in {**index, **arrays}.items()},
+        )
+        self._smap = smap
+        self._smap_ptr = ctypes.addressof(smap)
 
     def residuals(self, p: StagedQP, lb: np.ndarray, ub: np.ndarray, x: np.ndarray,
                   y: np.ndarray, z_box: np.ndarray | None) -> Residuals:
@@ -588,24 +612,15 @@ class _DirectMap:
         go to :attr:`clock`.
         """
         ws = self.ws
-        stage = ws.stage
-        stage[self.h_dest] = p.P.data[self.h_sel]
-        ad = p.A.data
-        d = ad[self.diag_sel]
-        f = -1.0 / d
-        stage[self.a_dest] = ad[self.a_sel] * f[self.a_rowpos]
-        stage[self.b_dest] = -f * p.b[self.rows_stage_order]
-        stage[self.q_dest] = p.q
-        stage[self.lb_dest] = lb[self.lb_var]
-        stage[self.ub_dest] = ub[self.ub_var]
+        for buf, v in zip(self.in_bufs, (p.P.data, p.A.data, p.b, p.q, lb, ub), strict=True):
+            np.copyto(buf, v)
+        lib = self.lib
+        lib.hp_stage(self._smap_ptr)  # the scatter of the map, in C (see hp_map_t)
         native, iters = ws.solve(iter_max)
         self.clock.record(float(ws.times[0]), float(ws.times[1]), iters)
         x = ws.x.copy()
-        y = np.empty(self.m)
-        y[self.rows_stage_order] = -ws.pi / d  # HPIPM: +π on x_{k+1}; ours: d·y on it
-        z_box = np.zeros(self.n)
-        z_box[self.lam_var] = ws.lam
-        return x, y, z_box, native, iters
+        lib.hp_unstage(self._smap_ptr)  # y = −π/d (HPIPM: +π on x_{k+1}; ours: d·y on it)
+        return x, self.y_buf.copy(), self.z_buf.copy(), native, iters
 
 
 class _BufferCall:
