@@ -28,6 +28,12 @@ AUTO_MOVES_PER_STATE = 15.0
 #: rti,rti-structured,rti-auto,ipopt --Ns 25,50,200``, load 3–5): condensed / structured at
 #: Nc = 8: 1.08 / 1.27 (N = 25), 1.31 / 1.66 (N = 50), 2.14 / 3.25 (N = 200); at Nc = N:
 #: 1.21 / 1.45 (25), 3.26 / 3.78 (50), 91.1 / 9.7 (200). Structured beyond 100 moves here.
+#: Re-measured with HPIPM bounded in process under the default budget (branch hpipmbound;
+#: before, its CPU time in the guard worker was not counted): structured / condensed CPU at
+#: N = 50 over Nc (``experiments/nmpc_speed/crossover.py 50 8,16,25,35,50 60``, load 3.9)
+#: 1.30, 1.40, 1.27, 1.16, 0.89 for 16, 32, 50, 70, 100 moves; at N = 100 1.04, 1.00, 0.92
+#: for 80, 100, 120 moves; at N = Nc = 50 six runs gave 0.89-1.05: the crossover is at
+#: 100 moves, the threshold stays.
 AUTO_MOVES_PER_STATE_DIRECT = 10.0
 
 
