@@ -134,7 +134,10 @@ def test_no_iteration_left_means_no_call(no_guard):
     assert clock.cap(1.0, 60) == 60
     assert clock.cap(1.45e-3, 60) == 5  # (s − 2·0.2 ms) / (2·0.1 ms) = 5.25
     assert clock.cap(0.3e-3, 60) == 0
-    assert clock.cap(float("nan"), 60) == 0
+    assert clock.cap(float("nan"), 60) == 0 and clock.cap(float("inf"), 60) == 60
+    flat = _IterationClock()
+    flat.record(call=1e-3, ipm=0.0, iterations=0)  # solves without iterations (no bounds)
+    assert flat.measured and flat.cap(3e-3, 60) == 60 and flat.cap(1e-3, 60) == 0
     qp = ocp_qp(30, 4, 2, seed=2)
     be = make_backend("hpipm", qp)
     be.set_time_limit(1e-6)  # calibrates once; then not one iteration fits

@@ -705,8 +705,8 @@ class _IterationClock:
 
     @property
     def measured(self) -> bool:
-        """Whether a solve with at least one iteration was timed."""
-        return bool(self.per_iteration)
+        """Whether a solve was timed."""
+        return bool(self.fixed)
 
     def record(self, call: float, ipm: float, iterations: int) -> None:
         """One solve's seconds: the whole C call, its interior point, and its iterations."""
@@ -717,13 +717,21 @@ class _IterationClock:
             self.fixed.append(call)
 
     def cap(self, seconds: float, iter_max: int) -> int:
-        """Iterations allowed in ``seconds`` (``iter_max`` when nothing was measured yet)."""
-        if not self.per_iteration:
-            return iter_max
-        per = COST_SAFETY * max(self.per_iteration)
+        """Iterations allowed in ``seconds``.
+
+        ``iter_max`` when no iteration was timed yet (0 when not even the rest of a call
+        fits: the solves so far ended without iterating, e.g. a QP without bounds).
+        """
         rest = COST_SAFETY * max(self.fixed, default=0.0)
-        room = (seconds - rest) / per if per > 0 else math.inf
-        return int(min(iter_max, max(math.floor(room), 0))) if room == room else 0
+        per = COST_SAFETY * max(self.per_iteration, default=0.0)
+        if not per > 0:  # no iteration timed (or below the clock's resolution)
+            return iter_max if seconds >= rest else 0
+        room = (seconds - rest) / per
+        if not room == room:  # NaN seconds
+            return 0
+        if room >= iter_max:
+            return iter_max
+        return math.floor(room) if room >= 1 else 0
 
 
 #: The fresh state of the last direct-path backend per stage-structure key (a new backend of
