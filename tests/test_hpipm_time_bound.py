@@ -102,11 +102,15 @@ def test_a_tiny_budget_caps_the_iterations_in_process(no_guard):
     for _ in range(COST_WINDOW):
         free.solve()
     clock = free._map.clock
+    from mpc_casadi.qp.backend import native_margin
+
     native = COST_SAFETY * (max(clock.fixed) + 3.5 * max(clock.per_iteration))
-    budget = native / 0.75  # the native margin of a limit below 20 ms: a quarter of it
+    budget = native
+    for _ in range(60):  # the budget whose native limit (budget − its margin) is `native`
+        budget = native + native_margin(budget)
     tight = make_backend("hpipm", qp)
     tight.set_time_limit(budget)
-    assert tight.native_time_limit == pytest.approx(native)
+    assert tight.native_time_limit == pytest.approx(native, rel=1e-6)
     capped = 0
     for _ in range(5):
         sol = tight.solve()
