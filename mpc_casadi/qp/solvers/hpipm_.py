@@ -302,7 +302,7 @@ class HpipmBackend(QPBackend):
         per pattern and process). Plugin path: nothing (its solves run in the guard).
         """
         del seconds
-        dm = self._map
+        dm = getattr(self, "_map", None)  # none before the set-up (e.g. a non-convex P)
         if dm is None or dm.clock.measured:
             return
         lb, ub = box_vectors(self.problem)
