@@ -166,3 +166,51 @@ def test_refuses_a_stepped_controller():
     c.make_step(np.zeros(2), np.array([1.0, 0.0]))
     with pytest.raises(CodegenError, match="before its first step"):
         compile_nmpc(c)
+
+
+def _tank(x0: float) -> NMPCController:
+    """The restricted-domain tank ẋ = −√x + u of tests/test_nmpc_domain.py, condensed, DAQP."""
+    import casadi as ca
+
+    import mpc_casadi as mc
+
+    x, u = ca.SX.sym("x"), ca.SX.sym("u")
+    s = NMPCSettings(Np=20, dt=0.5, Nc=5, output_weight=1.0, du_weight=0.1, substeps=10,
+                     solver="rti", formulation="condensed")
+    limits = mc.InputConstraints(u_min=[0.0], u_max=[2.0], du_min=[-1.0], du_max=[1.0])
+    return NMPCController(mc.Model(x, u, -ca.sqrt(x) + u, x), s, limits, x0=[x0], u0=[1.0],
+                          backend="daqp", fallback=NO_GATE, record=True)
+
+
+def _tank_plant(x: float, u: float) -> float:
+    for _ in range(50):  # 0.5 s by Euler steps, the level clamped at 0 (the tank empties)
+        x = max(x + 0.01 * (-np.sqrt(max(x, 0.0)) + u), 0.0)
+    return x
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize(("r", "x0", "steps", "kinds"), [
+    (0.0, 0.3, 60, {"shifted", "half", "hold", "anchor"}),  # the boundary, set-point 0
+    (2.0, 0.0, 20, {None, "estimate", "shifted"}),  # from the empty tank (√x: infinite slope)
+])
+def test_domain_boundary_guess_candidates_agree_with_python(r, x0, steps, kinds):
+    """The ordered guess candidates in C (the anchor: the last finite linearisation point; the
+    feedback phase's build at the corrected estimate) and the EKF's hold where only RK4 leaves
+    the domain: the same statuses, sources, re-seeds and inputs as Python, step by step, on
+    Python's closed-loop measurements (measured: |Δu| ≤ 7.4e-16; 25 of 60 steps on the anchor
+    at set-point 0)."""
+    py, cc = _tank(x0), compile_nmpc(_tank(x0), opt="-O0")
+    x, used = x0, []
+    for _ in range(steps):
+        up, uc = py.make_step([x], [r]), cc.make_step([x], [r])
+        assert abs(up[0] - uc[0]) <= 1e-9
+        a, b = py.log[-1], cc.log[-1]
+        assert (a.status, a.source) == (b.status, b.source)
+        assert cc.last_info["reseeds"] == py.reseeds
+        assert np.max(np.abs(cc.state()[0] - py.estimator.z_hat)) <= 1e-9
+        used.append(cc.last_info["guess"])
+        x = _tank_plant(x, up[0])
+    assert set(used) == kinds
+    assert cc.counters == py.counters
+    if r == 0.0:
+        assert used.count("anchor") >= 10 and abs(x - r) < 0.01

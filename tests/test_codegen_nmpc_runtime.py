@@ -144,21 +144,36 @@ def test_raise_on_invalid_input_and_thread_guard():
     assert np.all(np.isfinite(u)) and cc.counters.qp == 1 and cc.log == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the Python EKF now holds its corrected estimate (covariance + Q) when the RK4 prediction "
-    "is not finite but the model is defined at the estimate (issue 18, ẋ = −√x + u); the C EKF "
-    "still reverts to the estimate before the update: with depth and pitch drawn in ±1 the two "
-    "differ from step 4 (measured: the QP guesses of both reach the same candidate kinds, the "
-    "estimates part there)"))
 def test_wild_measurements_give_the_python_statuses(compiled):
-    """y and r drawn in ±1 every step: one step where DAQP reports NONCONVEX, recorded as
-    NUMERICAL_ERROR by both (the toolkit's rule when its own convexity check passed)."""
+    """y and r drawn in ±1 every step: from step 4 the RK4 prediction of the estimate is not
+    finite while the model is defined there, so both EKFs hold the estimate (P + Q), and every
+    guess from it fails to linearise but the last finite linearisation point (the fifth guess
+    candidate, the anchor, with the estimate as δz0): measured 296 re-seeds, every step solved.
+
+    (Before the EKF hold rule and the anchor candidate, Python reverted the estimate and this
+    run had a DAQP NONCONVEX step and shifted plans; Python now solves all 300 steps of seeds
+    1-24, so that case is no longer reached by this input.)
+    """
     py, cc = _nmpc(), compiled
     cc.reset()
     rng = np.random.default_rng(1)
     for _ in range(300):
         y, r = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
         assert np.max(np.abs(py.make_step(y, r) - cc.make_step(y, r))) <= 1e-9
+        assert np.max(np.abs(cc.state()[0] - py.estimator.z_hat)) <= 1e-9
     assert cc.counters == py.counters
-    assert cc.counters.statuses.get("numerical_error", 0) >= 1 and cc.counters.shifted_plan >= 1
     assert [b.status for b in cc.log] == [a.status for a in py.log]
+    # the hold rule and the anchor candidate were exercised, in C as in Python
+    assert py.estimator.rejected_updates >= 250 and cc.last_info["reseeds"] == py.reseeds >= 250
+
+
+def test_daqp_nonconvex_is_recorded_as_numerical_error():
+    """DAQP's NONCONVEX (-5) is NUMERICAL_ERROR for both backends' maps (QPBackend.solve's rule
+    when the toolkit's own convexity check passed); no set-point: INVALID_INPUT."""
+    from mpc_casadi.codegen.nmpc_runtime import qp_status
+
+    for native in (True, False):
+        assert qp_status(True, -5, native) is SolverStatus.NUMERICAL_ERROR
+        assert qp_status(True, 1, native) is SolverStatus.SOLVED
+        assert qp_status(False, 1, native) is SolverStatus.INVALID_INPUT
+    assert qp_status(True, 0, True) is SolverStatus.NUMERICAL_ERROR  # no solve: failed build

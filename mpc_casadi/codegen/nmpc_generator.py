@@ -15,7 +15,7 @@ from mpc_casadi.core.errors import CodegenError
 
 #: The CasADi functions emitted into ``nmpc_funcs.c`` (one C file, static work arrays).
 FUNCTIONS = ("nmpc_ekf_predict", "nmpc_ekf_correct", "nmpc_propagate", "nmpc_simulate",
-             "nmpc_condensed_qp", "nmpc_output")
+             "nmpc_condensed_qp", "nmpc_output", "nmpc_model_defined")
 #: Real types of the step (``nmpc_real`` in ``nmpc_config.h``; CasADi's ``casadi_real`` and
 #: DAQP's ``c_float`` follow it: float defines ``DAQP_SINGLE_PRECISION``).
 PRECISIONS = ("double", "float")
@@ -113,6 +113,27 @@ def _ekf_functions(est: Any) -> tuple[ca.Function, ca.Function, ca.Function]:
     return pred, corr, ca.Function("nmpc_output", [z], [est._out(z)[0]])
 
 
+def _domain_function(est: Any) -> tuple[ca.Function, bool]:
+    """``(z, u) -> [f(x, u_e); h(z); vec ∂h/∂z]`` and whether the C EKF uses it (the hold rule).
+
+    The C counterpart of :meth:`DisturbanceEKF._model_defined`: all finite when a continuous
+    model's right-hand side (at the input the model sees: ``u + d`` for an input disturbance)
+    and the output with its Jacobian are defined at the estimate. A discrete model or state
+    feedback has no such rule (an empty output, not used).
+    """
+    from mpc_casadi.estimation.ekf import StateFeedback
+
+    dyn = est.dynamics
+    z, u = ca.MX.sym("z", dyn.nz), ca.MX.sym("u", dyn.nu)
+    if isinstance(est, StateFeedback) or dyn.discrete:
+        return ca.Function("nmpc_model_defined", [z, u], [ca.MX.zeros(0)]), False
+    x = z[: dyn.nx]
+    ue = u + z[dyn.nx:] if dyn.kind == "input" else u
+    xdot = dyn.model.f(x, ue)
+    yh, C = est._out(z)
+    return ca.Function("nmpc_model_defined", [z, u], [ca.vertcat(xdot, yh, ca.vec(C))]), True
+
+
 def _c_array(name: str, values: Any, ctype: str = "nmpc_real") -> str:
     v = np.asarray(values, dtype=float).reshape(-1)
     if ctype == "int":
@@ -171,7 +192,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
     qp_fun = condensed_qp_function(ocp)  # the size rule of nmpc.condensing.condensing_graph
     if expand:  # one SX graph: the interval functions inlined (no calls, no map loops)
         qp_fun = qp_fun.expand()
-    funs = [pred, corr, prop, sim, qp_fun, hout]
+    defined, hold = _domain_function(est)
+    funs = [pred, corr, prop, sim, qp_fun, hout, defined]
     gen = ca.CodeGenerator("nmpc_funcs.c", {"with_header": True, "with_mem": False,
                                             "casadi_real": precision, "casadi_int": "int"})
     for f in funs:
@@ -195,7 +217,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
     yr = getattr(est, "_y_range", None)
     nmeas = est.measurement_size
     dims = {"N": N, "NC": Nc, "NZ": nz, "NU": nu, "NY": ny, "NMEAS": nmeas, "NQP": nU, "NM": m,
-            "NPACKED": packed, "EKF": int(is_ekf), "YRANGE": int(is_ekf and yr is not None),
+            "NPACKED": packed, "EKF": int(is_ekf), "EKF_HOLD": int(hold),
+            "NDEFINED": int(defined.numel_out(0)), "YRANGE": int(is_ekf and yr is not None),
             "SZ_ARG": work["arg"], "SZ_RES": work["res"], "SZ_IW": work["iw"],
             "SZ_W": work["w"]}
     gate = ctrl._gate
@@ -231,6 +254,7 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
         lines.append(_c_array(f"nmpc_{name}", getattr(c, name), "double"))
     if is_ekf:
         lines.append(_c_array("nmpc_P0", est.P0.T))
+        lines.append(_c_array("nmpc_Q", est.Q.T))
         lo, hi = yr if yr is not None else (np.zeros(ny), np.zeros(ny))
         lines.append(_c_array("nmpc_y_lo", lo))
         lines.append(_c_array("nmpc_y_hi", hi))

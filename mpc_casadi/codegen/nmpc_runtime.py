@@ -27,6 +27,10 @@ DEFAULT_OPT = "-O3"
 #: The C step's sources (``info[0]``), the names of the shell's fallback ladder.
 SOURCES = ("qp", "shifted_plan", "hold")
 _BUDGET = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
+#: Entries of the C step's info array (``NMPC_INFO_SIZE`` in ``nmpc_step.h``).
+INFO_SIZE = 8
+#: The trajectory guess a step's QP was built on (``info[7]``, ``NMPC_GUESS_*``; -1: none).
+GUESSES = ("shifted", "half", "quarter", "hold", "constant", "anchor", "estimate")
 
 
 def build_nmpc(bundle: NMPCBundle, out: Path, *, cc: str = "gcc", shared: bool = True,
@@ -119,7 +123,7 @@ class CompiledNMPC:
         self._y = np.zeros(max(1, d["NMEAS"]))
         self._r = np.zeros(d["NY"])
         self._u_out = np.zeros(d["NU"])
-        self._info = np.zeros(7)
+        self._info = np.zeros(INFO_SIZE)
         self._z = np.zeros(d["NZ"])
         self._Zs = np.zeros((d["N"] + 1, d["NZ"]))
         self._Us = np.zeros((d["NC"], d["NU"]))
@@ -256,7 +260,8 @@ class CompiledNMPC:
         c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
         self.last_info = {"source": source, "daqp_exitflag": flag, "iterations": int(info[2]),
                           "primal_residual": float(info[3]), "reseeds": int(info[4]),
-                          "accepted": bool(info[5]), "gate": int(info[6])}
+                          "accepted": bool(info[5]), "gate": int(info[6]),
+                          "guess": GUESSES[int(info[7])] if info[7] >= 0 else None}
         gate = int(info[6])  # the C gate's verdict: 1 rejected, 2 re-acquired
         if gate == 1:  # a gated sample is an invalid measurement, as in Python
             c.invalid_measurement += 1
@@ -341,5 +346,5 @@ def compile_nmpc(ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
     return CompiledNMPC(ctrl, work_dir, cc, opt, expand, precision, record=record)
 
 
-__all__ = ["DEFAULT_OPT", "NMPC_FLAGS", "SOURCES", "CompiledNMPC", "build_nmpc", "compile_nmpc",
-           "qp_status"]
+__all__ = ["DEFAULT_OPT", "GUESSES", "INFO_SIZE", "NMPC_FLAGS", "SOURCES", "CompiledNMPC",
+           "build_nmpc", "compile_nmpc", "qp_status"]

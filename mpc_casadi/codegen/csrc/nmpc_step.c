@@ -48,7 +48,10 @@ static int c_iw[NMPC_SZ_IW + 1];
 static nmpc_real c_w[NMPC_SZ_W + 1];
 
 /* controller state */
-static nmpc_real s_z[NZ], s_P[NZ * NZ], s_prior_z[NZ], s_prior_P[NZ * NZ];
+static nmpc_real s_z[NZ], s_P[NZ * NZ];
+#if NMPC_EKF
+static nmpc_real s_prior_z[NZ], s_prior_P[NZ * NZ]; /* the estimate before the last update */
+#endif
 static int s_has_prior, s_bad, s_has_pending, s_reseed, s_plan_len, s_reseeds;
 static nmpc_real s_pending[NU], s_u[NU];
 static nmpc_real s_Z[(N + 1) * NZ], s_U[NC * NU], s_plan[NC * NU];
@@ -167,6 +170,7 @@ static void call(int (*f)(const nmpc_real**, nmpc_real**, int*, nmpc_real*, int)
     f(c_arg, c_res, c_iw, c_w, 0);
 }
 
+#if NMPC_EKF
 /* DisturbanceEKF._adopt: finite and (with a range) h(z) inside [y_lo, y_hi] with finite C */
 static int adopt(const nmpc_real* z, const nmpc_real* P, const nmpc_real* yh,
                  const nmpc_real* Cv)
@@ -194,6 +198,46 @@ static int adopt(const nmpc_real* z, const nmpc_real* P, const nmpc_real* yh,
     return 1;
 }
 
+#if NMPC_EKF_HOLD
+/* DisturbanceEKF._model_defined: the model's right-hand side, the output and its Jacobian are
+ * finite at the estimate under the input u (nmpc_model_defined) */
+static int model_defined(const nmpc_real* u)
+{
+    static nmpc_real v[NMPC_NDEFINED];
+    if (!finite(s_z, NZ) || !finite(u, NU)) {
+        return 0;
+    }
+    c_arg[0] = s_z;
+    c_arg[1] = u;
+    c_res[0] = v;
+    call(nmpc_model_defined);
+    return finite(v, NMPC_NDEFINED);
+}
+#endif
+
+/* DisturbanceEKF.predict's rule for a prediction it does not adopt: the estimate held over the
+ * period with P + Q when only the integrator left the model's domain (the model is defined at
+ * the estimate), else back to the estimate before the last measurement update */
+static void predict_rejected(void)
+{
+    int i;
+    s_bad = 1;
+#if NMPC_EKF_HOLD
+    if (model_defined(s_pending)) {
+        for (i = 0; i < NZ * NZ; ++i) {
+            s_P[i] += nmpc_Q[i];
+        }
+        return;
+    }
+#endif
+    (void)i;
+    if (s_has_prior) {
+        memcpy(s_z, s_prior_z, sizeof(s_z));
+        memcpy(s_P, s_prior_P, sizeof(s_P));
+    }
+}
+#endif
+
 static void predict(void)
 {
     static nmpc_real zf[NZ], Pf[NZ * NZ], yf[NY], Cf[NY * NZ];
@@ -207,11 +251,7 @@ static void predict(void)
     call(nmpc_ekf_predict);
 #if NMPC_EKF
     if (!adopt(zf, Pf, yf, Cf)) {
-        s_bad = 1;
-        if (s_has_prior) {
-            memcpy(s_z, s_prior_z, sizeof(s_z));
-            memcpy(s_P, s_prior_P, sizeof(s_P));
-        }
+        predict_rejected();
     }
     s_has_prior = 0;
 #else
@@ -284,6 +324,7 @@ static void reseed(void)
 static nmpc_real s_aZ[(N + 1) * NZ], s_aU[NC * NU]; /* the last guess whose QP was built */
 static nmpc_real s_cZ[(N + 1) * NZ], s_cU[NC * NU]; /* a candidate guess */
 static int s_has_anchor;
+static int s_guess; /* the guess candidate of the last preparation (NMPC_GUESS_*) */
 
 static int bounded(const nmpc_real* v, int n)
 {
@@ -308,9 +349,11 @@ static int build(const nmpc_real* Z, const nmpc_real* U)
            && bounded(s_packed + NMPC_OFF_Q0, NQP);
 }
 
-/* the guess (Z, U) adopted: the trajectory guess and the anchor of later shortened guesses */
-static int adopt_guess(const nmpc_real* Z, const nmpc_real* U)
+/* the guess (Z, U) adopted (candidate kind: NMPC_GUESS_*): the trajectory guess and the anchor
+ * of later shortened guesses */
+static int adopt_guess(const nmpc_real* Z, const nmpc_real* U, int kind)
 {
+    s_guess = kind;
     if (Z != s_Z) {
         memcpy(s_Z, Z, sizeof(s_aZ));
         memcpy(s_U, U, sizeof(s_aU));
@@ -322,10 +365,21 @@ static int adopt_guess(const nmpc_real* Z, const nmpc_real* U)
     return 1;
 }
 
-/* preparation (NMPCController._guess_candidates, the first four kinds): the shifted guess from
- * the estimate; it shortened to 1/2 and 1/4 of the way from the anchor; the estimate under a
- * held input (simulated, then constant). Returns 1 when a condensed QP is built. The fifth
- * Python candidate (the anchor itself, its own first node) is not in C. */
+/* the last candidate of NMPCController._guess_candidates: the last point whose linearisation was
+ * finite (the anchor), unchanged, with its own first node, so that the estimate enters the QP as
+ * the initial-state step dz0 = z - Z[0] (an estimate at which the model cannot be evaluated).
+ * Returns 1 when its condensed QP is built (a re-seed, counted by the caller's reseed()). */
+static int prepare_from_anchor(void)
+{
+    if (!s_has_anchor || !build(s_aZ, s_aU)) {
+        return 0;
+    }
+    return adopt_guess(s_aZ, s_aU, NMPC_GUESS_ANCHOR);
+}
+
+/* preparation (NMPCController._guess_candidates, in its order): the shifted guess from the
+ * estimate; it shortened to 1/2 and 1/4 of the way from the anchor; the estimate under a held
+ * input (simulated, then constant); the anchor itself. Returns 1 when a condensed QP is built. */
 static int prepare(void)
 {
     int i, k, shifted_ok;
@@ -346,7 +400,7 @@ static int prepare(void)
     if (shifted_ok) {
         memcpy(s_Z, s_z, sizeof(s_z));
         if (build(s_Z, s_U)) {
-            return adopt_guess(s_Z, s_U);
+            return adopt_guess(s_Z, s_U, NMPC_GUESS_SHIFTED);
         }
         if (s_has_anchor) {
             for (k = 0; k < 2; ++k) {
@@ -358,24 +412,43 @@ static int prepare(void)
                 }
                 memcpy(s_cZ, s_z, sizeof(s_z));
                 if (build(s_cZ, s_cU)) {
-                    return adopt_guess(s_cZ, s_cU);
+                    return adopt_guess(s_cZ, s_cU, NMPC_GUESS_HALF + k);
                 }
             }
         }
     }
     reseed(); /* the simulated hold (the constant guess when the hold is not finite) */
     if (build(s_Z, s_U)) {
-        return adopt_guess(s_Z, s_U);
+        return adopt_guess(s_Z, s_U, NMPC_GUESS_HOLD);
     }
     for (i = 0; i <= N; ++i) { /* the constant guess */
         memcpy(s_Z + i * NZ, s_z, sizeof(s_z));
     }
     if (build(s_Z, s_U)) {
-        return adopt_guess(s_Z, s_U);
+        return adopt_guess(s_Z, s_U, NMPC_GUESS_CONSTANT);
+    }
+    if (prepare_from_anchor()) {
+        return 1;
     }
     reseed(); /* none: a re-seeded guess, and the step falls back (counted once) */
     s_reseeds -= 1;
+    s_guess = NMPC_GUESS_NONE;
     return 0;
+}
+
+/* NMPCController._solve_sqp when the preparation built no QP: the RTI builds one in the feedback
+ * phase along the guess with its first node at the corrected estimate (no anchor update, no
+ * re-seed counted). Returns 1 when built (the guess then starts at the estimate: dz0 = 0). */
+static int build_at_estimate(void)
+{
+    memcpy(s_cZ, s_Z, sizeof(s_cZ));
+    memcpy(s_cZ, s_z, sizeof(s_z));
+    if (!build(s_cZ, s_U)) {
+        return 0;
+    }
+    memcpy(s_Z, s_cZ, sizeof(s_cZ));
+    s_guess = NMPC_GUESS_ESTIMATE;
+    return 1;
 }
 
 /* InnovationGate.check against the predicted output h(z_hat) (nmpc_output): pass when every
@@ -440,6 +513,7 @@ void nmpc_init_real(const nmpc_real* z0, const nmpc_real* u0, const nmpc_real* Z
     memcpy(s_U, U0, sizeof(s_U));
     s_has_prior = s_bad = s_has_pending = s_reseed = s_plan_len = s_reseeds = 0;
     s_has_anchor = 0;
+    s_guess = NMPC_GUESS_NONE;
 #if NMPC_GATE
     s_gated_n = 0;
 #endif
@@ -464,6 +538,9 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
         reacquire(y);
     } else if (y_ok) {
         correct(y);
+    }
+    if (solve && !built) {
+        built = build_at_estimate();
     }
     if (solve && built) {
         /* SubQP.vectors: q = q0 + Qr r + Qz dz0; h = h0 (no state dependence of input rows) */
@@ -581,6 +658,7 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
     info->reseeds = s_reseeds;
     info->accepted = accepted;
     info->gate = gate;
+    info->guess = s_guess;
     return 0;
 }
 
@@ -634,6 +712,7 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
     info[4] = in.reseeds;
     info[5] = in.accepted;
     info[6] = in.gate;
+    info[7] = in.guess;
     return rc;
 }
 

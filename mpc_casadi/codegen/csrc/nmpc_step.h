@@ -14,8 +14,21 @@
 #define NMPC_GATE_REJECT 1
 #define NMPC_GATE_REACQUIRE 2
 
+/* the trajectory guess the step's QP was built on (NMPCController._guess_candidates, in its
+ * order, then the feedback phase's build at the corrected estimate when none was built): -1
+ * none, 0 shifted, 1 and 2 shortened 1/2 and 1/4 of the way from the last finite linearisation
+ * point (the anchor), 3 simulated hold, 4 constant, 5 the anchor itself, 6 at the estimate */
+#define NMPC_GUESS_NONE (-1)
+#define NMPC_GUESS_SHIFTED 0
+#define NMPC_GUESS_HALF 1
+#define NMPC_GUESS_QUARTER 2
+#define NMPC_GUESS_HOLD 3
+#define NMPC_GUESS_CONSTANT 4
+#define NMPC_GUESS_ANCHOR 5
+#define NMPC_GUESS_ESTIMATE 6
+
 /* entries of the double info array of nmpc_step */
-#define NMPC_INFO_SIZE 7
+#define NMPC_INFO_SIZE 8
 
 /* What one step did. */
 typedef struct {
@@ -25,6 +38,7 @@ typedef struct {
     int reseeds;    /* re-seeds of the trajectory guess so far */
     int accepted;   /* the QP answer was accepted */
     int gate;       /* NMPC_GATE_* */
+    int guess;      /* NMPC_GUESS_* */
     nmpc_real primal; /* primal residual of the answer (NaN: none) */
 } nmpc_info;
 
@@ -42,7 +56,7 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
 void nmpc_state_real(nmpc_real* z_hat, nmpc_real* Z, nmpc_real* U);
 
 /* The same in double whatever nmpc_real is (converted at the boundary); info[NMPC_INFO_SIZE]:
- * source, DAQP exit flag, iterations, primal residual, reseeds so far, accepted, gate. */
+ * source, DAQP exit flag, iterations, primal residual, reseeds so far, accepted, gate, guess. */
 void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0);
 int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info);
 void nmpc_state(double* z_hat, double* Z, double* U);
