@@ -224,14 +224,13 @@ def _osqp_settings(args: argparse.Namespace, ctrl: Any) -> Any:
 
 
 def _nmpc_codegen(args: argparse.Namespace, ctrl: Any, label: str, r: Any) -> int:
-    """``codegen`` of an NMPCController: the RTI step's bundle (DAQP in C, double precision)."""
+    """``codegen`` of an NMPCController: the RTI step's bundle (DAQP in C, double or float)."""
     import subprocess
 
     from mpc_casadi.codegen.nmpc_bundle import write_nmpc_bundle
     from mpc_casadi.codegen.nmpc_generator import check_nmpc_scope
 
     wrong = [
-        (args.precision != "double", "--precision float (the NMPC step is double precision)"),
         (args.variant not in ("hildreth", "daqp"),
          f"--variant {args.variant} (the NMPC step solves its QP with DAQP)"),
         (args.prefix != "mpc", "--prefix (the NMPC step's symbols are nmpc_*)"),
@@ -244,8 +243,9 @@ def _nmpc_codegen(args: argparse.Namespace, ctrl: Any, label: str, r: Any) -> in
         raise UsageError(f"not available for an NMPC controller: {'; '.join(bad)}")
     check_nmpc_scope(ctrl)  # a CodegenError (one line, exit 1) before anything is written
     out = _checked_out(args.out)
-    bundle, files = write_nmpc_bundle(ctrl, out, label=label, expand=args.expand, r=r)
-    print(f"generated {len(files)} files in {out} ({label}, NMPC RTI, daqp, double"
+    bundle, files = write_nmpc_bundle(ctrl, out, label=label, expand=args.expand, r=r,
+                                      precision=args.precision)
+    print(f"generated {len(files)} files in {out} ({label}, NMPC RTI, daqp, {args.precision}"
           f"{', expanded SX' if args.expand else ''})")
     print("dims: " + ", ".join(f"{k}={v}" for k, v in bundle.dims.items()
                                if not k.startswith("SZ_")))

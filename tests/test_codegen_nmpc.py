@@ -146,7 +146,6 @@ def test_state_feedback_agrees():
 @pytest.mark.parametrize("make", [
     lambda: _nmpc(settings={"solver": "sqp"}),
     lambda: _nmpc(settings={"formulation": "structured"}),
-    lambda: _nmpc(fallback=FallbackSettings(init_samples=3)),
     lambda: _nmpc(fallback=FallbackSettings(max_innovation=np.inf, accept=("solved",))),
     lambda: _nmpc(state_bounds=([-np.inf] * 6, [np.inf] * 6)),
     lambda: _nmpc(backend="proxqp"),
@@ -214,3 +213,36 @@ def test_domain_boundary_guess_candidates_agree_with_python(r, x0, steps, kinds)
     assert cc.counters == py.counters
     if r == 0.0:
         assert used.count("anchor") >= 10 and abs(x - r) < 0.01
+
+
+def test_init_samples_with_the_gate_agrees_with_python():
+    """The default Delphin2 NMPC (derived gate) with init_samples=3: the C step waits for three
+    agreeing samples (a glitch, a NaN and a disagreeing sample restart the count), holds and
+    never solves before, then re-initialises the EKF on the third and solves; afterwards the
+    gate rejects and re-acquires as usual. Records, counters and inputs as Python's."""
+    from mpc_casadi.delphin2.nmpc_study import NMPC_FIG2, delphin2_nmpc
+
+    fb = FallbackSettings(init_samples=3)
+    py = delphin2_nmpc(NMPC_FIG2, fallback=fb, record=True)
+    cc = compile_nmpc(delphin2_nmpc(NMPC_FIG2, fallback=fb, record=True), opt="-O0")
+    assert cc.bundle.dims["INIT_SAMPLES"] == 3 and cc.bundle.dims["GATE"] == 1
+    sim = tank_simulator()
+    y0 = sim.measure()
+    early = {0: np.array([8.0, 0.0]), 1: y0, 2: NAN, 3: y0, 4: y0 + np.array([3.0, 0.0])}
+    faults = {**early, **{k: np.array([5.0, 0.0]) for k in (20, 21)}}
+    r, y, gates = np.array([1.0, 0.0]), y0, []
+    for k in range(40):
+        y = faults.get(k, y)
+        up, uc = py.make_step(y, r), cc.make_step(y, r)
+        assert np.max(np.abs(up - uc)) <= 1e-9, k
+        gates.append(cc.last_info["gate"])
+        y = sim.make_step(up)
+    # waits: 0 (8 m), 1, 3 (a NaN between), 4 (3 m off), 5, 6 -> initialised at step 7
+    assert gates[:8] == [3, 3, 0, 3, 3, 3, 3, 0] and cc.last_info["initialized"]
+    assert [a.source for a in py.log[:7]] == ["hold"] * 7 and py.log[7].source == "qp"
+    assert gates[20:22] == [1, 1]
+    for a, b in zip(py.log, cc.log, strict=True):
+        assert (a.status, a.source, a.measurement_ok) == (b.status, b.source, b.measurement_ok)
+        assert np.max(np.abs(a.x_hat - b.x_hat)) <= 1e-9
+    assert cc.counters == py.counters
+    assert py.counters.invalid_measurement == 1 + 6 + 2  # the NaN, six waits, two outliers

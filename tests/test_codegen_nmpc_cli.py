@@ -65,12 +65,34 @@ def test_nmpc_bundle_generated_built_and_run(tmp_path, monkeypatch, capsys):
     assert np.all(np.abs(np.diff(np.vstack([[0.7, 0.7], u_c]), axis=0)) <= 2.0 + 1e-12)
 
 
+@needs_gcc
+def test_nmpc_float_bundle_generated_built_and_run(tmp_path, monkeypatch, capsys):
+    """--precision float: the bundle's Makefile adds DAQP's single-precision flag to any CFLAGS;
+    the float step follows the double Python RTI (tolerance of tests/test_codegen_nmpc.py)."""
+    monkeypatch.setenv("CFLAGS", FAST_CFLAGS)
+    out = tmp_path / "bundle"
+    assert main(["codegen", "--nmpc", "--out", str(out), "--build", "--precision", "float"]) == 0
+    text = capsys.readouterr().out
+    assert "NMPC RTI, daqp, float" in text
+    assert "typedef float nmpc_real;" in (out / "nmpc_config.h").read_text()
+    assert "DEFINES = -DDAQP_SINGLE_PRECISION" in (out / "Makefile").read_text()
+    assert "DAQP_SINGLE_PRECISION" in (out / "CMakeLists.txt").read_text()
+    assert "float precision" in (out / "README.md").read_text()
+    u_c = _example_inputs(text)
+    assert u_c.shape == (10, 2)
+    diff = np.max(np.abs(u_c - _python_first_steps(10)))
+    assert 0.0 < diff <= 1e-4  # float rounding is visible, and small
+    assert np.all((u_c >= 0.7) & (u_c <= 10.0))  # the hard limits in double
+    assert np.all(np.abs(np.diff(np.vstack([[0.7, 0.7], u_c]), axis=0)) <= 2.0)
+
+
 @pytest.mark.slow
 @needs_gcc
 @pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed")
-def test_nmpc_bundle_builds_with_cmake(tmp_path):
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_nmpc_bundle_builds_with_cmake(tmp_path, precision):
     out = tmp_path / "bundle"
-    assert main(["codegen", "--nmpc", "--out", str(out)]) == 0
+    assert main(["codegen", "--nmpc", "--out", str(out), "--precision", precision]) == 0
     build = tmp_path / "build"
     for cmd in (["cmake", "-S", str(out), "-B", str(build)],
                 ["cmake", "--build", str(build)]):
@@ -79,11 +101,11 @@ def test_nmpc_bundle_builds_with_cmake(tmp_path):
     run = subprocess.run([str(build / "nmpc_example"), "3", "1.0", "0.0"], capture_output=True,
                          text=True, timeout=60, check=False)
     assert run.returncode == 0
-    assert np.max(np.abs(_example_inputs(run.stdout) - _python_first_steps(3))) <= 1e-9
+    tol = 1e-9 if precision == "double" else 1e-4  # float: tests/test_codegen_nmpc.py
+    assert np.max(np.abs(_example_inputs(run.stdout) - _python_first_steps(3))) <= tol
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--precision", "float"], "--precision float"),
     (["--variant", "osqp"], "--variant osqp"),
     (["--with-model"], "--with-model"),
     (["--prefix", "auv"], "--prefix"),

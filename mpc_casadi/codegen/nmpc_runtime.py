@@ -28,7 +28,7 @@ DEFAULT_OPT = "-O3"
 SOURCES = ("qp", "shifted_plan", "hold")
 _BUDGET = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
 #: Entries of the C step's info array (``NMPC_INFO_SIZE`` in ``nmpc_step.h``).
-INFO_SIZE = 8
+INFO_SIZE = 9
 #: The trajectory guess a step's QP was built on (``info[7]``, ``NMPC_GUESS_*``; -1: none).
 GUESSES = ("shifted", "half", "quarter", "hold", "constant", "anchor", "estimate")
 
@@ -238,7 +238,6 @@ class CompiledNMPC:
             r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
         solve = r_arr is not None
         if solve:
-            self._r_last = np.array(r_arr, dtype=float)
             self._r[:] = r_arr
         if y_ok:
             self._y[: y_arr.shape[0]] = y_arr
@@ -249,7 +248,11 @@ class CompiledNMPC:
         info = self._info
         source = SOURCES[int(info[0])]
         flag = int(info[1])
-        status = qp_status(solve, flag, self._native)
+        # before initialisation (init_samples agreeing samples) the C step does not solve
+        solved = solve and bool(info[8])
+        if solved:
+            self._r_last = np.array(r_arr, dtype=float)
+        status = qp_status(solved, flag, self._native)
         u_prev = self._u
         u = self._u_out.copy()  # never modified in place: shared by the record and self._u
         self._u = u
@@ -261,10 +264,12 @@ class CompiledNMPC:
         self.last_info = {"source": source, "daqp_exitflag": flag, "iterations": int(info[2]),
                           "primal_residual": float(info[3]), "reseeds": int(info[4]),
                           "accepted": bool(info[5]), "gate": int(info[6]),
-                          "guess": GUESSES[int(info[7])] if info[7] >= 0 else None}
-        gate = int(info[6])  # the C gate's verdict: 1 rejected, 2 re-acquired
-        if gate == 1:  # a gated sample is an invalid measurement, as in Python
+                          "guess": GUESSES[int(info[7])] if info[7] >= 0 else None,
+                          "initialized": bool(info[8])}
+        gate = int(info[6])  # the C gate's verdict: 1 rejected, 2 re-acquired, 3 waiting
+        if gate in (1, 3):  # a gated sample is an invalid measurement, as in Python
             c.invalid_measurement += 1
+            y_ok = False  # and recorded as one (the shell's y_ok after its gate)
         elif gate == 2:
             c.reacquired += 1
         if self.record:

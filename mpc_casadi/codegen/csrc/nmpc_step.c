@@ -60,6 +60,11 @@ static nmpc_real s_packed[NMPC_NPACKED];
 static int s_gated_n;                     /* InnovationGate._gated: count and last sample */
 static nmpc_real s_gated[NMPC_NMEAS];
 #endif
+#if NMPC_INIT_SAMPLES > 1
+static int s_cand_n;                      /* InnovationGate._candidates: count, last sample */
+static nmpc_real s_cand[NMPC_NMEAS];
+#endif
+static int s_initialized; /* NMPCController._initialized */
 
 /* DAQP on static arrays (allocate_daqp_workspace + allocate_daqp_ldp would malloc these) */
 static DAQPWorkspace dq_work;
@@ -486,6 +491,27 @@ static int gate_check(const nmpc_real* y)
 }
 #endif
 
+#if NMPC_INIT_SAMPLES > 1
+/* InnovationGate.initial: before the estimator is initialised, a sample passes once
+ * NMPC_INIT_SAMPLES consecutive ones agree with each other within the gate */
+static int gate_initial(const nmpc_real* y)
+{
+    int i;
+    for (i = 0; s_cand_n > 0 && i < NMPC_NMEAS; ++i) {
+        if (!(R_FABS(y[i] - s_cand[i]) <= nmpc_gate[i])) {
+            s_cand_n = 0;
+        }
+    }
+    memcpy(s_cand, y, sizeof(s_cand));
+    s_cand_n += 1;
+    if (s_cand_n >= NMPC_INIT_SAMPLES) {
+        s_cand_n = 0;
+        return 1;
+    }
+    return 0;
+}
+#endif
+
 /* the shell's re-acquisition: the ladder's plan dropped, the estimator re-initialised with y
  * (DisturbanceEKF.reinitialize: P0, then the update; StateFeedback: z = y), a re-seed next */
 static void reacquire(const nmpc_real* y)
@@ -517,6 +543,10 @@ void nmpc_init_real(const nmpc_real* z0, const nmpc_real* u0, const nmpc_real* Z
 #if NMPC_GATE
     s_gated_n = 0;
 #endif
+#if NMPC_INIT_SAMPLES > 1
+    s_cand_n = 0;
+#endif
+    s_initialized = NMPC_INIT_SAMPLES == 1;
 }
 
 int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, nmpc_real* u,
@@ -526,6 +556,17 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
     nmpc_real dz0[NZ], primal = NAN, du[NU];
     const nmpc_real* p = s_packed;
     built = prepare();
+#if NMPC_INIT_SAMPLES > 1
+    if (y_ok && !s_initialized) { /* the shell's gate before initialisation */
+        if (gate_initial(y)) { /* NMPCController._estimate: reinitialize with y, re-seed */
+            reacquire(y);
+            s_initialized = 1;
+        } else {
+            gate = NMPC_GATE_WAIT;
+        }
+        y_ok = 0; /* used (or not a measurement) */
+    }
+#endif
 #if NMPC_GATE
     if (y_ok) {
         gate = gate_check(y);
@@ -538,6 +579,9 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
         reacquire(y);
     } else if (y_ok) {
         correct(y);
+    }
+    if (!s_initialized) { /* never solve on an estimate no valid measurement has informed */
+        solve = 0;
     }
     if (solve && !built) {
         built = build_at_estimate();
@@ -659,6 +703,7 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
     info->accepted = accepted;
     info->gate = gate;
     info->guess = s_guess;
+    info->initialized = s_initialized;
     return 0;
 }
 
@@ -713,6 +758,7 @@ int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, 
     info[5] = in.accepted;
     info[6] = in.gate;
     info[7] = in.guess;
+    info[8] = in.initialized;
     return rc;
 }
 

@@ -9,10 +9,12 @@
 #define NMPC_SRC_HOLD 2
 
 /* innovation gate verdicts (shell.gate): 0 pass (or no gate / no measurement), 1 rejected,
- * 2 re-acquired */
+ * 2 re-acquired, 3 not yet initialised: the sample waits for init_samples agreeing ones
+ * (InnovationGate.initial; no measurement, no solve) */
 #define NMPC_GATE_PASS 0
 #define NMPC_GATE_REJECT 1
 #define NMPC_GATE_REACQUIRE 2
+#define NMPC_GATE_WAIT 3
 
 /* the trajectory guess the step's QP was built on (NMPCController._guess_candidates, in its
  * order, then the feedback phase's build at the corrected estimate when none was built): -1
@@ -28,7 +30,7 @@
 #define NMPC_GUESS_ESTIMATE 6
 
 /* entries of the double info array of nmpc_step */
-#define NMPC_INFO_SIZE 8
+#define NMPC_INFO_SIZE 9
 
 /* What one step did. */
 typedef struct {
@@ -39,6 +41,7 @@ typedef struct {
     int accepted;   /* the QP answer was accepted */
     int gate;       /* NMPC_GATE_* */
     int guess;      /* NMPC_GUESS_* */
+    int initialized; /* the estimator is initialised (init_samples agreeing samples seen) */
     nmpc_real primal; /* primal residual of the answer (NaN: none) */
 } nmpc_info;
 
@@ -56,7 +59,8 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
 void nmpc_state_real(nmpc_real* z_hat, nmpc_real* Z, nmpc_real* U);
 
 /* The same in double whatever nmpc_real is (converted at the boundary); info[NMPC_INFO_SIZE]:
- * source, DAQP exit flag, iterations, primal residual, reseeds so far, accepted, gate, guess. */
+ * source, DAQP exit flag, iterations, primal residual, reseeds so far, accepted, gate, guess,
+ * initialized. */
 void nmpc_init(const double* z0, const double* u0, const double* Z0, const double* U0);
 int nmpc_step(const double* y, int y_ok, const double* r, int solve, double* u, double* info);
 void nmpc_state(double* z_hat, double* Z, double* U);
