@@ -117,6 +117,7 @@ def build_executable(
     ``extra_flags`` go to every compile and the link (e.g. :data:`SANITIZE_FLAGS`).
     """
     harness_src = copy_fixed([harness], result.out_dir)[0]
+    copy_fixed(["fuzz_rng.h"], result.out_dir)  # the fuzz drivers' random values (shared)
     tag = Path(out).stem
     objs = compile_objects(result, result.out_dir / "build" / f"obj_{tag}", cc=cc,
                            extra_flags=extra_flags)

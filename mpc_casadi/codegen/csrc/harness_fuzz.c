@@ -5,48 +5,18 @@
 #include <float.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include "fuzz_rng.h"
 #include "mpcg_config.h"
 
 static MPCG(workspace) ws;
-static unsigned long long rng_state;
-
-static unsigned long long next_u64(void)
-{
-    /* xorshift64* */
-    rng_state ^= rng_state >> 12;
-    rng_state ^= rng_state << 25;
-    rng_state ^= rng_state >> 27;
-    return rng_state * 2685821657736338717ULL;
-}
-
-static double uniform(void)
-{
-    return (double)(next_u64() >> 11) * (1.0 / 9007199254740992.0);
-}
 
 static mpcg_real fuzz_value(double nominal, double spread)
 {
-    double p = uniform();
-    double big = (sizeof(mpcg_real) == sizeof(float)) ? (double)FLT_MAX : DBL_MAX;
-    if (p < 0.03) {
-        return (mpcg_real)NAN;
+    double v, big = (sizeof(mpcg_real) == sizeof(float)) ? (double)FLT_MAX : DBL_MAX;
+    if (fuzz_garbage(fuzz_uniform(), big, 0, &v)) {
+        return (mpcg_real)v;
     }
-    if (p < 0.05) {
-        return (mpcg_real)HUGE_VAL;
-    }
-    if (p < 0.07) {
-        return -(mpcg_real)HUGE_VAL;
-    }
-    if (p < 0.09) {
-        return (mpcg_real)((uniform() < 0.5 ? -1.0 : 1.0) * big * uniform());
-    }
-    if (p < 0.11) {
-        return (mpcg_real)((uniform() - 0.5) * 1e12);
-    }
-    if (p < 0.13) {
-        return (mpcg_real)((uniform() - 0.5) * 1e-30);
-    }
-    return (mpcg_real)(nominal + spread * (2.0 * uniform() - 1.0));
+    return (mpcg_real)(nominal + spread * (2.0 * fuzz_uniform() - 1.0));
 }
 
 static int outside(mpcg_real v, mpcg_real lo, mpcg_real hi, mpcg_real tol)
@@ -62,7 +32,7 @@ int main(int argc, char** argv)
     int i;
     const double rel = (sizeof(mpcg_real) == sizeof(float)) ? 1e-5 : 1e-12;
     mpcg_real y[MPCG_NY], r[MPCG_NY], u[MPCG_NU], u_prev[MPCG_NU];
-    rng_state = argc > 2 ? strtoull(argv[2], 0, 10) * 0x9E3779B97F4A7C15ULL + 1ULL : 1ULL;
+    fuzz_seed(argc > 2 ? argv[2] : 0);
     if (MPCG(init)(&ws) != MPCG_OK) {
         return 3;
     }

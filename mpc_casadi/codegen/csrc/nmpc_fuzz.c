@@ -13,57 +13,19 @@
 #include <stdio.h>
 #include <stdlib.h>
 
+#include "fuzz_rng.h"
 #include "nmpc_config.h"
 #include "nmpc_init.h"
 #include "nmpc_step.h"
 
-static unsigned long long rng_state;
-
-static unsigned long long next_u64(void)
-{
-    /* xorshift64* */
-    rng_state ^= rng_state >> 12;
-    rng_state ^= rng_state << 25;
-    rng_state ^= rng_state >> 27;
-    return rng_state * 2685821657736338717ULL;
-}
-
-static double uniform(void)
-{
-    return (double)(next_u64() >> 11) * (1.0 / 9007199254740992.0);
-}
-
-static double sign(void)
-{
-    return uniform() < 0.5 ? -1.0 : 1.0;
-}
-
 /* garbage with probability 0.15 g (g: this segment's level), else nominal +- spread */
 static double fuzz_value(double nominal, double spread, double g)
 {
-    double p = uniform() / g;
-    if (p < 0.03) {
-        return NAN;
+    double v;
+    if (fuzz_garbage(fuzz_uniform() / g, DBL_MAX, 1, &v)) {
+        return v;
     }
-    if (p < 0.05) {
-        return HUGE_VAL;
-    }
-    if (p < 0.07) {
-        return -HUGE_VAL;
-    }
-    if (p < 0.09) {
-        return sign() * DBL_MAX * uniform();
-    }
-    if (p < 0.11) {
-        return (uniform() - 0.5) * 1e12;
-    }
-    if (p < 0.13) {
-        return (uniform() - 0.5) * 1e-30;
-    }
-    if (p < 0.15) {
-        return sign() * DBL_MIN * uniform(); /* subnormal (or zero) */
-    }
-    return nominal + spread * (2.0 * uniform() - 1.0);
+    return nominal + spread * (2.0 * fuzz_uniform() - 1.0);
 }
 
 int main(int argc, char** argv)
@@ -78,22 +40,22 @@ int main(int argc, char** argv)
     double g;
     int i, lv;
     double y[NMPC_NMEAS > 0 ? NMPC_NMEAS : 1], r[NMPC_NY], u[NMPC_NU], u_prev[NMPC_NU], info[NMPC_INFO_SIZE];
-    rng_state = argc > 2 ? strtoull(argv[2], 0, 10) * 0x9E3779B97F4A7C15ULL + 1ULL : 1ULL;
+    fuzz_seed(argc > 2 ? argv[2] : 0);
     nmpc_init(nmpc_init_z, nmpc_init_u, nmpc_init_Z, nmpc_init_U);
     for (i = 0; i < NMPC_NU; ++i) {
         u_prev[i] = nmpc_init_u[i];
     }
-    lv = (int)(next_u64() % 3);
+    lv = (int)(fuzz_next_u64() % 3);
     g = levels[lv];
     for (k = 0; k < steps; ++k) {
-        int y_ok = uniform() < 0.9, solve = uniform() < 0.95, src, flag;
+        int y_ok = fuzz_uniform() < 0.9, solve = fuzz_uniform() < 0.95, src, flag;
         if (reset_every > 0 && k > 0 && k % reset_every == 0) {
             reseeds += (long)info[4];
             nmpc_init(nmpc_init_z, nmpc_init_u, nmpc_init_Z, nmpc_init_U);
             for (i = 0; i < NMPC_NU; ++i) {
                 u_prev[i] = nmpc_init_u[i];
             }
-            lv = (int)(next_u64() % 3);
+            lv = (int)(fuzz_next_u64() % 3);
             g = levels[lv];
         }
         for (i = 0; i < NMPC_NMEAS; ++i) {
