@@ -22,12 +22,13 @@ ENV = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1", "UBSAN_OPTIONS": "prin
 QUICK_SANITIZE = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all")
 
 
-def _nmpc(Np: int, Nc: int, estimator: str = "ekf") -> NMPCController:
+def _nmpc(Np: int, Nc: int, estimator: str = "ekf",
+          fallback: FallbackSettings | None = None) -> NMPCController:
     s = NMPCSettings(Np=Np, dt=0.1, Nc=Nc, output_weight=[20.0, 50.0], solver="rti")
     kw = {"estimator": "state"} if estimator == "state" else {}
+    fb = FallbackSettings(max_innovation=np.inf) if fallback is None else fallback
     return NMPCController(delphin2_model(), s, ONBOARD_LIMITS, backend="daqp",
-                          x0=[0, 0, 0, 0, 0.7, 0.7], u0=[0.7, 0.7],
-                          fallback=FallbackSettings(max_innovation=np.inf), **kw)
+                          x0=[0, 0, 0, 0, 0.7, 0.7], u0=[0.7, 0.7], fallback=fb, **kw)
 
 
 def _fuzz(exe, steps: int, seed: int, reset_every: int, y_spread: float = 0.1) -> dict:
@@ -60,3 +61,14 @@ def test_sanitized_fuzz_long(tmp_path, estimator, y_spread):
                              extra_flags=SANITIZE_FLAGS, opt="-O1")
     c = _fuzz(exe, 60_000, 12345, 2000, y_spread)
     assert c["qp"] > 0 and c["shifted_plan"] + c["hold"] > 0
+
+
+@pytest.mark.slow
+def test_sanitized_fuzz_gate_with_init_samples(tmp_path):
+    """The derived innovation gate with init_samples=3 (waiting, rejection, re-acquisition in
+    C) under garbage; measurements spread by 1·(1 + |y0|), about the gate's 1.16 m."""
+    ctrl = _nmpc(50, 8, fallback=FallbackSettings(init_samples=3))
+    exe = build_nmpc_harness(ctrl, tmp_path, "nmpc_fuzz.c", extra_flags=SANITIZE_FLAGS,
+                             opt="-O1")
+    c = _fuzz(exe, 20_000, 2027, 1000, 1.0)
+    assert c["qp"] > 0 and c["hold"] > 0

@@ -68,7 +68,8 @@ def main() -> None:
             worst = max(worst, float(np.max(np.abs(up - uc))))
             yp, yc = sp.make_step(up), sc.make_step(uc)
         print(f"closed loop, {a.steps} steps: max |u_python - u_C| = {worst:.2e}; "
-              f"sources C {dict((k, v) for k, v in cc.counters.items() if k != 'statuses')}, "
+              f"sources C qp={cc.counters.qp} shifted={cc.counters.shifted_plan} "
+              f"hold={cc.counters.hold}, "
               f"Python qp={py.counters.qp} shifted={py.counters.shifted_plan} "
               f"hold={py.counters.hold}")
         mp, mc = 1e3 * np.median(tp[3:]), 1e3 * np.median(tc[3:])
