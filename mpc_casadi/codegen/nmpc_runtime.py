@@ -85,6 +85,12 @@ class CompiledNMPC:
     ``budget_overrun`` is MAX_ITER or TIME_LIMIT. A stuck sensor (``stuck_after``) is flagged
     and counted by the shell's detector in Python, as the linear run time does.
 
+    :attr:`last_info` describes the last step as the C step reports it: ``source``,
+    ``daqp_exitflag``, ``iterations``, ``primal_residual``, ``reseeds`` (so far),
+    ``accepted``, ``gate`` (0 pass, 1 rejected, 2 re-acquired, 3 waiting for ``init_samples``
+    agreeing samples), ``guess`` (the trajectory guess the QP was built on, one of
+    :data:`GUESSES`, None: none) and ``initialized``.
+
     The C step starts from the controller's state when compiled (it must not have stepped);
     :meth:`reset` returns to that state. One thread at a time: a call while another thread
     steps raises :class:`~mpc_casadi.ConcurrentUseError`.
