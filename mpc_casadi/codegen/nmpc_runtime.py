@@ -27,6 +27,10 @@ DEFAULT_OPT = "-O3"
 #: The C step's sources (``info[0]``), the names of the shell's fallback ladder.
 SOURCES = ("qp", "shifted_plan", "hold")
 _BUDGET = (SolverStatus.MAX_ITER, SolverStatus.TIME_LIMIT)
+#: Entries of the C step's info array (``NMPC_INFO_SIZE`` in ``nmpc_step.h``).
+INFO_SIZE = 9
+#: The trajectory guess a step's QP was built on (``info[7]``, ``NMPC_GUESS_*``; -1: none).
+GUESSES = ("shifted", "half", "quarter", "hold", "constant", "anchor", "estimate")
 
 
 def build_nmpc(bundle: NMPCBundle, out: Path, *, cc: str = "gcc", shared: bool = True,
@@ -81,6 +85,12 @@ class CompiledNMPC:
     ``budget_overrun`` is MAX_ITER or TIME_LIMIT. A stuck sensor (``stuck_after``) is flagged
     and counted by the shell's detector in Python, as the linear run time does.
 
+    :attr:`last_info` describes the last step as the C step reports it: ``source``,
+    ``daqp_exitflag``, ``iterations``, ``primal_residual``, ``reseeds`` (so far),
+    ``accepted``, ``gate`` (0 pass, 1 rejected, 2 re-acquired, 3 waiting for ``init_samples``
+    agreeing samples), ``guess`` (the trajectory guess the QP was built on, one of
+    :data:`GUESSES`, None: none) and ``initialized``.
+
     The C step starts from the controller's state when compiled (it must not have stepped);
     :meth:`reset` returns to that state. One thread at a time: a call while another thread
     steps raises :class:`~mpc_casadi.ConcurrentUseError`.
@@ -119,7 +129,7 @@ class CompiledNMPC:
         self._y = np.zeros(max(1, d["NMEAS"]))
         self._r = np.zeros(d["NY"])
         self._u_out = np.zeros(d["NU"])
-        self._info = np.zeros(7)
+        self._info = np.zeros(INFO_SIZE)
         self._z = np.zeros(d["NZ"])
         self._Zs = np.zeros((d["N"] + 1, d["NZ"]))
         self._Us = np.zeros((d["NC"], d["NU"]))
@@ -234,7 +244,6 @@ class CompiledNMPC:
             r_arr = np.minimum(np.maximum(r_arr, self._r_min), self._r_max)
         solve = r_arr is not None
         if solve:
-            self._r_last = np.array(r_arr, dtype=float)
             self._r[:] = r_arr
         if y_ok:
             self._y[: y_arr.shape[0]] = y_arr
@@ -245,7 +254,11 @@ class CompiledNMPC:
         info = self._info
         source = SOURCES[int(info[0])]
         flag = int(info[1])
-        status = qp_status(solve, flag, self._native)
+        # before initialisation (init_samples agreeing samples) the C step does not solve
+        solved = solve and bool(info[8])
+        if solved:
+            self._r_last = np.array(r_arr, dtype=float)
+        status = qp_status(solved, flag, self._native)
         u_prev = self._u
         u = self._u_out.copy()  # never modified in place: shared by the record and self._u
         self._u = u
@@ -256,10 +269,13 @@ class CompiledNMPC:
         c.statuses[status.value] = c.statuses.get(status.value, 0) + 1
         self.last_info = {"source": source, "daqp_exitflag": flag, "iterations": int(info[2]),
                           "primal_residual": float(info[3]), "reseeds": int(info[4]),
-                          "accepted": bool(info[5]), "gate": int(info[6])}
-        gate = int(info[6])  # the C gate's verdict: 1 rejected, 2 re-acquired
-        if gate == 1:  # a gated sample is an invalid measurement, as in Python
+                          "accepted": bool(info[5]), "gate": int(info[6]),
+                          "guess": GUESSES[int(info[7])] if info[7] >= 0 else None,
+                          "initialized": bool(info[8])}
+        gate = int(info[6])  # the C gate's verdict: 1 rejected, 2 re-acquired, 3 waiting
+        if gate in (1, 3):  # a gated sample is an invalid measurement, as in Python
             c.invalid_measurement += 1
+            y_ok = False  # and recorded as one (the shell's y_ok after its gate)
         elif gate == 2:
             c.reacquired += 1
         if self.record:
@@ -341,5 +357,5 @@ def compile_nmpc(ctrl: Any, work_dir: str | Path | None = None, cc: str = "gcc",
     return CompiledNMPC(ctrl, work_dir, cc, opt, expand, precision, record=record)
 
 
-__all__ = ["DEFAULT_OPT", "NMPC_FLAGS", "SOURCES", "CompiledNMPC", "build_nmpc", "compile_nmpc",
-           "qp_status"]
+__all__ = ["DEFAULT_OPT", "GUESSES", "INFO_SIZE", "NMPC_FLAGS", "SOURCES", "CompiledNMPC",
+           "build_nmpc", "compile_nmpc", "qp_status"]
