@@ -50,6 +50,24 @@ def _covariance_step(step: ca.Function, nz: int) -> ca.Function:
                        ["zf", "P"], opts)
 
 
+def _with_output(fun: ca.Function, out: ca.Function, parametric: bool) -> ca.Function:
+    """``fun`` with ``out`` (``(z[, p]) -> (y, C)``) evaluated at its first output appended.
+
+    The EKF adopts an estimate only after checking its output ``h(ẑ)`` (and keeps ``h`` and
+    ``∂h/∂z`` for the next update): evaluating them in the same call as the estimate saves one
+    CasADi call per update; ``parametric``: ``out``'s ``p`` is one more (last) input.
+    """
+    sym = ca.SX if fun.is_a("SXFunction") else ca.MX
+    ins = [sym.sym(fun.name_in(i), fun.sparsity_in(i)) for i in range(fun.n_in())]
+    res = fun.call(ins)
+    extra = [sym.sym("p_out", out.sparsity_in(1))] if parametric else []
+    yh, C = out.call([res[0], *extra])
+    opts = {"cse": True} if sym is ca.SX else {}
+    return ca.Function(f"{fun.name()}_out", [*ins, *extra], [*res, yh, C],
+                       [*fun.name_in(), *(["p_out"] if parametric else [])],
+                       [*fun.name_out(), "yh", "C"], opts)
+
+
 def _joseph_update(nz: int, ny: int) -> ca.Function:
     """``(z, P, y, ŷ, C, R) -> (z⁺, P⁺)``: the EKF measurement update as one SX function.
 
@@ -70,6 +88,15 @@ def _joseph_update(nz: int, ny: int) -> ca.Function:
     Pn = ca.mtimes([IKC, P, IKC.T]) + ca.mtimes([K, R, K.T])
     return ca.Function("ekf_joseph", [z, Pt, y, yh, Ct, Rt],
                        [z + ca.mtimes(K, y - yh), Pn], {"cse": True})
+
+
+_isfinite = np.isfinite
+_all = np.logical_and.reduce
+
+
+def _finite(a: np.ndarray) -> bool:
+    """True when every entry of ``a`` is finite (no warnings, no reduction wrappers)."""
+    return bool(_all(_isfinite(a), axis=None))
 
 
 class DisturbanceEKF:
@@ -146,8 +173,17 @@ class DisturbanceEKF:
         self._predict_call = BufferedCall(
             pred, tuple((pred.numel_in(i),) for i in range(pred.n_in() - 2)) + ((nz, nz),) * 2
         )
-        self._correct_call = BufferedCall(
-            _joseph_update(nz, ny), ((nz,), (nz, nz), (ny,), (ny,), (ny, nz), (ny, ny))
+        joseph_shapes = ((nz,), (nz, nz), (ny,), (ny,), (ny, nz), (ny, ny))
+        self._correct_call = BufferedCall(_joseph_update(nz, ny), joseph_shapes)
+        # the same updates with h(ẑ⁺) and ∂h/∂z at the new estimate (for _adopt's check)
+        par = ((dyn.n_p,),) if self._parametric else ()
+        self._correct_out_call = BufferedCall(
+            _with_output(_joseph_update(nz, ny), self._out, self._parametric),
+            joseph_shapes + par,
+        )
+        self._predict_out_call = None if self._parametric else BufferedCall(
+            _with_output(pred, self._out, False),
+            tuple((pred.numel_in(i),) for i in range(pred.n_in() - 2)) + ((nz, nz),) * 2,
         )
         self._eye = np.eye(nz)
         self.reset()
@@ -218,14 +254,21 @@ class DisturbanceEKF:
         """True after a rejected update, until a measurement re-initialises the filter."""
         return self._bad
 
-    def _adopt(self, z: np.ndarray, P: np.ndarray) -> bool:
-        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate."""
-        ok = all_finite(z, P)
+    def _adopt(
+        self, z: np.ndarray, P: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> bool:
+        """Take ``(z, P)`` when finite and plausible; else keep the last good estimate.
+
+        ``out``: ``h(z)`` and ``∂h/∂z`` at ``z`` when the update computed them already.
+        """
+        ok = _finite(z) and _finite(P)
         cache = None
         if ok and self._y_range is not None:
-            yh, C = self._out_call(*((z, self._p) if self._parametric else (z,)))
+            if out is None:
+                out = self._out_call(*((z, self._p) if self._parametric else (z,)))
+            yh, C = out
             lo, hi = self._y_range
-            ok = bool(((yh >= lo) & (yh <= hi)).all()) and all_finite(C)
+            ok = bool(_all((yh >= lo) & (yh <= hi))) and _finite(C)
             cache = (yh.copy(), C.copy())
         if not ok:
             self.rejected_updates += 1
@@ -267,14 +310,22 @@ class DisturbanceEKF:
                 self._cache = None
                 self._bad = False
             prior = (self._z, self._P)
+            out = None
             try:
                 yh, C = self._output()
-                # Joseph form (stays PSD), one CasADi call: see _joseph_update
-                zn, Pn = self._correct_call(self._z, self._P, y, yh, C, self.R)
+                # Joseph form (stays PSD), one CasADi call: see _joseph_update; with the
+                # plausibility range, h and ∂h/∂z at the new estimate come from the same call
+                if self._y_range is None:
+                    zn, Pn = self._correct_call(self._z, self._P, y, yh, C, self.R)
+                else:
+                    args = (self._z, self._P, y, yh, C, self.R)
+                    zn, Pn, *out = self._correct_out_call(
+                        *((*args, self._p) if self._parametric else args))
                 z, P = zn.copy(), Pn.copy()
             except (np.linalg.LinAlgError, ValueError):
                 z = P = np.full(1, np.nan)
-            if self._adopt(z, P):
+                out = None
+            if self._adopt(z, P, out):  # type: ignore[arg-type]
                 self._prior = prior
         return self._z.copy()
 
@@ -292,12 +343,15 @@ class DisturbanceEKF:
         """
         # z⁺ = F(z, u) and A P Aᵀ + Q in one CasADi call (_covariance_step)
         pv = None
+        out = None
         if self._parametric:
             pv = self._p if p is None else parameter_vector(p, self.dynamics.n_p, "p")
             zf, Pn = self._predict_call(self._z, u, pv, self._P, self.Q)
-        else:
+        elif self._y_range is None:
             zf, Pn = self._predict_call(self._z, u, self._P, self.Q)
-        if not self._adopt(zf.copy(), Pn.copy()):
+        else:  # with h(z⁺) and ∂h/∂z for _adopt's check, in the same call
+            zf, Pn, *out = self._predict_out_call(self._z, u, self._P, self.Q)  # type: ignore[misc]
+        if not self._adopt(zf.copy(), Pn.copy(), out):  # type: ignore[arg-type]
             if self._model_defined(self._z, u, pv):  # hold the estimate over the period
                 self._P = self._P + self.Q
             elif self._prior is not None:  # back to the estimate before the update
