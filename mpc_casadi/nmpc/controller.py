@@ -19,7 +19,7 @@ from mpc_casadi.core.validation import all_finite, as_vector
 from mpc_casadi.estimation.ekf import DisturbanceEKF, StateFeedback, make_estimator
 from mpc_casadi.estimation.mhe import MovingHorizonEstimator
 from mpc_casadi.nmpc.settings import NMPCSettings
-from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP
+from mpc_casadi.nmpc.transcription import MultipleShootingOCP, StateBounds, SubQP, unchecked_qp
 from mpc_casadi.qp.problem import QPProblem
 from mpc_casadi.shell.controller import ControllerShell, resolve_screening
 from mpc_casadi.shell.defaults import ScreeningLimits, output_reach
@@ -69,6 +69,33 @@ def _bounded_qp_data(prob: Any) -> bool:
         if v.size and not float(np.abs(v).max()) <= QP_DATA_LIMIT:
             return False
     return True
+
+
+_abs = np.abs
+_amax = np.maximum.reduce  # ‖·‖∞ (NaN propagates), without np.max's wrappers
+
+
+def _checked_template(qp: Any) -> QPProblem:
+    """``qp.template()``, refused (ValidationError) when its data are beyond QP_DATA_LIMIT.
+
+    A condensed or sparse step QP of dense arrays whose entries are all within the limit is
+    finite too: one ``max |·|`` per array decides both checks (the template's finiteness test
+    and :func:`_bounded_qp_data`); anything else takes those two checks as they are.
+    """
+    if type(qp) is SubQP:
+        arrays = {"P": qp.P, "q": qp.q0, "G": qp.G, "h": qp.h0, "A": qp.A, "b": qp.b0}
+        for a in arrays.values():
+            if a is not None and (type(a) is not np.ndarray or (
+                    a.size and not float(_amax(_abs(a), axis=None)) <= QP_DATA_LIMIT)):
+                break
+        else:
+            return unchecked_qp(qp.convex, arrays)
+    template = qp.template()
+    if not _bounded_qp_data(template):
+        raise ValidationError(
+            f"QP data beyond {QP_DATA_LIMIT:g} along the trajectory guess (a singularity "
+            "of the model's domain)")
+    return template
 
 
 def _ipopt_wall_time(budget: float, own: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -453,11 +480,7 @@ class NMPCController(ControllerShell):
             if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
-        template = qp.template()
-        if not _bounded_qp_data(template):
-            raise ValidationError(
-                f"QP data beyond {QP_DATA_LIMIT:g} along the trajectory guess (a singularity "
-                "of the model's domain)")
+        template = _checked_template(qp)
         self.ocp.share_residual_kernel(template)
         backend = self._new_backend(template)
         budget = self.fallback.solve_time_periods * self.settings.dt if seconds is None else seconds

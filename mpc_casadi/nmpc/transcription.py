@@ -120,10 +120,16 @@ def prepared_qp(convex: bool | None, **arrays: np.ndarray | None) -> QPProblem:
     """
     if not _finite(*(arrays.get(k) for k in ("P", "q", "G", "h", "A", "b"))):
         return QPProblem(**arrays)
+    return unchecked_qp(convex, arrays)
+
+
+def unchecked_qp(convex: bool | None, arrays: dict[str, np.ndarray | None]) -> PreparedQP:
+    """The :class:`PreparedQP` of ``arrays`` that the caller has checked finite already."""
     qp = object.__new__(PreparedQP)
+    d = qp.__dict__
     for name in _QP_FIELDS:
-        object.__setattr__(qp, name, arrays.get(name))
-    object.__setattr__(qp, "_convex", convex)
+        d[name] = arrays.get(name)
+    d["_convex"] = convex
     return qp
 
 
@@ -152,6 +158,9 @@ class SubQP:
     n_slack: int
     cond: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (Psi, Gam, c), condensed
     convex: bool | None = None  # known from the Hessian's structure (None: check it)
+    #: ``[Γ | Ψ | c]`` of nodes 1…N as one ``(N·nz, n_du + nz + 1)`` array (condensed; None:
+    #: the states come from ``cond``): :meth:`step` is then one matrix-vector product
+    cond_block: np.ndarray | None = None
 
     def vectors(self, dz0: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
         """The QP vectors for an initial-state step ``dz0`` and a set-point ``r``."""
@@ -183,7 +192,14 @@ class SubQP:
         eps = x[x.shape[0] - self.n_slack :] if self.n_slack else np.zeros(0)
         dZ = np.empty((N1, nz))
         dZ[0] = dz0
-        if self.kind == "condensed":
+        if self.cond_block is not None:  # [Γ | Ψ | c] [δU; δz_0; 1]
+            n_du = self.n_du
+            v = np.empty(n_du + nz + 1)
+            v[:n_du] = x[:n_du]
+            v[n_du:-1] = dz0
+            v[-1] = 1.0
+            dZ[1:] = (self.cond_block @ v).reshape(N1 - 1, nz)
+        elif self.kind == "condensed":
             Psi, Gam, c = self.cond  # type: ignore[misc]
             dZ[1:] = Psi @ dz0 + Gam @ x[: self.n_du] + c
         else:
@@ -484,6 +500,18 @@ class MultipleShootingOCP:
             W, CW, e0, H, q0, Qz, Qr = self._condensed_numpy(lin, gu)
         Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
         ns = self.n_slack
+        convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
+        block = W.reshape(-1, W.shape[2]) if W.flags.c_contiguous else None
+        if not ns and not self.sb_up[0].size and not self.sb_lo[0].size:
+            # input rows only (the usual case): a copy of the constant block (a backend may
+            # scale its G in place)
+            has_g = self._G_in_cond.shape[0] > 0
+            return SubQP(
+                "condensed", H, q0, Qz, Qr,
+                self._G_in_cond.copy() if has_g else None, h_in if has_g else None,
+                self._Hz_in if has_g else None, None, None, None, lin, nU, ns,
+                (Psi, Gam, c), convex=convex, cond_block=block,
+            )
         G_rows, h_rows, Hz_rows = [self._G_in_cond], [h_in], [self._Hz_in]
         xb = lin.Z[1:, :nx] + c[:, :nx]
         sb = self.state_bounds
@@ -518,12 +546,11 @@ class MultipleShootingOCP:
             G, h, Hz = G_rows[0].copy(), h_rows[0], Hz_rows[0]  # scale its G in place)
         else:
             G, h, Hz = np.vstack(G_rows), np.concatenate(h_rows), np.vstack(Hz_rows)
-        convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
         return SubQP(
             "condensed", H, q0, Qz, Qr,
             G if has_g else None, h if has_g else None,
             Hz if has_g else None, None, None, None, lin, nU, ns,
-            (Psi, Gam, c), convex=convex,
+            (Psi, Gam, c), convex=convex, cond_block=block,
         )
 
     def _condensed_numpy(self, lin: Linearization, gu: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -212,9 +212,8 @@ class QPBackend(ABC):
         self._dirty = False
         self._stale = False
         self._guard: Any = None
-        self._scales = _data_scales(problem)
         t0 = time.perf_counter()
-        self._guarded_setup()
+        self._guarded_setup()  # sets _scales (the data scales the workspace saw)
         self.setup_time = time.perf_counter() - t0
 
     @classmethod
@@ -228,9 +227,9 @@ class QPBackend(ABC):
 
     def _guarded_setup(self) -> None:
         """Run :meth:`_setup` (not for n = 0 or a non-convex P), wrapping library exceptions."""
+        self._scales = _data_scales(self.problem)
         if not self.convex or self.problem.n == 0:
             return
-        self._scales = _data_scales(self.problem)
         try:
             self._setup()
             if self.native_time_limit is not None:
@@ -291,8 +290,8 @@ class QPBackend(ABC):
         over and set up on this problem (a message to a running worker, no process start);
         ``reuse`` is left unbounded and must not be solved again.
         """
-        if seconds is not None:
-            seconds = positive_float(seconds, "time_limit")
+        if seconds is not None and not (type(seconds) is float and 0.0 < seconds < np.inf):
+            seconds = positive_float(seconds, "time_limit")  # the per-step float skips this
         self.time_limit = seconds
         self._native_margin = 0.0 if seconds is None else native_margin(seconds)
         if not (self.convex and self.problem.n):

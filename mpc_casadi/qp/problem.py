@@ -117,7 +117,11 @@ class QPProblem:
     @property
     def is_sparse(self) -> bool:
         """True when P, G or A is a scipy.sparse matrix (stored as CSC)."""
-        return any(sp.issparse(M) for M in (self.P, self.G, self.A))
+        G, A = self.G, self.A
+        if type(self.P) is np.ndarray and (G is None or type(G) is np.ndarray) and (
+                A is None or type(A) is np.ndarray):
+            return False  # the per-step dense QPs: no scipy type checks
+        return any(sp.issparse(M) for M in (self.P, G, A))
 
     def densified(self) -> QPProblem:
         """Return the problem with dense numpy matrices (itself when it is dense already).
