@@ -73,6 +73,13 @@ def _bounded_qp_data(prob: Any) -> bool:
 
 _abs = np.abs
 _amax = np.maximum.reduce  # ‖·‖∞ (NaN propagates), without np.max's wrappers
+_isfinite = np.isfinite
+_all = np.logical_and.reduce
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    """True when every entry of every array is finite (no error-state context per call)."""
+    return all(bool(_all(_isfinite(a), axis=None)) for a in arrays)
 
 
 def _checked_template(qp: Any) -> QPProblem:
@@ -527,7 +534,7 @@ class NMPCController(ControllerShell):
            its domain).
         """
         Z, U = self._Z, self._U
-        shifted_ok = not self._reseed and all_finite(Z, U)
+        shifted_ok = not self._reseed and _finite(Z, U)
         if shifted_ok:
             Zc = Z.copy()
             Zc[0] = z
@@ -752,7 +759,8 @@ class NMPCController(ControllerShell):
         """RTI (one QP) or SQP (QPs until the step is below ``tol``); the last accepted iterate."""
         s = self.settings
         max_qps = 1 if s.solver == "rti" else s.max_iter
-        Z, U = self._Z.copy(), self._U.copy()
+        # with a prepared QP the first iteration only reads Z[0]; later ones write new arrays
+        Z, U = (self._Z, self._U) if built is not None else (self._Z.copy(), self._U.copy())
         best = None
         eps_prev = self._eps
         status = SolverStatus.NUMERICAL_ERROR
@@ -796,7 +804,8 @@ class NMPCController(ControllerShell):
                        float(amax(np.abs(eps - eps_prev), axis=None, initial=0.0)))
             eps_prev = eps
             info["step_norm"] = step
-            best = (Z.copy(), U.copy(), eps.copy())
+            # new arrays; an SQP's next iteration writes Z[0] of its own iterate
+            best = (Z, U, eps.copy()) if max_qps == 1 else (Z.copy(), U.copy(), eps.copy())
             if s.solver == "sqp" and step <= s.tol:
                 info["converged"] = True
                 break

@@ -253,7 +253,14 @@ class MultipleShootingOCP:
         Ps = ca.MX.sym("P", n_p, N + 1)
         zf, A, B = jac_map(Zs[:, :N], Us, Ps[:, :N])
         y, C = out_map(Zs[:, 1:], Ps[:, 1:])
-        packed = ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))
+
+        def rows(M: Any, m: int) -> Any:  # [M_0ᵀ … M_{N−1}ᵀ]: column-major = (N, ·, m) C order
+            return ca.horzcat(*(M[:, i * m : (i + 1) * m].T for i in range(N)))
+
+        # the Jacobians block by block in numpy's (N, rows, cols) order (only a permutation of
+        # the outputs: the same values), so that linearize needs no transposed copies
+        packed = ca.vertcat(*(ca.vec(ca.densify(v))
+                              for v in (zf, rows(A, nz), rows(B, nu), y, rows(C, nz))))
         lin_fn = ca.Function("nmpc_linearize", [Zs, Us, Ps], [packed], ["Z", "U", "P"],
                              ["packed"])
         if not s.compile:
@@ -406,14 +413,13 @@ class MultipleShootingOCP:
         """
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
         P = self.P_nominal if P is None else P
-        packed = self._linearize_call(Z, U[self.cidx], P)[0]
-        zf, A, B, y, C = (packed[sl] for sl in self._lin_slices)  # column-major blocks
-        A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
-        B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
-        C = np.ascontiguousarray(C.reshape(N, nz, ny).transpose(0, 2, 1))
-        defects = zf.reshape(N, nz) - Z[1:]
-        return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C,
-                             P)
+        packed = self._linearize_call(Z, U[self.cidx], P)[0].copy()  # this step's own
+        sa, sb, sy, sc = self._lin_slices[1:]
+        defects = packed[: N * nz].reshape(N, nz) - Z[1:]
+        return Linearization(
+            Z.copy(), U.copy(), packed[sa].reshape(N, nz, nz), packed[sb].reshape(N, nz, nu),
+            defects, packed[sy].reshape(N, ny), packed[sc].reshape(N, ny, nz), P,
+        )
 
     def _input_index(self) -> None:
         """Index form of ``G_in`` and ``Γ_in`` (rows with one or two ±1 entries), or None.
@@ -671,14 +677,17 @@ class MultipleShootingOCP:
         matrices when it is used) serves them all instead of one built per step. Sparse
         problems, and machines without the kernel, keep the problem's own residuals.
         """
-        dense = all(M is None or type(M) is np.ndarray for M in (problem.P, problem.G, problem.A))
-        if problem.n == 0 or not dense or _KERNEL_KEY in problem.__dict__:
+        d = problem.__dict__
+        P, G, A = d["P"], d["G"], d["A"]
+        dense = type(P) is np.ndarray and (G is None or type(G) is np.ndarray) and (
+            A is None or type(A) is np.ndarray)
+        if not dense or P.shape[0] == 0 or _KERNEL_KEY in d:
             return
-        from mpc_casadi.qp import _residual_kernel
-
         k = self.__dict__.get("_res_kernel")
-        has_lb, has_ub = problem.lb is not None, problem.ub is not None
-        if k is None or (k and not k.serves(problem.P, problem.G, problem.A, has_lb, has_ub)):
+        has_lb, has_ub = d["lb"] is not None, d["ub"] is not None
+        if k is None or (k and not k.serves(P, G, A, has_lb, has_ub)):
+            from mpc_casadi.qp import _residual_kernel
+
             lib = _residual_kernel.load()
             k = False if lib is None else _residual_kernel.ResidualKernel(
                 lib, problem.P, problem.G, problem.A, has_lb, has_ub
