@@ -77,6 +77,23 @@ def test_compiled_condensing_equals_numpy(case):
         np.testing.assert_array_equal(fast.P, fast.P.T)  # exactly symmetric
 
 
+@pytest.mark.skipif(_condense_kernel.load() is None, reason="no C compiler")
+def test_kernel_input_terms_equal_numpy_exactly():
+    ctrl = _controller(10, 6)
+    ocp = ctrl.ocp
+    rng = np.random.default_rng(5)
+    for seed in range(3):
+        lin = _perturbed_lin(ctrl, seed)
+        U, up = 3.0 * rng.standard_normal(lin.U.shape), rng.standard_normal(1)
+        ocp.condensed(lin, up)  # builds the kernel
+        out = ocp._ckernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z, U, up)
+        base = ocp._ckernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z)
+        assert len(out) == 8 and len(base) == 7
+        g, h = ocp._input_terms(U, up)
+        np.testing.assert_array_equal(out[4], base[4] + g)  # the same additions, in C
+        np.testing.assert_array_equal(out[7], h)
+
+
 def test_condensing_kernel_refuses_non_finite_data():
     lib = _condense_kernel.load()
     if lib is None:
@@ -120,7 +137,28 @@ def test_expanded_linearisation_equals_the_mx_map():
     y, C = ocp.out_map(Zs[:, 1:], Ps[:, 1:])
     ref = ca.Function("ref", [Zs, Us, Ps],
                       [ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))])
-    np.testing.assert_array_equal(np.asarray(ocp.linearize_fn(*args)), np.asarray(ref(*args)))
+    N, nz, nu, ny = ocp.N, ocp.nz, ocp.nu, ocp.ny
+    ends = np.cumsum([nz * N, nz * nz * N, nz * nu * N, ny * N, ny * nz * N])
+    zf_, A_, B_, y_, C_ = np.split(np.asarray(ref(*args)).reshape(-1), ends[:-1])
+
+    def blocks(v, rows, cols):  # the map's [M_0 … M_{N−1}] (column-major) as (N, rows, cols)
+        return v.reshape(N, cols, rows).transpose(0, 2, 1).reshape(-1)
+
+    expected = np.concatenate([zf_, blocks(A_, nz, nz), blocks(B_, nz, nu), y_,
+                               blocks(C_, ny, nz)])
+    np.testing.assert_array_equal(np.asarray(ocp.linearize_fn(*args)).reshape(-1), expected)
+    # linearize's unpacked blocks are the map's Jacobians of each interval
+    Um = U[: ocp.Nc]
+    lin = ocp.linearize(Z, Um)
+    zf_n, A_n, B_n = (np.asarray(v) for v in ocp.jac_map(Z[:N].T, Um[ocp.cidx].T,
+                                                          np.zeros((0, N))))
+    y_n, C_n = (np.asarray(v) for v in ocp.out_map(Z[1:].T, np.zeros((0, N))))
+    for i in (0, 3, N - 1):
+        np.testing.assert_array_equal(lin.A[i], A_n[:, i * nz : (i + 1) * nz])
+        np.testing.assert_array_equal(lin.B[i], B_n[:, i * nu : (i + 1) * nu])
+        np.testing.assert_array_equal(lin.C[i], C_n[:, i * nz : (i + 1) * nz])
+        np.testing.assert_array_equal(lin.y[i], y_n[:, i])
+        np.testing.assert_array_equal(lin.defects[i], zf_n[:, i] - Z[i + 1])
 
 
 @pytest.mark.skipif(_residual_kernel.load() is None, reason="no C compiler")

@@ -32,6 +32,13 @@ typedef struct {
     const double *A, *B, *a, *C, *y, *Z;
     double *W0;
     double *out;
+    /* the input terms (with inputs = 1): gradient of the input cost added to qy, and the
+     * right-hand sides of the input rows, h_i = (h0_i + gs_i u_prev[gk_i]) -
+     * (s1_i U[c1_i] + s2_i U[c2_i]), written after Qr */
+    int inputs, m_in;
+    const int *c1, *c2, *gk;
+    const double *s1, *s2, *gs, *h0, *Rbar, *Wubar, *uref, *U, *uprev;
+    double *rd;
 } mpc_casadi_condense_ws;
 
 static int finite_all(long n, const double *v)
@@ -141,6 +148,22 @@ int mpc_casadi_condense(mpc_casadi_condense_ws *w)
         }
         for (q = 0; q < ny; ++q) Qr[(long)j * ny + q] = -Qr[(long)j * ny + q];
     }
+    if (w->inputs) {
+        /* the NumPy code's elementwise operations, in its order (no contraction): D U,
+         * R (D U), Dᵀ R D U + W_u (U − u_ref), then the gathered rows */
+        const double *U = w->U, *up = w->uprev;
+        double *hin = Qr + (long)nU * ny;
+        for (j = 0; j < nU; ++j)
+            w->rd[j] = w->Rbar[j] * (j < nu ? U[j] - up[j] : U[j] - U[j - nu]);
+        for (j = 0; j < nU; ++j) {
+            double g = j < nU - nu ? w->rd[j] - w->rd[j + nu] : w->rd[j];
+            g = g + w->Wubar[j] * (U[j] - w->uref[j]);
+            qy[j] = qy[j] + g;
+        }
+        for (r = 0; r < w->m_in; ++r)
+            hin[r] = (w->h0[r] + w->gs[r] * up[w->gk[r]])
+                     - (w->s1[r] * U[w->c1[r]] + w->s2[r] * U[w->c2[r]]);
+    }
     return 0;
 }
 """
@@ -156,6 +179,10 @@ class Workspace(ctypes.Structure):
         ("cidx", ctypes.POINTER(ctypes.c_int)),
         *((f, _D) for f in ("Qw", "Hu", "Wx", "xref", "A", "B", "a", "C", "y", "Z", "W0")),
         ("out", ctypes.c_void_p),
+        ("inputs", ctypes.c_int), ("m_in", ctypes.c_int),
+        *((f, ctypes.POINTER(ctypes.c_int)) for f in ("c1", "c2", "gk")),
+        *((f, _D) for f in ("s1", "s2", "gs", "h0", "Rbar", "Wubar", "uref", "U", "uprev",
+                            "rd")),
     ]
 
 
@@ -208,28 +235,65 @@ class CondenseKernel:
             setattr(ws, name, arr.ctypes.data_as(_D))
         self.ws = ws
         self._ref = ctypes.c_void_p(ctypes.addressof(ws))
+        self.m_in = 0
+        self.U: np.ndarray | None = None
+
+    def set_input_terms(self, index: tuple[np.ndarray, ...], h0: np.ndarray, Rbar: np.ndarray,
+                        Wubar: np.ndarray, u_ref: np.ndarray) -> None:
+        """Bind the gathered input rows (``MultipleShootingOCP._input_index``) and weights.
+
+        :meth:`run` with ``U`` and ``u_prev`` then also returns the input terms.
+        """
+        c1, s1, c2, s2, gk, gs = index
+        nU, nu = self.nU, self.nu
+        self.m_in = m = int(h0.shape[0])
+        ints = [np.ascontiguousarray(v, dtype=np.intc) for v in (c1, c2, gk)]
+        dbls = [np.ascontiguousarray(v, dtype=np.float64).copy()
+                for v in (s1, s2, gs, h0, Rbar, Wubar, u_ref)]
+        self.U, self.u_prev, self._rd = np.zeros(nU), np.zeros(nu), np.zeros(nU)
+        self._input_bound = (ints, dbls)  # alive while bound
+        ws = self.ws
+        ws.m_in = m
+        for name, arr in zip(("c1", "c2", "gk"), ints, strict=True):
+            setattr(ws, name, arr.ctypes.data_as(ctypes.POINTER(ctypes.c_int)))
+        for name, arr in zip(("s1", "s2", "gs", "h0", "Rbar", "Wubar", "uref"), dbls,
+                             strict=True):
+            setattr(ws, name, arr.ctypes.data_as(_D))
+        for name, arr in (("U", self.U), ("uprev", self.u_prev), ("rd", self._rd)):
+            setattr(ws, name, arr.ctypes.data_as(_D))
+        sizes = (self.size, m)
+        self._size_in = int(sum(sizes))
 
     def run(self, A: np.ndarray, B: np.ndarray, a: np.ndarray, C: np.ndarray, y: np.ndarray,
-            Z: np.ndarray) -> tuple[np.ndarray, ...] | None:
+            Z: np.ndarray, U: np.ndarray | None = None,
+            u_prev: np.ndarray | None = None) -> tuple[np.ndarray, ...] | None:
         """``(W, CW, e0, H, qy, Qz, Qr)`` of a linearisation; None when an input is not finite.
 
         ``W`` is ``(N, nz, ncol)`` (nodes 1…N of ``[Γ | Ψ | c]``), ``CW`` ``(N, ny, ncol)``,
         ``e0`` ``(N, ny)``, ``H`` ``(nU, nU)`` (with ``H_u``, symmetric), ``qy`` ``(nU,)``
-        (without the input terms), ``Qz`` ``(nU, nz)``, ``Qr`` ``(nU, ny)``.
+        (without the input terms), ``Qz`` ``(nU, nz)``, ``Qr`` ``(nU, ny)``. With the moves
+        ``U`` and ``u_prev`` (after :meth:`set_input_terms`): ``qy`` includes the input cost's
+        gradient and an eighth array, the input rows' right-hand sides, follows (the NumPy
+        ``_input_terms``, operation for operation: equal).
         """
+        inputs = U is not None and self.U is not None
+        if inputs:
+            np.copyto(self.U, U.reshape(-1))
+            np.copyto(self.u_prev, u_prev)
+        self.ws.inputs = int(inputs)
         np.copyto(self.A, A)
         np.copyto(self.B, B)
         np.copyto(self.a, a)
         np.copyto(self.C, C)
         np.copyto(self.y, y)
         np.copyto(self.Z, Z)
-        out = np.empty(self.size)
+        out = np.empty(self._size_in if inputs else self.size)
         self.ws.out = ctypes.addressof(ctypes.c_char.from_buffer(out))  # cheaper than .ctypes
         if self._fn(self._ref):
             return None
         o = self._offsets
         N, nz, ny, nU, ncol = self.N, self.nz, self.ny, self.nU, self.ncol
-        return (
+        parts = (
             out[o[0] : o[1]].reshape(N, nz, ncol),
             out[o[1] : o[2]].reshape(N, ny, ncol),
             out[o[2] : o[3]].reshape(N, ny),
@@ -238,3 +302,4 @@ class CondenseKernel:
             out[o[5] : o[6]].reshape(nU, nz),
             out[o[6] : o[7]].reshape(nU, ny),
         )
+        return (*parts, out[o[7] :]) if inputs else parts

@@ -481,6 +481,9 @@ class MultipleShootingOCP:
                 lib, self.N, self.nz, self.nu, self.ny, self.nx, self.cidx, self.Qw, self.Hu,
                 self.Wx, self.x_ref, self._weigh_states,
             )
+            if k and self._in_index is not None:
+                k.set_input_terms(self._in_index, self.h0_in, self.Rbar, self.Wubar,
+                                  self._u_ref_tiled)
             self._ckernel = k
         return k
 
@@ -497,12 +500,15 @@ class MultipleShootingOCP:
         kernel = self._kernel()
         out = None
         if kernel:
-            out = kernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z)
-        gu, h_in = self._input_terms(lin.U, u_prev)
-        if out is not None:
+            out = kernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z, lin.U, u_prev)
+        if out is not None and len(out) == 8:  # the input terms came with it (gathered rows)
+            W, CW, e0, H, q0, Qz, Qr, h_in = out
+        elif out is not None:
+            gu, h_in = self._input_terms(lin.U, u_prev)
             W, CW, e0, H, qy, Qz, Qr = out
             q0 = qy + gu
         else:
+            gu, h_in = self._input_terms(lin.U, u_prev)
             W, CW, e0, H, q0, Qz, Qr = self._condensed_numpy(lin, gu)
         Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
         ns = self.n_slack
