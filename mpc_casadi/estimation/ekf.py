@@ -321,7 +321,7 @@ class DisturbanceEKF:
                     args = (self._z, self._P, y, yh, C, self.R)
                     zn, Pn, *out = self._correct_out_call(
                         *((*args, self._p) if self._parametric else args))
-                z, P = zn.copy(), Pn.copy()
+                z, P = zn.copy(), Pn  # _adopt keeps a new, symmetrised P only
             except (np.linalg.LinAlgError, ValueError):
                 z = P = np.full(1, np.nan)
                 out = None
@@ -351,7 +351,7 @@ class DisturbanceEKF:
             zf, Pn = self._predict_call(self._z, u, self._P, self.Q)
         else:  # with h(z⁺) and ∂h/∂z for _adopt's check, in the same call
             zf, Pn, *out = self._predict_out_call(self._z, u, self._P, self.Q)  # type: ignore[misc]
-        if not self._adopt(zf.copy(), Pn.copy(), out):  # type: ignore[arg-type]
+        if not self._adopt(zf.copy(), Pn, out):  # type: ignore[arg-type]
             if self._model_defined(self._z, u, pv):  # hold the estimate over the period
                 self._P = self._P + self.Q
             elif self._prior is not None:  # back to the estimate before the update
