@@ -232,3 +232,30 @@ def test_ekf_fused_updates_equal_the_matrix_formulas(kind):
         Pc = IKC @ P1 @ IKC.T + K @ ekf.R @ K.T
         np.testing.assert_allclose(ekf._z, z1 + K @ (y - yh), rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(ekf._P, 0.5 * (Pc + Pc.T), rtol=1e-10, atol=1e-14)
+
+
+def test_ekf_checked_updates_equal_the_plain_ones():
+    """With a plausibility range the EKF's updates also return what _adopt checks (one call):
+    the estimates are the plain updates' bit for bit, and an implausible one is refused."""
+    from mpc_casadi.nmpc import DisturbanceEKF
+
+    plain = DisturbanceEKF(_pendulum(), 0.1, "input", x0=[0.2, -0.1])
+    checked = DisturbanceEKF(_pendulum(), 0.1, "input", x0=[0.2, -0.1])
+    checked.set_plausible_output([-50.0], [50.0])
+    rng = np.random.default_rng(11)
+    for _ in range(8):
+        u = rng.standard_normal(1)
+        for ekf in (plain, checked):
+            ekf.predict(u)
+        y = checked.predicted_output() + 0.05 * rng.standard_normal(1)
+        for ekf in (plain, checked):
+            ekf.correct(y)
+        np.testing.assert_array_equal(checked._z, plain._z)
+        np.testing.assert_array_equal(checked._P, plain._P)
+        np.testing.assert_array_equal(checked._P, checked._P.T)
+        np.testing.assert_array_equal(checked.predicted_output(), plain.predicted_output())
+    z_before = checked._z.copy()
+    checked.set_plausible_output([-1e-3], [1e-3])  # the next estimate's output is outside
+    checked.correct(checked.predicted_output() + 0.5)
+    assert checked.rejected_updates == 1 and checked.recovering
+    np.testing.assert_array_equal(checked._z, z_before)

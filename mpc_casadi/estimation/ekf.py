@@ -51,21 +51,29 @@ def _covariance_step(step: ca.Function, nz: int) -> ca.Function:
 
 
 def _with_output(fun: ca.Function, out: ca.Function, parametric: bool) -> ca.Function:
-    """``fun`` with ``out`` (``(z[, p]) -> (y, C)``) evaluated at its first output appended.
+    """``fun`` (``-> (z⁺, P⁺)``) with what :meth:`DisturbanceEKF._adopt` checks, in one call.
 
-    The EKF adopts an estimate only after checking its output ``h(ẑ)`` (and keeps ``h`` and
-    ``∂h/∂z`` for the next update): evaluating them in the same call as the estimate saves one
-    CasADi call per update; ``parametric``: ``out``'s ``p`` is one more (last) input.
+    Outputs ``(z⁺, ½(P⁺ + P⁺ᵀ), h(z⁺), ∂h/∂z(z⁺), in_range)``; two more inputs ``lo``, ``hi``
+    (the plausible output range; ``in_range`` is 1 when ``lo ≤ h(z⁺) ≤ hi`` entry by entry, 0
+    otherwise and for NaN). The EKF adopts an estimate only after checking its output (and
+    keeps ``h`` and ``∂h/∂z`` for the next update): evaluating them, the symmetrised
+    covariance and the range test in the update's own call saves one CasADi call and five
+    NumPy operations per update (the same operations on the same values: equal results).
+    ``parametric``: ``out``'s ``p`` is one more input, before ``lo``.
     """
     sym = ca.SX if fun.is_a("SXFunction") else ca.MX
     ins = [sym.sym(fun.name_in(i), fun.sparsity_in(i)) for i in range(fun.n_in())]
-    res = fun.call(ins)
+    zn, Pn = fun.call(ins)
     extra = [sym.sym("p_out", out.sparsity_in(1))] if parametric else []
-    yh, C = out.call([res[0], *extra])
+    yh, C = out.call([zn, *extra])
+    ny = yh.shape[0]
+    lo, hi = sym.sym("lo", ny), sym.sym("hi", ny)
+    flag = ca.mmin(ca.logic_and(yh >= lo, yh <= hi)) if ny else sym(1.0)
     opts = {"cse": True} if sym is ca.SX else {}
-    return ca.Function(f"{fun.name()}_out", [*ins, *extra], [*res, yh, C],
-                       [*fun.name_in(), *(["p_out"] if parametric else [])],
-                       [*fun.name_out(), "yh", "C"], opts)
+    return ca.Function(
+        f"{fun.name()}_checked", [*ins, *extra, lo, hi], [zn, 0.5 * (Pn + Pn.T), yh, C, flag],
+        [*fun.name_in(), *(["p_out"] if parametric else []), "lo", "hi"],
+        ["zn", "P_sym", "yh", "C", "in_range"], opts)
 
 
 def _joseph_update(nz: int, ny: int) -> ca.Function:
@@ -179,11 +187,12 @@ class DisturbanceEKF:
         par = ((dyn.n_p,),) if self._parametric else ()
         self._correct_out_call = BufferedCall(
             _with_output(_joseph_update(nz, ny), self._out, self._parametric),
-            joseph_shapes + par,
+            joseph_shapes + par + ((ny,), (ny,)),
         )
         self._predict_out_call = None if self._parametric else BufferedCall(
             _with_output(pred, self._out, False),
-            tuple((pred.numel_in(i),) for i in range(pred.n_in() - 2)) + ((nz, nz),) * 2,
+            tuple((pred.numel_in(i),) for i in range(pred.n_in() - 2)) + ((nz, nz),) * 2
+            + ((ny,), (ny,)),
         )
         self._eye = np.eye(nz)
         self.reset()
@@ -254,19 +263,26 @@ class DisturbanceEKF:
         """True after a rejected update, until a measurement re-initialises the filter."""
         return self._bad
 
-    def _adopt(
-        self, z: np.ndarray, P: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
-    ) -> bool:
+    def _adopt(self, z: np.ndarray, P: np.ndarray, checked: Any = None) -> bool:
         """Take ``(z, P)`` when finite and plausible; else keep the last good estimate.
 
-        ``out``: ``h(z)`` and ``∂h/∂z`` at ``z`` when the update computed them already.
+        ``checked``: the outputs ``(½(P + Pᵀ), h(z), ∂h/∂z, in_range)`` of an update that
+        evaluated them itself (:func:`_with_output`; ``P`` is then not used).
         """
+        if checked is not None:
+            P_sym, yh, C, in_range = checked
+            if not (_finite(z) and _finite(P_sym) and in_range[0] == 1.0 and _finite(C)):
+                self.rejected_updates += 1
+                self._bad = True
+                return False
+            self._z = z
+            self._P = P_sym.copy()
+            self._cache = (yh.copy(), C.copy())
+            return True
         ok = _finite(z) and _finite(P)
         cache = None
         if ok and self._y_range is not None:
-            if out is None:
-                out = self._out_call(*((z, self._p) if self._parametric else (z,)))
-            yh, C = out
+            yh, C = self._out_call(*((z, self._p) if self._parametric else (z,)))
             lo, hi = self._y_range
             ok = bool(_all((yh >= lo) & (yh <= hi))) and _finite(C)
             cache = (yh.copy(), C.copy())
@@ -310,22 +326,23 @@ class DisturbanceEKF:
                 self._cache = None
                 self._bad = False
             prior = (self._z, self._P)
-            out = None
+            checked = None
             try:
                 yh, C = self._output()
                 # Joseph form (stays PSD), one CasADi call: see _joseph_update; with the
-                # plausibility range, h and ∂h/∂z at the new estimate come from the same call
+                # plausibility range, what _adopt checks comes from the same call
                 if self._y_range is None:
                     zn, Pn = self._correct_call(self._z, self._P, y, yh, C, self.R)
                 else:
                     args = (self._z, self._P, y, yh, C, self.R)
-                    zn, Pn, *out = self._correct_out_call(
-                        *((*args, self._p) if self._parametric else args))
+                    zn, *checked = self._correct_out_call(
+                        *((*args, self._p) if self._parametric else args), *self._y_range)
+                    Pn = None
                 z, P = zn.copy(), Pn  # _adopt keeps a new, symmetrised P only
             except (np.linalg.LinAlgError, ValueError):
                 z = P = np.full(1, np.nan)
-                out = None
-            if self._adopt(z, P, out):  # type: ignore[arg-type]
+                checked = None
+            if self._adopt(z, P, checked):  # type: ignore[arg-type]
                 self._prior = prior
         return self._z.copy()
 
@@ -343,15 +360,17 @@ class DisturbanceEKF:
         """
         # z⁺ = F(z, u) and A P Aᵀ + Q in one CasADi call (_covariance_step)
         pv = None
-        out = None
+        checked = None
         if self._parametric:
             pv = self._p if p is None else parameter_vector(p, self.dynamics.n_p, "p")
             zf, Pn = self._predict_call(self._z, u, pv, self._P, self.Q)
         elif self._y_range is None:
             zf, Pn = self._predict_call(self._z, u, self._P, self.Q)
-        else:  # with h(z⁺) and ∂h/∂z for _adopt's check, in the same call
-            zf, Pn, *out = self._predict_out_call(self._z, u, self._P, self.Q)  # type: ignore[misc]
-        if not self._adopt(zf.copy(), Pn, out):  # type: ignore[arg-type]
+        else:  # with what _adopt checks, in the same call
+            zf, *checked = self._predict_out_call(  # type: ignore[misc]
+                self._z, u, self._P, self.Q, *self._y_range)
+            Pn = None
+        if not self._adopt(zf.copy(), Pn, checked):  # type: ignore[arg-type]
             if self._model_defined(self._z, u, pv):  # hold the estimate over the period
                 self._P = self._P + self.Q
             elif self._prior is not None:  # back to the estimate before the update
