@@ -466,7 +466,9 @@ class QPBackend(ABC):
     def _verified(self, sol: QPSolution, t0: float | None = None) -> QPSolution:
         p = self.problem
         try:
-            x = np.asarray(sol.x, dtype=float).reshape(-1)
+            x = sol.x
+            if not (type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64):
+                x = np.asarray(x, dtype=float).reshape(-1)
             if x.shape[0] != p.n:
                 raise ValueError(f"x has length {x.shape[0]}, expected {p.n}")
             known = sol.info.pop("known_residuals", None)  # exact by construction (backend's)

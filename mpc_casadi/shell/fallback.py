@@ -33,6 +33,9 @@ NO_RETRY_STATUSES = frozenset(
 )
 
 
+_all = np.logical_and.reduce  # .all() without the method's Python wrapper
+
+
 @dataclass(frozen=True)
 class FallbackSettings:
     """When a QP answer is used, and what happens otherwise.
@@ -196,7 +199,7 @@ class FallbackSettings:
         A NaN or infinite primal residual is never accepted, not even with
         ``max_primal_residual=inf`` (an impossible row must not pass as ``inf ≤ inf``).
         """
-        if sol.status.value not in self.accept or not np.isfinite(sol.x).all():
+        if sol.status.value not in self.accept or not _all(np.isfinite(sol.x), axis=None):
             return False
         primal = sol.residuals.primal
         if primal != primal or primal == np.inf:

@@ -9,6 +9,9 @@ import numpy as np
 GATE_PASS, GATE_REJECT, GATE_REACQUIRE = 0, 1, 2
 
 
+_all = np.logical_and.reduce  # (vector).all() without the method's Python wrapper
+
+
 class InnovationGate:
     """A plausibility gate on the distance between a measurement and the estimator's prediction.
 
@@ -56,7 +59,7 @@ class InnovationGate:
     def check(self, y: np.ndarray, predicted: Callable[[], np.ndarray]) -> int:
         """``GATE_PASS``, ``GATE_REJECT`` or ``GATE_REACQUIRE`` for the measurement ``y``."""
         limit = self.limit
-        if limit is None or (np.abs(y - predicted()) <= limit).all():
+        if limit is None or _all(np.abs(y - predicted()) <= limit):
             if self._gated:
                 self._gated = []
             return GATE_PASS

@@ -9,6 +9,8 @@ import numpy as np
 from mpc_casadi.core.errors import DimensionError, ValidationError
 from mpc_casadi.core.validation import to_float_array
 
+_all = np.logical_and.reduce  # (vector).all() without the method's Python wrapper
+
 
 class SignalScreen:
     """Checks one signal of fixed length against its plausibility range ``[lo, hi]``.
@@ -49,7 +51,7 @@ class SignalScreen:
             type(value) is np.ndarray
             and value.dtype == np.float64
             and value.shape == (self.size,)
-            and ((value >= self.lo) & (value <= self.hi)).all()  # the per-step fast path
+            and _all((value >= self.lo) & (value <= self.hi))  # the per-step fast path
         ):
             return value, True
         arr = self.as_vector(value)

@@ -244,7 +244,8 @@ def solve_dense_once(
     mtot = ms + mineq + meq
     if ms == 0 and (mineq == 0 or meq == 0):
         bupper = h if mineq > 0 else (b if meq > 0 else np.zeros(0))
-        blower = np.full(mineq + meq, -DAQP_INF)
+        blower = np.empty(mineq + meq)
+        blower.fill(-DAQP_INF)
     else:
         bupper = np.empty(mtot)
         blower = np.full(mtot, -DAQP_INF)
