@@ -484,7 +484,7 @@ class NMPCController(ControllerShell):
             qp = self.condensing.subproblem(Z, U, self._u)
         else:
             lin = self.ocp.linearize(Z, U, self._P)
-            if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
+            if not _finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
         template = _checked_template(qp)

@@ -10,6 +10,9 @@ SATURATION_TOL = 1e-9
 """An input "pushes" when it sits within this of its upper amplitude limit."""
 
 
+_any = np.logical_or.reduce  # (vector).any() without the method's Python wrapper
+
+
 class StuckSensorDetector:
     """Flags outputs that repeat one reading while the inputs move.
 
@@ -68,7 +71,7 @@ class StuckSensorDetector:
             return False
         same = y == self._last
         self._last[:] = y
-        if not same.any():  # the usual case: a live sensor
+        if not _any(same):  # the usual case: a live sensor
             if self._any:
                 self._same[:] = 0
                 self._moved[:] = 0
