@@ -503,6 +503,9 @@ class MultipleShootingOCP:
             out = kernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z, lin.U, u_prev)
         if out is not None and len(out) == 8:  # the input terms came with it (gathered rows)
             W, CW, e0, H, q0, Qz, Qr, h_in = out
+            # the QP's matrix as its own array: a recorded QP then keeps the Hessian only, not
+            # the whole kernel output (W and CW are this step's), which is freed and reused
+            H = H.copy()
         elif out is not None:
             gu, h_in = self._input_terms(lin.U, u_prev)
             W, CW, e0, H, qy, Qz, Qr = out
