@@ -120,10 +120,16 @@ def prepared_qp(convex: bool | None, **arrays: np.ndarray | None) -> QPProblem:
     """
     if not _finite(*(arrays.get(k) for k in ("P", "q", "G", "h", "A", "b"))):
         return QPProblem(**arrays)
+    return unchecked_qp(convex, arrays)
+
+
+def unchecked_qp(convex: bool | None, arrays: dict[str, np.ndarray | None]) -> PreparedQP:
+    """The :class:`PreparedQP` of ``arrays`` that the caller has checked finite already."""
     qp = object.__new__(PreparedQP)
+    d = qp.__dict__
     for name in _QP_FIELDS:
-        object.__setattr__(qp, name, arrays.get(name))
-    object.__setattr__(qp, "_convex", convex)
+        d[name] = arrays.get(name)
+    d["_convex"] = convex
     return qp
 
 
@@ -152,6 +158,9 @@ class SubQP:
     n_slack: int
     cond: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (Psi, Gam, c), condensed
     convex: bool | None = None  # known from the Hessian's structure (None: check it)
+    #: ``[Γ | Ψ | c]`` of nodes 1…N as one ``(N·nz, n_du + nz + 1)`` array (condensed; None:
+    #: the states come from ``cond``): :meth:`step` is then one matrix-vector product
+    cond_block: np.ndarray | None = None
 
     def vectors(self, dz0: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
         """The QP vectors for an initial-state step ``dz0`` and a set-point ``r``."""
@@ -183,7 +192,14 @@ class SubQP:
         eps = x[x.shape[0] - self.n_slack :] if self.n_slack else np.zeros(0)
         dZ = np.empty((N1, nz))
         dZ[0] = dz0
-        if self.kind == "condensed":
+        if self.cond_block is not None:  # [Γ | Ψ | c] [δU; δz_0; 1]
+            n_du = self.n_du
+            v = np.empty(n_du + nz + 1)
+            v[:n_du] = x[:n_du]
+            v[n_du:-1] = dz0
+            v[-1] = 1.0
+            dZ[1:] = (self.cond_block @ v).reshape(N1 - 1, nz)
+        elif self.kind == "condensed":
             Psi, Gam, c = self.cond  # type: ignore[misc]
             dZ[1:] = Psi @ dz0 + Gam @ x[: self.n_du] + c
         else:
@@ -237,7 +253,14 @@ class MultipleShootingOCP:
         Ps = ca.MX.sym("P", n_p, N + 1)
         zf, A, B = jac_map(Zs[:, :N], Us, Ps[:, :N])
         y, C = out_map(Zs[:, 1:], Ps[:, 1:])
-        packed = ca.vertcat(*(ca.vec(ca.densify(v)) for v in (zf, A, B, y, C)))
+
+        def rows(M: Any, m: int) -> Any:  # [M_0ᵀ … M_{N−1}ᵀ]: column-major = (N, ·, m) C order
+            return ca.horzcat(*(M[:, i * m : (i + 1) * m].T for i in range(N)))
+
+        # the Jacobians block by block in numpy's (N, rows, cols) order (only a permutation of
+        # the outputs: the same values), so that linearize needs no transposed copies
+        packed = ca.vertcat(*(ca.vec(ca.densify(v))
+                              for v in (zf, rows(A, nz), rows(B, nu), y, rows(C, nz))))
         lin_fn = ca.Function("nmpc_linearize", [Zs, Us, Ps], [packed], ["Z", "U", "P"],
                              ["packed"])
         if not s.compile:
@@ -390,14 +413,13 @@ class MultipleShootingOCP:
         """
         N, nz, nu, ny = self.N, self.nz, self.nu, self.ny
         P = self.P_nominal if P is None else P
-        packed = self._linearize_call(Z, U[self.cidx], P)[0]
-        zf, A, B, y, C = (packed[sl] for sl in self._lin_slices)  # column-major blocks
-        A = np.ascontiguousarray(A.reshape(N, nz, nz).transpose(0, 2, 1))
-        B = np.ascontiguousarray(B.reshape(N, nu, nz).transpose(0, 2, 1))
-        C = np.ascontiguousarray(C.reshape(N, nz, ny).transpose(0, 2, 1))
-        defects = zf.reshape(N, nz) - Z[1:]
-        return Linearization(Z.copy(), U.copy(), A, B, defects, y.reshape(N, ny).copy(), C,
-                             P)
+        packed = self._linearize_call(Z, U[self.cidx], P)[0].copy()  # this step's own
+        sa, sb, sy, sc = self._lin_slices[1:]
+        defects = packed[: N * nz].reshape(N, nz) - Z[1:]
+        return Linearization(
+            Z.copy(), U.copy(), packed[sa].reshape(N, nz, nz), packed[sb].reshape(N, nz, nu),
+            defects, packed[sy].reshape(N, ny), packed[sc].reshape(N, ny, nz), P,
+        )
 
     def _input_index(self) -> None:
         """Index form of ``G_in`` and ``Γ_in`` (rows with one or two ±1 entries), or None.
@@ -459,6 +481,9 @@ class MultipleShootingOCP:
                 lib, self.N, self.nz, self.nu, self.ny, self.nx, self.cidx, self.Qw, self.Hu,
                 self.Wx, self.x_ref, self._weigh_states,
             )
+            if k and self._in_index is not None:
+                k.set_input_terms(self._in_index, self.h0_in, self.Rbar, self.Wubar,
+                                  self._u_ref_tiled)
             self._ckernel = k
         return k
 
@@ -475,15 +500,33 @@ class MultipleShootingOCP:
         kernel = self._kernel()
         out = None
         if kernel:
-            out = kernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z)
-        gu, h_in = self._input_terms(lin.U, u_prev)
-        if out is not None:
+            out = kernel.run(lin.A, lin.B, lin.defects, lin.C, lin.y, lin.Z, lin.U, u_prev)
+        if out is not None and len(out) == 8:  # the input terms came with it (gathered rows)
+            W, CW, e0, H, q0, Qz, Qr, h_in = out
+            # the QP's matrix as its own array: a recorded QP then keeps the Hessian only, not
+            # the whole kernel output (W and CW are this step's), which is freed and reused
+            H = H.copy()
+        elif out is not None:
+            gu, h_in = self._input_terms(lin.U, u_prev)
             W, CW, e0, H, qy, Qz, Qr = out
             q0 = qy + gu
         else:
+            gu, h_in = self._input_terms(lin.U, u_prev)
             W, CW, e0, H, q0, Qz, Qr = self._condensed_numpy(lin, gu)
         Gam, Psi, c = W[:, :, :nU], W[:, :, nU : nU + nz], W[:, :, -1]
         ns = self.n_slack
+        convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
+        block = W.reshape(-1, W.shape[2]) if W.flags.c_contiguous else None
+        if not ns and not self.sb_up[0].size and not self.sb_lo[0].size:
+            # input rows only (the usual case): a copy of the constant block (a backend may
+            # scale its G in place)
+            has_g = self._G_in_cond.shape[0] > 0
+            return SubQP(
+                "condensed", H, q0, Qz, Qr,
+                self._G_in_cond.copy() if has_g else None, h_in if has_g else None,
+                self._Hz_in if has_g else None, None, None, None, lin, nU, ns,
+                (Psi, Gam, c), convex=convex, cond_block=block,
+            )
         G_rows, h_rows, Hz_rows = [self._G_in_cond], [h_in], [self._Hz_in]
         xb = lin.Z[1:, :nx] + c[:, :nx]
         sb = self.state_bounds
@@ -518,12 +561,11 @@ class MultipleShootingOCP:
             G, h, Hz = G_rows[0].copy(), h_rows[0], Hz_rows[0]  # scale its G in place)
         else:
             G, h, Hz = np.vstack(G_rows), np.concatenate(h_rows), np.vstack(Hz_rows)
-        convex = True if self._hu_definite else None  # soft_quad > 0: the slack block too
         return SubQP(
             "condensed", H, q0, Qz, Qr,
             G if has_g else None, h if has_g else None,
             Hz if has_g else None, None, None, None, lin, nU, ns,
-            (Psi, Gam, c), convex=convex,
+            (Psi, Gam, c), convex=convex, cond_block=block,
         )
 
     def _condensed_numpy(self, lin: Linearization, gu: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -644,14 +686,17 @@ class MultipleShootingOCP:
         matrices when it is used) serves them all instead of one built per step. Sparse
         problems, and machines without the kernel, keep the problem's own residuals.
         """
-        dense = all(M is None or type(M) is np.ndarray for M in (problem.P, problem.G, problem.A))
-        if problem.n == 0 or not dense or _KERNEL_KEY in problem.__dict__:
+        d = problem.__dict__
+        P, G, A = d["P"], d["G"], d["A"]
+        dense = type(P) is np.ndarray and (G is None or type(G) is np.ndarray) and (
+            A is None or type(A) is np.ndarray)
+        if not dense or P.shape[0] == 0 or _KERNEL_KEY in d:
             return
-        from mpc_casadi.qp import _residual_kernel
-
         k = self.__dict__.get("_res_kernel")
-        has_lb, has_ub = problem.lb is not None, problem.ub is not None
-        if k is None or (k and not k.serves(problem.P, problem.G, problem.A, has_lb, has_ub)):
+        has_lb, has_ub = d["lb"] is not None, d["ub"] is not None
+        if k is None or (k and not k.serves(P, G, A, has_lb, has_ub)):
+            from mpc_casadi.qp import _residual_kernel
+
             lib = _residual_kernel.load()
             k = False if lib is None else _residual_kernel.ResidualKernel(
                 lib, problem.P, problem.G, problem.A, has_lb, has_ub
