@@ -177,6 +177,25 @@ def test_recorded_subproblems_cross_validate(plant):
         assert s.agree == 6, s
 
 
+def test_recorded_subproblems_are_bounded_in_memory(plant, monkeypatch):
+    """The kept QPs are the newest that fit in QP_LOG_BYTES (at least one), oldest dropped."""
+    import mpc_casadi.nmpc.controller as nc
+
+    ctrl = NMPCController(plant, _settings(Np=15), ONBOARD_LIMITS, backend="qpsolvers:daqp",
+                          x0=X_REST, u0=U_REST)
+    run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 3)
+    one = nc._problem_bytes(ctrl.last_problem)
+    assert one > 0
+    monkeypatch.setattr(nc, "QP_LOG_BYTES", int(2.5 * one))
+    run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 5)
+    kept = ctrl.solved_problems()
+    assert len(kept) == 2 and kept[-1] is ctrl.last_problem
+    assert ctrl._problem_bytes == sum(nc._problem_bytes(p) for p in kept)
+    monkeypatch.setattr(nc, "QP_LOG_BYTES", 1)
+    run_closed_loop(ctrl, tank_simulator(), [1.0, 0.0], 2)
+    assert ctrl.solved_problems() == [ctrl.last_problem]
+
+
 def test_rti_phases_are_timed_and_limits_hold(plant):
     ctrl = NMPCController(plant, _settings(), ONBOARD_LIMITS, backend="hildreth", x0=X_REST,
                           u0=U_REST)

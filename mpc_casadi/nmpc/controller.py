@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -57,6 +58,25 @@ NMPC_BACKENDS = ("qpsolvers:daqp", "proxqp")
 #: precision gives a usable answer (measured: Hessian entries of 8e41 on ``ẋ = −√x + u`` near
 #: x = 4e-5 ended in ``numerical_error``); the next guess candidate is tried instead.
 QP_DATA_LIMIT = 1e20
+
+#: Memory kept by ``record`` for the solved QPs (:meth:`NMPCController.solved_problems`): the
+#: newest problems whose data fit in this many bytes (at least the last one). The step records
+#: themselves follow ``record``'s count; a QP at N = Nc = 50 holds about 0.4 MB, so a count of
+#: QPs would reach tens of GB within ``record``'s default of 100 000 steps.
+QP_LOG_BYTES = 256 * 2**20
+
+
+def _problem_bytes(prob: QPProblem) -> int:
+    """Bytes held by a QP's data arrays (a sparse matrix: its three arrays)."""
+    total = 0
+    for v in (prob.P, prob.q, prob.G, prob.h, prob.A, prob.b, prob.lb, prob.ub):
+        if v is None:
+            continue
+        if sp.issparse(v):
+            total += v.data.nbytes + v.indices.nbytes + v.indptr.nbytes
+        else:
+            total += getattr(v, "nbytes", 0)
+    return total
 
 
 def _bounded_qp_data(prob: Any) -> bool:
@@ -166,7 +186,8 @@ class NMPCController(ControllerShell):
         Acceptance rule and fallback ladder (innovation gate and set-point range included).
     record
         Keep a step record per step (True: the last 100 000; an int: that many; False: none);
-        with records the solved QPs are kept too (:meth:`solved_problems`).
+        with records the newest solved QPs are kept too, up to :data:`QP_LOG_BYTES` of data
+        (:meth:`solved_problems`).
     p
         Model parameter values (a model with parameters): one vector, or a preview with one row
         per node ``(Np+1, n_p)`` (or per interval, ``(Np, n_p)``); None: the nominal values.
@@ -425,8 +446,12 @@ class NMPCController(ControllerShell):
             self._prepared = None
 
     def solved_problems(self) -> list[QPProblem]:
-        """Every QP solved by the recorded steps (SQP: several per step), in order."""
-        return list(self._problems)
+        """The QPs solved by the recorded steps (SQP: several per step), oldest first.
+
+        The newest ones whose data fit in :data:`QP_LOG_BYTES` (at least the last), and no more
+        than twice ``record``'s count.
+        """
+        return [prob for prob, _ in self._problems]
 
     # -- life cycle -----------------------------------------------------------------------------
     def reset(self, u0: Any = None, x0: Any = None) -> None:
@@ -443,7 +468,8 @@ class NMPCController(ControllerShell):
                 self.general.w = None
             self._prepared: tuple[SubQP, Any, float] | None = None
             self._last_problem: QPProblem | None = None
-            self._problems: list[QPProblem] = []
+            self._problems: deque[tuple[QPProblem, int]] = deque()
+            self._problem_bytes = 0
             self._pending: np.ndarray | None = None
             self._reseed = False
             self._anchor: tuple[np.ndarray, np.ndarray] | None = None
@@ -749,9 +775,13 @@ class NMPCController(ControllerShell):
     def _record_problem(self, prob: QPProblem) -> None:
         self._last_problem = prob
         if self.record:
-            self._problems.append(prob)
-            if len(self._problems) > 2 * self._log_size:
-                del self._problems[: -self._log_size]
+            size = _problem_bytes(prob)
+            self._problems.append((prob, size))
+            self._problem_bytes += size
+            kept = self._problems
+            while len(kept) > 1 and (self._problem_bytes > QP_LOG_BYTES
+                                     or len(kept) > 2 * self._log_size):
+                self._problem_bytes -= kept.popleft()[1]
 
     def _solve_sqp(
         self, built: tuple[SubQP, Any] | None, z: np.ndarray, r: np.ndarray, info: dict
