@@ -63,3 +63,29 @@ def test_within_and_convexity():
     assert Residuals(1e-7, 1e-7, 1e-3).within(1e-6, gap_tol=1e-2) is True
     assert QPProblem(np.diag([1.0, 0.0]), [0.0, 0.0]).is_convex()
     assert not QPProblem(np.diag([1.0, -1e-3]), [0.0, 0.0]).is_convex()
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_blockwise_eigenvalues_equal_the_dense_ones(sparse):
+    """A block-diagonal P (permuted, so the blocks interleave) gives the dense eigenvalues, and
+    one slightly negative block makes the whole problem non-convex."""
+    import scipy.sparse as sp
+
+    from mpc_casadi.qp.problem import symmetric_eigenvalues
+
+    rng = np.random.default_rng(3)
+    blocks = []
+    for k in rng.integers(1, 7, 60):
+        M = rng.standard_normal((k, k))
+        blocks.append(M @ M.T)
+    P = sp.block_diag(blocks).tocsr()
+    perm = rng.permutation(P.shape[0])
+    P = P[perm][:, perm]
+    assert P.shape[0] >= 64  # the block path, not the small dense one
+    Pm = P if sparse else P.toarray()
+    dense = np.linalg.eigvalsh(P.toarray())
+    np.testing.assert_allclose(np.sort(symmetric_eigenvalues(Pm)), dense, atol=1e-10)
+    assert QPProblem(Pm, np.zeros(P.shape[0])).is_convex()
+    bad = sp.block_diag(blocks + [np.array([[-1e-3]])]).tocsr()
+    assert not QPProblem(bad if sparse else bad.toarray(), np.zeros(bad.shape[0])).is_convex()
+    assert QPProblem(bad, np.zeros(bad.shape[0])).min_eigenvalue() == pytest.approx(-1e-3)
