@@ -86,6 +86,6 @@ def test_blockwise_eigenvalues_equal_the_dense_ones(sparse):
     dense = np.linalg.eigvalsh(P.toarray())
     np.testing.assert_allclose(np.sort(symmetric_eigenvalues(Pm)), dense, atol=1e-10)
     assert QPProblem(Pm, np.zeros(P.shape[0])).is_convex()
-    bad = sp.block_diag(blocks + [np.array([[-1e-3]])]).tocsr()
+    bad = sp.block_diag([*blocks, np.array([[-1e-3]])]).tocsr()
     assert not QPProblem(bad if sparse else bad.toarray(), np.zeros(bad.shape[0])).is_convex()
     assert QPProblem(bad, np.zeros(bad.shape[0])).min_eigenvalue() == pytest.approx(-1e-3)
