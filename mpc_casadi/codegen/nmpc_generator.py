@@ -150,6 +150,7 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
     ``nmpc_step`` / ``nmpc_state`` takes doubles in either case (``nmpc_step_real`` takes
     ``nmpc_real``). Raises a CodegenError outside :data:`SCOPE`.
     """
+    from mpc_casadi.codegen import nmpc_condense
     from mpc_casadi.estimation.ekf import StateFeedback
     from mpc_casadi.nmpc.condensing import condensed_qp_function
 
@@ -168,8 +169,14 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
     Uint = ca.horzcat(*[Us[:, int(j)] for j in ocp.cidx])
     sim = ca.Function("nmpc_simulate", [zs, Us],
                       [ocp.simulate_fn(zs, Uint, ca.DM(ocp.P_nominal[:N].T))])
-    qp_fun = condensed_qp_function(ocp)  # the size rule of nmpc.condensing.condensing_graph
-    if expand:  # one SX graph: the interval functions inlined (no calls, no map loops)
+    # -- hook (branch ccondense): the condensing in fixed C (nmpc_condense.c) where the size
+    # rule of codegen.nmpc_condense.chosen_impl picks it; else the CasADi graph as before
+    ccond = nmpc_condense.c_condensing(ocp)
+    if ccond:
+        qp_fun = nmpc_condense.stage_function(ocp)
+    else:
+        qp_fun = condensed_qp_function(ocp, nmpc_condense.chosen_impl(ocp))
+    if expand and not ccond:  # one SX graph: the interval functions inlined (no calls)
         qp_fun = qp_fun.expand()
     funs = [pred, corr, prop, sim, qp_fun, hout]
     gen = ca.CodeGenerator("nmpc_funcs.c", {"with_header": True, "with_mem": False,
@@ -179,7 +186,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
     gen.generate(str(out) + "/")
     nU = ocp.n_du
     m = int(ocp.G_in.shape[0])
-    packed = int(qp_fun.size1_out(0))
+    packed = (sum(nmpc_condense.packed_sizes(ocp).values()) if ccond  # hook (ccondense)
+              else int(qp_fun.size1_out(0)))
     sizes = {"H": nU * nU, "Q0": nU, "QZ": nz * nU, "QR": ny * nU,
              "W": N * (nU + nz + 1) * nz, "H0": m}
     if sum(sizes.values()) != packed:
@@ -206,6 +214,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
              "#ifndef NMPC_CONFIG_H\n#define NMPC_CONFIG_H\n",
              f"typedef {precision} nmpc_real; /* the step's real type (casadi_real, c_float) */\n"]
     lines += [f"#define NMPC_{k} {v}\n" for k, v in dims.items()]
+    if ccond:  # hook (ccondense): the fixed-C condensing's prototype
+        lines.append(nmpc_condense.prototype())
     offs = np.cumsum([0, *sizes.values()])
     for (k, _), o in zip(sizes.items(), offs[:-1], strict=True):
         lines.append(f"#define NMPC_OFF_{k} {int(o)}\n")
@@ -249,6 +259,8 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
             shutil.copy(src, out / "daqp" / name)
     daqp_c = tuple(sorted((out / "daqp").glob("*.c")))
     sources = (out / "nmpc_funcs.c", out / "nmpc_step.c", *daqp_c)
+    if ccond:  # hook (ccondense): nmpc_condense.c and its data header
+        sources += nmpc_condense.write_sources(ocp, qp_fun, out, precision)
     cflags = ("-DDAQP_SINGLE_PRECISION",) if precision == "float" else ()
     return NMPCBundle(out, sources, dims, precision, cflags)
 
