@@ -6,6 +6,7 @@ Usage: ``python experiments/nmpc_codegen/run.py [--steps 300] [--repeats 20]``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import tempfile
@@ -14,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc_casadi.codegen import compile_nmpc
+from mpc_casadi.codegen import compile_nmpc, nmpc_condense
 from mpc_casadi.codegen.nmpc_runtime import NMPC_FLAGS
 from mpc_casadi.delphin2 import delphin2_model
 from mpc_casadi.delphin2.presets import ONBOARD_LIMITS, tank_simulator
 from mpc_casadi.nmpc import NMPCController, NMPCSettings
-from mpc_casadi.nmpc.condensing import condensing_graph
 from mpc_casadi.shell.fallback import FallbackSettings
 
 
@@ -39,14 +39,24 @@ def main() -> None:
                     help="the condensed QP as one SX graph (gcc -O3 takes about 80 s)")
     ap.add_argument("--keep", default=None, help="build in this folder and keep it")
     ap.add_argument("--Nc", type=int, default=8, help="moves (default 8; N = 50)")
+    ap.add_argument("--condensing", default="auto", choices=("auto", *nmpc_condense.IMPLS),
+                    help="the generated C step's condensing (auto: the size rule of "
+                    "mpc_casadi.codegen.nmpc_condense.chosen_impl)")
     a = ap.parse_args()
+    def forced() -> contextlib.AbstractContextManager:
+        return (nmpc_condense.forced(a.condensing) if a.condensing != "auto"
+                else contextlib.nullcontext())
+
+    with forced():
+        impl = nmpc_condense.chosen_impl(make(a.Nc).ocp)
     print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand, "| Nc:", a.Nc,
-          "| condensing graph:", condensing_graph(make(a.Nc).ocp))
+          "| condensing:", impl)
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = a.keep or tmp_dir
         py, fresh = make(a.Nc), make(a.Nc)
         t0 = time.perf_counter()
-        cc = compile_nmpc(fresh, Path(tmp) / "lib", expand=a.expand)
+        with forced():
+            cc = compile_nmpc(fresh, Path(tmp) / "lib", expand=a.expand)
         print(f"generate + gcc -O3: {time.perf_counter() - t0:.1f} s wall")
         Z0, U0 = fresh.trajectory
         z0 = fresh.estimator.z_hat
@@ -68,7 +78,8 @@ def main() -> None:
             worst = max(worst, float(np.max(np.abs(up - uc))))
             yp, yc = sp.make_step(up), sc.make_step(uc)
         print(f"closed loop, {a.steps} steps: max |u_python - u_C| = {worst:.2e}; "
-              f"sources C {dict((k, v) for k, v in cc.counters.items() if k != 'statuses')}, "
+              f"sources C qp={cc.counters.qp} shifted={cc.counters.shifted_plan} "
+              f"hold={cc.counters.hold}, "
               f"Python qp={py.counters.qp} shifted={py.counters.shifted_plan} "
               f"hold={py.counters.hold}")
         mp, mc = 1e3 * np.median(tp[3:]), 1e3 * np.median(tc[3:])
