@@ -42,15 +42,21 @@ def main() -> None:
     ap.add_argument("--condensing", default="auto", choices=("auto", *nmpc_condense.IMPLS),
                     help="the generated C step's condensing (auto: the size rule of "
                     "mpc_casadi.codegen.nmpc_condense.chosen_impl)")
+    ap.add_argument("--warm-start", default="auto", choices=("auto", "on", "off"),
+                    help="DAQP from the shifted working set in C (auto: "
+                    "nmpc_condense.DAQP_WARM_START)")
     a = ap.parse_args()
+
     def forced() -> contextlib.AbstractContextManager:
-        return (nmpc_condense.forced(a.condensing) if a.condensing != "auto"
-                else contextlib.nullcontext())
+        impl = None if a.condensing == "auto" else a.condensing
+        warm = None if a.warm_start == "auto" else a.warm_start == "on"
+        return nmpc_condense.forced(impl, warm)
 
     with forced():
         impl = nmpc_condense.chosen_impl(make(a.Nc).ocp)
+        warm = nmpc_condense.warm_start()
     print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand, "| Nc:", a.Nc,
-          "| condensing:", impl)
+          "| condensing:", impl, "| DAQP warm start:", warm)
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = a.keep or tmp_dir
         py, fresh = make(a.Nc), make(a.Nc)
@@ -63,7 +69,7 @@ def main() -> None:
         sp, sc = tank_simulator(), tank_simulator()
         yp, yc = sp.measure(), sc.measure()
         r = np.array([1.0, 0.0])
-        tp, tc, worst, ys = [], [], 0.0, []
+        tp, tc, worst, ys, its = [], [], 0.0, [], []
         for k in range(a.steps):  # two loops, each on its own plant; the order alternates
             ys.append(yc.copy())
             order = (0, 1) if k % 2 == 0 else (1, 0)
@@ -75,6 +81,7 @@ def main() -> None:
                 else:
                     uc = cc.make_step(yc, r)
                     tc.append(time.process_time() - t)
+                    its.append(cc.last_info["iterations"])
             worst = max(worst, float(np.max(np.abs(up - uc))))
             yp, yc = sp.make_step(up), sc.make_step(uc)
         print(f"closed loop, {a.steps} steps: max |u_python - u_C| = {worst:.2e}; "
@@ -82,6 +89,8 @@ def main() -> None:
               f"hold={cc.counters.hold}, "
               f"Python qp={py.counters.qp} shifted={py.counters.shifted_plan} "
               f"hold={py.counters.hold}")
+        print(f"DAQP iterations in C: median {np.median(its):.0f}, mean {np.mean(its):.1f}, "
+              f"max {max(its)}, first 60 steps mean {np.mean(its[:60]):.1f}")
         mp, mc = 1e3 * np.median(tp[3:]), 1e3 * np.median(tc[3:])
         print(f"CPU per step (median): Python RTI {mp:.3f} ms, C step through Python "
               f"{1e3 * mc:.1f} µs, ratio {mp / mc:.1f}x")

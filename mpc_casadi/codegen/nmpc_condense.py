@@ -27,22 +27,35 @@ IMPLS = ("c", "interval", "mx")
 #: experiments/nmpc_codegen/README.md, section "Fast C condensing (branch ccondense)".
 C_MIN_MOVES = 0
 
-_FORCED: list[str] = []
+#: Whether the generated C step starts DAQP from the last solve's working set shifted by one
+#: move (``NMPC_DAQP_WARM``). Measured: experiments/nmpc_codegen/README.md, section "Fast C
+#: condensing (branch ccondense)".
+DAQP_WARM_START = False
+
+_FORCED: list[tuple[str | None, bool | None]] = []
 
 
 @contextlib.contextmanager
-def forced(impl: str) -> Iterator[None]:
-    """Within the block, :func:`c_condensing` answers for ``impl`` (:data:`IMPLS`): measurements.
+def forced(impl: str | None = None, warm_start: bool | None = None) -> Iterator[None]:
+    """Override the condensing (``impl``, :data:`IMPLS`) and the warm start within the block.
 
-    Not thread-safe (a module-level override, for experiments and tests).
+    None keeps the rule's choice; for measurements and tests.
+
+    Not thread-safe (a module-level override).
     """
-    if impl not in IMPLS:
+    if impl is not None and impl not in IMPLS:
         raise ValidationError(f"impl must be one of {IMPLS}, got {impl!r}")
-    _FORCED.append(impl)
+    _FORCED.append((impl, warm_start))
     try:
         yield
     finally:
         _FORCED.pop()
+
+
+def warm_start() -> bool:
+    """Whether generated C steps warm-start DAQP (:data:`DAQP_WARM_START`, :func:`forced`)."""
+    ws = _FORCED[-1][1] if _FORCED else None
+    return DAQP_WARM_START if ws is None else bool(ws)
 
 
 def _sx_ok(ocp: Any) -> bool:
@@ -60,7 +73,7 @@ def chosen_impl(ocp: Any) -> str:
     """
     from mpc_casadi.nmpc.condensing import condensing_graph
 
-    impl = _FORCED[-1] if _FORCED else None
+    impl = _FORCED[-1][0] if _FORCED else None
     if impl is None:
         impl = "c" if ocp.n_du >= C_MIN_MOVES and _sx_ok(ocp) else condensing_graph(ocp)
     if impl == "c" and not _sx_ok(ocp):
@@ -160,11 +173,41 @@ def data_header(ocp: Any, stage: ca.Function, precision: str) -> str:
     return "".join(lines)
 
 
-def prototype() -> str:
-    """The declaration ``nmpc_config.h`` carries for the step (CasADi's calling convention)."""
-    return ("#define NMPC_C_CONDENSING 1 /* nmpc_condense.c: the condensed QP in fixed C */\n"
-            "int nmpc_condensed_qp(const nmpc_real** arg, nmpc_real** res, int* iw, "
-            "nmpc_real* w, int mem);\n")
+def shifted_rows(ocp: Any) -> np.ndarray:
+    """For each input row, the row whose state it takes after a shift by one move (-1: none).
+
+    Row ``i'`` takes row ``i``'s when ``i``'s coefficients moved one move earlier are ``i'``'s
+    and both have the same constant bound: the bound and rate rows of move ``j + 1`` become
+    those of move ``j``; the rows of the last move have no source.
+    """
+    G, h0 = np.asarray(ocp.G_in, dtype=float), np.asarray(ocp.h0_in, dtype=float)
+    nu = ocp.nu
+    src = np.full(G.shape[0], -1, dtype=int)
+    for i in range(G.shape[0]):
+        g = np.concatenate([G[i, nu:], np.zeros(nu)])
+        if not np.any(g):
+            continue
+        hit = np.nonzero(np.all(G == g, axis=1) & (h0 == h0[i]) & (src < 0))[0]
+        if hit.size:
+            src[hit[0]] = i
+    return src
+
+
+def config_lines(ocp: Any, c_condensing: bool, warm: bool) -> str:
+    """The lines ``nmpc_config.h`` carries for this module.
+
+    The fixed-C condensing's declaration (CasADi's calling convention) and the warm start's
+    row map.
+    """
+    out = ""
+    if c_condensing:
+        out += ("#define NMPC_C_CONDENSING 1 /* nmpc_condense.c: the condensed QP in fixed C */\n"
+                "int nmpc_condensed_qp(const nmpc_real** arg, nmpc_real** res, int* iw, "
+                "nmpc_real* w, int mem);\n")
+    if warm:
+        out += "#define NMPC_DAQP_WARM 1 /* DAQP from the shifted working set */\n"
+        out += _arr("nmpc_ws_src", shifted_rows(ocp), "int")
+    return out
 
 
 def write_sources(ocp: Any, stage: ca.Function, folder: Path, precision: str) -> tuple[Path, ...]:
@@ -177,5 +220,19 @@ def write_sources(ocp: Any, stage: ca.Function, folder: Path, precision: str) ->
     return (folder / SOURCE,)
 
 
-__all__ = ["C_MIN_MOVES", "IMPLS", "STAGE", "c_condensing", "chosen_impl", "data_header",
-           "forced", "packed_sizes", "prototype", "stage_function", "write_sources"]
+__all__ = [
+    "C_MIN_MOVES",
+    "DAQP_WARM_START",
+    "IMPLS",
+    "STAGE",
+    "c_condensing",
+    "chosen_impl",
+    "config_lines",
+    "data_header",
+    "forced",
+    "packed_sizes",
+    "shifted_rows",
+    "stage_function",
+    "warm_start",
+    "write_sources",
+]

@@ -125,6 +125,15 @@ static void daqp_arrays(void)
     reset_daqp_workspace(w);
 }
 
+/* hook (branch ccondense): NMPC_DAQP_WARM 1 starts DAQP from the last accepted solve's working
+ * set shifted by one move (nmpc_ws_src: the row each row takes its state from, -1: none) */
+#ifndef NMPC_DAQP_WARM
+#define NMPC_DAQP_WARM 0
+#endif
+#if NMPC_DAQP_WARM
+static int s_ws_prev[NM], s_ws_valid;
+#endif
+
 /* one new QP (H changes every step): set up as setup_daqp does, solve from the empty set */
 static int qp_solve(int* iterations)
 {
@@ -134,6 +143,11 @@ static int qp_solve(int* iterations)
     for (i = 0; i < NM; ++i) {
         dq_blower[i] = -DAQP_INF;
         dq_sense0[i] = 0;
+#if NMPC_DAQP_WARM
+        if (s_ws_valid && nmpc_ws_src[i] >= 0 && s_ws_prev[nmpc_ws_src[i]]) {
+            dq_sense0[i] = DAQP_ACTIVE;
+        }
+#endif
     }
     dq_qp.n = NQP;
     dq_qp.m = NM;
@@ -159,6 +173,13 @@ static int qp_solve(int* iterations)
     res.lam = dq_y;
     daqp_solve(&res, &dq_work);
     *iterations = res.iter;
+#if NMPC_DAQP_WARM
+    memset(s_ws_prev, 0, sizeof(s_ws_prev));
+    s_ws_valid = res.exitflag == 1 || res.exitflag == 2;
+    for (i = 0; s_ws_valid && i < dq_work.n_active; ++i) {
+        s_ws_prev[dq_work.WS[i]] = 1;
+    }
+#endif
     return res.exitflag;
 }
 
@@ -440,6 +461,9 @@ void nmpc_init_real(const nmpc_real* z0, const nmpc_real* u0, const nmpc_real* Z
     memcpy(s_U, U0, sizeof(s_U));
     s_has_prior = s_bad = s_has_pending = s_reseed = s_plan_len = s_reseeds = 0;
     s_has_anchor = 0;
+#if NMPC_DAQP_WARM
+    s_ws_valid = 0;
+#endif
 #if NMPC_GATE
     s_gated_n = 0;
 #endif
@@ -510,6 +534,11 @@ int nmpc_step_real(const nmpc_real* y, int y_ok, const nmpc_real* r, int solve, 
             accepted = NMPC_ACCEPT && isfinite(primal) && primal <= R(NMPC_MAX_PRIMAL) * (R(1.0) + hs);
         }
     }
+#if NMPC_DAQP_WARM
+    if (!(solve && built)) { /* hook (ccondense): no solve, no working set to shift */
+        s_ws_valid = 0;
+    }
+#endif
     if (accepted) {
         /* SubQP.step: U = U_lin + dU, Z = Z_lin + [dz0; Psi dz0 + Gam x + c] */
         const nmpc_real* W = p + NMPC_OFF_W;

@@ -606,6 +606,34 @@ static void daqp_rinv_product_block(const c_float* Rinv, const c_float** a,
     }
 }
 
+/* mpc_casadi modification (not in DAQP 0.11.0): M <-- A*Rinv for one row a of A with at most
+ * DAQP_SPARSE_ROW_NNZ nonzeros, summed over them in the order of daqp_rinv_product_block
+ * (descending column of A); its other products are exact zeros (Rinv is finite), so M is the
+ * same up to the sign of zero entries. Returns 0 (nothing written) for a denser row. */
+#define DAQP_SPARSE_ROW_NNZ 8
+static int daqp_rinv_product_sparse(const c_float* Rinv, const c_float* a, c_float* m,
+        const int n){
+    int idx[DAQP_SPARSE_ROW_NNZ];
+    int nnz = 0, j, c, t;
+    for(j = 0; j < n; j++){
+        if(a[j] != 0){
+            if(nnz == DAQP_SPARSE_ROW_NNZ) return 0;
+            idx[nnz++] = j;
+        }
+    }
+    int p, c1;
+    c = 0;
+    for(p = 0; p <= nnz; p++){ // columns [idx[p-1], idx[p]) see the nonzeros 0..p-1
+        c1 = p < nnz ? idx[p] : n;
+        for(; c < c1; c++){
+            c_float s = 0;
+            for(t = p-1; t >= 0; t--) s += a[idx[t]]*Rinv[DAQP_R_OFFSET(idx[t],n)+c];
+            m[c] = s;
+        }
+    }
+    return 1;
+}
+
 int daqp_update_M(DAQPWorkspace *work, c_float *A){
     int i,j,k,disp;
     const int n = work->n;
@@ -629,7 +657,18 @@ int daqp_update_M(DAQPWorkspace *work, c_float *A){
                 }
                 for(; i < 4; i++) a[i] = a[i-1];
             }
-            daqp_rinv_product_block(work->Rinv,a,m,n);
+            // mpc_casadi modification: rows with few nonzeros (bounds, rate rows) one by one
+            int sparse = 1;
+            for(i = 0; i < 4 && k+i < mA && sparse; i++){
+                int cnt = 0;
+                for(j = 0; j < n && cnt <= DAQP_SPARSE_ROW_NNZ; j++) cnt += a[i][j] != 0;
+                sparse = cnt <= DAQP_SPARSE_ROW_NNZ;
+            }
+            if(sparse){
+                for(i = 0; i < 4 && k+i < mA; i++)
+                    daqp_rinv_product_sparse(work->Rinv,a[i],m[i],n);
+            }
+            else daqp_rinv_product_block(work->Rinv,a,m,n);
         }
     }
     else{
