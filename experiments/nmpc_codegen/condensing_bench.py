@@ -1,12 +1,14 @@
-"""The condensed-QP function alone in generated C: interval graph against MX graph.
+"""The condensed-QP function alone in generated C: interval graph, MX graph, fixed C.
 
-Usage: ``python experiments/nmpc_codegen/condensing_bench.py [--Nc 8,50] [--graphs interval,mx]
-[--python]``.
+Usage: ``python experiments/nmpc_codegen/condensing_bench.py [--Nc 8,50] [--graphs
+interval,mx,c] [--python]``.
 README's block (N = 50, Delphin2, DAQP limits) at a perturbed trajectory; for each graph of
-:mod:`mpc_casadi.nmpc.condensing`: the agreement with the numpy condensing, then the function
-emitted by ``casadi.CodeGenerator``, compiled with gcc -O3 -ffp-contract=off (as the C step)
-and called 2 000 times in a C loop (``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)`` around each
-call): median and minimum, work memory, text size of the benchmark binary, gcc wall time.
+:mod:`mpc_casadi.nmpc.condensing` (and ``c``: :mod:`mpc_casadi.codegen.nmpc_condense`, the
+CasADi stage function and the fixed ``nmpc_condense.c``): the agreement with the numpy
+condensing, then the function emitted by ``casadi.CodeGenerator``, compiled with gcc -O3
+-ffp-contract=off (as the C step) and called 2 000 times in a C loop
+(``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)`` around each call): median and minimum, work
+memory, text size of the benchmark binary, gcc wall time.
 ``--python``: instead, the Python ``compile=True`` preparation (``CasadiCondensing`` compiled,
 called through CasADi's ``external``) against the compiled linearisation + numpy condensing,
 300 interleaved calls each, CPU medians.
@@ -25,6 +27,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mpc_casadi.codegen import nmpc_condense
 from mpc_casadi.delphin2 import delphin2_model
 from mpc_casadi.delphin2.presets import ONBOARD_LIMITS
 from mpc_casadi.nmpc import NMPCController, NMPCSettings
@@ -76,18 +79,52 @@ int main(int argc, char** argv)
 """
 
 
-def c_loop(fun: ca.Function, args: list[np.ndarray], reps: int = 2000) -> dict[str, float]:
-    """Median and minimum CPU µs per call of ``fun`` in a C loop, work size, text, gcc time."""
+#: For the fixed C: the CasADi-style entry points MAIN reads (from the interval graph's).
+C_WRAP = r"""
+#include "f.h"
+static const casadi_int sp_in[3][%(len)d] = {%(sp_in)s};
+static const casadi_int sp_out[3] = {%(nout)d, 1, 0};
+casadi_int nmpc_condensed_qp_n_in(void) { return 3; }
+int nmpc_condensed_qp_work(casadi_int* a, casadi_int* r, casadi_int* i, casadi_int* w)
+{ *a = 3; *r = 1; *i = 0; *w = 0; return 0; }
+const casadi_int* nmpc_condensed_qp_sparsity_in(casadi_int i) { return sp_in[i]; }
+const casadi_int* nmpc_condensed_qp_sparsity_out(casadi_int i) { (void)i; return sp_out; }
+"""
+
+
+def c_loop(fun: ca.Function, args: list[np.ndarray], reps: int = 2000,
+           ocp: Any = None) -> dict[str, float]:
+    """Median and minimum CPU µs per call of ``fun`` in a C loop, work size, text, gcc time.
+
+    With ``ocp``: ``fun`` is the stage function of the fixed-C condensing of ``ocp``.
+    """
     d = Path(tempfile.mkdtemp(prefix="cond_bench_"))
-    gen = ca.CodeGenerator("f.c", {"with_header": True, "casadi_real": "double"})
+    gen = ca.CodeGenerator("nmpc_funcs.c" if ocp is not None else "f.c",
+                           {"with_header": True, "casadi_real": "double"})
     gen.add(fun)
     gen.generate(str(d) + "/")
     (d / "main.c").write_text(MAIN)
+    srcs = [str(d / "main.c")]
+    if ocp is not None:
+        srcs += [str(d / "nmpc_funcs.c"), *map(str, nmpc_condense.write_sources(
+            ocp, fun, d, "double")), str(d / "wrap.c")]
+        (d / "f.h").write_text(
+            '#include "nmpc_funcs.h"\nint nmpc_condensed_qp(const double**, double**, '
+            'casadi_int*, double*, int);\ncasadi_int nmpc_condensed_qp_n_in(void);\n'
+            'int nmpc_condensed_qp_work(casadi_int*, casadi_int*, casadi_int*, casadi_int*);\n'
+            'const casadi_int* nmpc_condensed_qp_sparsity_in(casadi_int);\n'
+            'const casadi_int* nmpc_condensed_qp_sparsity_out(casadi_int);\n')
+        shapes = [(ocp.nz, ocp.N + 1), (ocp.nu, ocp.Nc), (ocp.nu, 1)]
+        rows = [f"{{{r}, {c}}}" for r, c in shapes]
+        (d / "wrap.c").write_text(C_WRAP % {"len": 2, "sp_in": ", ".join(rows),
+                                            "nout": sum(nmpc_condense.packed_sizes(ocp).values())})
+    else:
+        srcs.append(str(d / "f.c"))
     vals = np.concatenate([np.asarray(a, dtype=float).reshape(-1) for a in args])
     (d / "in.txt").write_text(" ".join(repr(float(v)) for v in vals))
     t0 = time.perf_counter()
-    subprocess.run(["gcc", "-O3", "-std=c99", "-ffp-contract=off", "-o", str(d / "bench"),
-                    str(d / "f.c"), str(d / "main.c"), "-lm"], check=True, capture_output=True)
+    subprocess.run(["gcc", "-O3", "-std=c99", "-ffp-contract=off", "-I", str(d), "-o",
+                    str(d / "bench"), *srcs, "-lm"], check=True, capture_output=True)
     gcc_s = time.perf_counter() - t0
     out = subprocess.run([str(d / "bench"), str(reps), str(d / "in.txt")], capture_output=True,
                          text=True, check=True).stdout.split()
@@ -120,7 +157,7 @@ def python_path(ocp: Any, Z: np.ndarray, U: np.ndarray, up: np.ndarray,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--Nc", default="8")
-    ap.add_argument("--graphs", default="interval,mx")
+    ap.add_argument("--graphs", default="interval,mx,c")
     ap.add_argument("--python", action="store_true", help="the compile=True preparation")
     a = ap.parse_args()
     print("uptime:", os.popen("uptime").read().strip(), flush=True)
@@ -141,11 +178,15 @@ def main() -> None:
             python_path(ocp, Z, U, up, a.graphs.split(","))
             continue
         for g in a.graphs.split(","):
-            new = CasadiCondensing(ocp, graph=g).subproblem(Z, U, up)
-            err = max(float(np.abs(getattr(new, n) - getattr(ref, n)).max()
-                            / max(1.0, float(np.abs(getattr(ref, n)).max())))
-                      for n in ("P", "q0", "Qz", "Qr", "h0"))
-            res = c_loop(condensed_qp_function(ocp, g), [Z, U, up])
+            if g == "c":  # the agreement is checked by tests/test_codegen_nmpc_condense.py
+                err = float("nan")
+                res = c_loop(nmpc_condense.stage_function(ocp), [Z, U, up], ocp=ocp)
+            else:
+                new = CasadiCondensing(ocp, graph=g).subproblem(Z, U, up)
+                err = max(float(np.abs(getattr(new, n) - getattr(ref, n)).max()
+                                / max(1.0, float(np.abs(getattr(ref, n)).max())))
+                          for n in ("P", "q0", "Qz", "Qr", "h0"))
+                res = c_loop(condensed_qp_function(ocp, g), [Z, U, up])
             print(f"N = 50, Nc = {Nc} (nU = {ocp.n_du}), {g} graph: relative difference to "
                   f"numpy {err:.1e}; " + ", ".join(f"{k} {v:.4g}" for k, v in res.items()),
                   flush=True)

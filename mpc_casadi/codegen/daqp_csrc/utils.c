@@ -606,32 +606,52 @@ static void daqp_rinv_product_block(const c_float* Rinv, const c_float** a,
     }
 }
 
-/* mpc_casadi modification (not in DAQP 0.11.0): M <-- A*Rinv for one row a of A with at most
- * DAQP_SPARSE_ROW_NNZ nonzeros, summed over them in the order of daqp_rinv_product_block
- * (descending column of A); its other products are exact zeros (Rinv is finite), so M is the
- * same up to the sign of zero entries. Returns 0 (nothing written) for a denser row. */
+/* mpc_casadi modification (not in DAQP 0.11.0): M <-- A*Rinv for a row a of A with at most
+ * DAQP_SPARSE_ROW_NNZ nonzeros (columns idx[0] < ... < idx[nnz-1]), summed over them in the
+ * order of daqp_rinv_product_block (descending column of A); the products left out are exact
+ * zeros (Rinv is finite), so M is the same up to the sign of zero entries. */
 #define DAQP_SPARSE_ROW_NNZ 8
-static int daqp_rinv_product_sparse(const c_float* Rinv, const c_float* a, c_float* m,
-        const int n){
-    int idx[DAQP_SPARSE_ROW_NNZ];
-    int nnz = 0, j, c, t;
+static int daqp_sparse_row(const c_float* a, const int n, int* idx){
+    int j, nnz = 0;
     for(j = 0; j < n; j++){
         if(a[j] != 0){
-            if(nnz == DAQP_SPARSE_ROW_NNZ) return 0;
+            if(nnz == DAQP_SPARSE_ROW_NNZ) return -1;
             idx[nnz++] = j;
         }
     }
-    int p, c1;
-    c = 0;
+    return nnz;
+}
+
+static void daqp_rinv_product_sparse(const c_float* Rinv, const c_float* a, c_float* m,
+        const int n, const int* idx, const int nnz){
+    const c_float* r[DAQP_SPARSE_ROW_NNZ]; // row idx[t] of Rinv, indexed by column
+    c_float v[DAQP_SPARSE_ROW_NNZ];
+    int c = 0, p, t, c1;
+    for(t = 0; t < nnz; t++){
+        r[t] = Rinv+DAQP_R_OFFSET(idx[t],n);
+        v[t] = a[idx[t]];
+    }
     for(p = 0; p <= nnz; p++){ // columns [idx[p-1], idx[p]) see the nonzeros 0..p-1
         c1 = p < nnz ? idx[p] : n;
-        for(; c < c1; c++){
-            c_float s = 0;
-            for(t = p-1; t >= 0; t--) s += a[idx[t]]*Rinv[DAQP_R_OFFSET(idx[t],n)+c];
-            m[c] = s;
+        if(p == 0){
+            for(; c < c1; c++) m[c] = 0;
+        }
+        else if(p == 1){
+            const c_float v0 = v[0], *r0 = r[0];
+            for(; c < c1; c++) m[c] = (c_float)0 + v0*r0[c];
+        }
+        else if(p == 2){
+            const c_float v0 = v[0], v1 = v[1], *r0 = r[0], *r1 = r[1];
+            for(; c < c1; c++) m[c] = ((c_float)0 + v1*r1[c]) + v0*r0[c];
+        }
+        else{
+            for(; c < c1; c++){
+                c_float s = 0;
+                for(t = p-1; t >= 0; t--) s += v[t]*r[t][c];
+                m[c] = s;
+            }
         }
     }
-    return 1;
 }
 
 int daqp_update_M(DAQPWorkspace *work, c_float *A){
@@ -658,15 +678,14 @@ int daqp_update_M(DAQPWorkspace *work, c_float *A){
                 for(; i < 4; i++) a[i] = a[i-1];
             }
             // mpc_casadi modification: rows with few nonzeros (bounds, rate rows) one by one
-            int sparse = 1;
+            int idx[4][DAQP_SPARSE_ROW_NNZ], nnz[4], sparse = 1;
             for(i = 0; i < 4 && k+i < mA && sparse; i++){
-                int cnt = 0;
-                for(j = 0; j < n && cnt <= DAQP_SPARSE_ROW_NNZ; j++) cnt += a[i][j] != 0;
-                sparse = cnt <= DAQP_SPARSE_ROW_NNZ;
+                nnz[i] = daqp_sparse_row(a[i],n,idx[i]);
+                sparse = nnz[i] >= 0;
             }
             if(sparse){
                 for(i = 0; i < 4 && k+i < mA; i++)
-                    daqp_rinv_product_sparse(work->Rinv,a[i],m[i],n);
+                    daqp_rinv_product_sparse(work->Rinv,a[i],m[i],n,idx[i],nnz[i]);
             }
             else daqp_rinv_product_block(work->Rinv,a,m,n);
         }
