@@ -22,10 +22,13 @@ SOURCE, DATA_HEADER = "nmpc_condense.c", "nmpc_condense_data.h"
 #: The condensing constructions of the generated C step (:func:`c_condensing` chooses).
 IMPLS = ("c", "interval", "mx")
 
-#: The fixed-C condensing is used from ``Nc·nu ≥ C_MIN_MOVES`` moves (below it the interval
-#: graph's straight-line SX code, which also drops structural ones, is used). Measured:
-#: experiments/nmpc_codegen/README.md, section "Fast C condensing (branch ccondense)".
-C_MIN_MOVES = 0
+#: The fixed-C condensing is used for ``Nc·nu > C_MIN_MOVES`` moves; at and below it the
+#: interval graph (straight-line SX code that also drops structural ones). Measured, the
+#: function alone in a C loop (Delphin2, N = 50, gcc -O3, load 2.8–3.0,
+#: ``experiments/nmpc_codegen/condensing_bench.py``): Nc·nu = 16, fixed C 75–79 µs against the
+#: interval graph's 59 µs; Nc·nu = 32, 96 (one run 157) against 113–126 µs. README section
+#: "Fast C condensing (branch ccondense)".
+C_MIN_MOVES = 16
 
 #: Whether the generated C step starts DAQP from the last solve's working set shifted by one
 #: move (``NMPC_DAQP_WARM``). Measured: experiments/nmpc_codegen/README.md, section "Fast C
@@ -67,7 +70,7 @@ def _sx_ok(ocp: Any) -> bool:
 def chosen_impl(ocp: Any) -> str:
     """The condensing of ``ocp``'s generated C step: ``"c"``, ``"interval"`` or ``"mx"``.
 
-    ``"c"`` (this module) from ``Nc·nu ≥`` :data:`C_MIN_MOVES` when the interval Jacobians
+    ``"c"`` (this module) for ``Nc·nu >`` :data:`C_MIN_MOVES` when the interval Jacobians
     evaluate on SX symbols; otherwise :func:`~mpc_casadi.nmpc.condensing.condensing_graph`'s
     choice. :func:`forced` overrides.
     """
@@ -75,7 +78,7 @@ def chosen_impl(ocp: Any) -> str:
 
     impl = _FORCED[-1][0] if _FORCED else None
     if impl is None:
-        impl = "c" if ocp.n_du >= C_MIN_MOVES and _sx_ok(ocp) else condensing_graph(ocp)
+        impl = "c" if ocp.n_du > C_MIN_MOVES and _sx_ok(ocp) else condensing_graph(ocp)
     if impl == "c" and not _sx_ok(ocp):
         raise ValidationError("the C condensing needs interval Jacobians that evaluate on SX")
     return impl
