@@ -105,9 +105,9 @@ def test_rule_and_override():
     small, large = _nmpc(50, 8).ocp, _nmpc(50, 50).ocp
     assert nmpc_condense.chosen_impl(small) == "interval"  # measured faster at Nc·nu = 16
     assert nmpc_condense.chosen_impl(large) == "c"
+    assert not nmpc_condense.warm_start(small) and nmpc_condense.warm_start(large)
     with nmpc_condense.forced("mx", warm_start=True):
-        assert nmpc_condense.chosen_impl(large) == "mx" and nmpc_condense.warm_start()
-    assert not nmpc_condense.warm_start() or nmpc_condense.DAQP_WARM_START
+        assert nmpc_condense.chosen_impl(large) == "mx" and nmpc_condense.warm_start(small)
     with pytest.raises(ValidationError, match="impl"):
         with nmpc_condense.forced("numpy"):
             pass
@@ -133,8 +133,7 @@ def test_closed_loop_with_c_condensing_and_warm_start_agrees_with_python():
     the C step needs fewer DAQP iterations than the Python RTI (cold) over the transient.
     """
     py = _nmpc(30, 30)
-    with nmpc_condense.forced("c", warm_start=True):
-        cc = compile_nmpc(_nmpc(30, 30), opt="-O1")
+    cc = compile_nmpc(_nmpc(30, 30), opt="-O1")  # the rule: C condensing, warm start
     assert "NMPC_DAQP_WARM 1" in (cc.bundle.folder / "nmpc_config.h").read_text()
     worst, its = _loop(py, cc, 40)
     assert worst <= 1e-9

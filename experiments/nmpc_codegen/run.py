@@ -54,7 +54,7 @@ def main() -> None:
 
     with forced():
         impl = nmpc_condense.chosen_impl(make(a.Nc).ocp)
-        warm = nmpc_condense.warm_start()
+        warm = nmpc_condense.warm_start(make(a.Nc).ocp)
     print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand, "| Nc:", a.Nc,
           "| condensing:", impl, "| DAQP warm start:", warm)
     with tempfile.TemporaryDirectory() as tmp_dir:

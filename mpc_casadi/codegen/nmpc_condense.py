@@ -31,9 +31,14 @@ IMPLS = ("c", "interval", "mx")
 C_MIN_MOVES = 16
 
 #: Whether the generated C step starts DAQP from the last solve's working set shifted by one
-#: move (``NMPC_DAQP_WARM``). Measured: experiments/nmpc_codegen/README.md, section "Fast C
-#: condensing (branch ccondense)".
-DAQP_WARM_START = False
+#: move (``NMPC_DAQP_WARM``): ``"auto"`` where the fixed-C condensing is chosen
+#: (``Nc·nu >`` :data:`C_MIN_MOVES`), True or False everywhere. The QP's solution is the same
+#: (closed loops agree with the Python RTI to 1e-9), DAQP's iteration counts are not those of
+#: the (cold) Python backend, so small sizes, whose records are compared iteration for
+#: iteration, stay cold. Measured (Delphin2, N = 50, 300 steps): Nc = 50, mean DAQP
+#: iterations 22.4 → 2.6 (first 60 steps 51.7 → 5.8); Nc = 8, 3.7 → 1.6. README section
+#: "Fast C condensing (branch ccondense)".
+DAQP_WARM_START: bool | str = "auto"
 
 _FORCED: list[tuple[str | None, bool | None]] = []
 
@@ -55,10 +60,14 @@ def forced(impl: str | None = None, warm_start: bool | None = None) -> Iterator[
         _FORCED.pop()
 
 
-def warm_start() -> bool:
-    """Whether generated C steps warm-start DAQP (:data:`DAQP_WARM_START`, :func:`forced`)."""
+def warm_start(ocp: Any) -> bool:
+    """Whether ``ocp``'s generated C step warm-starts DAQP (:data:`DAQP_WARM_START`)."""
     ws = _FORCED[-1][1] if _FORCED else None
-    return DAQP_WARM_START if ws is None else bool(ws)
+    if ws is not None:
+        return bool(ws)
+    if DAQP_WARM_START == "auto":
+        return c_condensing(ocp)
+    return bool(DAQP_WARM_START)
 
 
 def _sx_ok(ocp: Any) -> bool:

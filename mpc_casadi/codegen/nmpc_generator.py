@@ -215,7 +215,7 @@ def generate_nmpc(ctrl: Any, folder: str | Path, expand: bool = False,
              f"typedef {precision} nmpc_real; /* the step's real type (casadi_real, c_float) */\n"]
     lines += [f"#define NMPC_{k} {v}\n" for k, v in dims.items()]
     # hook (ccondense): the fixed-C condensing's prototype, the DAQP warm start's row map
-    lines.append(nmpc_condense.config_lines(ocp, ccond, nmpc_condense.warm_start()))
+    lines.append(nmpc_condense.config_lines(ocp, ccond, nmpc_condense.warm_start(ocp)))
     offs = np.cumsum([0, *sizes.values()])
     for (k, _), o in zip(sizes.items(), offs[:-1], strict=True):
         lines.append(f"#define NMPC_OFF_{k} {int(o)}\n")
