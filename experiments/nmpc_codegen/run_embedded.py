@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc_casadi.codegen import compile_nmpc
+from mpc_casadi.codegen import compile_nmpc, nmpc_condense
 from mpc_casadi.codegen.build import arm_size
 from mpc_casadi.codegen.nmpc_embedded import (
     build_nmpc_cortex_m4,
@@ -38,9 +38,13 @@ from mpc_casadi.nmpc import NMPCController, NMPCSettings
 R = np.array([1.0, 0.0])
 
 
+#: Moves of :func:`make` (``--Nc``).
+NC = [8]
+
+
 def make() -> NMPCController:
     """README's nonlinear block (Np = 50, Nc = 8, DAQP) with the default (derived) gate."""
-    s = NMPCSettings(Np=50, dt=0.1, Nc=8, output_weight=[20.0, 50.0], solver="rti")
+    s = NMPCSettings(Np=50, dt=0.1, Nc=NC[0], output_weight=[20.0, 50.0], solver="rti")
     return NMPCController(delphin2_model(), s, ONBOARD_LIMITS, backend="daqp",
                           x0=[0, 0, 0, 0, 0.7, 0.7], u0=[0.7, 0.7])
 
@@ -88,8 +92,19 @@ def main() -> None:
     ap.add_argument("--m4-steps", type=int, default=130)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--opt", default="-O2", help="arm-none-eabi-gcc optimisation")
+    ap.add_argument("--Nc", type=int, default=8, help="moves (N = 50)")
+    ap.add_argument("--condensing", default="auto", choices=("auto", *nmpc_condense.IMPLS),
+                    help="the C step's condensing (auto: nmpc_condense.chosen_impl)")
     a = ap.parse_args()
-    print("uptime:", os.popen("uptime").read().strip())
+    NC[0] = a.Nc
+    with nmpc_condense.forced(None if a.condensing == "auto" else a.condensing):
+        print("uptime:", os.popen("uptime").read().strip(), "| Nc:", a.Nc, "| condensing:",
+              nmpc_condense.chosen_impl(make().ocp), "| DAQP warm start:",
+              nmpc_condense.warm_start(make().ocp))
+        _main(a)
+
+
+def _main(a: argparse.Namespace) -> None:
     benches = {}
     with tempfile.TemporaryDirectory() as root:
         for prec in ("double", "float"):
