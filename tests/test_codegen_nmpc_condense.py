@@ -157,3 +157,21 @@ def test_bundle_lists_the_condensing_source(tmp_path):
     assert tmp_path / "nmpc_condense.c" in b.sources
     assert "nmpc_condensed_qp(const nmpc_real**" in (tmp_path / "nmpc_config.h").read_text()
     assert "nmpc_cond_stage" in (tmp_path / "nmpc_funcs.h").read_text()
+
+
+def test_sanitized_fuzz_with_c_condensing(tmp_path):
+    """Garbage y and r under ASan/UBSan: the fixed-C condensing and the warm start."""
+    from mpc_casadi.codegen.nmpc_bundle import build_nmpc_harness
+
+    with nmpc_condense.forced("c", warm_start=True):
+        exe = build_nmpc_harness(_nmpc(20, 10), tmp_path, "nmpc_fuzz.c", opt="-O1",
+                                 extra_flags=("-fsanitize=address,undefined",
+                                              "-fno-sanitize-recover=all"))
+    env = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1"}
+    proc = subprocess.run([str(exe), "1500", "11", "300", "0.1"], capture_output=True,
+                          text=True, env=env, timeout=1200, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
+    assert proc.stderr.strip() == ""
+    counts = {k: int(v) for k, v in (line.split() for line in proc.stdout.splitlines())}
+    assert counts["steps"] == 1500 and counts["violations"] == 0 and counts["bad_info"] == 0
+    assert counts["qp"] > 750 and counts["shifted_plan"] + counts["hold"] > 0  # the ladder ran
