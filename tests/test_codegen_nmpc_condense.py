@@ -159,6 +159,7 @@ def test_bundle_lists_the_condensing_source(tmp_path):
     assert "nmpc_cond_stage" in (tmp_path / "nmpc_funcs.h").read_text()
 
 
+@pytest.mark.slow
 def test_sanitized_fuzz_with_c_condensing(tmp_path):
     """Garbage y and r under ASan/UBSan: the fixed-C condensing and the warm start."""
     from mpc_casadi.codegen.nmpc_bundle import build_nmpc_harness
@@ -175,3 +176,35 @@ def test_sanitized_fuzz_with_c_condensing(tmp_path):
     counts = {k: int(v) for k, v in (line.split() for line in proc.stdout.splitlines())}
     assert counts["steps"] == 1500 and counts["violations"] == 0 and counts["bad_info"] == 0
     assert counts["qp"] > 750 and counts["shifted_plan"] + counts["hold"] > 0  # the ladder ran
+
+
+@pytest.mark.slow
+@pytest.mark.embedded
+def test_float_c_condensing_on_cortex_m4(tmp_path):
+    """The float step with the fixed-C condensing on the emulated M4 against the Python RTI."""
+    from mpc_casadi.codegen import arm_size, arm_toolchain_available
+    from mpc_casadi.codegen.nmpc_embedded import (
+        build_nmpc_cortex_m4,
+        run_nmpc_qemu,
+        write_nmpc_trace,
+    )
+
+    if not arm_toolchain_available():
+        pytest.skip("ARM cross toolchain or qemu-system-arm not installed")
+    py, sim, r = _nmpc(50, 10), tank_simulator(), np.array([1.0, 0.0])
+    y, ys, us = sim.measure(), [], []
+    for _ in range(20):
+        ys.append(np.array(y))
+        us.append(py.make_step(y, r))
+        y = sim.make_step(us[-1])
+    with nmpc_condense.forced("c"):
+        ctrl = _nmpc(50, 10)
+        bundle = generate_nmpc(ctrl, tmp_path / "b", precision="float")
+    rs = np.tile(r, (len(ys), 1))
+    elf, _ = build_nmpc_cortex_m4(bundle, write_nmpc_trace(bundle, ctrl, ys, rs),
+                                  tmp_path / "prog.elf", opt="-O1")
+    run = run_nmpc_qemu(elf, 2, timeout=600)
+    assert run.real_bytes == 4 and np.all(run.source == 0)
+    assert np.max(np.abs(run.u - np.array(us))) <= 1e-4
+    size = arm_size(elf)
+    assert size["data"] + size["bss"] + run.stack_bytes < 192 * 1024  # a typical M4 part
