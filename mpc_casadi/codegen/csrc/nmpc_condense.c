@@ -99,7 +99,7 @@ int nmpc_condensed_qp(const cs_real** arg, cs_real** res, int* iw, cs_real* w, i
     (void)iw;
     (void)w;
     (void)mem;
-    memset(out, 0, sizeof(cs_real) * NMPC_CS_NPACKED);
+    memset(out, 0, sizeof(cs_real) * NMPC_CS_OFF_W); /* H, q0, Qz, Qr; W and h are written */
     memset(cs_E, 0, sizeof(cs_E));
     /* -- forward: every interval's linearisation, W_{i+1} = A_i W_i + E_i ------------------- */
     for (i = 0; i < CS_N; ++i) {
@@ -143,6 +143,7 @@ int nmpc_condensed_qp(const cs_real** arg, cs_real** res, int* iw, cs_real* w, i
                 Wi[c * CS_NZ + r] = row[c];
             }
         }
+        memset(Wi + na * CS_NZ, 0, sizeof(cs_real) * (CS_NQP - na) * CS_NZ); /* later moves */
         t = Wp;
         Wp = Wn;
         Wn = t;
