@@ -114,9 +114,7 @@ def stage_function(ocp: Any) -> ca.Function:
 
 def packed_sizes(ocp: Any) -> dict[str, int]:
     """The blocks of the packed QP column (the layout of ``condensed_qp_function``)."""
-    N, nz, nu, ny = ocp.N, ocp.nz, ocp.nu, ocp.ny
-    nU = ocp.n_du
-    del nu
+    N, nz, ny, nU = ocp.N, ocp.nz, ocp.ny, ocp.n_du
     return {"H": nU * nU, "Q0": nU, "QZ": nz * nU, "QR": ny * nU, "W": N * (nU + nz + 1) * nz,
             "H0": int(ocp.G_in.shape[0])}
 
@@ -134,7 +132,7 @@ def _csr(name: str, M: np.ndarray) -> str:
     S = sp.csr_matrix(np.asarray(M, dtype=float))
     S.eliminate_zeros()
     return (_arr(f"nmpc_cs_{name}_rp", S.indptr, "int") + _arr(f"nmpc_cs_{name}_ci", S.indices,
-            "int") + _arr(f"nmpc_cs_{name}_v", S.data, "double"))
+            "int") + _arr(f"nmpc_cs_{name}_v", S.data, "nmpc_cs_real"))
 
 
 def _csc(name: str, sparsity: ca.Sparsity) -> str:
@@ -172,14 +170,14 @@ def data_header(ocp: Any, stage: ca.Function, precision: str) -> str:
                                                                      strict=True)]
     lines.append(_arr("nmpc_cs_cidx", ocp.cidx, "int"))
     lines.append(_arr("nmpc_cs_Qw", np.asarray(ocp.Qw).reshape(-1), "nmpc_cs_real"))
-    lines.append(_arr("nmpc_cs_Wx", ocp.Wx, "double"))
-    lines.append(_arr("nmpc_cs_xref", ocp.x_ref, "double"))
-    lines.append(_arr("nmpc_cs_k0", k0, "double"))
-    lines.append(_arr("nmpc_cs_h0", ocp.h0_in, "double"))
+    lines.append(_arr("nmpc_cs_Wx", ocp.Wx, "nmpc_cs_real"))
+    lines.append(_arr("nmpc_cs_xref", ocp.x_ref, "nmpc_cs_real"))
+    lines.append(_arr("nmpc_cs_k0", k0, "nmpc_cs_real"))
+    lines.append(_arr("nmpc_cs_h0", ocp.h0_in, "nmpc_cs_real"))
     lines += [_csc("A", stage.sparsity_out(1)), _csc("B", stage.sparsity_out(2)),
               _csc("C", stage.sparsity_out(4))]
     lines += [_arr("nmpc_cs_Hu_ri", Hu.row, "int"), _arr("nmpc_cs_Hu_ci", Hu.col, "int"),
-              _arr("nmpc_cs_Hu_v", Hu.data, "double")]
+              _arr("nmpc_cs_Hu_v", Hu.data, "nmpc_cs_real")]
     lines += [_csr("Ku", Ku), _csr("Kp", Kp), _csr("Gp", ocp.Gam_in), _csr("G", ocp.G_in)]
     lines.append("#endif\n")
     return "".join(lines)

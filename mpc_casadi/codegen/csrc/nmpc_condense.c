@@ -73,14 +73,14 @@ static void cs_spmm(const cs_real* v, const int* colind, const int* row, int nco
 }
 
 /* y += M x for a constant CSR matrix (rowptr, col, val) */
-static void cs_csr(const int* rp, const int* ci, const double* val, int rows, const cs_real* x,
+static void cs_csr(const int* rp, const int* ci, const cs_real* val, int rows, const cs_real* x,
                    cs_real* y, cs_real sign)
 {
     int i, p;
     for (i = 0; i < rows; ++i) {
         cs_real s = (cs_real)0;
         for (p = rp[i]; p < rp[i + 1]; ++p) {
-            s += (cs_real)val[p] * x[ci[p]];
+            s += val[p] * x[ci[p]];
         }
         y[i] += sign * s;
     }
