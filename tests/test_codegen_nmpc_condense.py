@@ -148,7 +148,10 @@ def test_float_step_with_c_condensing_follows_python():
         cc = compile_nmpc(_nmpc(50, 20), opt="-O1", precision="float")
     assert (cc.bundle.folder / "nmpc_condense.c").exists()
     worst, _ = _loop(py, cc, 40)
-    assert worst <= 1e-4  # test_codegen_nmpc.FLOAT_TOL's reasoning
+    detail = [(rec.status.name, rec.source) for rec in py.log if rec.source != "qp"]
+    # test_codegen_nmpc.FLOAT_TOL's reasoning; the message names Python's non-QP steps (one
+    # full-suite run under load measured 9.3 N here, standalone runs 1.9e-7 N: not explained)
+    assert worst <= 1e-4, (worst, detail, cc.counters.qp)
 
 
 def test_bundle_lists_the_condensing_source(tmp_path):
