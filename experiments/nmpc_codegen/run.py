@@ -6,6 +6,7 @@ Usage: ``python experiments/nmpc_codegen/run.py [--steps 300] [--repeats 20]``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import tempfile
@@ -14,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc_casadi.codegen import compile_nmpc
+from mpc_casadi.codegen import compile_nmpc, nmpc_condense
 from mpc_casadi.codegen.nmpc_runtime import NMPC_FLAGS
 from mpc_casadi.delphin2 import delphin2_model
 from mpc_casadi.delphin2.presets import ONBOARD_LIMITS, tank_simulator
 from mpc_casadi.nmpc import NMPCController, NMPCSettings
-from mpc_casadi.nmpc.condensing import condensing_graph
 from mpc_casadi.shell.fallback import FallbackSettings
 
 
@@ -39,21 +39,37 @@ def main() -> None:
                     help="the condensed QP as one SX graph (gcc -O3 takes about 80 s)")
     ap.add_argument("--keep", default=None, help="build in this folder and keep it")
     ap.add_argument("--Nc", type=int, default=8, help="moves (default 8; N = 50)")
+    ap.add_argument("--condensing", default="auto", choices=("auto", *nmpc_condense.IMPLS),
+                    help="the generated C step's condensing (auto: the size rule of "
+                    "mpc_casadi.codegen.nmpc_condense.chosen_impl)")
+    ap.add_argument("--warm-start", default="auto", choices=("auto", "on", "off"),
+                    help="DAQP from the shifted working set in C (auto: "
+                    "nmpc_condense.DAQP_WARM_START)")
     a = ap.parse_args()
+
+    def forced() -> contextlib.AbstractContextManager:
+        impl = None if a.condensing == "auto" else a.condensing
+        warm = None if a.warm_start == "auto" else a.warm_start == "on"
+        return nmpc_condense.forced(impl, warm)
+
+    with forced():
+        impl = nmpc_condense.chosen_impl(make(a.Nc).ocp)
+        warm = nmpc_condense.warm_start(make(a.Nc).ocp)
     print("uptime:", os.popen("uptime").read().strip(), "| expand:", a.expand, "| Nc:", a.Nc,
-          "| condensing graph:", condensing_graph(make(a.Nc).ocp))
+          "| condensing:", impl, "| DAQP warm start:", warm)
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = a.keep or tmp_dir
         py, fresh = make(a.Nc), make(a.Nc)
         t0 = time.perf_counter()
-        cc = compile_nmpc(fresh, Path(tmp) / "lib", expand=a.expand)
+        with forced():
+            cc = compile_nmpc(fresh, Path(tmp) / "lib", expand=a.expand)
         print(f"generate + gcc -O3: {time.perf_counter() - t0:.1f} s wall")
         Z0, U0 = fresh.trajectory
         z0 = fresh.estimator.z_hat
         sp, sc = tank_simulator(), tank_simulator()
         yp, yc = sp.measure(), sc.measure()
         r = np.array([1.0, 0.0])
-        tp, tc, worst, ys = [], [], 0.0, []
+        tp, tc, worst, ys, its = [], [], 0.0, [], []
         for k in range(a.steps):  # two loops, each on its own plant; the order alternates
             ys.append(yc.copy())
             order = (0, 1) if k % 2 == 0 else (1, 0)
@@ -65,6 +81,7 @@ def main() -> None:
                 else:
                     uc = cc.make_step(yc, r)
                     tc.append(time.process_time() - t)
+                    its.append(cc.last_info["iterations"])
             worst = max(worst, float(np.max(np.abs(up - uc))))
             yp, yc = sp.make_step(up), sc.make_step(uc)
         print(f"closed loop, {a.steps} steps: max |u_python - u_C| = {worst:.2e}; "
@@ -72,6 +89,8 @@ def main() -> None:
               f"hold={cc.counters.hold}, "
               f"Python qp={py.counters.qp} shifted={py.counters.shifted_plan} "
               f"hold={py.counters.hold}")
+        print(f"DAQP iterations in C: median {np.median(its):.0f}, mean {np.mean(its):.1f}, "
+              f"max {max(its)}, first 60 steps mean {np.mean(its[:60]):.1f}")
         mp, mc = 1e3 * np.median(tp[3:]), 1e3 * np.median(tc[3:])
         print(f"CPU per step (median): Python RTI {mp:.3f} ms, C step through Python "
               f"{1e3 * mc:.1f} µs, ratio {mp / mc:.1f}x")
