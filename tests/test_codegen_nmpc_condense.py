@@ -26,8 +26,11 @@ X0, U0 = [0, 0, 0, 0, 0.7, 0.7], [0.7, 0.7]
 
 def _nmpc(Np: int = 50, Nc: int = 8, **kw) -> NMPCController:
     s = NMPCSettings(Np=Np, dt=0.1, Nc=Nc, output_weight=[20.0, 50.0], solver="rti", **kw)
+    # no wall-clock budget: the generated C has none, so a Python solve cut by the machine's
+    # load (TIME_LIMIT → shifted plan) would part the two loops for a reason outside the test
     return NMPCController(delphin2_model(), s, ONBOARD_LIMITS, backend="daqp", x0=X0, u0=U0,
-                          fallback=FallbackSettings(max_innovation=np.inf), record=True)
+                          fallback=FallbackSettings(max_innovation=np.inf, solve_time_periods=0),
+                          record=True)
 
 
 def _condense_lib(ocp, folder):
