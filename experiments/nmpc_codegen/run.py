@@ -109,9 +109,11 @@ def main() -> None:
                              text=True, check=True).stdout.split("\n")
         u_bench = np.array([[float(v) for v in line.split()] for line in out[: len(ys)]])
         stats = dict(line.split() for line in out[len(ys):] if line.strip())
-        print(f"C loop (replayed trace, {stats['steps']} steps): median "
-              f"{float(stats['median_us']):.1f} µs CPU, min {float(stats['min_us']):.1f} µs; "
-              f"goal ≤ 100 µs: {'met' if float(stats['median_us']) <= 100 else 'NOT met'}")
+        med = float(stats["median_us"])
+        goal = (f"; goal ≤ 100 µs (N = 50, Nc = 8): {'met' if med <= 100 else 'NOT met'}"
+                if a.Nc == 8 else "")  # issue 19 sets the 100 µs goal at Nc = 8 only
+        print(f"C loop (replayed trace, {stats['steps']} steps): median {med:.1f} µs CPU, "
+              f"min {float(stats['min_us']):.1f} µs{goal}")
         replay = np.array(_inputs(cc, ys, r))
         print(f"C loop inputs vs the run time replayed on the same trace: max diff "
               f"{float(np.max(np.abs(u_bench - replay))):.1e}")
