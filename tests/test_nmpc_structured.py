@@ -138,6 +138,12 @@ def test_auto_rule_and_refusals():
     assert ctrl.formulation == "condensed"
     assert _delphin2("auto", None, 25).formulation == "condensed"  # the size rule, direct or not
     assert _delphin2("auto", "osqp", 25).formulation == "condensed"  # the size rule
+    # "auto" is the default: chosen by size without being asked for
+    assert NMPCSettings(Np=10, dt=DT).formulation == "auto"
+    assert NMPCController(model, NMPCSettings(Np=Nc, dt=DT, Nc=Nc),
+                          x0=np.zeros(model.nx)).formulation == "structured"
+    assert NMPCController(model, NMPCSettings(Np=50, dt=DT, Nc=8),
+                          x0=np.zeros(model.nx)).formulation == "condensed"
     soft = SoftOutputConstraints(y_min=[-5.0, -5.0], y_max=[5.0, 5.0], penalty=1e3)
     s = NMPCSettings(Np=10, dt=DT, Nc=10, formulation="structured")
     with pytest.raises(FormulationNotSupportedError, match="not supported by formulation"):

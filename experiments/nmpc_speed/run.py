@@ -49,15 +49,17 @@ from before import hpipm_v0, structured_v0  # the structured path before the spe
 R = 1.25
 #: The toolkit's contenders: NMPCSettings overrides and the QP backend.
 TOOLKIT = {
-    "rti": ({"solver": "rti"}, "qpsolvers:daqp"),
-    "rti-compiled": ({"solver": "rti", "compile": True}, "qpsolvers:daqp"),
+    # the condensed form pinned (the default formulation is "auto": see rti-auto)
+    "rti": ({"solver": "rti", "formulation": "condensed"}, "qpsolvers:daqp"),
+    "rti-compiled": ({"solver": "rti", "formulation": "condensed", "compile": True},
+                     "qpsolvers:daqp"),
     "rti-structured": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-structured-compiled": ({"solver": "rti", "formulation": "structured",
                                  "compile": True}, "hpipm"),
     "rti-structured-plugin": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-structured-before": ({"solver": "rti", "formulation": "structured"}, "hpipm"),
     "rti-auto": ({"solver": "rti", "formulation": "auto"}, None),
-    "sqp": ({"solver": "sqp"}, "qpsolvers:daqp"),
+    "sqp": ({"solver": "sqp", "formulation": "condensed"}, "qpsolvers:daqp"),
     "ipopt": ({"solver": "ipopt"}, None),
 }
 

@@ -312,8 +312,8 @@ class NMPCController(ControllerShell):
                 "general costs, nonlinear constraints, scaling and scenario trees are not "
                 "supported by formulation 'structured' yet; use 'condensed' or 'sparse'"
             )
-        else:  # the general OCP builds its own QPs: condensed, or sparse otherwise
-            form = QPForm("condensed" if settings.formulation == "condensed" else "sparse")
+        else:  # the general OCP builds its own QPs: sparse when asked for, else condensed
+            form = QPForm("sparse" if settings.formulation == "sparse" else "condensed")
         #: The QP form used (``settings.formulation`` with "auto" decided).
         self.formulation = form.formulation
         self.structured, self.condensing = form.structured, form.condensing

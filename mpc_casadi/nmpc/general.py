@@ -488,7 +488,7 @@ class GeneralOCP:
         """The QP subproblem at ``w`` (sparse, or condensed on the non-state variables)."""
         J, grad, g, Jg, H_fix, H_cv = self._qp_call(w, theta, self.lam)
         ne = self.n_eq
-        condensed = self.settings.formulation == "condensed" and ne > 0
+        condensed = self.settings.formulation != "sparse" and ne > 0  # "auto": condensed
         H = np.array(H_fix, dtype=float)
         changed = 0
         if self._has_cv:

@@ -72,10 +72,13 @@ class NMPCSettings:
         one block of equalities), ``"structured"`` (the multiple-shooting QP in stage
         structure, sparse throughout, built by one CasADi function per step and solved by a
         Riccati solver, ``backend="hpipm"``, or any backend with sparse data; see
-        :mod:`mpc_casadi.nmpc.structured`) or ``"auto"`` (structured when
-        :func:`~mpc_casadi.nmpc.structured.auto_formulation` says so and the backend is HPIPM,
-        not given, or takes sparse data; condensed otherwise: with HPIPM's direct path
-        structured at every size, else by the number of free moves).
+        :mod:`mpc_casadi.nmpc.structured`) or ``"auto"``, the default: chosen by size,
+        structured when :func:`~mpc_casadi.nmpc.structured.auto_formulation` says so (many
+        free moves: ``Nc·nu > 10·(nz + nu)`` with HPIPM's direct path, ``15·(nz + nu)``
+        otherwise) and the backend is HPIPM, not given, or takes sparse data; condensed
+        otherwise, and always with model parameters, soft output limits or the general OCP
+        (costs, nonlinear constraints, scaling, scenario trees), which build condensed QPs
+        unless ``"sparse"`` is asked for.
     max_iter, tol
         SQP iteration limit and step tolerance ``‖Δw‖∞ ≤ tol`` (also IPOPT's ``tol``).
     constrained_moves
@@ -101,7 +104,7 @@ class NMPCSettings:
     state_ref: Any = 0.0
     terminal_weight: Any = None
     solver: str = "rti"
-    formulation: str = "condensed"
+    formulation: str = "auto"
     max_iter: int = 20
     tol: float = 1e-8
     constrained_moves: int | None = None
