@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 from typing import Any
 
@@ -179,14 +178,14 @@ def _fmt_shape(shape: tuple[int | None, int | None]) -> str:
     return "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
 
 
-def all_finite(*arrays: np.ndarray) -> bool:
+_isfinite = np.isfinite
+_all_true = np.logical_and.reduce  # ndarray.all() without the method's Python wrapper
+
+
+def all_finite(*arrays: Any) -> bool:
     """True when every entry of every array is finite.
 
-    One reduction per array: a NaN or an infinity anywhere makes the sum non-finite (so does a
-    sum beyond 1e308, which no usable linearisation or estimate reaches).
+    One elementwise test and one reduction per array, no error-state context (which costs
+    more than the test itself on the small arrays of a controller step).
     """
-    with np.errstate(all="ignore"):
-        total = 0.0
-        for a in arrays:
-            total += float(np.add.reduce(a, axis=None))
-    return math.isfinite(total)
+    return all(bool(_all_true(_isfinite(a), axis=None)) for a in arrays)

@@ -98,15 +98,6 @@ def _joseph_update(nz: int, ny: int) -> ca.Function:
                        [z + ca.mtimes(K, y - yh), Pn], {"cse": True})
 
 
-_isfinite = np.isfinite
-_all = np.logical_and.reduce
-
-
-def _finite(a: np.ndarray) -> bool:
-    """True when every entry of ``a`` is finite (no warnings, no reduction wrappers)."""
-    return bool(_all(_isfinite(a), axis=None))
-
-
 class DisturbanceEKF:
     """Extended Kalman filter of ``z = [x; d]`` from the measured outputs only.
 
@@ -271,7 +262,7 @@ class DisturbanceEKF:
         """
         if checked is not None:
             P_sym, yh, C, in_range = checked
-            if not (_finite(z) and _finite(P_sym) and in_range[0] == 1.0 and _finite(C)):
+            if not (all_finite(z, P_sym) and in_range[0] == 1.0 and all_finite(C)):
                 self.rejected_updates += 1
                 self._bad = True
                 return False
@@ -279,12 +270,12 @@ class DisturbanceEKF:
             self._P = P_sym.copy()
             self._cache = (yh.copy(), C.copy())
             return True
-        ok = _finite(z) and _finite(P)
+        ok = all_finite(z, P)
         cache = None
         if ok and self._y_range is not None:
             yh, C = self._out_call(*((z, self._p) if self._parametric else (z,)))
             lo, hi = self._y_range
-            ok = bool(_all((yh >= lo) & (yh <= hi))) and _finite(C)
+            ok = bool(np.logical_and.reduce((yh >= lo) & (yh <= hi))) and all_finite(C)
             cache = (yh.copy(), C.copy())
         if not ok:
             self.rejected_updates += 1

@@ -93,15 +93,6 @@ def _bounded_qp_data(prob: Any) -> bool:
 
 _abs = np.abs
 _amax = np.maximum.reduce  # ‖·‖∞ (NaN propagates), without np.max's wrappers
-_isfinite = np.isfinite
-_all = np.logical_and.reduce
-
-
-def _finite(*arrays: np.ndarray) -> bool:
-    """True when every entry of every array is finite (no error-state context per call)."""
-    return all(bool(_all(_isfinite(a), axis=None)) for a in arrays)
-
-
 def _checked_template(qp: Any) -> QPProblem:
     """``qp.template()``, refused (ValidationError) when its data are beyond QP_DATA_LIMIT.
 
@@ -510,7 +501,7 @@ class NMPCController(ControllerShell):
             qp = self.condensing.subproblem(Z, U, self._u)
         else:
             lin = self.ocp.linearize(Z, U, self._P)
-            if not _finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
+            if not all_finite(lin.A, lin.B, lin.defects, lin.y, lin.C):
                 raise ValidationError("non-finite linearisation along the trajectory guess")
             qp = self.ocp.subproblem(lin, self._u)
         template = _checked_template(qp)
@@ -560,7 +551,7 @@ class NMPCController(ControllerShell):
            its domain).
         """
         Z, U = self._Z, self._U
-        shifted_ok = not self._reseed and _finite(Z, U)
+        shifted_ok = not self._reseed and all_finite(Z, U)
         if shifted_ok:
             Zc = Z.copy()
             Zc[0] = z
